@@ -1,0 +1,69 @@
+"""``gsm``: the one command line of GauScoreMap.
+
+Core commands live here (``up``, ``node``, ``schemas``, ``bench bus``); every service folder that has a
+``cli.py`` with ``register(subparsers)`` adds its own (``gsm sim ...``, ``gsm map build``, ...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from pathlib import Path
+
+import services
+
+
+def service_names() -> list[str]:
+    """Service folders under ``services/`` (each a package)."""
+    return sorted(m.name for m in pkgutil.iter_modules(services.__path__) if m.ispkg)
+
+
+def _has_module(service: str, module: str) -> bool:
+    return (Path(services.__path__[0]) / service / f"{module}.py").exists()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gsm", description="GauScoreMap: find and drive to the object in a photo.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("up", help="start every service as its own process on loopback; Ctrl-C stops them")
+    p.add_argument("--services", default=None, help="comma-separated subset (default: all with a node)")
+    p.add_argument("--base-port", type=int, default=7460, help="first loopback TCP port for the peers")
+    p.add_argument("--for", dest="run_for", type=float, default=None, help="stop after this many seconds")
+    p.set_defaults(func=lambda a: __import__("services.up", fromlist=["main"]).main(a))
+
+    p = sub.add_parser("node", help="run one service node in the foreground (settings from GSM_* env)")
+    p.add_argument("service", choices=[s for s in service_names() if _has_module(s, "node")] or ["none"])
+    p.set_defaults(func=lambda a: importlib.import_module(f"services.{a.service}.node").main())
+
+    p = sub.add_parser("schemas", help="write api_schemas/ from the code, or --check for drift")
+    p.add_argument("--check", action="store_true", help="fail if the committed schemas differ")
+    p.add_argument("--dir", type=Path, default=None)
+    p.set_defaults(func=lambda a: __import__("shared.schemas", fromlist=["main"]).main(a))
+
+    bench = sub.add_parser("bench", help="benchmarks (printed, never asserted)")
+    bsub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
+    p = bsub.add_parser("bus", help="RGB-D frames between two processes: our codec vs raw zenoh puts")
+    p.add_argument("--frames", type=int, default=300)
+    p.add_argument("--rate", type=float, default=30.0, help="frames per second (0 = as fast as possible)")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--json", type=Path, default=None, help="also write the results here")
+    p.set_defaults(func=lambda a: __import__("shared.busbench", fromlist=["main"]).main(a))
+
+    for name in service_names():
+        if _has_module(name, "cli"):
+            importlib.import_module(f"services.{name}.cli").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    rc = args.func(args)
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""Typed configuration of the localization service, with the reference defaults.
+
+One model, :class:`LocalizationSettings`, with a section per stage. It is a pydantic-settings model:
+every field can be set from the environment with the prefix ``GSM_LOCALIZATION_`` and ``__`` between
+nested names, e.g. ``GSM_LOCALIZATION_GLOBAL_SCORING__THRESHOLD=fixed`` or
+``GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S=120``. The sections are plain pydantic models so that the pure
+logic can take them without the settings machinery (``GlobalScoringConfig()`` etc.).
+
+Reference values: 6DGS (Bortolon et al. 2024) for the rays, the scorer and its training target;
+LUDVIG (Marrie et al.) for the diffusion; see ``../shared/notes/method-digest.md`` §1-2 and the
+docstrings of each field for what was changed and why.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class GlobalScoringConfig(_Section):
+    """Per-Gaussian semantic score, threshold, diffusion, connected components (paper §3.3)."""
+
+    score: Literal["cosine", "relevancy"] = Field(
+        "cosine", description="cosine of the feature with the query (paper eq. S_g) or relevancy against "
+                              "the encoder's negatives (LERF-style readout)")
+    threshold: Literal["otsu", "fixed"] = Field("otsu", description="how the seed threshold tau is chosen")
+    fixed_threshold: float = Field(0.5, description="tau when threshold='fixed'")
+    min_score: float | None = Field(None, description="never threshold below this score (None: no floor)")
+    diffusion: bool = Field(True, description="LUDVIG-style diffusion of the thresholded seeds")
+    knn: int = Field(16, ge=2, le=256, description="neighbours per Gaussian in the graph (LUDVIG: 100-200; "
+                                                   "16 keeps 200k-Gaussian maps fast on 2 cores)")
+    bandwidth: float = Field(1.0, gt=0, description="appearance bandwidth bw: exp(-|e_i-e_j|^2/(bw*median^2))")
+    geo_sigma_factor: float = Field(1.0, gt=0, description="geometric sigma = factor x median k-th neighbour distance")
+    appearance_pca_dims: int = Field(16, ge=1, description="PCA dims of the lifted features in the edge weights")
+    colour_weight: float = Field(1.0, ge=0, description="weight of the RGB colour in the appearance vector")
+    diffusion_iters: int = Field(60, ge=0)
+    diffusion_alpha: float = Field(0.97, gt=0, lt=1, description="propagation vs restart toward the seeds")
+    unary_power: float = Field(0.0, ge=0, description="exponent of the (min-max normalised) score prior u in "
+                                                      "sqrt(u) A sqrt(u); 0 = off (a probe found any u < 1 drains "
+                                                      "the mass the restart feeds, so gaps do not fill)")
+    diffused_threshold: float = Field(0.35, gt=0, lt=1, description="diffused mass that selects a Gaussian")
+    support_hops: int = Field(6, ge=0, description="diffusion runs on Gaussians within this many graph hops of a seed")
+    link_factor: float = Field(3.0, gt=0, description="selected neighbours closer than factor x median "
+                                                      "nearest-neighbour distance are one region")
+    min_region_gaussians: int = Field(20, ge=1)
+    max_regions: int = Field(8, ge=0, description="keep the best regions by mean score (0: all)")
+
+
+class RayConfig(_Section):
+    """Normals, ray sampling and pose from rays (paper §3.4, 6DGS)."""
+
+    normal_k: int = Field(20, ge=3, description="centres in each normal's PCA (6DGS: ~20)")
+    min_opacity: float = Field(0.1, ge=0, le=1, description="Gaussians below this opacity cast no rays")
+    max_scale: float = Field(0.5, gt=0, description="Gaussians with a larger sigma (m) cast no rays")
+    max_offset: float = Field(0.1, gt=0, description="origins at most this far from the centre (m)")
+    rays_per_gaussian: int = Field(4, ge=1, description="rays per sampled Gaussian")
+    sparse_rays_per_region: int = Field(1536, ge=16, description="rays per candidate region in the selection pass")
+    dense_rays: int = Field(24576, ge=64, description="rays inside the winning region for the pose")
+    dense_margin: float = Field(0.75, ge=0, description="the dense pass also casts from Gaussians this close (m) "
+                                                        "to the winning region's box (its surroundings in the goal image)")
+    top_k: int = Field(100, ge=2, description="best rays that are triangulated (6DGS: ~100)")
+    recast_rounds: int = Field(1, ge=0, description="rounds of re-casting rays at the current estimate "
+                                                    "(beats the random-direction floor of the least squares)")
+    recast_rays: int = Field(8192, ge=16)
+    recast_spread: float = Field(0.35, gt=0, description="re-cast rays aim at points this spread (m) around the estimate")
+    robust_iters: int = Field(3, ge=0, description="Cauchy re-weighting rounds of the line intersection")
+    orientation: Literal["correspondence", "mean_direction"] = Field(
+        "correspondence", description="rotation from patch->ray correspondences (Kabsch) or 6DGS's score-weighted "
+                                      "mean direction plus the up vector")
+    up_source: Literal["network", "gravity"] = Field(
+        "network", description="camera up from the scorer's up head, or assume no roll (world z is up)")
+
+
+class ScorerConfig(_Section):
+    """The ray/image cross-attention network (6DGS architecture, sized for 2 CPU cores)."""
+
+    origin_freqs: int = Field(8, ge=0, description="6DGS: 8")
+    direction_freqs: int = Field(8, ge=0, description="6DGS: 8")
+    colour_freqs: int = Field(6, ge=0, description="6DGS: 6")
+    hidden: int = Field(128, ge=8, description="ray MLP width (6DGS: 512)")
+    dim: int = Field(128, ge=8, description="attention dimension (6DGS: 384)")
+    patch_pe_freqs: int = Field(4, ge=0, description="2-D positional encoding of the patch grid")
+    image_long_side: int = Field(320, ge=32, description="the goal / keyframe image is resized to this long side "
+                                                         "before the frozen backbone")
+
+
+class TrainConfig(_Section):
+    """Per-map fine-tuning (and pre-training) with the 6DGS loss."""
+
+    target_scale: float = Field(0.5, gt=0, description="t = 1 - tanh(d_perp / scale); 6DGS uses 1.0 m, a probe found "
+                                                       "0.5 m makes the network follow the image")
+    fov_limited: bool = Field(True, description="only rays whose origin the camera sees get a target")
+    occlusion_from_depth: bool = Field(True, description="use the keyframe depth to drop origins hidden from the camera")
+    iterations: int = Field(4000, ge=1)
+    time_budget_s: float = Field(180.0, gt=0, description="stop fine-tuning after this many seconds")
+    lr: float = Field(1e-3, gt=0)
+    lr_final_factor: float = Field(0.1, gt=0, le=1, description="cosine decay of the learning rate to lr x factor")
+    images_per_step: int = Field(4, ge=1, description="images scored against one shared ray set per step")
+    rays_per_step: int = Field(6144, ge=64)
+    frustum_fraction: float = Field(0.75, ge=0, le=1, description="share of a step's rays cast from Gaussians the "
+                                                                  "step's cameras see (the rest from anywhere)")
+    resample_every: int = Field(1, ge=1, description="draw a new ray set every this many steps (6DGS: 10)")
+    patch_loss_weight: float = Field(0.5, ge=0, description="auxiliary per-patch attention target (each patch "
+                                                             "attends to the rays whose origin it sees)")
+    up_loss_weight: float = Field(0.2, ge=0)
+    novel_views: int = Field(0, ge=0, description="extra training views rendered from the map at poses away from "
+                                                  "the keyframes (needs the mapping renderer)")
+    max_keyframes: int = Field(400, ge=1, description="keyframes used for training (evenly spaced)")
+    seed: int = 0
+    pretrained: str | None = Field("builtin", description="initial weights: 'builtin' (shipped, if present), a path, "
+                                                          "or None for random")
+    torch_threads: int = Field(2, ge=1)
+
+
+class RefineConfig(_Section):
+    """Optional pose refinement by rendering the map at the estimate and 2D-3D matching (PnP)."""
+
+    enabled: bool = False
+    features: Literal["orb", "sift"] = "sift"
+    ratio: float = Field(0.8, gt=0, lt=1)
+    ransac_px: float = Field(4.0, gt=0)
+    min_inliers: int = Field(12, ge=4)
+    render_long_side: int = Field(320, ge=32)
+    iterations: int = Field(2, ge=1)
+    max_correction_m: float = Field(1.0, gt=0, description="corrections larger than this are rejected")
+
+
+class GaussNavConfig(_Section):
+    """The GaussNav-style peer: match the goal image against views of every candidate instance."""
+
+    views_per_instance: int = Field(8, ge=1)
+    view_source: Literal["keyframes", "render"] = "keyframes"
+    features: Literal["orb", "sift"] = "sift"
+    ratio: float = Field(0.8, gt=0, lt=1)
+    ransac_px: float = Field(4.0, gt=0)
+    pnp: bool = Field(True, description="pose of the goal camera by PnP on the best view's matches (its depth)")
+    long_side: int = Field(320, ge=32)
+
+
+class LocalizerConfig(_Section):
+    method: Literal["gauscoremap", "gaussnav", "retrieval"] = "gauscoremap"
+    use_global_scoring: bool = Field(True, description="ablation 'w.o. global semantic scoring' when False")
+    use_local_scoring: bool = Field(True, description="ablation 'w.o. local geometric scoring' when False")
+    use_finetuning: bool = Field(True, description="ablation 'w.o. fine-tuning' when False (pre-trained weights)")
+    seed: int = 0
+
+
+class LocalizationSettings(BaseSettings):
+    """All settings of the localization service (env prefix ``GSM_LOCALIZATION_``)."""
+
+    model_config = SettingsConfigDict(env_prefix="GSM_LOCALIZATION_", env_nested_delimiter="__", extra="forbid")
+
+    localizer: LocalizerConfig = Field(default_factory=LocalizerConfig)
+    global_scoring: GlobalScoringConfig = Field(default_factory=GlobalScoringConfig)
+    rays: RayConfig = Field(default_factory=RayConfig)
+    scorer: ScorerConfig = Field(default_factory=ScorerConfig)
+    train: TrainConfig = Field(default_factory=TrainConfig)
+    refine: RefineConfig = Field(default_factory=RefineConfig)
+    gaussnav: GaussNavConfig = Field(default_factory=GaussNavConfig)
+    maps_root: str = Field("maps", description="where the node looks for map directories")

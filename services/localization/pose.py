@@ -1,0 +1,190 @@
+"""From ray scores to a camera pose and a target position (paper §3.4, 6DGS inference).
+
+* :func:`score_rays`: attention of the goal image's patches over a ray set; ray scores.
+* :func:`top_rays`: the ``k`` best rays, at most one per Gaussian (duplicate origins dropped).
+* :func:`camera_centre`: robust least-squares intersection of the top rays, weighted by score.
+* :func:`orientation_from_correspondences`: each patch's attended rays give the 3-D point it sees;
+  with the camera centre, bearings of patches vs directions to those points (plus the predicted
+  gravity direction) give the rotation by weighted Kabsch with Cauchy re-weighting.
+* :func:`orientation_from_mean_direction`: 6DGS's rule, view direction = score-weighted mean direction
+  from the centre to the top rays' origins in front of it, plus the up vector.
+* :func:`target_from_region`: the target object's position from the winning region.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from services.localization.errors import DegenerateRaysError, InvalidInputError
+from services.localization.rays import RaySet, project_to_camera, triangulate_robust
+from services.localization.scorer import RayImageScorer
+from shared.geometry import look_at, make_se3
+
+
+@dataclass
+class ScoredRays:
+    rays: RaySet
+    scores: np.ndarray  # [R]
+    attention: np.ndarray | None = None  # [P, R]
+
+
+@torch.no_grad()
+def encode_keys(net: RayImageScorer, rays: RaySet, chunk: int = 65536) -> torch.Tensor:
+    out = []
+    for s in range(0, len(rays), chunk):
+        r = rays.subset(slice(s, s + chunk))
+        out.append(net.encode_rays(torch.from_numpy(r.origins), torch.from_numpy(r.directions),
+                                   torch.from_numpy(r.colours)))
+    return torch.cat(out) if out else torch.zeros((0, net.cfg.dim))
+
+
+@torch.no_grad()
+def score_rays(net: RayImageScorer, q: torch.Tensor, rays: RaySet, keep_attention: bool = False,
+               keys: torch.Tensor | None = None) -> ScoredRays:
+    """Scores of ``rays`` for the image queries ``q[1, P, D]`` (softmax over exactly these rays)."""
+    if len(rays) == 0:
+        raise DegenerateRaysError("no rays to score")
+    k = encode_keys(net, rays) if keys is None else keys
+    att = net.attention(q, k)[0]  # [P, R]
+    scores = att.sum(0).numpy().astype(np.float64)
+    return ScoredRays(rays, scores, att.numpy() if keep_attention else None)
+
+
+def top_rays(scores: np.ndarray, gaussian_ids: np.ndarray, k: int, unique: bool = True) -> np.ndarray:
+    """Indices of the ``k`` best-scored rays; with ``unique`` at most one ray per Gaussian."""
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    if not unique:
+        return order[:k]
+    g = np.asarray(gaussian_ids)[order]
+    _, first = np.unique(g, return_index=True)
+    keep = order[np.sort(first)]
+    return keep[:k]
+
+
+def camera_centre(sr: ScoredRays, k: int, robust_iters: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Robust score-weighted intersection of the top-``k`` rays; returns (centre, indices used)."""
+    idx = top_rays(sr.scores, sr.rays.gaussian_ids, k)
+    if idx.size < 2:
+        raise DegenerateRaysError(f"only {idx.size} distinct rays to triangulate")
+    w = np.maximum(sr.scores[idx], 1e-12)
+    p = triangulate_robust(sr.rays.origins[idx], sr.rays.directions[idx], w / w.max(), iters=robust_iters)
+    return p, idx
+
+
+def kabsch(cam_vecs: np.ndarray, world_vecs: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Rotation ``R`` (world_from_camera) minimising ``sum w |R a - b|^2`` for unit vectors a (camera)
+    and b (world)."""
+    a = np.asarray(cam_vecs, np.float64)
+    b = np.asarray(world_vecs, np.float64)
+    w = np.asarray(weights, np.float64)
+    H = (a * w[:, None]).T @ b
+    U, S, Vt = np.linalg.svd(H)
+    if S[1] < 1e-9 * max(S[0], 1e-300):
+        raise DegenerateRaysError("rotation is not determined by the correspondences (collinear)")
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def patch_points(sr: ScoredRays, top_m: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """For each patch, the attention-weighted origin of its ``top_m`` most attended rays ``[P, 3]`` and
+    the attention mass on them ``[P]`` (how sure the patch is)."""
+    if sr.attention is None:
+        raise InvalidInputError("patch_points needs the attention matrix (score_rays(keep_attention=True))")
+    A = sr.attention
+    m = int(min(top_m, A.shape[1]))
+    idx = np.argpartition(-A, m - 1, axis=1)[:, :m]  # [P, m]
+    w = np.take_along_axis(A, idx, axis=1)
+    X = np.einsum("pm,pmc->pc", w, sr.rays.origins[idx].astype(np.float64)) / np.maximum(w.sum(1, keepdims=True), 1e-12)
+    return X, w.sum(1)
+
+
+def orientation_from_correspondences(centre: np.ndarray, sr: ScoredRays, bearings: np.ndarray,
+                                     up_cam: np.ndarray | None, *, up_weight: float = 0.25, iters: int = 4,
+                                     min_dist: float = 0.2) -> np.ndarray:
+    """Rotation (world_from_camera) aligning patch bearings with the directions from ``centre`` to the
+    points the patches attend to (weighted by attention mass), plus ``up_cam`` <-> world z."""
+    X, conf = patch_points(sr)
+    d = X - centre[None, :]
+    dist = np.linalg.norm(d, axis=1)
+    ok = dist > min_dist
+    if ok.sum() < 3:
+        raise DegenerateRaysError("fewer than 3 patches attend to points away from the camera centre")
+    a = _unit(np.column_stack([bearings[ok, 0], bearings[ok, 1], np.ones(ok.sum())]))
+    b = d[ok] / dist[ok, None]
+    w = conf[ok].astype(np.float64)
+    w = w / max(w.sum(), 1e-12)
+    if up_cam is not None and up_weight > 0:
+        a = np.vstack([a, _unit(np.asarray(up_cam, np.float64))[None]])
+        b = np.vstack([b, [[0.0, 0.0, 1.0]]])
+        w = np.append(w, up_weight)
+    w0 = w.copy()
+    R = kabsch(a, b, w)
+    for _ in range(iters):
+        r = np.linalg.norm(a @ R.T - b, axis=1)  # chord ~ angle
+        c = max(1.5 * float(np.median(r[: ok.sum()])), np.radians(2.0))
+        w = w0 / (1.0 + (r / c) ** 2)
+        if up_cam is not None and up_weight > 0:
+            w[-1] = w0[-1]
+        R = kabsch(a, b, w)
+    return R
+
+
+def rotation_from_view_and_up(view_dir: np.ndarray, up_cam: np.ndarray | None) -> np.ndarray:
+    """world_from_camera rotation with optical axis ``view_dir`` (world) and the world's up seen as
+    ``up_cam`` in the camera (None: no roll)."""
+    v = _unit(np.asarray(view_dir, np.float64))
+    if up_cam is None:
+        up = np.array([0.0, 0.0, 1.0])
+        if abs(v @ up) > 0.999:
+            up = np.array([1.0, 0.0, 0.0])
+        return look_at(np.zeros(3), v, up=up)[:3, :3]
+    a = np.array([[0.0, 0.0, 1.0], _unit(np.asarray(up_cam, np.float64))])
+    b = np.array([v, [0.0, 0.0, 1.0]])
+    return kabsch(a, b, np.array([1.0, 1.0]))
+
+
+def orientation_from_mean_direction(centre: np.ndarray, sr: ScoredRays, idx: np.ndarray,
+                                    up_cam: np.ndarray | None) -> np.ndarray:
+    """6DGS: view direction = score-weighted mean of the unit directions from the centre to the top
+    rays' origins that lie in front of it (the ray points back at the centre)."""
+    o = sr.rays.origins[idx].astype(np.float64)
+    dvec = o - centre[None]
+    front = np.einsum("ij,ij->i", dvec, sr.rays.directions[idx]) < 0
+    if not np.any(front):
+        front = np.ones(len(idx), bool)
+    v = np.sum(_unit(dvec[front]) * sr.scores[idx][front, None], axis=0)
+    if np.linalg.norm(v) < 1e-9:
+        raise DegenerateRaysError("the top rays' directions cancel out")
+    return rotation_from_view_and_up(v, up_cam)
+
+
+def pose_matrix(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    return make_se3(R, centre)
+
+
+def target_from_region(means: np.ndarray, weights: np.ndarray | None, region_ids: np.ndarray,
+                       world_from_camera: np.ndarray | None, K: np.ndarray | None, width: int, height: int,
+                       min_in_view: int = 10) -> tuple[np.ndarray, str]:
+    """The target object's position from the winning region.
+
+    The region's Gaussians that the estimated goal camera sees (inside its image, in front of it) are
+    what the goal image shows of the object; their ``weights``-weighted (opacity) centroid is the target.
+    When the camera is unknown or sees fewer than ``min_in_view`` of them, the weighted centroid of the
+    whole region. Returns (position, how)."""
+    ids = np.asarray(region_ids, np.int64)
+    if ids.size == 0:
+        raise InvalidInputError("empty region")
+    P = np.asarray(means, np.float64)[ids]
+    w = np.ones(len(ids)) if weights is None else np.asarray(weights, np.float64)[ids]
+    if world_from_camera is not None and K is not None:
+        _, _, inside = project_to_camera(P, world_from_camera, K, width, height)
+        if inside.sum() >= min_in_view:
+            return np.average(P[inside], axis=0, weights=w[inside] + 1e-12), "region_in_view"
+    return np.average(P, axis=0, weights=w + 1e-12), "region"

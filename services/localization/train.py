@@ -1,0 +1,287 @@
+"""Training of the ray / image scorer with the 6DGS target (paper §3.4; method digest §1).
+
+Per step: a few training views (keyframes of the map, with their poses, intrinsics and depth) share
+one freshly sampled ray set (most rays from Gaussians those cameras see, the rest from anywhere in the
+map, as at inference where rays come from candidate regions only some of which the goal shows). The
+per-ray target of each view is :func:`~services.localization.rays.sixdgs_target` (field-of-view and
+depth limited, scale ``cfg.target_scale``), rescaled to sum to the number of patches.
+
+Loss = MSE(score, target) (6DGS), scaled by R / P so that it does not vanish with many rays
++ ``patch_loss_weight`` x the cross-entropy of each patch's attention against the rays whose origin it
+  sees (beyond the reference: it teaches every patch *which* rays are its own, which the pose's
+  orientation step reads back as 2D-3D correspondences; the 6DGS sum-over-patches target alone leaves
+  that free)
++ ``up_loss_weight`` x (1 - cos) of the predicted world-up direction in the camera frame.
+
+Fine-tuning runs once per map on its own keyframes with a time budget and a progress bar; pre-training
+runs the same loop over many generated homes (:mod:`services.localization.pretrain`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+
+from services.localization.backbone import ImagePatches
+from services.localization.config import RayConfig, TrainConfig
+from services.localization.errors import InvalidInputError
+from services.localization.rays import CameraView, RaySet, RaySource, sample_rays, sixdgs_target, visible_mask
+from services.localization.scorer import RayImageScorer
+from shared.encoders.base import cell_bilinear
+
+
+@dataclass
+class TrainView:
+    """One posed training image: its patches, pose, intrinsics, size, depth and what it sees."""
+
+    patches: ImagePatches
+    world_from_camera: np.ndarray
+    K: np.ndarray
+    width: int
+    height: int
+    depth: np.ndarray | None
+    visible: np.ndarray  # int64 ids of the ray-casting Gaussians the camera sees
+    name: str = ""
+
+    @property
+    def up_cam(self) -> np.ndarray:
+        """The world's up direction (z) in this camera's frame."""
+        return self.world_from_camera[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class MapTrainingData:
+    source: RaySource
+    views: list[TrainView]
+    centre: np.ndarray
+    scale: float
+    name: str = ""
+
+
+def scene_normalisation(means: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre (box centre) and scale (half the largest box side, at least 1 m) of a map's centres."""
+    lo, hi = np.min(means, axis=0), np.max(means, axis=0)
+    return 0.5 * (lo + hi), float(max(0.5 * np.max(hi - lo), 1.0))
+
+
+def make_view(source: RaySource, patches: ImagePatches, world_from_camera: np.ndarray, K: np.ndarray,
+              width: int, height: int, depth: np.ndarray | None, *, use_depth: bool = True,
+              max_depth: float = 12.0, name: str = "") -> TrainView:
+    cam = CameraView(np.asarray(world_from_camera, np.float64), np.asarray(K, np.float64), int(width), int(height),
+                     depth if use_depth else None)
+    valid = np.flatnonzero(source.valid)
+    vis = valid[visible_mask(source.means[valid], cam, max_depth=max_depth)]
+    return TrainView(patches, cam.world_from_camera, cam.K, cam.width, cam.height, depth if use_depth else None,
+                     vis.astype(np.int64), name)
+
+
+# ------------------------------------------------------------------------------------------------ batch
+@dataclass
+class Batch:
+    rays: RaySet
+    targets: np.ndarray  # [B, R]
+    patch_targets: np.ndarray  # [B, P, R] rows sum to 1 (or 0 where the patch sees no positive ray)
+    tokens: np.ndarray  # [B, P, C]
+    bearings: np.ndarray  # [B, P, 2]
+    up: np.ndarray  # [B, 3]
+
+
+def sample_training_rays(data: MapTrainingData, views: Sequence[TrainView], n_rays: int, rng: np.random.Generator,
+                         cfg: TrainConfig, rays_cfg: RayConfig) -> RaySet:
+    rpg = rays_cfg.rays_per_gaussian
+    n_g = max(1, n_rays // rpg)
+    seen = np.unique(np.concatenate([v.visible for v in views])) if views else np.zeros(0, np.int64)
+    n_front = int(round(cfg.frustum_fraction * n_g)) if seen.size else 0
+    valid = np.flatnonzero(data.source.valid)
+    ids = []
+    if n_front:
+        ids.append(rng.choice(seen, size=n_front, replace=seen.size < n_front))
+    if n_g - n_front > 0:
+        ids.append(rng.choice(valid, size=n_g - n_front, replace=valid.size < n_g - n_front))
+    gid = np.concatenate(ids)
+    return sample_rays(data.source, gid, rpg, rng, max_offset=rays_cfg.max_offset)
+
+
+def patch_target_matrix(view: TrainView, rays: RaySet, t: np.ndarray) -> np.ndarray:
+    """``[P, R]``: each patch's share of the rays with a positive target whose origin projects into
+    it (bilinear over the 4 patches around the projection), rows normalised to sum 1."""
+    P = view.patches.num_patches
+    M = np.zeros((P, len(rays)), dtype=np.float32)
+    pos = np.flatnonzero(t > 0)
+    if pos.size == 0:
+        return M
+    T = view.world_from_camera
+    pc = (rays.origins[pos].astype(np.float64) - T[:3, 3]) @ T[:3, :3]
+    u = view.K[0, 0] * pc[:, 0] / pc[:, 2] + view.K[0, 2]
+    v = view.K[1, 1] * pc[:, 1] / pc[:, 2] + view.K[1, 2]
+    idx, wt = cell_bilinear(view.patches.xs, view.patches.ys, u, v)
+    np.add.at(M, (idx.ravel(), np.repeat(pos, 4)), (wt * t[pos, None]).ravel().astype(np.float32))
+    s = M.sum(axis=1, keepdims=True)
+    return np.where(s > 0, M / np.maximum(s, 1e-12), 0.0).astype(np.float32)
+
+
+def make_batch(data: MapTrainingData, view_ids: Sequence[int], rng: np.random.Generator, cfg: TrainConfig,
+               rays_cfg: RayConfig, rays: RaySet | None = None) -> Batch:
+    views = [data.views[i] for i in view_ids]
+    P = views[0].patches.num_patches
+    if any(v.patches.num_patches != P or v.patches.tokens.shape[1] != views[0].patches.tokens.shape[1] for v in views):
+        raise InvalidInputError("the views of one batch must have the same patch grid")
+    if rays is None:
+        rays = sample_training_rays(data, views, cfg.rays_per_step, rng, cfg, rays_cfg)
+    T = np.stack([sixdgs_target(rays.origins, rays.directions, v.world_from_camera, v.K, v.width, v.height,
+                                scale=cfg.target_scale, fov_limited=cfg.fov_limited,
+                                depth=v.depth if cfg.occlusion_from_depth else None, n_patches=P)
+                  for v in views]).astype(np.float32)
+    PT = np.stack([patch_target_matrix(v, rays, t) for v, t in zip(views, T)]) if cfg.patch_loss_weight > 0 \
+        else np.zeros((len(views), P, 0), np.float32)
+    return Batch(rays, T, PT, np.stack([v.patches.tokens for v in views]),
+                 np.stack([v.patches.bearings for v in views]), np.stack([v.up_cam for v in views]).astype(np.float32))
+
+
+# ------------------------------------------------------------------------------------------------- loss
+def batch_loss(net: RayImageScorer, batch: Batch, data: MapTrainingData, cfg: TrainConfig) -> tuple[torch.Tensor, dict]:
+    r = batch.rays
+    centre = torch.as_tensor(np.asarray(data.centre, np.float32))
+    k = net.encode_rays(torch.from_numpy(r.origins), torch.from_numpy(r.directions), torch.from_numpy(r.colours),
+                        centre, float(data.scale))
+    q = net.encode_image(torch.from_numpy(batch.tokens), torch.from_numpy(batch.bearings))
+    logits = net.logits(q, k)  # [B, P, R]
+    logA = torch.log_softmax(logits, dim=-1)
+    scores = logA.exp().sum(dim=1)  # [B, R]
+    B, P, R = logits.shape
+    tgt = torch.from_numpy(batch.targets)
+    mse = torch.mean(((scores - tgt) * (R / P)) ** 2)
+    loss = mse
+    info = {"mse": float(mse.detach())}
+    if cfg.patch_loss_weight > 0 and batch.patch_targets.shape[-1] == R:
+        PT = torch.from_numpy(batch.patch_targets)
+        valid = PT.sum(-1) > 0
+        if bool(valid.any()):
+            ce = -(PT * logA).sum(-1)[valid].mean()
+            # the entropy of the targets is the floor of the cross-entropy: report the excess (KL)
+            ent = -(PT * torch.log(PT.clamp_min(1e-12))).sum(-1)[valid].mean()
+            loss = loss + cfg.patch_loss_weight * ce
+            info["patch_kl"] = float((ce - ent).detach())
+    if cfg.up_loss_weight > 0:
+        up = net.up(q)
+        lu = torch.mean(1.0 - torch.sum(up * torch.from_numpy(batch.up), dim=-1))
+        loss = loss + cfg.up_loss_weight * lu
+        info["up"] = float(lu.detach())
+    info["loss"] = float(loss.detach())
+    return loss, info
+
+
+# ------------------------------------------------------------------------------------------------ loop
+@dataclass
+class TrainStats:
+    steps: int = 0
+    seconds: float = 0.0
+    stopped_by: str = ""
+    history: list[dict] = field(default_factory=list)  # smoothed losses every few steps
+
+    def to_dict(self) -> dict:
+        return {"steps": self.steps, "seconds": round(self.seconds, 2), "stopped_by": self.stopped_by,
+                "final": self.history[-1] if self.history else {}, "first": self.history[0] if self.history else {}}
+
+
+def _group_views_by_grid(data: MapTrainingData) -> list[list[int]]:
+    groups: dict[tuple, list[int]] = {}
+    for i, v in enumerate(data.views):
+        groups.setdefault((v.patches.grid_hw, v.patches.tokens.shape[1]), []).append(i)
+    return list(groups.values())
+
+
+def train_scorer(net: RayImageScorer, datasets: Sequence[MapTrainingData], cfg: TrainConfig, rays_cfg: RayConfig,
+                 *, progress: bool = True, desc: str = "train scorer",
+                 callback: Callable[[int, dict], None] | None = None) -> TrainStats:
+    """Optimise ``net`` on ``datasets`` (one map for fine-tuning, many for pre-training) until
+    ``cfg.iterations`` steps or ``cfg.time_budget_s`` seconds, whichever comes first."""
+    datasets = [d for d in datasets if d.views]
+    if not datasets:
+        raise InvalidInputError("no training views")
+    torch.set_num_threads(cfg.torch_threads)
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    groups = [_group_views_by_grid(d) for d in datasets]
+    stats = TrainStats()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.iterations, desc=desc, unit="step", leave=False, dynamic_ncols=True)
+    ema: dict[str, float] = {}
+    t0 = time.monotonic()
+    net.train()
+    rays_cache: dict[int, RaySet] = {}
+    try:
+        for step in range(cfg.iterations):
+            elapsed = time.monotonic() - t0
+            if elapsed > cfg.time_budget_s:
+                stats.stopped_by = "time_budget"
+                break
+            frac = max(step / max(cfg.iterations, 1), elapsed / cfg.time_budget_s)
+            lr = cfg.lr * (cfg.lr_final_factor + (1 - cfg.lr_final_factor) * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+            for g in opt.param_groups:
+                g["lr"] = lr
+            di = int(rng.integers(len(datasets)))
+            data = datasets[di]
+            grp = groups[di][int(rng.integers(len(groups[di])))]
+            vids = rng.choice(grp, size=min(cfg.images_per_step, len(grp)), replace=False)
+            rays = None
+            if cfg.resample_every > 1 and step % cfg.resample_every != 0 and di in rays_cache:
+                rays = rays_cache[di]
+            batch = make_batch(data, vids, rng, cfg, rays_cfg, rays=rays)
+            rays_cache[di] = batch.rays
+            loss, info = batch_loss(net, batch, data, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            for k, v in info.items():
+                ema[k] = v if k not in ema else 0.95 * ema[k] + 0.05 * v
+            stats.steps = step + 1
+            if step % 25 == 0 or step == cfg.iterations - 1:
+                stats.history.append({"step": step, "t": round(time.monotonic() - t0, 1),
+                                      **{k: round(v, 4) for k, v in ema.items()}})
+                if callback is not None:
+                    callback(step, dict(ema))
+            if bar is not None:
+                bar.update(1)
+                if step % 10 == 0:
+                    bar.set_postfix({k: f"{v:.3g}" for k, v in ema.items()})
+        else:
+            stats.stopped_by = "iterations"
+    finally:
+        if bar is not None:
+            bar.close()
+        net.eval()
+    stats.seconds = time.monotonic() - t0
+    if stats.history and stats.history[-1]["step"] != stats.steps - 1:
+        stats.history.append({"step": stats.steps - 1, "t": round(stats.seconds, 1),
+                              **{k: round(v, 4) for k, v in ema.items()}})
+    return stats
+
+
+def build_training_data(source: RaySource, frames: Iterable[tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray, str]],
+                        patch_fn: Callable[[np.ndarray, np.ndarray], ImagePatches], cfg: TrainConfig,
+                        *, progress: bool = False, name: str = "") -> MapTrainingData:
+    """Training data of one map from ``frames`` = (rgb, depth or None, K, world_from_camera, name)."""
+    views = []
+    frames = list(frames)
+    it = frames
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(frames, desc="encode keyframes", unit="img", leave=False)
+    for rgb, depth, K, T, nm in it:
+        p = patch_fn(rgb, K)
+        views.append(make_view(source, p, T, K, rgb.shape[1], rgb.shape[0], depth,
+                               use_depth=cfg.occlusion_from_depth and depth is not None, name=nm))
+    centre, scale = scene_normalisation(source.means[source.valid])
+    return MapTrainingData(source, views, centre, scale, name)

@@ -1,0 +1,125 @@
+"""Typed configuration of the planning service.
+
+One settings model, :class:`PlanningSettings` (pydantic-settings, environment prefix
+``GSM_PLANNING_`` with ``__`` between nested names, e.g. ``GSM_PLANNING_OCCUPANCY__CELL_SIZE=0.1``
+or ``GSM_PLANNING_CONTROLLER__DISCRETE=true``), with one plain pydantic section per part. The pure
+logic takes the sections directly (``OccupancyConfig()`` etc.), so it never needs the settings
+machinery.
+
+Embodiment defaults follow the Habitat Instance ImageNav benchmark (HM3D v2): a cylinder of radius
+0.17 m and height 1.41 m, camera at 1.31 m, 0.35 m and 60 deg per step at most, success within 1.0 m
+(``../shared/notes/method-digest.md`` §4).
+"""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+class OccupancyConfig(_Section):
+    """Bird's-eye occupancy from Gaussians (obstacles) and observations (free space)."""
+
+    cell_size: float = Field(0.05, gt=0, le=1.0, description="grid cell side (m)")
+    robot_radius: float = Field(0.17, gt=0, description="robot cylinder radius (m)")
+    inflation_margin: float = Field(0.05, ge=0, description="extra clearance added to the robot radius (m)")
+    robot_height: float = Field(1.41, gt=0, description="top of the robot's height band above the floor (m)")
+    obstacle_min_height: float = Field(0.10, ge=0, description="things lower than this above the floor can be "
+                                                               "driven over (bottom of the height band)")
+    floor_tolerance: float = Field(0.05, gt=0, description="a depth hit within this of the floor is floor")
+    cliff_depth: float = Field(0.15, gt=0, description="hits this far below the floor mark a drop (obstacle)")
+    free_ray_max_height: float = Field(
+        0.30, gt=0, description="a ray that crosses a cell lower than this above the floor without stopping "
+                                "there is evidence that the cell's column is empty (the camera sits near the "
+                                "top of the band, so the rays above crossed it too)")
+    max_range: float = Field(5.0, gt=0, description="depth beyond this is ignored (m)")
+    ray_stride: int = Field(4, ge=1, description="use every n-th pixel in each direction for ray casting")
+    depth_hit_threshold: int = Field(2, ge=1, description="depth hits in the band that make a cell occupied")
+    use_depth_obstacles: bool = Field(True, description="depth hits mark obstacles too (always on before a "
+                                                        "Gaussian map exists)")
+    gaussian_alpha_threshold: float = Field(0.5, gt=0, lt=1, description="accumulated band opacity of a "
+                                                                          "cell's column that makes it occupied")
+    gaussian_min_opacity: float = Field(0.05, ge=0, lt=1, description="Gaussians below this opacity are ignored")
+    gaussian_max_sigma: float = Field(1.0, gt=0, description="Gaussians with a larger std (m) are ignored "
+                                                             "(floaters)")
+    gaussian_extent_sigmas: float = Field(3.0, gt=0, description="footprint of a Gaussian in sigmas")
+    height_bin: float = Field(0.05, gt=0, description="height resolution of the per-cell hit histogram (m)")
+    pad: float = Field(1.0, ge=0, description="margin added around the data when the grid grows (m)")
+
+    @property
+    def inflation_radius(self) -> float:
+        return self.robot_radius + self.inflation_margin
+
+
+class PlannerConfig(_Section):
+    """Fast Marching paths and goal selection."""
+
+    travel_time: bool = Field(True, description="plan on travel time (slower near obstacles) instead of distance")
+    slow_zone: float = Field(0.25, ge=0, description="beyond the inflation, speed ramps up over this width (m)")
+    min_speed: float = Field(0.5, gt=0, le=1, description="relative speed right at the inflated boundary")
+    success_radius: float = Field(1.0, gt=0, description="object goals: stop within this of the target (m)")
+    goal_snap_radius: float = Field(0.5, ge=0, description="point goals in an obstacle move to a free cell "
+                                                           "within this (m)")
+    object_extent: float = Field(1.0, gt=0, description="occupied cells within this of an object target "
+                                                        "count as the object itself for line of sight (m)")
+    unknown_is_traversable: bool = Field(False, description="plan through unknown cells (optimistic)")
+    step_cells: float = Field(0.5, gt=0, le=0.5, description="gradient-descent step (cells)")
+
+
+class ControllerConfig(_Section):
+    """Turning a path into per-step velocity commands."""
+
+    step_s: float = Field(1.0, gt=0, description="duration of one command (s); limits are per step")
+    max_linear: float = Field(0.35, gt=0, description="metres per step at most")
+    max_angular: float = Field(math.radians(60.0), gt=0, description="radians per step at most")
+    lookahead: float = Field(0.5, gt=0, description="pure-pursuit lookahead along the path (m)")
+    goal_tolerance: float = Field(0.15, gt=0, description="position reached within this (m)")
+    yaw_tolerance: float = Field(math.radians(10.0), gt=0, description="final heading reached within this (rad)")
+    turn_in_place: float = Field(math.radians(35.0), gt=0, description="heading errors above this turn first")
+    discrete: bool = Field(False, description="Habitat discrete actions instead of continuous commands")
+    discrete_forward: float = Field(0.25, gt=0, description="discrete MOVE_FORWARD length (m)")
+    discrete_turn: float = Field(math.radians(30.0), gt=0, description="discrete TURN angle (rad)")
+
+
+class NavigationConfig(_Section):
+    """The driving loop: when to replan."""
+
+    replan_every: int = Field(10, ge=1, description="replan at least every n steps")
+    max_deviation: float = Field(0.4, gt=0, description="replan when the robot is this far from the path (m)")
+    max_steps: int = Field(1000, ge=1, description="give up after this many steps")
+    max_failed_replans: int = Field(5, ge=1, description="consecutive unreachable answers before giving up")
+
+
+class ExplorationConfig(_Section):
+    """Frontier-based exploration."""
+
+    budget_steps: int = Field(1500, ge=1)
+    min_frontier_cells: int = Field(4, ge=1, description="smaller frontier clusters are ignored")
+    gain_radius: float = Field(1.5, gt=0, description="unknown cells within this of a frontier count as its gain (m)")
+    distance_weight: float = Field(1.0, ge=0, description="utility = gain_m2 - distance_weight * path_m")
+    reach_radius: float = Field(0.6, gt=0, description="a frontier is reached when the robot is this close (m)")
+    initial_spin: bool = Field(True, description="look around once at the start")
+    camera_pitch: float = Field(math.radians(-25.0), description="camera pitch held while exploring (rad)")
+    blacklist_radius: float = Field(0.5, gt=0, description="frontiers near a failed goal are skipped (m)")
+    stuck_steps: int = Field(8, ge=1, description="no progress for this many steps: blacklist the goal")
+
+
+class PlanningSettings(BaseSettings):
+    """Everything the planning node reads (``GSM_PLANNING_*``)."""
+
+    model_config = SettingsConfigDict(env_prefix="GSM_PLANNING_", env_nested_delimiter="__", extra="ignore")
+
+    occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
+    planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    navigation: NavigationConfig = Field(default_factory=NavigationConfig)
+    exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
+    maps_dir: str | None = Field(None, description="folder with one map directory per map id (default: "
+                                                   "<GSM_DATA_DIR>/maps)")
+    image_max_px: int = Field(1200, ge=64, description="longest side of a top-down PNG")

@@ -1,0 +1,140 @@
+"""``gsm up``: every service that has a node, each as its own OS process, peer-to-peer on loopback.
+
+Peers listen on consecutive loopback ports and connect to each other (multicast scouting off, no
+router). The launcher shows which services are alive (liveliness tokens) and, on Ctrl-C / SIGTERM,
+stops them all with SIGTERM, waiting for each to flush (SIGKILL only past the grace period).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.cli import _has_module, service_names
+
+# Start order: producers of data before consumers (all of them retry connections anyway).
+ORDER = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
+
+
+def default_services() -> list[str]:
+    have = [s for s in service_names() if _has_module(s, "node")]
+    return sorted(have, key=lambda s: (ORDER.index(s) if s in ORDER else len(ORDER), s))
+
+
+def peer_env(index: int, ports: list[int], base: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment for peer ``index`` of a full loopback mesh over ``ports``."""
+    env = dict(os.environ if base is None else base)
+    env.update(
+        GSM_ZENOH_MODE="peer",
+        GSM_ZENOH_MULTICAST="false",
+        GSM_ZENOH_LISTEN=f"tcp/127.0.0.1:{ports[index]}",
+        GSM_ZENOH_CONNECT=",".join(f"tcp/127.0.0.1:{p}" for i, p in enumerate(ports) if i != index),
+        PYTHONUNBUFFERED="1",
+    )
+    return env
+
+
+@dataclass
+class Topology:
+    """Processes started by :func:`launch`; :meth:`stop` ends them cleanly."""
+
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    ports: dict[str, int] = field(default_factory=dict)
+    launcher_endpoint: str = ""
+
+    def stop(self, grace_s: float = 8.0) -> dict[str, int]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        codes: dict[str, int] = {}
+        for name, p in self.procs.items():
+            try:
+                codes[name] = p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[name] = p.wait()
+        return codes
+
+
+def launch(
+    services: list[str],
+    base_port: int = 7460,
+    extra_env: dict[str, str] | None = None,
+    log_dir: Path | None = None,
+) -> Topology:
+    """Start ``services`` (names of ``services/<name>/node.py``) as a loopback peer mesh.
+
+    Port ``base_port`` is left for an observer (the launcher, a test, the demo): every node connects to
+    it too. Service ``i`` listens on ``base_port + 1 + i``.
+    """
+    ports = [base_port] + [base_port + 1 + i for i in range(len(services))]
+    topo = Topology(launcher_endpoint=f"tcp/127.0.0.1:{base_port}")
+    base = dict(os.environ)
+    base.update(extra_env or {})
+    for i, name in enumerate(services):
+        env = peer_env(i + 1, ports, base)
+        out = None
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            out = open(log_dir / f"{name}.log", "ab")
+        topo.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "node", name], env=env, stdout=out, stderr=out,
+            start_new_session=True,  # Ctrl-C reaches the launcher only; it forwards SIGTERM
+        )
+        topo.ports[name] = ports[i + 1]
+    return topo
+
+
+def observer_settings(topo: Topology, ports: list[int]):
+    from shared.settings import CommonSettings
+
+    return CommonSettings(
+        zenoh_mode="peer", zenoh_multicast=False, zenoh_listen=[topo.launcher_endpoint],
+        zenoh_connect=[f"tcp/127.0.0.1:{p}" for p in ports],
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from shared import runtime
+    from shared.settings import zenoh_config
+
+    services = args.services.split(",") if args.services else default_services()
+    unknown = [s for s in services if not _has_module(s, "node")]
+    if unknown:
+        print(f"gsm up: no node for {', '.join(unknown)} (have: {', '.join(default_services())})", file=sys.stderr)
+        return 2
+    if not services:
+        print("gsm up: no service has a node yet", file=sys.stderr)
+        return 2
+    topo = launch(services, args.base_port)
+    stop = {"now": False}
+
+    def on_signal(*_: object) -> None:
+        stop["now"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    t_end = None if args.run_for is None else time.monotonic() + args.run_for
+    last = None
+    with zenoh.open(zenoh_config(observer_settings(topo, list(topo.ports.values())))) as session:
+        print(f"gsm up: started {', '.join(f'{s} (pid {p.pid})' for s, p in topo.procs.items())}; Ctrl-C stops")
+        while not stop["now"] and (t_end is None or time.monotonic() < t_end):
+            alive = {s for s, _ in runtime.alive(session)}
+            dead = [s for s, p in topo.procs.items() if p.poll() is not None]
+            line = "alive: " + (", ".join(sorted(alive)) or "-") + (f" | exited: {', '.join(dead)}" if dead else "")
+            if line != last:
+                print(line, flush=True)
+                last = line
+            time.sleep(1.0)
+    codes = topo.stop()
+    print("stopped: " + ", ".join(f"{s} exit {c}" for s, c in codes.items()))
+    return 0 if all(c == 0 for c in codes.values()) else 1

@@ -1,0 +1,31 @@
+"""Helpers for the ``gsm`` command line that several services share."""
+
+from __future__ import annotations
+
+import argparse
+
+_MAP_ATTR = "_gsm_map_subparsers"
+
+
+def map_subparsers(subparsers: argparse._SubParsersAction) -> argparse._SubParsersAction:
+    """The sub-subparsers of ``gsm map`` (created once), where mapping, lifting and localization add
+    ``build``, ``lift`` and ``train``."""
+    existing = getattr(subparsers, _MAP_ATTR, None)
+    if existing is not None:
+        return existing
+    p = subparsers.add_parser("map", help="build, lift and train maps offline")
+    sub = p.add_subparsers(dest="map_command", required=True, metavar="COMMAND")
+    setattr(subparsers, _MAP_ATTR, sub)
+    return sub
+
+
+def parse_floats(text: str, n: int | tuple[int, ...], what: str) -> list[float]:
+    """``"1.0,2.5" -> [1.0, 2.5]`` with a clear error for the wrong count or a non-number."""
+    counts = (n,) if isinstance(n, int) else n
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what} must be comma-separated numbers, got {text!r}") from None
+    if len(vals) not in counts:
+        raise argparse.ArgumentTypeError(f"{what} needs {' or '.join(map(str, counts))} numbers, got {len(vals)}")
+    return vals

@@ -1,0 +1,204 @@
+"""Stable binary encoding of :class:`shared.messages.Message` objects (no pickle).
+
+Layout, version 1 (all integers little-endian)::
+
+    offset 0   4 bytes  magic b"GSM\\x01"
+    offset 4   u32      header length J (bytes of UTF-8 JSON)
+    offset 8   J bytes  header JSON: {"type": name, "v": version, "body": {...}, "arrays": [...]}
+    ...        padding  zero bytes up to the next multiple of 64
+    ...        buffers  one per array, each starting on a multiple of 64
+
+In ``body`` every numpy array field is replaced by ``{"$nd": i}``, and ``arrays[i]`` is
+``{"dtype": "<u1", "shape": [...], "offset": o, "nbytes": n}`` (offset from the start of the payload,
+little-endian C order). Bytes fields are ``{"$bytes": i}`` with ``dtype "|u1"``. Decoding validates the
+message again, so a payload that decodes is a valid message. The Zenoh encoding of a payload is
+``application/octet-stream`` with schema ``gsm/<Type>/<version>``.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from typing import Any, TypeVar
+
+import numpy as np
+from pydantic import ValidationError
+
+from shared.messages import REGISTRY, Message
+
+MAGIC = b"GSM\x01"
+ALIGN = 64
+_HDR = struct.Struct("<4sI")
+SCHEMA_PREFIX = "gsm/"
+M = TypeVar("M", bound=Message)
+
+
+class CodecError(ValueError):
+    """A payload that is not a valid encoded message (the reason says why)."""
+
+
+def schema_of(cls: type[Message]) -> str:
+    """Zenoh encoding schema naming a message type and version, e.g. ``gsm/RgbdFrame/1``."""
+    return f"{SCHEMA_PREFIX}{cls.msg_type}/{cls.msg_version}"
+
+
+def parse_schema(schema: str) -> tuple[str, int]:
+    """``"gsm/RgbdFrame/1" -> ("RgbdFrame", 1)``; raises CodecError otherwise."""
+    parts = schema.split("/")
+    if len(parts) != 3 or parts[0] + "/" != SCHEMA_PREFIX or not parts[2].isdigit():
+        raise CodecError(f"encoding schema {schema!r} is not gsm/<Type>/<version>")
+    return parts[1], int(parts[2])
+
+
+def _pad(n: int) -> int:
+    return (-n) % ALIGN
+
+
+def encode(msg: Message) -> bytearray:
+    """Encode a message (one copy of each array buffer, into the returned bytearray)."""
+    buffers: list[memoryview] = []
+    specs: list[dict[str, Any]] = []
+
+    def strip(x: Any) -> Any:
+        if isinstance(x, np.ndarray):
+            a = np.ascontiguousarray(x)
+            if a.dtype.byteorder == ">":
+                a = a.astype(a.dtype.newbyteorder("<"))
+            specs.append({"dtype": a.dtype.str, "shape": list(a.shape), "nbytes": a.nbytes})
+            buffers.append(a.reshape(-1).view(np.uint8).data)
+            return {"$nd": len(specs) - 1}
+        if isinstance(x, (bytes, bytearray)):
+            specs.append({"dtype": "|u1", "shape": [len(x)], "nbytes": len(x), "bytes": True})
+            buffers.append(memoryview(bytes(x)))
+            return {"$bytes": len(specs) - 1}
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [strip(v) for v in x]
+        if isinstance(x, float) and not np.isfinite(x):
+            return {"$f": repr(x)}
+        return x
+
+    body = strip(msg.model_dump(mode="python"))
+    # Offsets depend on the header length, which depends on the offsets' digits: iterate to a fixed point.
+    header = b""
+    for _ in range(4):
+        start = _HDR.size + len(header)
+        off = start + _pad(start)
+        for s in specs:
+            s["offset"] = off
+            off += s["nbytes"] + _pad(s["nbytes"])
+        new = json.dumps(
+            {"type": msg.msg_type, "v": msg.msg_version, "body": body, "arrays": specs},
+            separators=(",", ":"),
+            default=_json_default,
+        ).encode()
+        done = len(new) == len(header)
+        header = new
+        if done:
+            break
+    else:
+        raise AssertionError("codec header length did not settle")  # cannot happen: digits grow monotonically
+    out = bytearray(off)
+    out[: _HDR.size] = _HDR.pack(MAGIC, len(header))
+    out[_HDR.size : _HDR.size + len(header)] = header
+    for s, b in zip(specs, buffers):
+        out[s["offset"] : s["offset"] + s["nbytes"]] = b
+    return out
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if hasattr(x, "value"):  # enums
+        return x.value
+    raise TypeError(f"cannot encode {type(x).__name__}")
+
+
+def peek_type(payload: bytes | memoryview) -> tuple[str, int]:
+    """Message type and version of a payload without decoding its arrays."""
+    header = _read_header(memoryview(payload))
+    return header["type"], header["v"]
+
+
+def _read_header(buf: memoryview) -> dict[str, Any]:
+    if len(buf) < _HDR.size:
+        raise CodecError(f"payload of {len(buf)} bytes is shorter than the {_HDR.size}-byte preamble")
+    magic, hlen = _HDR.unpack_from(buf, 0)
+    if magic != MAGIC:
+        raise CodecError(f"bad magic {bytes(magic)!r} (not a gsm v1 payload)")
+    if _HDR.size + hlen > len(buf):
+        raise CodecError("header length runs past the end of the payload")
+    try:
+        header = json.loads(bytes(buf[_HDR.size : _HDR.size + hlen]))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CodecError(f"header is not JSON: {exc}") from None
+    if not isinstance(header, dict) or not {"type", "v", "body", "arrays"} <= header.keys():
+        raise CodecError("header lacks type / v / body / arrays")
+    return header
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = None, max_bytes: int | None = None) -> M:
+    """Decode and validate a payload. Arrays are zero-copy, read-only views into ``payload``.
+
+    Raises :class:`CodecError` with a reason for anything malformed, oversized, of another type than
+    ``expected``, or invalid as a message.
+    """
+    buf = memoryview(payload)
+    if max_bytes is not None and len(buf) > max_bytes:
+        raise CodecError(f"payload of {len(buf)} bytes exceeds the limit of {max_bytes}")
+    header = _read_header(buf)
+    name, version = header["type"], header["v"]
+    cls = REGISTRY.get(name) if isinstance(name, str) else None
+    if cls is None:
+        raise CodecError(f"unknown message type {name!r}")
+    if expected is not None and cls is not expected:
+        raise CodecError(f"expected {expected.msg_type}, got {name}")
+    if version != cls.msg_version:
+        raise CodecError(f"{name} version {version} is not supported (this build speaks {cls.msg_version})")
+    arrays: list[Any] = []
+    specs = header["arrays"]
+    if not isinstance(specs, list):
+        raise CodecError("arrays is not a list")
+    for i, s in enumerate(specs):
+        try:
+            dt = np.dtype(s["dtype"])
+            shape = tuple(int(d) for d in s["shape"])
+            off, nbytes = int(s["offset"]), int(s["nbytes"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CodecError(f"array {i}: bad descriptor ({exc})") from None
+        if dt.hasobject or any(d < 0 for d in shape) or int(np.prod(shape, dtype=np.int64)) * dt.itemsize != nbytes:
+            raise CodecError(f"array {i}: dtype/shape do not match {nbytes} bytes")
+        if off < 0 or off + nbytes > len(buf):
+            raise CodecError(f"array {i}: buffer runs past the end of the payload")
+        raw = buf[off : off + nbytes]
+        arrays.append(bytes(raw) if s.get("bytes") else np.frombuffer(raw, dtype=dt).reshape(shape))
+
+    def fill(x: Any) -> Any:
+        if isinstance(x, dict):
+            if len(x) == 1:
+                (k, v), = x.items()
+                if k in ("$nd", "$bytes"):
+                    if not isinstance(v, int) or not 0 <= v < len(arrays):
+                        raise CodecError(f"array reference {v!r} out of range")
+                    return arrays[v]
+                if k == "$f":
+                    return float(v)
+            return {k: fill(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [fill(v) for v in x]
+        return x
+
+    try:
+        return cls.model_validate(fill(header["body"]))  # type: ignore[return-value]
+    except ValidationError as exc:
+        raise CodecError(f"invalid {name}: {_short(exc)}") from None
+
+
+def _short(exc: ValidationError) -> str:
+    errs = exc.errors(include_url=False)
+    parts = [f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in errs[:5]]
+    more = f" (+{len(errs) - 5} more)" if len(errs) > 5 else ""
+    return "; ".join(parts) + more

@@ -1,0 +1,218 @@
+"""Round trip of every bus message through the binary codec, property-based."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from shared import codec
+from shared import messages as m
+
+ident = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max_size=20)
+text = st.text(max_size=40)
+f = st.floats(-1e6, 1e6, allow_nan=False, width=32)
+vec3 = st.lists(f, min_size=3, max_size=3)
+unit = st.floats(0, 1)
+stamp = st.integers(0, 2**63 - 1)
+
+
+@st.composite
+def quats(draw):
+    q = np.asarray(draw(st.lists(st.floats(-1, 1), min_size=4, max_size=4)))
+    if np.linalg.norm(q) < 1e-3:
+        q = np.array([0.0, 0.0, 0.0, 1.0])
+    return (q / np.linalg.norm(q)).tolist()
+
+
+poses = st.builds(m.Pose, position=vec3, orientation=quats(), frame_id=ident)
+intr = st.builds(
+    lambda w, h, fx: m.CameraIntrinsics(width=w, height=h, K=[[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1]],
+                                        distortion_model="plumb_bob", distortion=[0.1, -0.01, 0, 0, 0]),
+    st.integers(1, 40), st.integers(1, 40), st.floats(1, 1e4),
+)
+
+
+@st.composite
+def frames(draw):
+    h, w = draw(st.integers(1, 24)), draw(st.integers(1, 24))
+    rgb = draw(hnp.arrays(np.uint8, (h, w, 3)))
+    if draw(st.booleans()):
+        depth = draw(hnp.arrays(np.uint16, (h, w)))
+    else:
+        depth = draw(hnp.arrays(np.float32, (h, w), elements=st.floats(0, 1e4, width=32)))
+    i = draw(intr)
+    i = i.model_copy(update={"width": w, "height": h})
+    return m.RgbdFrame(stamp_ns=draw(stamp), seq=draw(st.integers(0, 2**40)), frame_id=draw(ident),
+                       robot_id=draw(ident), rgb=rgb, depth=depth, world_from_camera=draw(poses), intrinsics=i)
+
+
+@st.composite
+def gaussian_sets(draw):
+    n = draw(st.integers(0, 30))
+    arr = lambda c: draw(hnp.arrays(np.float32, (n, c), elements=st.floats(-1e3, 1e3, width=32)))  # noqa: E731
+    ids = draw(st.none() | st.just(np.arange(n, dtype=np.int64) * 7))
+    return m.GaussianSet(map_id=draw(ident), means=arr(3), quats_xyzw=arr(4), log_scales=arr(3),
+                         opacity_logits=arr(1)[:, 0], sh_dc=arr(3), ids=ids)
+
+
+images = st.integers(16, 40).flatmap(lambda s: hnp.arrays(np.uint8, (s, s + 3, 3)))
+candidates = st.builds(m.Candidate, region_id=st.integers(-5, 10**6), centroid=vec3, extent=vec3,
+                       n_gaussians=st.integers(0, 10**7), semantic_score=f, geometric_score=st.none() | f)
+timings = st.dictionaries(ident, st.floats(allow_nan=False), max_size=4)  # inf included: edge value
+
+STRATEGIES = {
+    "CameraIntrinsics": intr,
+    "Pose": poses,
+    "RgbdFrame": frames(),
+    "RobotState": st.builds(m.RobotState, stamp_ns=stamp, robot_id=ident, world_from_base=poses,
+                            camera_pitch_rad=f, step=st.integers(0, 10**9), collided=st.booleans()),
+    "VelocityCommand": st.builds(m.VelocityCommand, stamp_ns=stamp, linear_mps=st.floats(-10, 10),
+                                 angular_radps=st.floats(-20, 20), camera_pitch_radps=st.floats(-1, 1),
+                                 duration_s=st.floats(0.01, 10), stop=st.booleans()),
+    "MapStatus": st.builds(m.MapStatus, mapping=st.sampled_from(m.MapStage), lifting=st.sampled_from(m.MapStage),
+                           training=st.sampled_from(m.MapStage), message=text),
+    "MapInfo": st.builds(m.MapInfo, map_id=ident, n_gaussians=st.integers(0, 10**9), bounds_min=st.none() | vec3,
+                         bounds_max=st.none() | vec3, encoder=st.none() | text, updated_ns=stamp),
+    "MapList": st.builds(m.MapList, maps=st.lists(st.builds(m.MapInfo, map_id=ident), max_size=3)),
+    "MapRequest": st.builds(m.MapRequest, map_id=ident, bounds_min=st.none() | vec3,
+                            max_gaussians=st.none() | st.integers(1, 10**6)),
+    "MapUpdated": st.builds(m.MapUpdated, map_id=ident, stamp_ns=stamp, n_gaussians=st.integers(0, 10**8),
+                            n_keyframes=st.integers(0, 10**5), new_keyframes=st.lists(st.integers(0, 10**5), max_size=5)),
+    "Progress": st.builds(m.Progress, service=ident, map_id=st.none() | ident, stage=text, fraction=unit,
+                          message=text, stamp_ns=stamp),
+    "GaussianSet": gaussian_sets(),
+    "RenderRequest": st.builds(m.RenderRequest, map_id=ident, world_from_camera=poses, intrinsics=intr),
+    "RenderReply": st.integers(1, 16).flatmap(lambda s: st.builds(
+        m.RenderReply, rgb=hnp.arrays(np.uint8, (s, s, 3)),
+        depth=hnp.arrays(np.float32, (s, s), elements=st.floats(width=32)),  # NaN / inf allowed in renders
+        alpha=hnp.arrays(np.float32, (s, s), elements=st.floats(0, 1, width=32)))),
+    "ImageRequest": st.builds(m.ImageRequest, map_id=ident, kind=st.sampled_from(["topdown", "scores", "occupancy"])),
+    "ImageReply": st.builds(m.ImageReply, png=st.binary(max_size=200), width=st.integers(1, 10**4), height=st.integers(1, 10**4)),
+    "ScoreRequest": st.builds(m.ScoreRequest, map_id=ident, query=st.text(min_size=1, max_size=50),
+                              gaussian_ids=st.none() | hnp.arrays(np.int64, st.integers(0, 20))),
+    "ScoreReply": st.builds(m.ScoreReply, map_id=ident, query=text, encoder=text,
+                            scores=hnp.arrays(np.float32, st.integers(0, 50), elements=st.floats(-1, 1, width=32))),
+    "GoalQuery": st.builds(m.GoalQuery, request_id=ident, map_id=ident, image=images, category=st.none() | ident,
+                           robot_pose=st.none() | poses, method=ident, hfov_deg=st.none() | st.floats(1, 179)),
+    "Candidate": candidates,
+    "TargetEstimate": st.builds(m.TargetEstimate, request_id=ident, map_id=ident, method=ident, category=ident,
+                                goal_camera=poses, target_position=vec3, confidence=unit,
+                                region_id=st.none() | st.integers(0, 100), candidates=st.lists(candidates, max_size=3),
+                                timings_ms=timings),
+    "PlanRequest": st.builds(m.PlanRequest, request_id=ident, map_id=ident, start=st.lists(f, min_size=2, max_size=2),
+                             goal=vec3, goal_is_object=st.booleans(), success_radius_m=st.floats(0.01, 10)),
+    "PlannedPath": st.builds(m.PlannedPath, request_id=ident, map_id=ident, reachable=st.booleans(),
+                             reason=st.none() | text, waypoints=st.lists(st.lists(f, min_size=2, max_size=2), max_size=20),
+                             final_yaw_rad=st.none() | f, length_m=st.floats(0, 1e4)),
+    "ExploreCommand": st.builds(m.ExploreCommand, robot_id=ident, action=st.sampled_from(["start", "stop", "status"])),
+    "ExploreStatus": st.builds(m.ExploreStatus, robot_id=ident, running=st.booleans(), steps=st.integers(0, 10**6),
+                               coverage_m2=st.floats(0, 1e4), frontiers=st.integers(0, 100), done_reason=st.none() | text),
+    "ErrorReply": st.builds(m.ErrorReply, code=st.sampled_from(m.ErrorCode), reason=text,
+                            service=st.none() | ident, request_id=st.none() | ident),
+    "Empty": st.just(m.Empty()),
+    "HealthStatus": st.builds(m.HealthStatus, service=ident, instance=ident, version=ident, pid=st.integers(1, 2**22),
+                              state=st.sampled_from(["starting", "ready", "stopping"]), uptime_s=st.floats(0, 1e7),
+                              counters=st.dictionaries(ident, st.integers(0, 2**62), max_size=5),
+                              queues=st.dictionaries(ident, st.integers(0, 100), max_size=3),
+                              detail=st.dictionaries(ident, st.integers() | text | st.booleans(), max_size=3)),
+}
+
+
+def test_every_registered_message_has_a_strategy():
+    assert set(STRATEGIES) == set(m.REGISTRY), "add a hypothesis strategy for each new message"
+
+
+def assert_same(a, b):
+    if isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
+        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert_same(a[k], b[k])
+    elif isinstance(a, list):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert_same(x, y)
+    else:
+        assert a == b or (isinstance(a, float) and np.isnan(a) and np.isnan(b))
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_round_trip(name):
+    @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    @given(STRATEGIES[name])
+    def run(msg):
+        data = codec.encode(msg)
+        assert codec.peek_type(data) == (name, 1)
+        back = codec.decode(bytes(data), type(msg))
+        assert type(back) is type(msg)
+        assert_same(msg.model_dump(mode="python"), back.model_dump(mode="python"))
+        # Buffers are 64-byte aligned, so receivers can view them without copying.
+        header = json.loads(bytes(data[8 : 8 + struct.unpack_from("<I", data, 4)[0]]))
+        assert all(a["offset"] % codec.ALIGN == 0 for a in header["arrays"])
+
+    run()
+
+
+def _frame_bytes():
+    return bytes(codec.encode(m.Pose(position=[1.0, 2.0, 3.0])))
+
+
+@pytest.mark.parametrize(
+    "mutate, reason",
+    [
+        (lambda b: b[:5], "shorter"),
+        (lambda b: b"XXXX" + b[4:], "magic"),
+        (lambda b: b[:4] + struct.pack("<I", 10**9) + b[8:], "past the end"),
+        (lambda b: b[:8] + b"!" + b[9:], "not JSON"),
+    ],
+)
+def test_malformed_payloads_raise_codec_error(mutate, reason):
+    with pytest.raises(codec.CodecError, match=reason):
+        codec.decode(mutate(_frame_bytes()))
+
+
+def _forge(header: dict, tail: bytes = b"") -> bytes:
+    h = json.dumps(header).encode()
+    return codec.MAGIC + struct.pack("<I", len(h)) + h + tail
+
+
+def test_forged_headers_rejected():
+    with pytest.raises(codec.CodecError, match="unknown message type"):
+        codec.decode(_forge({"type": "Nope", "v": 1, "body": {}, "arrays": []}))
+    with pytest.raises(codec.CodecError, match="version 2"):
+        codec.decode(_forge({"type": "Empty", "v": 2, "body": {}, "arrays": []}))
+    with pytest.raises(codec.CodecError, match="do not match"):
+        codec.decode(_forge({"type": "ScoreReply", "v": 1, "body": {}, "arrays": [
+            {"dtype": "<f4", "shape": [10], "offset": 0, "nbytes": 3}]}))
+    with pytest.raises(codec.CodecError, match="runs past"):
+        codec.decode(_forge({"type": "ScoreReply", "v": 1, "body": {}, "arrays": [
+            {"dtype": "<f4", "shape": [1000], "offset": 64, "nbytes": 4000}]}))
+    with pytest.raises(codec.CodecError, match="out of range"):
+        codec.decode(_forge({"type": "ScoreReply", "v": 1, "body": {"map_id": "a", "query": "q", "encoder": "e",
+                                                                   "scores": {"$nd": 3}}, "arrays": []}))
+    with pytest.raises(codec.CodecError, match="invalid Pose"):
+        codec.decode(_forge({"type": "Pose", "v": 1, "body": {"position": [1, 2]}, "arrays": []}))
+    with pytest.raises(codec.CodecError, match="dtype/shape"):
+        codec.decode(_forge({"type": "ScoreReply", "v": 1, "body": {}, "arrays": [
+            {"dtype": "|O", "shape": [1], "offset": 0, "nbytes": 8}]}))
+
+
+def test_wrong_expected_type_and_size_limit():
+    data = bytes(codec.encode(m.Empty()))
+    with pytest.raises(codec.CodecError, match="expected Pose"):
+        codec.decode(data, m.Pose)
+    with pytest.raises(codec.CodecError, match="exceeds"):
+        codec.decode(data, max_bytes=4)
+
+
+def test_schema_names():
+    assert codec.schema_of(m.RgbdFrame) == "gsm/RgbdFrame/1"
+    assert codec.parse_schema("gsm/RgbdFrame/1") == ("RgbdFrame", 1)
+    with pytest.raises(codec.CodecError):
+        codec.parse_schema("text/plain")
