@@ -38,6 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("service", choices=[s for s in service_names() if _has_module(s, "node")] or ["none"])
     p.set_defaults(func=lambda a: importlib.import_module(f"services.{a.service}.node").main())
 
+    p = sub.add_parser("health", help="ask a service over the bus how it is (exit 0 when ready)")
+    p.add_argument("service")
+    p.add_argument("--timeout", type=float, default=5.0)
+    p.set_defaults(func=_health)
+
     p = sub.add_parser("schemas", help="write api_schemas/ from the code, or --check for drift")
     p.add_argument("--check", action="store_true", help="fail if the committed schemas differ")
     p.add_argument("--dir", type=Path, default=None)
@@ -57,6 +62,24 @@ def build_parser() -> argparse.ArgumentParser:
         if _has_module(name, "cli"):
             importlib.import_module(f"services.{name}.cli").register(sub)
     return parser
+
+
+def _health(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from shared import keys, runtime
+    from shared.messages import Empty, HealthStatus
+    from shared.settings import CommonSettings, zenoh_config
+
+    with zenoh.open(zenoh_config(CommonSettings())) as session:
+        try:
+            h = runtime.query(session, keys.key("service.health", service=args.service, instance="*"), Empty(),
+                              HealthStatus, timeout=args.timeout)
+        except runtime.ServiceTimeout:
+            print(f"{args.service}: no instance answered within {args.timeout:.1f} s", file=sys.stderr)
+            return 1
+    print(h.model_dump_json(indent=2))
+    return 0 if h.state == "ready" else 1
 
 
 def main(argv: list[str] | None = None) -> int:

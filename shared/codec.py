@@ -54,8 +54,8 @@ def _pad(n: int) -> int:
     return (-n) % ALIGN
 
 
-def encode(msg: Message) -> bytearray:
-    """Encode a message (one copy of each array buffer, into the returned bytearray)."""
+def encode(msg: Message) -> bytes:
+    """Encode a message to bytes (one copy of each array buffer)."""
     buffers: list[memoryview] = []
     specs: list[dict[str, Any]] = []
 
@@ -99,12 +99,12 @@ def encode(msg: Message) -> bytearray:
             break
     else:
         raise AssertionError("codec header length did not settle")  # cannot happen: digits grow monotonically
-    out = bytearray(off)
-    out[: _HDR.size] = _HDR.pack(MAGIC, len(header))
-    out[_HDR.size : _HDR.size + len(header)] = header
+    # One join: a single allocation and one copy per buffer (no zero-fill of the whole payload).
+    start = _HDR.size + len(header)
+    parts: list[bytes | memoryview] = [_HDR.pack(MAGIC, len(header)), header, bytes(_pad(start))]
     for s, b in zip(specs, buffers):
-        out[s["offset"] : s["offset"] + s["nbytes"]] = b
-    return out
+        parts += [b, bytes(_pad(s["nbytes"]))]
+    return b"".join(parts)
 
 
 def _json_default(x: Any) -> Any:

@@ -249,9 +249,18 @@ class Grid2D:
     def disk_mask(self, centre_xy: Any, radius_m: float) -> np.ndarray:
         """Cells whose centre lies within ``radius_m`` of a world point (always includes the
         containing cell when that lies on the grid)."""
-        X, Y = self.cell_centres()
         cx, cy = float(centre_xy[0]), float(centre_xy[1])
-        m = (X - cx) ** 2 + (Y - cy) ** 2 <= float(radius_m) ** 2 + 1e-9 * self.cell_size**2
+        rad = float(radius_m)
+        m = np.zeros(self.shape, dtype=bool)
+        cs = self.cell_size
+        c0 = max(0, int(math.floor((cx - rad - self.origin[0]) / cs)))
+        c1 = min(self.cols - 1, int(math.floor((cx + rad - self.origin[0]) / cs)))
+        r0 = max(0, int(math.floor((cy - rad - self.origin[1]) / cs)))
+        r1 = min(self.rows - 1, int(math.floor((cy + rad - self.origin[1]) / cs)))
+        if c0 <= c1 and r0 <= r1:
+            xs = self.origin[0] + (np.arange(c0, c1 + 1) + 0.5) * cs
+            ys = self.origin[1] + (np.arange(r0, r1 + 1) + 0.5) * cs
+            m[r0 : r1 + 1, c0 : c1 + 1] = (ys[:, None] - cy) ** 2 + (xs[None, :] - cx) ** 2 <= rad**2 + 1e-9 * cs**2
         r, c = self.world_to_cell(np.array([cx, cy]))
         if self.contains(r, c):
             m[int(r), int(c)] = True

@@ -43,10 +43,12 @@ class NdArray:
                 "array shape {got} does not match {want}",
                 {"got": tuple(value.shape), "want": tuple("*" if s is None else s for s in self.shape)},
             )
-        if value.dtype.kind == "f":
-            if self.finite and not np.isfinite(value).all():
+        if value.dtype.kind == "f" and (self.finite or self.nonnegative) and value.size:
+            # Two reductions instead of boolean temporaries: min/max propagate NaN (hot path: depth images).
+            lo, hi = value.min(), value.max()
+            if self.finite and not (np.isfinite(lo) and np.isfinite(hi)):
                 raise PydanticCustomError("ndarray_finite", "array holds NaN or infinite values", {})
-            if self.nonnegative and (value < 0).any():
+            if self.nonnegative and lo < 0:
                 raise PydanticCustomError("ndarray_negative", "array holds negative values", {})
         return value
 

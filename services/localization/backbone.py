@@ -37,6 +37,7 @@ class ImagePatches:
     ys: np.ndarray  # [h] cell-centre v of each row
     image_hw: tuple[int, int]
     K: np.ndarray
+    colours: np.ndarray | None = None  # [P, 3] mean RGB in [0, 1] of the image around each patch centre
 
     @property
     def num_patches(self) -> int:
@@ -106,5 +107,8 @@ def image_patches(encoder: PatchEncoderLike, rgb: np.ndarray, K: np.ndarray, lon
     tokens = np.asarray(pf.tokens, dtype=np.float32)
     if tokens.shape[0] != gh * gw:
         raise InvalidInputError(f"backbone returned {tokens.shape[0]} tokens for a {gh}x{gw} grid")
+    # mean colour of each patch's cell (the image area-resampled to the token grid)
+    small = cv2.resize(img, (int(gw), int(gh)), interpolation=cv2.INTER_AREA).reshape(-1, 3)
+    colours = (small.astype(np.float32) / 255.0)
     return ImagePatches(tokens, pixels.astype(np.float32), bearings.astype(np.float32), (int(gh), int(gw)),
-                        xs, ys, (H, W), K)
+                        xs, ys, (H, W), K, colours)

@@ -86,6 +86,8 @@ class ScorerConfig(_Section):
     hidden: int = Field(128, ge=8, description="ray MLP width (6DGS: 512)")
     dim: int = Field(128, ge=8, description="attention dimension (6DGS: 384)")
     patch_pe_freqs: int = Field(4, ge=0, description="2-D positional encoding of the patch grid")
+    patch_colour: bool = Field(True, description="add each patch's mean colour (encoded like the ray colours) to "
+                                                 "its query: the same signal the rays carry, beyond the reference")
     image_long_side: int = Field(320, ge=32, description="the goal / keyframe image is resized to this long side "
                                                          "before the frozen backbone")
 

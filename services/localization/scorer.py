@@ -70,11 +70,16 @@ class PatchEncoder(nn.Module):
         self.proj = nn.Linear(token_dim, cfg.dim)
         pdim = pe_dim(2, cfg.patch_pe_freqs)
         self.pos = nn.Sequential(nn.Linear(pdim, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
+        self.col = nn.Linear(pe_dim(3, cfg.colour_freqs), cfg.dim) if cfg.patch_colour else None
         self.mix = nn.Sequential(nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
 
-    def forward(self, tokens: torch.Tensor, bearings: torch.Tensor) -> torch.Tensor:
-        """``tokens[B, P, C]``, ``bearings[B, P, 2]`` -> queries ``[B, P, dim]``."""
+    def forward(self, tokens: torch.Tensor, bearings: torch.Tensor, colours: torch.Tensor | None = None) -> torch.Tensor:
+        """``tokens[B, P, C]``, ``bearings[B, P, 2]``, ``colours[B, P, 3]`` -> queries ``[B, P, dim]``."""
         h = self.proj(self.norm(tokens)) + self.pos(positional_encoding(bearings, self.cfg.patch_pe_freqs))
+        if self.col is not None:
+            if colours is None:
+                raise ValueError("this scorer reads patch colours; pass colours[B, P, 3]")
+            h = h + self.col(positional_encoding(colours * 2.0 - 1.0, self.cfg.colour_freqs))
         return h + self.mix(h)
 
 
@@ -105,8 +110,8 @@ class RayImageScorer(nn.Module):
         s = self.scene_scale if scale is None else scale
         return self.key(self.rays((origins - c) / s, dirs, colours))
 
-    def encode_image(self, tokens: torch.Tensor, bearings: torch.Tensor) -> torch.Tensor:
-        return self.query(self.patches(tokens, bearings))
+    def encode_image(self, tokens: torch.Tensor, bearings: torch.Tensor, colours: torch.Tensor | None = None) -> torch.Tensor:
+        return self.query(self.patches(tokens, bearings, colours))
 
     def logits(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """``q[B, P, D]``, ``k[R, D]`` (or ``[B, R, D]``) -> ``[B, P, R]``."""

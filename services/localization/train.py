@@ -88,6 +88,7 @@ class Batch:
     patch_targets: np.ndarray  # [B, P, R] rows sum to 1 (or 0 where the patch sees no positive ray)
     tokens: np.ndarray  # [B, P, C]
     bearings: np.ndarray  # [B, P, 2]
+    colours: np.ndarray  # [B, P, 3]
     up: np.ndarray  # [B, 3]
 
 
@@ -140,7 +141,9 @@ def make_batch(data: MapTrainingData, view_ids: Sequence[int], rng: np.random.Ge
     PT = np.stack([patch_target_matrix(v, rays, t) for v, t in zip(views, T)]) if cfg.patch_loss_weight > 0 \
         else np.zeros((len(views), P, 0), np.float32)
     return Batch(rays, T, PT, np.stack([v.patches.tokens for v in views]),
-                 np.stack([v.patches.bearings for v in views]), np.stack([v.up_cam for v in views]).astype(np.float32))
+                 np.stack([v.patches.bearings for v in views]),
+                 np.stack([v.patches.colours for v in views]).astype(np.float32),
+                 np.stack([v.up_cam for v in views]).astype(np.float32))
 
 
 # ------------------------------------------------------------------------------------------------- loss
@@ -149,7 +152,8 @@ def batch_loss(net: RayImageScorer, batch: Batch, data: MapTrainingData, cfg: Tr
     centre = torch.as_tensor(np.asarray(data.centre, np.float32))
     k = net.encode_rays(torch.from_numpy(r.origins), torch.from_numpy(r.directions), torch.from_numpy(r.colours),
                         centre, float(data.scale))
-    q = net.encode_image(torch.from_numpy(batch.tokens), torch.from_numpy(batch.bearings))
+    q = net.encode_image(torch.from_numpy(batch.tokens), torch.from_numpy(batch.bearings),
+                         torch.from_numpy(batch.colours))
     logits = net.logits(q, k)  # [B, P, R]
     logA = torch.log_softmax(logits, dim=-1)
     scores = logA.exp().sum(dim=1)  # [B, R]

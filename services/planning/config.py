@@ -14,6 +14,7 @@ Embodiment defaults follow the Habitat Instance ImageNav benchmark (HM3D v2): a 
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -39,10 +40,12 @@ class OccupancyConfig(_Section):
                                 "there is evidence that the cell's column is empty (the camera sits near the "
                                 "top of the band, so the rays above crossed it too)")
     max_range: float = Field(5.0, gt=0, description="depth beyond this is ignored (m)")
-    ray_stride: int = Field(4, ge=1, description="use every n-th pixel in each direction for ray casting")
+    max_rays_per_frame: int = Field(20000, ge=100, description="pixels are subsampled on a regular grid "
+                                                               "to at most this many rays per frame")
     depth_hit_threshold: int = Field(2, ge=1, description="depth hits in the band that make a cell occupied")
-    use_depth_obstacles: bool = Field(True, description="depth hits mark obstacles too (always on before a "
-                                                        "Gaussian map exists)")
+    depth_obstacles: Literal["auto", "always", "never"] = Field(
+        "auto", description="depth hits in the band mark obstacles: 'auto' only while there are no Gaussians "
+                            "(exploration), 'always' also beside a Gaussian map")
     gaussian_alpha_threshold: float = Field(0.5, gt=0, lt=1, description="accumulated band opacity of a "
                                                                           "cell's column that makes it occupied")
     gaussian_min_opacity: float = Field(0.05, ge=0, lt=1, description="Gaussians below this opacity are ignored")
@@ -61,14 +64,17 @@ class PlannerConfig(_Section):
     """Fast Marching paths and goal selection."""
 
     travel_time: bool = Field(True, description="plan on travel time (slower near obstacles) instead of distance")
-    slow_zone: float = Field(0.25, ge=0, description="beyond the inflation, speed ramps up over this width (m)")
-    min_speed: float = Field(0.5, gt=0, le=1, description="relative speed right at the inflated boundary")
+    slow_zone: float = Field(0.30, ge=0, description="beyond the inflation, speed ramps up over this width (m)")
+    min_speed: float = Field(0.7, gt=0, le=1, description="relative speed right at the inflated boundary")
     success_radius: float = Field(1.0, gt=0, description="object goals: stop within this of the target (m)")
     goal_snap_radius: float = Field(0.5, ge=0, description="point goals in an obstacle move to a free cell "
                                                            "within this (m)")
     object_extent: float = Field(1.0, gt=0, description="occupied cells within this of an object target "
                                                         "count as the object itself for line of sight (m)")
     unknown_is_traversable: bool = Field(False, description="plan through unknown cells (optimistic)")
+    camera_height: float = Field(1.31, gt=0, description="camera above the floor, for 3-D line of sight (m)")
+    object_radius: float = Field(0.35, gt=0, description="without a known extent, the target object is taken "
+                                                         "as a ball of this radius around the target (m)")
     step_cells: float = Field(0.5, gt=0, le=0.5, description="gradient-descent step (cells)")
 
 
@@ -108,6 +114,10 @@ class ExplorationConfig(_Section):
     camera_pitch: float = Field(math.radians(-25.0), description="camera pitch held while exploring (rad)")
     blacklist_radius: float = Field(0.5, gt=0, description="frontiers near a failed goal are skipped (m)")
     stuck_steps: int = Field(8, ge=1, description="no progress for this many steps: blacklist the goal")
+    blind_radius: float = Field(
+        1.0, ge=0, description="the camera cannot see the floor right around the robot: unknown cells this "
+                               "close to it are drivable (if not inflated) and make no frontier")
+    min_gain_m2: float = Field(0.05, ge=0, description="frontiers that can reveal less unknown area are ignored")
 
 
 class PlanningSettings(BaseSettings):

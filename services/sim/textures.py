@@ -117,31 +117,47 @@ _M3 = np.uint32(0xCB1AB31F)
 _M4 = np.uint32(0x5BD1E995)
 
 
+def _seed_word(seed: int) -> np.uint32:
+    return np.uint32(((seed * 0x27D4EB2F + 0x165667B1) * 0xCB1AB31F) & 0xFFFFFFFF)
+
+
+def _avalanche(h: np.ndarray) -> np.ndarray:
+    h ^= h >> np.uint32(13)
+    h *= _M4
+    h ^= h >> np.uint32(15)
+    return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
+
+
 def hash2(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     """Deterministic pseudo-random float32 in [0, 1) per integer lattice point (and seed)."""
     with np.errstate(over="ignore"):
-        h = (ix.astype(np.int64).astype(np.uint32) * _M1) ^ (iy.astype(np.int64).astype(np.uint32) * _M2)
-        h ^= np.uint32((seed * 0x27D4EB2F + 0x165667B1) & 0xFFFFFFFF) * _M3
-        h ^= h >> np.uint32(13)
-        h *= _M4
-        h ^= h >> np.uint32(15)
-    return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
+        hx = np.asarray(ix).astype(np.int64).astype(np.uint32) * _M1
+        hy = np.asarray(iy).astype(np.int64).astype(np.uint32) * _M2
+        return _avalanche(hx ^ hy ^ _seed_word(seed))
 
 
 def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
     """Smooth value noise in [0, 1] on a unit lattice (float32 in, float32 out)."""
+    x = np.asarray(x, dtype=np.float32)
+    y = np.asarray(y, dtype=np.float32)
     xf = np.floor(x)
     yf = np.floor(y)
-    fx = (x - xf).astype(np.float32)
-    fy = (y - yf).astype(np.float32)
-    xi = xf.astype(np.int64)
-    yi = yf.astype(np.int64)
-    sx = fx * fx * (3.0 - 2.0 * fx)
-    sy = fy * fy * (3.0 - 2.0 * fy)
-    a = hash2(xi, yi, seed)
-    b = hash2(xi + 1, yi, seed)
-    c = hash2(xi, yi + 1, seed)
-    d = hash2(xi + 1, yi + 1, seed)
+    fx = x - xf
+    fy = y - yf
+    sx = fx * fx * (np.float32(3.0) - np.float32(2.0) * fx)
+    sy = fy * fy * (np.float32(3.0) - np.float32(2.0) * fy)
+    with np.errstate(over="ignore"):
+        xi = xf.astype(np.int32).view(np.uint32)
+        yi = yf.astype(np.int32).view(np.uint32)
+        hx0 = xi * _M1
+        hx1 = (xi + np.uint32(1)) * _M1
+        sw = _seed_word(seed)
+        hy0 = (yi * _M2) ^ sw
+        hy1 = ((yi + np.uint32(1)) * _M2) ^ sw
+        a = _avalanche(hx0 ^ hy0)
+        b = _avalanche(hx1 ^ hy0)
+        c = _avalanche(hx0 ^ hy1)
+        d = _avalanche(hx1 ^ hy1)
     top = a + (b - a) * sx
     bot = c + (d - c) * sx
     return top + (bot - top) * sy
@@ -152,7 +168,8 @@ def fbm(x: np.ndarray, y: np.ndarray, seed: int, octaves: int = 3) -> np.ndarray
     out = np.zeros(np.shape(x), dtype=np.float32)
     amp, freq, tot = 1.0, 1.0, 0.0
     for o in range(octaves):
-        out += np.float32(amp) * value_noise(x * freq + 17.3 * o, y * freq - 9.1 * o, seed + 101 * o)
+        out += np.float32(amp) * value_noise(x * np.float32(freq) + np.float32(17.3 * o),
+                                             y * np.float32(freq) - np.float32(9.1 * o), seed + 101 * o)
         tot += amp
         amp *= 0.5
         freq *= 2.03
@@ -348,12 +365,14 @@ def lambert(normals: np.ndarray, view_dirs: np.ndarray) -> np.ndarray:
     both sides of a thin surface are lit consistently. The result does not depend on the viewpoint
     otherwise (a diffuse world, as a 3D Gaussian map assumes).
     """
-    n = normals.astype(np.float32)
-    flip = np.sum(n * view_dirs, axis=1) > 0
-    n[flip] *= -1.0
+    n = np.asarray(normals, dtype=np.float32)
+    vd = np.asarray(view_dirs, dtype=np.float32)
+    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+    sign = np.where(nx * vd[:, 0] + ny * vd[:, 1] + nz * vd[:, 2] > 0, np.float32(-1.0), np.float32(1.0))
     out = np.full(n.shape[0], AMBIENT, dtype=np.float32)
     for d, w in LIGHTS:
-        out += np.float32(w) * np.clip(n @ d.astype(np.float32), 0.0, None)
+        dot = (nx * np.float32(d[0]) + ny * np.float32(d[1]) + nz * np.float32(d[2])) * sign
+        out += np.float32(w) * np.maximum(dot, np.float32(0.0))
     return out
 
 

@@ -477,10 +477,13 @@ class ImageEncoder(abc.ABC):
         """The category of a goal image; an explicit ``category`` from the caller overrides the
         model (it must still be a category this encoder can query)."""
         if category is not None:
+            from shared.encoders.imagenet_vocab import canonical_category
+
             known = tuple(vocabulary) if vocabulary is not None else self.queryable_categories()
-            if known and category not in known:
+            key = category if category in known else canonical_category(category)
+            if known and key not in known:
                 raise UnknownCategoryError(category, known)
-            return Classification(category=category, scores={category: 1.0}, source="caller")
+            return Classification(category=key, scores={key: 1.0}, source="caller")
         return self.classify(rgb, semantic=semantic, vocabulary=vocabulary)
 
     def queryable_categories(self) -> tuple[str, ...]:

@@ -23,8 +23,20 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     except OSError:  # read-only home: numba falls back to __pycache__ or no cache
         pass
 
+import threading
+
+import numba
 import numpy as np
 from numba import njit, prange
+
+# Thread pools (environment notes): numba's default OpenMP layer shares torch's libgomp, whose
+# workers spin after every parallel region unless OMP_WAIT_POLICY=PASSIVE was set before torch
+# was imported; beside torch on 2 cores that made an optimisation step 5-8x slower. Unless the
+# user chose, use numba's own "workqueue" pool (no spinning). It must not be entered from two
+# threads at once, so every parallel kernel launch below holds KERNEL_LOCK.
+if "NUMBA_THREADING_LAYER" not in os.environ and os.environ.get("OMP_WAIT_POLICY", "").upper() != "PASSIVE":
+    numba.config.THREADING_LAYER = "workqueue"
+KERNEL_LOCK = threading.RLock()
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99

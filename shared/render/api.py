@@ -73,7 +73,9 @@ class _NumbaRaster(torch.autograd.Function):
         alpha = np.empty((height, width), np.float32)
         t_final = np.empty((height, width), np.float64)
         last = np.empty((height, width), np.int64)
-        nk.forward(tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, tile_size, out, alpha, t_final, last)
+        with nk.KERNEL_LOCK:
+            nk.forward(tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, tile_size, out, alpha, t_final,
+                       last)
         ctx.saved = (tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, tile_size, t_final, last)
         ctx.dtypes = (means2d.dtype, means2d.device)
         ctx.n_isect = int(tile_g.shape[0])
@@ -90,7 +92,8 @@ class _NumbaRaster(torch.autograd.Function):
         ga = np.ascontiguousarray(g_alpha.detach().cpu().numpy(), dtype=np.float32) if g_alpha is not None \
             else np.zeros((height, width), np.float32)
         g_isect = np.empty((tile_g.shape[0], 6 + ft.shape[1]), np.float32)
-        nk.backward(tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, ts, t_final, last, go, ga, g_isect)
+        with nk.KERNEL_LOCK:
+            nk.backward(tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, ts, t_final, last, go, ga, g_isect)
         red = torch.from_numpy(nk.reduce_isect(tile_g, g_isect, m2.shape[0]))
         dt, dev = ctx.dtypes
         red = red.to(device=dev, dtype=dt)
@@ -351,8 +354,9 @@ class Contributions:
             F = F.reshape(-1, 1)
         F = np.ascontiguousarray(F, dtype=np.float32)
         nt = int(nthreads or get_num_threads())
-        sw, swf = nk.accumulate_features(self.pixel_index, self.gaussian_id, self.weight, F, int(self.num_gaussians),
-                                         max(1, nt))
+        with nk.KERNEL_LOCK:
+            sw, swf = nk.accumulate_features(self.pixel_index, self.gaussian_id, self.weight, F,
+                                             int(self.num_gaussians), max(1, nt))
         return swf, sw
 
 
@@ -388,13 +392,15 @@ def contributions(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: int
         index = pr.index.numpy()
     tile_off, tile_g, prect = nk.build_tiles(m2, ext, order, width, height, tile_size)
     cap = int(max_per_pixel)
-    counts = nk.count_contributions(tile_off, tile_g, prect, m2, cn, op, width, height, tile_size, cap)
-    offsets = np.zeros(width * height + 1, np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    M = int(offsets[-1])
-    gids = np.empty(M, np.int32)
-    weights = np.empty(M, np.float32)
-    nk.fill_contributions(tile_off, tile_g, prect, m2, cn, op, width, height, tile_size, cap, offsets, gids, weights)
+    with nk.KERNEL_LOCK:
+        counts = nk.count_contributions(tile_off, tile_g, prect, m2, cn, op, width, height, tile_size, cap)
+        offsets = np.zeros(width * height + 1, np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        M = int(offsets[-1])
+        gids = np.empty(M, np.int32)
+        weights = np.empty(M, np.float32)
+        nk.fill_contributions(tile_off, tile_g, prect, m2, cn, op, width, height, tile_size, cap, offsets, gids,
+                              weights)
     pix = np.repeat(np.arange(width * height, dtype=np.int64), counts)
     return Contributions(pix, index[gids].astype(np.int32), weights, width, height, n)
 

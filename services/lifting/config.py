@@ -1,0 +1,28 @@
+"""Lifting settings (environment prefix ``GSM_LIFTING_``); the encoder has its own (``GSM_ENCODER_``)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class LiftingSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="GSM_LIFTING_", extra="forbid")
+
+    render_long_side: int = Field(
+        160, ge=16, le=4096,
+        description="contributions are rendered at this longer side (K scaled); 160 = 4 px per OS-16 cell at 640",
+    )
+    max_per_pixel: int = Field(0, ge=0, description="keep only the N largest weights per pixel (0 = all)")
+    projection_dim: int = Field(
+        128, ge=0, le=4096, description="PCA dimension of the stored field (0 = keep the encoder's dimension)"
+    )
+    pca_keyframes: int = Field(8, ge=1, le=256, description="keyframes whose cells fit the PCA basis")
+    pca_samples: int = Field(20000, ge=100, description="at most this many cells fit the PCA")
+    min_weight: float = Field(
+        0.05, ge=0.0, description="Gaussians with less summed alpha*T weight are flagged invalid"
+    )
+    keep_state: bool = Field(True, description="store the running sums (float32) for incremental lifting")
+    numba_threads: int | None = Field(None, ge=1, description="numba threads of the renderer (default: numba's)")
+    torch_threads: int = Field(1, ge=1, description="torch threads while lifting (numba renders beside it)")
+    seed: int = Field(0, description="seed of the PCA cell sampling")

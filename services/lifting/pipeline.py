@@ -1,0 +1,292 @@
+"""Lift a map directory: keyframes -> encoder features -> per-pixel contributions -> feature field.
+
+:func:`lift_map` is what ``gsm map lift`` and the lifting node run. It is incremental: the running
+sums are kept in ``artifacts/lifting/state.npz``; a later call lifts only keyframes not lifted yet,
+after carrying the sums over to the map's current Gaussians by their stable ids. It re-lifts from
+scratch when it cannot carry them over (the map has no stable ids and its Gaussians changed) or
+when asked (``rebuild=True``); a state made by another encoder is an error unless ``rebuild``.
+
+Approximation of incremental lifting (as in any one-pass uplifting run while the map grows):
+contributions of old keyframes were computed with the Gaussians of their time; Gaussians added
+later collect only from the keyframes lifted after them. ``rebuild`` gives the exact batch result.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+
+from services.lifting.config import LiftingSettings
+from services.lifting.errors import FieldMismatchError, LiftInputError, RendererUnavailableError
+from services.lifting.field import FIELD_ARTIFACT, FeatureField, Projection, save_field
+from services.lifting.lift import LiftAccumulator, PixelContributions, pixel_cell_weights
+from shared.encoders.base import DenseFeatures, ImageEncoder
+from shared.encoders.errors import EncoderMismatchError
+
+__all__ = ["STATE_ARTIFACT", "LiftReport", "lift_map", "render_size", "scaled_K", "default_contributions_fn"]
+
+log = logging.getLogger(__name__)
+
+STATE_ARTIFACT = "lifting/state.npz"
+
+ProgressFn = Callable[[int, int, str], None]
+ContributionsFn = Callable[..., object]
+
+
+@dataclass
+class LiftReport:
+    map_id: str
+    encoder: str
+    map_version: int
+    gaussians: int
+    valid_gaussians: int
+    keyframes_total: int
+    keyframes_lifted: int
+    full_lift: bool
+    reason: str
+    field_bytes: int
+    projection_dim: int
+    explained_variance: float | None
+    seconds_encoder: float = 0.0
+    seconds_render: float = 0.0
+    seconds_accumulate: float = 0.0
+    seconds_total: float = 0.0
+    contributions: int = 0
+    field_artifact: str = FIELD_ARTIFACT
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> str:
+        return (
+            f"lifted {self.keyframes_lifted}/{self.keyframes_total} keyframes onto {self.gaussians} Gaussians "
+            f"({self.valid_gaussians} valid) with {self.encoder}; field {self.field_bytes / 1e6:.2f} MB "
+            f"(dim {self.projection_dim}); encoder {self.seconds_encoder:.1f} s, render {self.seconds_render:.1f} s, "
+            f"accumulate {self.seconds_accumulate:.1f} s"
+            + ("" if not self.reason else f"; {self.reason}")
+        )
+
+
+def render_size(width: int, height: int, long_side: int) -> tuple[int, int]:
+    """(w, h) of a render whose longer side is at most ``long_side`` (never upscaled)."""
+    s = min(1.0, float(long_side) / max(width, height))
+    return max(1, int(round(width * s))), max(1, int(round(height * s)))
+
+
+def scaled_K(K: np.ndarray, width: int, height: int, w: int, h: int) -> np.ndarray:
+    """Intrinsics of the same camera at ``w x h`` (pixel centres at integer coordinates)."""
+    K = np.asarray(K, dtype=np.float64)
+    sx, sy = w / width, h / height
+    out = K.copy()
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def default_contributions_fn(max_per_pixel: int = 0) -> ContributionsFn:
+    """``shared.render.contributions`` (numba CPU), or :class:`RendererUnavailableError`."""
+    try:
+        from shared.render import contributions
+    except ImportError as exc:  # pragma: no cover - the renderer is part of the project
+        raise RendererUnavailableError(f"shared.render.contributions is not importable: {exc}") from exc
+
+    def fn(gmap, world_from_camera, K, width, height):
+        return contributions(gmap, world_from_camera, K, width, height, max_per_pixel=max_per_pixel)
+
+    return fn
+
+
+def keyframe_semantic(md, info) -> np.ndarray | None:
+    """The semantic-id image of a keyframe when the map stored one: ``extra["semantic"]`` names a
+    16-bit PNG in the keyframes folder (written by the simulator's recordings)."""
+    name = (info.extra or {}).get("semantic")
+    if not name:
+        return None
+    p = Path(md.path) / md.KEYFRAMES / str(name)
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise LiftInputError(f"keyframe {info.id}: cannot read its semantic image {p}")
+    if img.ndim != 2:
+        raise LiftInputError(f"keyframe {info.id}: semantic image {p} is not single-channel")
+    return img.astype(np.int64)
+
+
+def _open(mapdir):
+    from shared.mapdir import MapDir
+
+    return mapdir if isinstance(mapdir, MapDir) else MapDir.open(mapdir)
+
+
+def _dense(encoder: ImageEncoder, md, info) -> DenseFeatures:
+    kf = info.load()
+    semantic = keyframe_semantic(md, info) if getattr(encoder, "needs_semantic", False) else None
+    if getattr(encoder, "needs_semantic", False) and semantic is None:
+        raise LiftInputError(
+            f"encoder {encoder.name} needs the semantic channel, keyframe {info.id} has none "
+            "(record the map in the simulator with semantic images)"
+        )
+    return encoder.dense_features(kf.rgb, semantic=semantic)
+
+
+def lift_map(
+    mapdir,
+    encoder: ImageEncoder,
+    settings: LiftingSettings | None = None,
+    *,
+    contributions_fn: ContributionsFn | None = None,
+    rebuild: bool = False,
+    progress: ProgressFn | None = None,
+    keyframe_ids: Iterable[int] | None = None,
+) -> LiftReport:
+    """Lift (incrementally) the map at ``mapdir`` with ``encoder``; writes the field and the state.
+
+    ``contributions_fn(gmap, world_from_camera, K, width, height)`` returns an object with
+    ``pixel_index``, ``gaussian_id``, ``weight`` (default: :func:`shared.render.contributions`).
+    ``keyframe_ids`` restricts the keyframes considered (default: all of the map)."""
+    cfg = settings or LiftingSettings()
+    t_start = time.perf_counter()
+    md = _open(mapdir)
+    if not md.has_gaussians():
+        raise LiftInputError(f"map {md.path} has no Gaussians yet (build it first: gsm map build)")
+    gmap = md.load_gaussians()
+    G = len(gmap)
+    if G == 0:
+        raise LiftInputError(f"map {md.path} has 0 Gaussians")
+    ids = None if gmap.ids is None else np.asarray(gmap.ids, dtype=np.int64)
+    ident = encoder.identity
+    contrib_fn = contributions_fn or default_contributions_fn(cfg.max_per_pixel)
+
+    try:
+        import torch
+
+        torch.set_num_threads(cfg.torch_threads)
+    except ImportError:  # pragma: no cover
+        pass
+    if cfg.numba_threads:
+        try:
+            import numba
+
+            numba.set_num_threads(min(cfg.numba_threads, numba.config.NUMBA_NUM_THREADS))
+        except ImportError:  # pragma: no cover
+            pass
+
+    # ---- carry over the running sums, or start afresh
+    acc: LiftAccumulator | None = None
+    reason = ""
+    if not rebuild and md.has_artifact(STATE_ARTIFACT):
+        state = md.read_artifact_npz(STATE_ARTIFACT)
+        prev = LiftAccumulator.from_state(state)
+        prev_version = int(state["map_version"]) if "map_version" in state else -1
+        try:
+            prev.encoder.require_same(ident, what=f"the lifting state of map {md.map_id}")
+        except EncoderMismatchError as exc:
+            raise FieldMismatchError(f"{exc}. Re-lift with --rebuild to switch encoders.") from None
+        if ids is not None and np.all(prev.ids >= 0):
+            acc, kept = prev.remap(ids)
+            reason = f"incremental: kept the sums of {kept}/{G} Gaussians"
+        elif ids is None and np.all(prev.ids < 0) and len(prev) == G and prev_version == md.version:
+            acc = prev
+            reason = "incremental: same Gaussians"
+        else:
+            reason = "full lift: the Gaussians changed and the map has no stable ids to carry the sums over"
+    elif rebuild:
+        reason = "full lift (rebuild)"
+    all_ids = md.keyframe_ids() if keyframe_ids is None else sorted(int(k) for k in keyframe_ids)
+    done = set(acc.keyframes) if acc is not None else set()
+    todo = [k for k in all_ids if k not in done]
+    full = acc is None
+    total = len(todo)
+    t_enc = t_ren = t_acc = 0.0
+    n_contrib = 0
+    explained = None
+
+    if progress:
+        progress(0, total, f"lifting {total} keyframes of {md.map_id}")
+    md.set_status("lifting", "running", encoder=ident.describe())
+    try:
+        buffered: dict[int, DenseFeatures] = {}
+        if acc is None:
+            if not todo:
+                raise LiftInputError(f"map {md.path} has no keyframes to lift")
+            # fit the projection on the cells of the first keyframes (kept for their lifting)
+            rng = np.random.default_rng(cfg.seed)
+            samples = []
+            fit_ids = todo[: cfg.pca_keyframes]
+            per = max(1, cfg.pca_samples // len(fit_ids))
+            for k in fit_ids:
+                t0 = time.perf_counter()
+                d = _dense(encoder, md, md.keyframe_info(k))
+                t_enc += time.perf_counter() - t0
+                buffered[k] = d
+                flat = d.flat()
+                pick = rng.choice(flat.shape[0], size=min(per, flat.shape[0]), replace=False)
+                samples.append(flat[pick])
+            S = np.concatenate(samples, axis=0)
+            proj = Projection.fit_pca(S, cfg.projection_dim) if cfg.projection_dim > 0 else Projection.identity(S.shape[1])
+            explained = None if proj.is_identity else proj.explained(S)
+            acc = LiftAccumulator(G, proj, ident, ids=ids)
+        cw_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        for n, k in enumerate(todo):
+            info = md.keyframe_info(k)
+            if k in buffered:
+                dense = buffered.pop(k)
+            else:
+                t0 = time.perf_counter()
+                dense = _dense(encoder, md, info)
+                t_enc += time.perf_counter() - t0
+            w, h = render_size(info.width, info.height, cfg.render_long_side)
+            K = scaled_K(info.K, info.width, info.height, w, h)
+            t0 = time.perf_counter()
+            c = contrib_fn(gmap, info.world_from_camera, K, w, h)
+            t_ren += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            pc = PixelContributions.from_render(c, w, h)
+            key = (w, h, dense.image_hw, dense.xs.tobytes(), dense.ys.tobytes())
+            if key not in cw_cache:
+                cw_cache[key] = pixel_cell_weights(dense, w, h)
+            st = acc.add_view(pc, dense, keyframe_id=k, cell_weights=cw_cache[key])
+            t_acc += time.perf_counter() - t0
+            n_contrib += st["contributions"]
+            if progress:
+                progress(n + 1, total, f"keyframe {k}: {st['gaussians']} Gaussians")
+        field_ = acc.to_field(cfg.min_weight, md.version)
+        if cfg.keep_state:
+            md.write_artifact_npz(STATE_ARTIFACT, **acc.state_arrays(), map_version=np.array(md.version))
+        save_field(md, field_)
+        report = LiftReport(
+            map_id=md.map_id,
+            encoder=ident.describe(),
+            map_version=md.version,
+            gaussians=G,
+            valid_gaussians=int(field_.valid.sum()),
+            keyframes_total=len(set(acc.keyframes)),
+            keyframes_lifted=total,
+            full_lift=full,
+            reason=reason,
+            field_bytes=field_.nbytes,
+            projection_dim=field_.dim,
+            explained_variance=explained,
+            seconds_encoder=t_enc,
+            seconds_render=t_ren,
+            seconds_accumulate=t_acc,
+            seconds_total=time.perf_counter() - t_start,
+            contributions=n_contrib,
+        )
+        md.set_status(
+            "lifting", "done", encoder=ident.describe(), encoder_identity=ident.to_dict(),
+            features=FIELD_ARTIFACT, map_version=md.version, keyframes=len(set(acc.keyframes)),
+            valid_gaussians=report.valid_gaussians,
+        )
+    except BaseException as exc:
+        md.set_status("lifting", "failed", reason=f"{type(exc).__name__}: {exc}")
+        raise
+    return report

@@ -1,0 +1,112 @@
+"""Typed configuration of the mapping service (environment prefix ``GSM_MAPPING_``, ``__`` between
+nested names, e.g. ``GSM_MAPPING_OPTIM__ITERS_PER_KEYFRAME=20``).
+
+Reference values: Gaussian-SLAM / MAGiC-SLAM (``../shared/notes/method-digest.md`` §5): a new
+submap every ~50 frames or on > 0.5 m / 50 deg of motion; seeding by back-projection, densified
+where the map renders alpha < 0.6 or much deeper than the sensor; initial scale from the
+nearest-neighbour distance, opacity 0.5; loss 0.8 L1 + 0.2 (1 - SSIM) colour + L1 depth + a scale
+regulariser; low-opacity pruning; merge with ~2 cm voxels at the seams. The references run ~100
+iterations per mapped frame on a GPU; on 2 CPU cores the budget below is far smaller, and dense,
+edge-aware seeding carries most of the quality.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class InputConfig(_Section):
+    """Validation of incoming frames."""
+
+    min_depth_m: float = Field(0.1, ge=0, description="depth below this is treated as invalid")
+    max_depth_m: float = Field(8.0, gt=0, description="depth above this is treated as invalid")
+    min_valid_depth_fraction: float = Field(0.02, ge=0, le=1, description="frames with less valid depth are rejected")
+    rotation_atol: float = Field(2e-3, gt=0, description="|R R^T - I| tolerance of a rigid pose (re-orthonormalised)")
+    max_image_pixels: int = Field(4096 * 4096, gt=0)
+
+
+class KeyframeConfig(_Section):
+    """Which frames become keyframes (motion or overlap)."""
+
+    min_translation_m: float = Field(0.15, ge=0, description="keyframe after this much translation")
+    min_rotation_deg: float = Field(12.0, ge=0, description="keyframe after this much rotation")
+    min_overlap: float = Field(0.8, ge=0, le=1, description="keyframe when less of the frame reprojects "
+                                                          "into the last keyframe than this")
+    max_gap_frames: int = Field(30, ge=1, description="keyframe at least every this many accepted frames")
+
+
+class SubmapConfig(_Section):
+    """When to start a new submap (digest §5)."""
+
+    max_frames: int = Field(50, ge=1, description="new submap after this many accepted frames")
+    max_translation_m: float = Field(0.5, gt=0, description="... or this far from the submap's first keyframe")
+    max_rotation_deg: float = Field(50.0, gt=0, description="... or rotated this much from it")
+
+
+class SeedingConfig(_Section):
+    """Back-projection of keyframe pixels into new Gaussians."""
+
+    stride: int = Field(2, ge=1, description="uniform seeding grid stride (pixels) on a new submap")
+    densify_stride: int = Field(2, ge=1, description="grid stride where an existing submap is densified")
+    edge_quantile: float = Field(0.85, ge=0, le=1, description="pixels whose colour gradient is above this "
+                                                              "quantile are seeded at stride 1")
+    densify_alpha: float = Field(0.6, ge=0, le=1, description="densify where the submap's alpha is below")
+    densify_depth_rel: float = Field(0.1, ge=0, description="... or its depth exceeds the sensor's by this fraction")
+    densify_depth_abs_m: float = Field(0.05, ge=0, description="... plus this many metres")
+    init_opacity: float = Field(0.7, gt=0, lt=1, description="digest: 0.5; denser seeding with smaller splats covers better at 0.7")
+    knn: int = Field(3, ge=1, le=16, description="neighbours for the initial scale")
+    scale_factor: float = Field(0.8, gt=0, description="initial scale = factor x mean NN distance")
+    min_scale_m: float = Field(0.002, gt=0)
+    max_scale_m: float = Field(0.1, gt=0)
+    flatten: float = Field(0.2, gt=0, le=1, description="scale along the surface normal relative to the "
+                                                        "others (1 = isotropic)")
+
+
+class OptimConfig(_Section):
+    """Optimisation budget and loss (per submap, against its own keyframes)."""
+
+    iters_per_keyframe: int = Field(12, ge=0, description="Adam steps after each new keyframe")
+    iters_new_submap: int = Field(20, ge=0, description="Adam steps after a submap's first keyframe")
+    final_iters_per_keyframe: int = Field(4, ge=0, description="extra steps per keyframe when a submap closes")
+    time_budget_per_keyframe_s: float = Field(3.0, gt=0, description="stop a keyframe's steps after this")
+    max_opt_width: int = Field(320, ge=16, description="keyframes are downscaled to at most this width")
+    current_keyframe_prob: float = Field(0.4, ge=0, le=1, description="chance a step uses the newest keyframe")
+    lambda_color: float = 1.0
+    lambda_ssim: float = Field(0.2, ge=0, le=1, description="colour loss = (1-l) L1 + l (1 - SSIM)")
+    lambda_depth: float = Field(1.0, ge=0)
+    lambda_scale: float = Field(10.0, ge=0, description="penalty on scales above seeding.max_scale_m")
+    lr_means: float = 2e-4
+    lr_quats: float = 1e-3
+    lr_log_scales: float = 5e-3
+    lr_opacity: float = 5e-2
+    lr_colors: float = 5e-3
+    prune_opacity: float = Field(0.05, ge=0, lt=1, description="prune Gaussians less opaque than this")
+    prune_scale_m: float = Field(0.5, gt=0, description="prune Gaussians larger than this")
+    torch_threads: int = Field(1, ge=1, description="torch threads beside numba's (2-core machines: 1)")
+    seed: int = 0
+
+
+class MergeConfig(_Section):
+    voxel_m: float = Field(0.02, gt=0, description="a closed submap's Gaussian is dropped as a seam duplicate "
+                                                   "when its voxel is already occupied by the global map")
+
+
+class MappingConfig(BaseSettings):
+    """Everything the mapper needs; ``MappingConfig()`` gives the reference defaults."""
+
+    model_config = SettingsConfigDict(env_prefix="GSM_MAPPING_", env_nested_delimiter="__", extra="ignore")
+
+    input: InputConfig = Field(default_factory=InputConfig)
+    keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)
+    submaps: SubmapConfig = Field(default_factory=SubmapConfig)
+    seeding: SeedingConfig = Field(default_factory=SeedingConfig)
+    optim: OptimConfig = Field(default_factory=OptimConfig)
+    merge: MergeConfig = Field(default_factory=MergeConfig)
+    queue_size: int = Field(64, ge=1, description="node: frames waiting for fusion before the oldest drop")
+    snapshot_every_keyframes: int = Field(10, ge=1, description="node: persist a snapshot this often")
+    progress_every_frames: int = Field(10, ge=1, description="node: publish progress this often")

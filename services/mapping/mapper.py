@@ -1,0 +1,406 @@
+"""The mapper: frames in, a Gaussian map out (paper §3.2.1, method digest §5).
+
+Per accepted frame: keyframe selection (motion / overlap with the last keyframe). Per keyframe:
+start a new submap when the current one is too long / far / rotated; otherwise densify it where
+it renders empty or too deep; then a budgeted optimisation of the submap against its keyframes.
+A closed submap is pruned and merged into the global map; its Gaussians that fall into voxels the
+global map already occupies (seams, revisits) are dropped.
+
+Persistence (``snapshot`` / ``Mapper.restore``) writes into a :class:`~shared.mapdir.MapDir`:
+keyframes as they come (``keyframes/``), and on each snapshot ``gaussians.ply`` (the global view)
+plus ``artifacts/mapping/state.json`` pointing at one immutable snapshot folder
+``artifacts/mapping/snap-<n>/`` (``frozen.npz`` closed submaps, ``current.npz`` the open one).
+state.json is written last, so a crash mid-snapshot leaves the previous snapshot valid.
+Keyframes stored after the last snapshot are re-fused on restore: nothing acknowledged is lost.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.gaussians import GaussianMap
+from shared.geometry import rotation_angle_deg
+from shared.mapdir import MapDir
+from shared.render import render_numpy
+
+from .config import MappingConfig
+from .frames import FrameRejected, MapFrame, RejectionStats, validate_frame
+from .optimize import SubmapModel, Target, prepare_target
+from .seeding import densify_mask, seed_gaussians
+
+STATE_ARTIFACT = "mapping/state.json"
+
+
+@dataclass
+class FrameResult:
+    accepted: bool
+    keyframe: bool = False
+    new_submap: bool = False
+    reason: str | None = None
+    kf_id: int | None = None
+    added: int = 0
+    steps: int = 0
+
+
+@dataclass
+class SubmapState:
+    id: int
+    first_pose: np.ndarray
+    first_frame: int
+    kf_ids: list[int] = field(default_factory=list)
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """int64 keys of the voxels of points (N, 3)."""
+    q = np.floor(np.asarray(points, np.float64) / voxel).astype(np.int64) + (1 << 20)
+    return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+
+
+def merge_into(global_map: GaussianMap, global_keys: np.ndarray, sub: GaussianMap, voxel: float
+               ) -> tuple[GaussianMap, np.ndarray, int]:
+    """Append ``sub`` to ``global_map`` without the Gaussians whose voxel is already occupied.
+    Returns (merged map, merged sorted unique voxel keys, number dropped)."""
+    if len(sub) == 0:
+        return global_map, global_keys, 0
+    k = voxel_keys(sub.means, voxel)
+    dup = np.isin(k, global_keys, assume_unique=False)
+    kept = sub.subset(~dup)
+    merged = GaussianMap.concat([global_map, kept]) if len(global_map) else kept
+    keys = np.union1d(global_keys, k[~dup])
+    return merged, keys, int(dup.sum())
+
+
+def _overlap(frame: MapFrame, kf_depth: np.ndarray, kf_K: np.ndarray, kf_pose: np.ndarray, step: int = 8) -> float:
+    """Fraction of the frame's valid pixels (subsampled) that reproject into the keyframe with a
+    consistent depth."""
+    d = frame.depth[::step, ::step]
+    v, u = np.nonzero(d > 0)
+    if len(v) == 0:
+        return 0.0
+    z = d[v, u].astype(np.float64)
+    K = frame.K
+    pc = np.stack([(u * step - K[0, 2]) / K[0, 0] * z, (v * step - K[1, 2]) / K[1, 1] * z, z], 1)
+    T = np.linalg.inv(kf_pose) @ frame.world_from_camera
+    q = pc @ T[:3, :3].T + T[:3, 3]
+    ok = q[:, 2] > 1e-3
+    uu = np.full(len(q), -1.0)
+    vv = np.full(len(q), -1.0)
+    uu[ok] = kf_K[0, 0] * q[ok, 0] / q[ok, 2] + kf_K[0, 2]
+    vv[ok] = kf_K[1, 1] * q[ok, 1] / q[ok, 2] + kf_K[1, 2]
+    h, w = kf_depth.shape
+    ui, vi = np.rint(uu).astype(np.int64), np.rint(vv).astype(np.int64)
+    inside = ok & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    if not inside.any():
+        return 0.0
+    dk = np.zeros(len(q))
+    dk[inside] = kf_depth[vi[inside], ui[inside]]
+    cons = inside & (dk > 0) & (np.abs(dk - q[:, 2]) < 0.05 + 0.05 * q[:, 2])
+    return float(cons.mean())
+
+
+class Mapper:
+    """Incremental mapper (see the module docstring). Not thread-safe: call from one thread."""
+
+    def __init__(self, cfg: MappingConfig | None = None, mapdir: MapDir | None = None):
+        self.cfg = cfg or MappingConfig()
+        self.mapdir = mapdir
+        torch.set_num_threads(self.cfg.optim.torch_threads)
+        self.rng = np.random.default_rng(self.cfg.optim.seed)
+        self.rejections = RejectionStats()
+        self.frames_in = 0
+        self.frames_accepted = 0
+        self.last_stamp_ns: int | None = None
+        self.size: tuple[int, int] | None = None
+        self.last_kf: dict | None = None  # {"pose", "depth", "K", "frame", "id"}
+        self.num_keyframes = 0
+        self.next_kf_id = 0
+        self.next_gaussian_id = 0
+        self.frozen = GaussianMap.empty()
+        self.frozen_keys = np.zeros(0, np.int64)
+        self.closed_submaps = 0
+        self.submap: SubmapState | None = None
+        self.model: SubmapModel | None = None
+        self.next_submap_id = 0
+        self.dropped_at_seams = 0
+        self.pruned = 0
+        self.total_steps = 0
+        self.snapshots = 0
+        self.t_fusion = 0.0
+        self._kf_since_snapshot = 0
+
+    # ---- stats --------------------------------------------------------------------------------
+    def num_gaussians(self) -> int:
+        return len(self.frozen) + (len(self.model) if self.model is not None else 0)
+
+    def stats(self) -> dict:
+        return {
+            "frames_in": self.frames_in,
+            "frames_accepted": self.frames_accepted,
+            "rejected": self.rejections.as_dict(),
+            "keyframes": self.num_keyframes,
+            "submaps": self.closed_submaps + (1 if self.submap is not None else 0),
+            "gaussians": self.num_gaussians(),
+            "dropped_at_seams": self.dropped_at_seams,
+            "pruned": self.pruned,
+            "optim_steps": self.total_steps,
+            "fusion_s": round(self.t_fusion, 3),
+            "last_stamp_ns": self.last_stamp_ns,
+        }
+
+    # ---- the main entry -----------------------------------------------------------------------
+    def add_frame(self, frame: MapFrame, force_keyframe: bool = False, _kf_id: int | None = None) -> FrameResult:
+        """Validate and fuse one frame. Bad frames are counted and returned as not accepted
+        (``reason``); the map is untouched by them."""
+        self.frames_in += 1
+        try:
+            f = validate_frame(frame, self.cfg.input, self.last_stamp_ns, self.size)
+        except FrameRejected as e:
+            self.rejections.add(e)
+            return FrameResult(False, reason=str(e))
+        t0 = time.perf_counter()
+        self.frames_accepted += 1
+        self.last_stamp_ns = f.stamp_ns
+        self.size = (f.width, f.height)
+        res = FrameResult(True)
+        if force_keyframe or self._is_keyframe(f):
+            res = self._add_keyframe(f, kf_id=_kf_id)
+        self.t_fusion += time.perf_counter() - t0
+        return res
+
+    def _is_keyframe(self, f: MapFrame) -> bool:
+        k = self.cfg.keyframes
+        lk = self.last_kf
+        if lk is None:
+            return True
+        dt = float(np.linalg.norm(f.world_from_camera[:3, 3] - lk["pose"][:3, 3]))
+        dr = rotation_angle_deg(lk["pose"][:3, :3], f.world_from_camera[:3, :3])
+        if dt >= k.min_translation_m or dr >= k.min_rotation_deg:
+            return True
+        if self.frames_accepted - lk["frame"] >= k.max_gap_frames:
+            return True
+        return _overlap(f, lk["depth"], lk["K"], lk["pose"]) < k.min_overlap
+
+    def _need_new_submap(self, f: MapFrame) -> bool:
+        if self.submap is None:
+            return True
+        s = self.cfg.submaps
+        if self.frames_accepted - self.submap.first_frame >= s.max_frames:
+            return True
+        dt = float(np.linalg.norm(f.world_from_camera[:3, 3] - self.submap.first_pose[:3, 3]))
+        dr = rotation_angle_deg(self.submap.first_pose[:3, :3], f.world_from_camera[:3, :3])
+        return dt >= s.max_translation_m or dr >= s.max_rotation_deg
+
+    def _quantise_depth(self, depth: np.ndarray) -> np.ndarray:
+        # keyframes are stored as 16-bit mm PNGs: fuse exactly what a restart will read back
+        d = np.where(depth > 0, np.rint(depth.astype(np.float64) * 1000.0), 0)
+        d = np.where(d < 65535.5, d, 0)
+        return (d / 1000.0).astype(np.float32)
+
+    def _add_keyframe(self, f: MapFrame, kf_id: int | None = None) -> FrameResult:
+        depth = self._quantise_depth(f.depth)
+        f = MapFrame(f.rgb, depth, f.K, f.world_from_camera, f.stamp_ns, f.seq)
+        new_submap = self._need_new_submap(f)
+        if new_submap:
+            self._close_submap()
+            self.submap = SubmapState(self.next_submap_id, f.world_from_camera.copy(), self.frames_accepted)
+            self.next_submap_id += 1
+            self.model = SubmapModel(self.cfg.optim, self.cfg.seeding)
+            self.model.rng = np.random.default_rng(self.cfg.optim.seed + self.submap.id)
+        if kf_id is None:
+            kf_id = self.next_kf_id
+            if self.mapdir is not None:
+                kf_id = self.mapdir.add_keyframe(f.rgb, depth, f.K, f.world_from_camera, f.stamp_ns,
+                                                 submap=self.submap.id, kf_id=kf_id, extra={"seq": int(f.seq)})
+        self.next_kf_id = max(self.next_kf_id, kf_id + 1)
+        self.num_keyframes += 1
+        self.submap.kf_ids.append(kf_id)
+        self.last_kf = {"pose": f.world_from_camera.copy(), "depth": depth, "K": f.K.copy(),
+                        "frame": self.frames_accepted, "id": kf_id}
+        sc = self.cfg.seeding
+        if new_submap or len(self.model) == 0:
+            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, stride=sc.stride, rng=self.rng,
+                                   first_id=self.next_gaussian_id, source=self.submap.id)
+        else:
+            _, rdepth, ralpha = render_numpy(self.model.to_gaussian_map(), f.world_from_camera, f.K, f.width, f.height,
+                                             min_alpha=1e-3, backend="numba")
+            mask = densify_mask(depth, ralpha, rdepth, sc)
+            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=mask, stride=sc.densify_stride,
+                                   rng=self.rng, first_id=self.next_gaussian_id, source=self.submap.id)
+        self.next_gaussian_id += len(seeds)
+        self.model.add(seeds)
+        target = prepare_target(kf_id, f.rgb, depth, f.K, f.world_from_camera, self.cfg.optim.max_opt_width)
+        self.model.targets.append(target)
+        o = self.cfg.optim
+        iters = o.iters_new_submap if new_submap else o.iters_per_keyframe
+        steps = self.model.optimise(iters, newest=target, time_budget_s=o.time_budget_per_keyframe_s)
+        self.total_steps += steps
+        self._kf_since_snapshot += 1
+        return FrameResult(True, keyframe=True, new_submap=new_submap, kf_id=kf_id, added=len(seeds), steps=steps)
+
+    def _close_submap(self) -> None:
+        if self.model is None or self.submap is None:
+            return
+        o = self.cfg.optim
+        n_final = o.final_iters_per_keyframe * len(self.model.targets)
+        if n_final:
+            self.total_steps += self.model.optimise(n_final, newest=None)
+        self.pruned += self.model.prune()
+        g = self.model.to_gaussian_map()
+        self.frozen, self.frozen_keys, dropped = merge_into(self.frozen, self.frozen_keys, g, self.cfg.merge.voxel_m)
+        self.dropped_at_seams += dropped
+        self.closed_submaps += 1
+        self.submap = None
+        self.model = None
+
+    # ---- outputs ------------------------------------------------------------------------------
+    def global_map(self) -> GaussianMap:
+        """The closed submaps plus the open one (its seam duplicates dropped), without closing it."""
+        if self.model is None or len(self.model) == 0:
+            return self.frozen.copy()
+        cur = self.model.to_gaussian_map()
+        op = cur.opacities()
+        cur = cur.subset(op >= self.cfg.optim.prune_opacity)
+        merged, _, _ = merge_into(self.frozen, self.frozen_keys, cur, self.cfg.merge.voxel_m)
+        return merged
+
+    def finish(self) -> GaussianMap:
+        """Close the open submap (final refinement, pruning, merge) and return the global map."""
+        self._close_submap()
+        return self.frozen.copy()
+
+    # ---- persistence --------------------------------------------------------------------------
+    def snapshot(self, mapdir: MapDir | None = None, status: str = "running") -> int:
+        """Persist the state (see module docstring); returns the map version."""
+        md = mapdir or self.mapdir
+        if md is None:
+            raise ValueError("no map directory to snapshot into")
+        self.snapshots += 1
+        name = f"mapping/snap-{self.snapshots:06d}"
+        # snapshot folders are immutable; the numbering continues after a restore
+        while md.artifact_path(name + "/frozen.npz").exists():
+            self.snapshots += 1
+            name = f"mapping/snap-{self.snapshots:06d}"
+        _save_map_npz(md, name + "/frozen.npz", self.frozen)
+        if self.model is not None:
+            _save_map_npz(md, name + "/current.npz", self.model.to_gaussian_map())
+        gview = self.global_map()
+        version = md.save_gaussians(gview, meta_update={"mapping": self.stats()})
+        state = {
+            "snapshot": name,
+            "version": version,
+            "frames_in": self.frames_in,
+            "frames_accepted": self.frames_accepted,
+            "rejections": {"counts": dict(self.rejections.counts), "last": self.rejections.last},
+            "last_stamp_ns": self.last_stamp_ns,
+            "size": list(self.size) if self.size else None,
+            "last_kf": None if self.last_kf is None else {
+                "pose": self.last_kf["pose"].tolist(), "frame": self.last_kf["frame"], "id": self.last_kf["id"]},
+            "num_keyframes": self.num_keyframes,
+            "next_kf_id": self.next_kf_id,
+            "next_gaussian_id": self.next_gaussian_id,
+            "closed_submaps": self.closed_submaps,
+            "next_submap_id": self.next_submap_id,
+            "dropped_at_seams": self.dropped_at_seams,
+            "pruned": self.pruned,
+            "total_steps": self.total_steps,
+            "submap": None if self.submap is None else {
+                "id": self.submap.id, "first_pose": self.submap.first_pose.tolist(),
+                "first_frame": self.submap.first_frame, "kf_ids": list(self.submap.kf_ids),
+                "model_steps": self.model.steps if self.model else 0},
+            "rng": self.rng.bit_generator.state,
+            "model_rng": None if self.model is None else self.model.rng.bit_generator.state,
+            "config": json.loads(self.cfg.model_dump_json()),
+        }
+        md.write_artifact_json(STATE_ARTIFACT, state)
+        md.set_status("mapping", status, version=version, gaussians=len(gview), keyframes=self.num_keyframes)
+        # older snapshot folders are no longer referenced
+        root = md.artifact_path("mapping/x").parent
+        for p in root.glob("snap-*"):
+            if p.name != name.split("/")[-1]:
+                shutil.rmtree(p, ignore_errors=True)
+        self._kf_since_snapshot = 0
+        return version
+
+    @classmethod
+    def restore(cls, mapdir: MapDir, cfg: MappingConfig | None = None, refuse: bool = True) -> "Mapper":
+        """A mapper continuing from the last snapshot in ``mapdir`` (fresh if it has none).
+        Keyframes stored after that snapshot are fused again when ``refuse``."""
+        m = cls(cfg, mapdir)
+        if not mapdir.has_artifact(STATE_ARTIFACT):
+            for kid in mapdir.keyframe_ids() if refuse else []:
+                m._refuse(kid)
+            return m
+        st = mapdir.read_artifact_json(STATE_ARTIFACT)
+        name = st["snapshot"]
+        m.snapshots = int(name.rsplit("-", 1)[1])
+        m.frozen = _load_map_npz(mapdir, name + "/frozen.npz")
+        m.frozen_keys = np.unique(voxel_keys(m.frozen.means, m.cfg.merge.voxel_m)) if len(m.frozen) else np.zeros(0, np.int64)
+        m.frames_in = int(st["frames_in"])
+        m.frames_accepted = int(st["frames_accepted"])
+        m.rejections = RejectionStats()
+        m.rejections.counts.update(st["rejections"]["counts"])
+        m.rejections.last = st["rejections"]["last"]
+        m.last_stamp_ns = st["last_stamp_ns"]
+        m.size = tuple(st["size"]) if st["size"] else None
+        m.num_keyframes = int(st["num_keyframes"])
+        m.next_kf_id = int(st["next_kf_id"])
+        m.next_gaussian_id = int(st["next_gaussian_id"])
+        m.closed_submaps = int(st["closed_submaps"])
+        m.next_submap_id = int(st["next_submap_id"])
+        m.dropped_at_seams = int(st["dropped_at_seams"])
+        m.pruned = int(st["pruned"])
+        m.total_steps = int(st["total_steps"])
+        m.rng.bit_generator.state = st["rng"]
+        if st["last_kf"] is not None:
+            lk = st["last_kf"]
+            info = mapdir.keyframe_info(lk["id"])
+            kf = info.load()
+            m.last_kf = {"pose": np.array(lk["pose"]), "depth": kf.depth, "K": kf.K, "frame": lk["frame"], "id": lk["id"]}
+        if st["submap"] is not None:
+            s = st["submap"]
+            m.submap = SubmapState(int(s["id"]), np.array(s["first_pose"]), int(s["first_frame"]), list(s["kf_ids"]))
+            m.model = SubmapModel(m.cfg.optim, m.cfg.seeding)
+            if st.get("model_rng"):
+                m.model.rng.bit_generator.state = st["model_rng"]
+            m.model.steps = int(s.get("model_steps", 0))
+            cur = _load_map_npz(mapdir, name + "/current.npz")
+            m.model.add(cur)
+            for kid in m.submap.kf_ids:
+                kf = mapdir.keyframe(kid)
+                m.model.targets.append(prepare_target(kid, kf.rgb, kf.depth, kf.K, kf.world_from_camera,
+                                                      m.cfg.optim.max_opt_width))
+        if refuse:
+            known = set(range(0, m.next_kf_id))
+            for kid in mapdir.keyframe_ids():
+                if kid not in known:
+                    m._refuse(kid)
+        return m
+
+    def _refuse(self, kf_id: int) -> None:
+        kf = self.mapdir.keyframe(kf_id)
+        seq = int(kf.extra.get("seq", -1)) if isinstance(kf.extra, dict) else -1
+        self.add_frame(MapFrame(kf.rgb, kf.depth, kf.K, kf.world_from_camera, kf.stamp_ns, seq),
+                       force_keyframe=True, _kf_id=kf_id)
+
+
+def _save_map_npz(md: MapDir, name: str, g: GaussianMap) -> None:
+    arrays = {"means": g.means, "quats_wxyz": g.quats_wxyz, "log_scales": g.log_scales,
+              "opacity_logits": g.opacity_logits, "sh_dc": g.sh_dc,
+              "ids": g.ids if g.ids is not None else np.zeros(0, np.int64)}
+    for k, v in g.extra.items():
+        arrays["extra." + k] = v
+    md.write_artifact_npz(name, **arrays)
+
+
+def _load_map_npz(md: MapDir, name: str) -> GaussianMap:
+    z = md.read_artifact_npz(name)
+    ids = z["ids"] if len(z["ids"]) == len(z["means"]) else None
+    extra = {k[6:]: v for k, v in z.items() if k.startswith("extra.")}
+    return GaussianMap(z["means"], z["quats_wxyz"], z["log_scales"], z["opacity_logits"], z["sh_dc"], ids=ids, extra=extra)

@@ -1,0 +1,233 @@
+"""Optimisation of one submap's Gaussians against its keyframes (torch + the shared renderer).
+
+Loss per step on one keyframe (downscaled to at most ``max_opt_width``):
+  lambda_color * ((1 - lambda_ssim) * L1(rgb) + lambda_ssim * (1 - SSIM(rgb)))
+  + lambda_depth * L1(accumulated depth, sensor depth) over pixels with valid sensor depth
+  + lambda_scale * mean(relu(scale - max_scale))
+Adam with one learning rate per parameter group; Gaussians can be appended (densification) and
+removed (pruning) between steps with their Adam moments kept.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from shared.gaussians import SH_C0, GaussianMap
+from shared.render import rasterize
+
+from .config import OptimConfig, SeedingConfig
+
+_PARAMS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc")
+
+
+@dataclass
+class Target:
+    """A keyframe prepared for optimisation (downscaled)."""
+
+    kf_id: int
+    rgb: torch.Tensor  # (h, w, 3) float [0, 1]
+    depth: torch.Tensor  # (h, w) metres, 0 invalid
+    valid: torch.Tensor  # (h, w) bool
+    K: torch.Tensor  # (3, 3)
+    viewmat: torch.Tensor  # (4, 4) camera_from_world
+    width: int
+    height: int
+
+
+def downscale_factor(width: int, max_width: int) -> int:
+    return max(1, int(math.ceil(width / max_width)))
+
+
+def prepare_target(kf_id: int, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray,
+                   max_width: int) -> Target:
+    h, w = depth.shape
+    f = downscale_factor(w, max_width)
+    K2 = np.asarray(K, dtype=np.float64).copy()
+    if f > 1:
+        w2, h2 = w // f, h // f
+        rgb = cv2.resize(rgb[: h2 * f, : w2 * f], (w2, h2), interpolation=cv2.INTER_AREA)
+        # depth: mean of the valid pixels of each block (invalid if none)
+        d = depth[: h2 * f, : w2 * f].reshape(h2, f, w2, f)
+        cnt = (d > 0).sum(axis=(1, 3))
+        depth = np.where(cnt > 0, d.sum(axis=(1, 3)) / np.maximum(cnt, 1), 0).astype(np.float32)
+        K2[0, 0] /= f
+        K2[1, 1] /= f
+        K2[0, 2] = (K2[0, 2] + 0.5) / f - 0.5
+        K2[1, 2] = (K2[1, 2] + 0.5) / f - 0.5
+        w, h = w2, h2
+    d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
+    return Target(
+        kf_id=int(kf_id),
+        rgb=torch.from_numpy(np.ascontiguousarray(rgb)).float() / 255.0,
+        depth=d,
+        valid=d > 0,
+        K=torch.tensor(K2, dtype=torch.float32),
+        viewmat=torch.tensor(np.linalg.inv(world_from_camera), dtype=torch.float32),
+        width=int(w),
+        height=int(h),
+    )
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 7) -> torch.Tensor:
+    """Mean SSIM of two (H, W, C) images in [0, 1] with a uniform ``window`` x ``window`` window
+    (one batched box filter: depthwise Gaussian convolutions are ~10x slower on these CPUs)."""
+    x = a.permute(2, 0, 1)[None]
+    y = b.permute(2, 0, 1)[None]
+    c = x.shape[1]
+    p = window // 2
+    stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)
+    m = F.avg_pool2d(F.pad(stack, (p, p, p, p), mode="reflect"), window, stride=1)
+    mx, my, exx, eyy, exy = m.split(c, dim=1)
+    sxx = exx - mx * mx
+    syy = eyy - my * my
+    sxy = exy - mx * my
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    return s.mean()
+
+
+def psnr(a: np.ndarray | torch.Tensor, b: np.ndarray | torch.Tensor, mask=None) -> float:
+    """PSNR in dB of two images in [0, 1] (optionally over a pixel mask)."""
+    a = torch.as_tensor(a, dtype=torch.float64)
+    b = torch.as_tensor(b, dtype=torch.float64)
+    e = (a - b) ** 2
+    if mask is not None:
+        e = e[torch.as_tensor(mask)]
+    mse = float(e.mean()) if e.numel() else 0.0
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+class SubmapModel:
+    """Trainable Gaussians of one submap plus its keyframe targets."""
+
+    def __init__(self, cfg: OptimConfig, seeding: SeedingConfig):
+        self.cfg = cfg
+        self.seeding = seeding
+        self.targets: list[Target] = []
+        self.ids = np.zeros(0, np.int64)
+        self.source = np.zeros(0, np.int32)
+        self.params = {k: torch.zeros((0,) + s, dtype=torch.float32, requires_grad=True)
+                       for k, s in zip(_PARAMS, [(3,), (4,), (3,), (), (3,)])}
+        lrs = [cfg.lr_means, cfg.lr_quats, cfg.lr_log_scales, cfg.lr_opacity, cfg.lr_colors]
+        self.opt = torch.optim.Adam([{"params": [self.params[k]], "lr": lr, "name": k} for k, lr in zip(_PARAMS, lrs)],
+                                    eps=1e-15)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.steps = 0
+        self.last_loss: dict[str, float] = {}
+
+    def __len__(self) -> int:
+        return int(self.params["means"].shape[0])
+
+    # ---- Gaussians in / out -------------------------------------------------------------------
+    def _replace(self, new: dict[str, torch.Tensor], keep: torch.Tensor | None, n_add: int) -> None:
+        """Swap every parameter for ``new[k]``; Adam moments are indexed by ``keep`` (rows kept)
+        and padded with zeros for ``n_add`` appended rows."""
+        for group in self.opt.param_groups:
+            k = group["name"]
+            old = group["params"][0]
+            p = new[k].detach().clone().requires_grad_(True)
+            st = self.opt.state.pop(old, None)
+            if st:
+                for key in ("exp_avg", "exp_avg_sq"):
+                    v = st[key] if keep is None else st[key][keep]
+                    st[key] = torch.cat([v, torch.zeros((n_add,) + v.shape[1:], dtype=v.dtype)])
+                self.opt.state[p] = st
+            group["params"][0] = p
+            self.params[k] = p
+
+    def add(self, g: GaussianMap) -> None:
+        if len(g) == 0:
+            return
+        add = {"means": g.means, "quats": g.quats_wxyz, "log_scales": g.log_scales,
+               "opacity_logits": g.opacity_logits, "sh_dc": g.sh_dc}
+        new = {k: torch.cat([self.params[k].detach(), torch.from_numpy(np.ascontiguousarray(add[k]))]) for k in _PARAMS}
+        self._replace(new, None, len(g))
+        self.ids = np.concatenate([self.ids, g.ids if g.ids is not None else np.full(len(g), -1, np.int64)])
+        src = g.extra.get("source", np.full(len(g), -1, np.int32))
+        self.source = np.concatenate([self.source, src.astype(np.int32)])
+
+    def keep(self, mask: np.ndarray) -> int:
+        """Keep only the rows where ``mask``; returns how many were removed."""
+        mask = np.asarray(mask, bool)
+        if mask.all():
+            return 0
+        idx = torch.from_numpy(np.nonzero(mask)[0])
+        new = {k: self.params[k].detach()[idx] for k in _PARAMS}
+        self._replace(new, idx, 0)
+        self.ids = self.ids[mask]
+        self.source = self.source[mask]
+        return int((~mask).sum())
+
+    def prune(self) -> int:
+        with torch.no_grad():
+            op = torch.sigmoid(self.params["opacity_logits"]).numpy()
+            smax = torch.exp(self.params["log_scales"]).max(dim=1).values.numpy()
+            fin = torch.isfinite(torch.cat([self.params[k].reshape(len(self), -1) for k in _PARAMS], 1)).all(1).numpy()
+        return self.keep((op >= self.cfg.prune_opacity) & (smax <= self.cfg.prune_scale_m) & fin)
+
+    def to_gaussian_map(self) -> GaussianMap:
+        p = {k: v.detach().numpy().copy() for k, v in self.params.items()}
+        return GaussianMap(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], p["sh_dc"],
+                           ids=self.ids.copy(), extra={"source": self.source.copy()})
+
+    # ---- optimisation -------------------------------------------------------------------------
+    def render(self, t: Target, with_grad: bool = True):
+        p = self.params
+        ctx = torch.enable_grad() if with_grad else torch.no_grad()
+        with ctx:
+            colors = 0.5 + SH_C0 * p["sh_dc"]
+            return rasterize(p["means"], p["quats"], torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"]),
+                             colors, t.viewmat, t.K, t.width, t.height, backend="numba")
+
+    def loss(self, t: Target) -> tuple[torch.Tensor, dict[str, float]]:
+        c = self.cfg
+        r = self.render(t)
+        l1 = (r.colors - t.rgb).abs().mean()
+        lc = (1 - c.lambda_ssim) * l1
+        if c.lambda_ssim > 0:
+            lc = lc + c.lambda_ssim * (1 - ssim(r.colors, t.rgb))
+        if bool(t.valid.any()):
+            ld = (r.depth - t.depth).abs()[t.valid].mean()
+        else:
+            ld = torch.zeros(())
+        excess = F.relu(torch.exp(self.params["log_scales"]) - self.seeding.max_scale_m)
+        ls = excess.mean() if len(self) else torch.zeros(())
+        total = c.lambda_color * lc + c.lambda_depth * ld + c.lambda_scale * ls
+        return total, {"loss": float(total.detach()), "l1": float(l1.detach()), "depth_l1": float(ld.detach()),
+                       "scale": float(ls.detach())}
+
+    def step(self, t: Target) -> dict[str, float]:
+        if len(self) == 0:
+            return {}
+        self.opt.zero_grad(set_to_none=False)
+        total, info = self.loss(t)
+        total.backward()
+        self.opt.step()
+        self.steps += 1
+        self.last_loss = info
+        return info
+
+    def optimise(self, iters: int, newest: Target | None = None, time_budget_s: float | None = None) -> int:
+        """Up to ``iters`` steps, each on the newest keyframe with probability
+        ``current_keyframe_prob`` else on a random keyframe of the submap; returns steps done."""
+        if not self.targets or len(self) == 0:
+            return 0
+        t0 = time.perf_counter()
+        done = 0
+        for _ in range(iters):
+            if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+                break
+            if newest is not None and self.rng.random() < self.cfg.current_keyframe_prob:
+                t = newest
+            else:
+                t = self.targets[int(self.rng.integers(0, len(self.targets)))]
+            self.step(t)
+            done += 1
+        return done

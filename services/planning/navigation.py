@@ -1,0 +1,157 @@
+"""The driving loop to a goal: plan, follow, replan, face the target, stop.
+
+:class:`Navigator` is pure logic: each :meth:`Navigator.step` takes the robot's pose and the current
+occupancy layers and returns the step's :class:`~services.planning.controller.Command`. It replans
+
+* when there is no plan yet,
+* when the occupancy changed (a new ``layers.version``: the map grew or was re-optimised),
+* when the robot is more than ``max_deviation`` from the path, or reported a collision,
+* at least every ``replan_every`` steps,
+
+and gives up with a reason after ``max_failed_replans`` consecutive planning failures or
+``max_steps`` steps. At the end of the path it turns to face the target (object goals) and answers
+``stop``. The Zenoh node runs this loop against ``robot/<id>/state`` and ``robot/<id>/cmd_vel``;
+the same loop drives the simulator in tests.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+from services.planning.config import ControllerConfig, NavigationConfig, OccupancyConfig, PlannerConfig
+from services.planning.controller import Command, PathFollower
+from services.planning.occupancy import OccupancyLayers
+from services.planning.planner import Plan, PlanningFailure, plan
+
+__all__ = ["NavStatus", "NavStep", "Navigator"]
+
+
+class NavStatus(str, Enum):
+    idle = "idle"
+    driving = "driving"
+    arrived = "arrived"
+    failed = "failed"
+
+
+@dataclass
+class NavStep:
+    command: Command
+    status: NavStatus
+    reason: str | None = None
+    replanned: bool = False
+    plan: Plan | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class Navigator:
+    """Drives to one goal at a time (see the module docstring)."""
+
+    def __init__(
+        self,
+        planner: PlannerConfig | None = None,
+        controller: ControllerConfig | None = None,
+        navigation: NavigationConfig | None = None,
+        occupancy: OccupancyConfig | None = None,
+    ):
+        self.planner_config = planner or PlannerConfig()
+        self.controller_config = controller or ControllerConfig()
+        self.config = navigation or NavigationConfig()
+        self.occupancy_config = occupancy or OccupancyConfig()
+        self.follower = PathFollower(self.controller_config)
+        self.status = NavStatus.idle
+        self.reason: str | None = None
+        self.plan: Plan | None = None
+        self._goal: np.ndarray | None = None
+        self._is_object = True
+        self._radius: float | None = None
+        self._planned_version = -1
+        self._since_plan = 0
+        self._failures = 0
+        self.steps = 0
+        self.travelled_m = 0.0
+        self._last_xy: np.ndarray | None = None
+
+    def set_goal(self, goal_xyz: Any, goal_is_object: bool = True, success_radius: float | None = None) -> None:
+        g = np.asarray(goal_xyz, dtype=np.float64).reshape(-1)
+        if g.shape not in ((2,), (3,)) or not np.all(np.isfinite(g)):
+            raise ValueError(f"goal must be 2 or 3 finite numbers, got {goal_xyz!r}")
+        self._goal = np.array([g[0], g[1], g[2] if len(g) == 3 else 0.0])
+        self._is_object = bool(goal_is_object)
+        self._radius = success_radius
+        self.status = NavStatus.driving
+        self.reason = None
+        self.plan = None
+        self.follower.clear()
+        self._planned_version = -1
+        self._since_plan = 0
+        self._failures = 0
+        self.steps = 0
+        self.travelled_m = 0.0
+        self._last_xy = None
+
+    def cancel(self, reason: str = "cancelled") -> None:
+        if self.status == NavStatus.driving:
+            self.status = NavStatus.failed
+            self.reason = reason
+        self.follower.clear()
+
+    @property
+    def goal(self) -> np.ndarray | None:
+        return None if self._goal is None else self._goal.copy()
+
+    def _replan(self, x: float, y: float, layers: OccupancyLayers) -> Plan:
+        oc = self.occupancy_config
+        trav = layers.traversable(self.planner_config.unknown_is_traversable)
+        return plan(layers.grid, layers.occupied, trav, (x, y), self._goal, goal_is_object=self._is_object,
+                    config=self.planner_config, inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius,
+                    success_radius=self._radius, unknown=layers.unknown,
+                    speed=layers.speed(self.planner_config, oc.inflation_radius) if self.planner_config.travel_time
+                    else None)
+
+    def step(self, x: float, y: float, yaw: float, layers: OccupancyLayers, collided: bool = False) -> NavStep:
+        """One control step for a robot at ``(x, y)`` heading ``yaw`` on the current ``layers``."""
+        if self.status != NavStatus.driving:
+            return NavStep(Command(stop=self.status == NavStatus.arrived), self.status, self.reason)
+        xy = np.array([x, y])
+        if self._last_xy is not None:
+            self.travelled_m += float(np.linalg.norm(xy - self._last_xy))
+        self._last_xy = xy
+        self.steps += 1
+        cfg = self.config
+        if self.steps > cfg.max_steps:
+            self.status, self.reason = NavStatus.failed, f"step budget of {cfg.max_steps} exhausted"
+            return NavStep(Command(stop=True), self.status, self.reason)
+        replanned = False
+        need = (
+            self.plan is None
+            or layers.version != self._planned_version
+            or self._since_plan >= cfg.replan_every
+            or collided
+            or (self.follower.has_path and not self.follower._aligning
+                and self.follower.deviation(x, y) > cfg.max_deviation)
+        )
+        if need and not self.follower._aligning:
+            try:
+                self.plan = self._replan(x, y, layers)
+                self.follower.set_path(self.plan.waypoints, self.plan.final_yaw)
+                self._failures = 0
+                replanned = True
+            except PlanningFailure as exc:
+                self._failures += 1
+                if self._failures >= cfg.max_failed_replans or self.plan is None:
+                    self.status, self.reason = NavStatus.failed, f"{exc.code}: {exc.reason}"
+                    self.follower.clear()
+                    return NavStep(Command(stop=False), self.status, self.reason)
+            self._planned_version = layers.version
+            self._since_plan = 0
+        self._since_plan += 1
+        cmd = self.follower.command(x, y, yaw)
+        if cmd.done:
+            self.status = NavStatus.arrived
+            self.reason = None
+        return NavStep(cmd, self.status, self.reason, replanned, self.plan)

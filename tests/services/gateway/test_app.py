@@ -1,0 +1,111 @@
+import json
+
+import cv2
+import numpy as np
+from fastapi.testclient import TestClient
+
+from services.gateway.app import create_app, schema_files
+from services.gateway.config import GatewaySettings
+from shared.schemas import ROOT
+
+
+
+def png(h=64, w=80):
+    ok, buf = cv2.imencode(".png", np.random.default_rng(0).integers(0, 255, (h, w, 3), dtype=np.uint8))
+    return buf.tobytes()
+
+
+def goal(client, data=None, files=None, map_id="home"):
+    files = files or {"image": ("g.png", png(), "image/png")}
+    return client.post(f"/v1/maps/{map_id}/goals", files=files, data=data or {})
+
+
+def test_health_needs_no_key(client):
+    assert TestClient(client.app).get("/healthz").json() == {"status": "ok"}
+    r = TestClient(client.app).get("/readyz")
+    assert r.status_code == 200 and r.json()["ready"] and r.json()["missing"] == []
+
+
+def test_every_other_route_needs_a_key(client, api_key):
+    anon = TestClient(client.app)
+    for method, url in [("get", "/v1/maps"), ("get", "/v1/maps/home"), ("get", "/v1/maps/home/gaussians.ply"),
+                        ("get", "/v1/maps/home/images/topdown.png"), ("post", "/v1/maps/home/goals"),
+                        ("get", "/v1/robots/robot0/state"), ("post", "/v1/robots/robot0/explore")]:
+        r = getattr(anon, method)(url)
+        assert r.status_code == 401, url
+        assert r.json()["error"]["code"] == "unauthorized"
+    assert anon.get("/v1/maps", headers={"X-API-Key": "wrong"}).status_code == 401
+    assert anon.get("/v1/maps", headers={"Authorization": f"Bearer {api_key}"}).status_code == 200
+
+
+def test_generated_key_when_none_configured(bus, tmp_path):
+    app = create_app(GatewaySettings(api_keys=[]), bus, tmp_path)
+    key_file = tmp_path / "gateway" / "api_key"
+    assert key_file.stat().st_mode & 0o777 == 0o600
+    c = TestClient(app)
+    assert c.get("/v1/maps").status_code == 401
+    assert c.get("/v1/maps", headers={"X-API-Key": key_file.read_text()}).status_code == 200
+
+
+def test_maps_routes(client):
+    assert client.get("/v1/maps").json()["maps"][0]["map_id"] == "home"
+    assert client.get("/v1/maps/home").json()["n_gaussians"] == 10
+    r = client.get("/v1/maps/attic")
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+    assert client.get("/v1/maps/Bad%20Id").status_code == 422
+    ply = client.get("/v1/maps/home/gaussians.ply")
+    assert ply.status_code == 200 and ply.content.startswith(b"ply\nformat binary_little_endian 1.0")
+    assert client.get("/v1/maps/home/images/topdown.png").headers["content-type"] == "image/png"
+    assert client.get("/v1/maps/home/images/selfie.png").status_code == 422
+
+
+def test_goal_with_explicit_and_remembered_robot_pose(client, bus):
+    r = goal(client, data={"category": "chair", "robot_x": "0.5", "robot_y": "-1", "robot_yaw": "0.3"})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["estimate"]["target_position"] == [4, 1, 0.5]
+    assert body["path"]["waypoints"][0] == [0.5, -1.0]
+    assert set(body["timings_ms"]) == {"decode_ms", "localize_ms", "plan_ms", "total_ms"}
+    r = goal(client)  # no pose: the robot's last state is used
+    assert r.json()["path"]["waypoints"][0] == [1.0, 2.0]
+    bus.states.clear()
+    r = goal(client)
+    assert r.status_code == 200 and r.json()["path"] is None and r.json()["path_error"]["code"] == "no_robot_pose"
+
+
+def test_goal_bad_inputs(client):
+    r = goal(client, files={"image": ("g.txt", b"hello", "text/plain")})
+    assert r.status_code == 415
+    r = goal(client, files={"image": ("g.png", b"\x89PNG\r\n\x1a\n" + b"\0" * 100, "image/png")})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "unreadable_image"
+    r = goal(client, files={"image": ("g.png", b"GIF89a....", "image/png")})
+    assert r.status_code == 422
+    r = goal(client, files={"image": ("g.png", png(600, 600), "image/png")})
+    assert r.status_code == 413
+    r = goal(client, files={"image": ("g.png", png(8, 8), "image/png")})
+    assert r.status_code == 422 and "too small" in r.json()["error"]["reason"]
+    r = goal(client, data={"robot_x": "1"})
+    assert r.status_code == 422 and "together" in r.json()["error"]["reason"]
+    r = goal(client, data={"category": "unicorn"})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "unknown_category"
+    r = goal(client, map_id="attic")
+    assert r.status_code == 404
+    r = client.post("/v1/maps/home/goals")
+    assert r.status_code == 422 and r.json()["error"]["code"] == "bad_request"
+
+
+def test_robot_routes(client):
+    assert client.get("/v1/robots/robot0/state").json()["world_from_base"]["position"] == [1.0, 2.0, 0.0]
+    assert client.get("/v1/robots/robot9/state").status_code == 404
+    r = client.post("/v1/robots/robot0/explore", json={"robot_id": "robot0", "action": "start"})
+    assert r.status_code == 200 and r.json()["running"] is True
+    assert client.post("/v1/robots/robot0/explore", json={"robot_id": "robot1", "action": "start"}).status_code == 422
+    assert client.post("/v1/robots/robot0/explore", json={"action": "fly"}).status_code == 422
+
+
+def test_openapi_is_committed_with_stable_operation_ids():
+    committed = json.loads((ROOT / "openapi.json").read_text())
+    assert committed == json.loads(json.dumps(schema_files()["openapi.json"]))
+    ids = sorted(o["operationId"] for p in committed["paths"].values() for o in p.values())
+    assert ids == sorted(["healthz", "readyz", "list_maps", "get_map", "download_ply", "post_goal", "map_image",
+                          "robot_state", "explore"])

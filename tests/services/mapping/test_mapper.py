@@ -1,0 +1,72 @@
+import numpy as np
+
+from services.mapping.mapper import Mapper, merge_into, voxel_keys
+from services.mapping.optimize import psnr
+from shared.gaussians import GaussianMap
+from shared.mapdir import MapDir
+from shared.render import render_numpy
+
+
+def test_builds_a_map_that_renders_held_out_frames(small_frames, fast_cfg):
+    m = Mapper(fast_cfg)
+    train = [f for i, f in enumerate(small_frames) if i % 4 != 2]
+    for f in train:
+        assert m.add_frame(f).accepted
+    g = m.finish()
+    st = m.stats()
+    assert st["keyframes"] >= 3 and st["submaps"] >= 2 and len(g) > 1000
+    assert np.all(np.diff(np.sort(g.ids)) > 0)  # ids unique across submaps
+    for f in (small_frames[2], small_frames[6]):
+        rgb, d, a = render_numpy(g, f.world_from_camera, f.K, f.width, f.height)
+        v = (f.depth > 0) & (a > 0.5)
+        assert psnr(rgb, f.rgb / 255.0) > 18.0
+        # centre-depth splats render oblique floors a little too near at this tiny resolution
+        # (one pixel row spans ~15 cm of floor); a wrong convention would be off by metres
+        assert np.median(np.abs(d - f.depth)[v]) < 0.04 * np.median(f.depth[v])
+
+
+def test_merge_drops_seam_duplicates():
+    a = GaussianMap.from_activated(np.array([[0.001, 0.001, 0.001], [1.0, 1.0, 1.0]]), np.ones((2, 3)) * 0.5, 0.01)
+    b = GaussianMap.from_activated(np.array([[0.005, 0.005, 0.005], [2.0, 2.0, 2.0]]), np.ones((2, 3)) * 0.5, 0.01)
+    keys = np.unique(voxel_keys(a.means, 0.02))
+    merged, keys2, dropped = merge_into(a, keys, b, 0.02)
+    assert dropped == 1 and len(merged) == 3 and len(keys2) == 3
+    assert len(np.unique(voxel_keys(np.array([[-0.01, 0, 0], [0.01, 0, 0]]), 0.02))) == 2
+
+
+def test_snapshot_restore_resumes_with_the_same_gaussians(tmp_path, small_frames, fast_cfg):
+    md = MapDir.create(tmp_path / "m")
+    m = Mapper(fast_cfg, md)
+    for f in small_frames[:7]:
+        m.add_frame(f)
+    m.snapshot()
+    g_before = m.global_map()
+    stats = m.stats()
+    # a restarted process
+    m2 = Mapper.restore(MapDir.open(md.path), fast_cfg)
+    assert m2.global_map().allclose(g_before)
+    assert np.array_equal(m2.global_map().ids, g_before.ids)
+    assert m2.stats()["keyframes"] == stats["keyframes"] and m2.last_stamp_ns == stats["last_stamp_ns"]
+    assert MapDir.open(md.path).load_gaussians().allclose(g_before)
+    # it keeps going: older stamps are refused, new frames fused
+    assert not m2.add_frame(small_frames[3]).accepted
+    for f in small_frames[7:]:
+        assert m2.add_frame(f).accepted
+    assert len(m2.finish()) > 0
+    assert m2.num_keyframes > stats["keyframes"]
+
+
+def test_keyframes_after_the_snapshot_are_refused_on_restore(tmp_path, small_frames, fast_cfg):
+    md = MapDir.create(tmp_path / "m")
+    m = Mapper(fast_cfg, md)
+    for f in small_frames[:4]:
+        m.add_frame(f)
+    m.snapshot()
+    n_snap = m.num_keyframes
+    for f in small_frames[4:8]:
+        m.add_frame(f)  # stored as keyframes, then the process dies before the next snapshot
+    n_all = len(md.keyframe_ids())
+    assert n_all > n_snap
+    m2 = Mapper.restore(MapDir.open(md.path), fast_cfg)
+    assert m2.num_keyframes == n_all
+    assert m2.last_stamp_ns == md.keyframe_info(md.keyframe_ids()[-1]).stamp_ns

@@ -1,0 +1,54 @@
+import numpy as np
+import torch
+
+from services.mapping.config import OptimConfig, SeedingConfig
+from services.mapping.optimize import SubmapModel, prepare_target, psnr, ssim
+from services.mapping.seeding import seed_gaussians
+
+
+def test_short_optimisation_lowers_the_loss(small_frames):
+    f = small_frames[0]
+    g = seed_gaussians(f.rgb, f.depth, f.K, f.world_from_camera, SeedingConfig())
+    # perturb colours and positions: the optimiser must pull them back
+    rng = np.random.default_rng(0)
+    g.sh_dc += rng.normal(0, 0.5, g.sh_dc.shape).astype(np.float32)
+    g.means += rng.normal(0, 0.01, g.means.shape).astype(np.float32)
+    m = SubmapModel(OptimConfig(), SeedingConfig())
+    m.add(g)
+    t = prepare_target(0, f.rgb, f.depth, f.K, f.world_from_camera, 320)
+    m.targets.append(t)
+    l0, info0 = m.loss(t)
+    m.optimise(25, newest=t)
+    l1, info1 = m.loss(t)
+    assert float(l1) < 0.8 * float(l0), (float(l0), float(l1))
+    assert info1["l1"] < info0["l1"] and info1["depth_l1"] < info0["depth_l1"]
+
+
+def test_add_and_prune_keep_adam_state(small_frames):
+    f = small_frames[0]
+    g = seed_gaussians(f.rgb, f.depth, f.K, f.world_from_camera, SeedingConfig())
+    m = SubmapModel(OptimConfig(), SeedingConfig())
+    m.add(g.subset(slice(0, 200)))
+    t = prepare_target(0, f.rgb, f.depth, f.K, f.world_from_camera, 320)
+    m.step(t)
+    st = m.opt.state[m.params["means"]]["exp_avg"].clone()
+    m.add(g.subset(slice(200, 300)))
+    assert len(m) == 300 and m.opt.state[m.params["means"]]["exp_avg"].shape == (300, 3)
+    torch.testing.assert_close(m.opt.state[m.params["means"]]["exp_avg"][:200], st)
+    with torch.no_grad():
+        m.params["opacity_logits"][:50] = -10.0
+    removed = m.prune()
+    assert removed >= 50 and len(m) == 300 - removed and len(m.ids) == len(m)
+    m.step(t)  # still steps after the swap
+    assert np.array_equal(m.to_gaussian_map().ids, m.ids)
+
+
+def test_ssim_psnr_and_downscale(small_frames):
+    x = torch.rand(20, 24, 3)
+    assert abs(float(ssim(x, x)) - 1.0) < 1e-5
+    assert float(ssim(x, torch.rand(20, 24, 3))) < 0.5
+    assert psnr(np.zeros((4, 4)), np.full((4, 4), 0.1)) == 20.0
+    f = small_frames[0]
+    t = prepare_target(0, f.rgb, f.depth, f.K, f.world_from_camera, 32)
+    assert (t.width, t.height) == (32, 24)
+    assert abs(float(t.K[0, 2]) - ((f.K[0, 2] + 0.5) / 2 - 0.5)) < 1e-5

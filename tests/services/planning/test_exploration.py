@@ -1,0 +1,86 @@
+"""Frontier exploration: frontiers on a hand-made map, coverage of small homes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.planning.config import ExplorationConfig, OccupancyConfig
+from services.planning.controller import unicycle_step
+from services.planning.exploration import Explorer, coverage, find_frontiers, frontier_mask
+from services.planning.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyLayers
+from shared.geometry import camera_pose_from_base, intrinsics_from_hfov
+from shared.grid import Grid2D, dilate_disk
+
+
+def _layers(state: np.ndarray, grid: Grid2D) -> OccupancyLayers:
+    occ = state == OCCUPIED
+    return OccupancyLayers(grid, 0.0, state, occ, state == FREE, dilate_disk(occ, 0.22, grid.cell_size), 1)
+
+
+def test_frontiers_cluster_and_rank_by_gain_and_distance():
+    grid = Grid2D((0.0, 0.0), 0.05, (60, 120))
+    state = np.full(grid.shape, UNKNOWN, np.uint8)
+    state[10:50, 10:60] = FREE  # the known room, left half
+    state[9, 10:60] = state[50, 10:60] = state[10:50, 9] = OCCUPIED
+    state[10:50, 60] = OCCUPIED
+    state[25:35, 60] = FREE  # a 0.5 m opening east: a big unknown beyond
+    state[10:50, 61:] = UNKNOWN
+    state[40:50, 61:64] = UNKNOWN
+    L = _layers(state, grid)
+    fm = frontier_mask(L)
+    assert fm[25:35, 60].all() and not fm[15:20, 20:30].any()
+    fr, field_, trav = find_frontiers(L, (1.0, 1.5), ExplorationConfig(blind_radius=0.0), OccupancyConfig())
+    assert len(fr) >= 1
+    best = fr[0]
+    assert abs(best.centroid_xy[0] - 3.025) < 0.1 and 1.2 < best.centroid_xy[1] < 1.8
+    assert best.gain_m2 > 1.0 and np.isfinite(best.cost_m)
+    assert trav[best.goal_rc]
+
+
+def _two_rooms(box_scene_factory):
+    boxes = [((-0.05, -2.0, 0.0), (0.05, 0.5, 2.5)), ((-0.05, 1.5, 0.0), (0.05, 2.0, 2.5)),  # wall with a door
+             ((1.5, -1.0, 0.0), (2.0, -0.4, 0.7)), ((-2.0, 0.8, 0.0), (-1.4, 1.6, 0.5))]
+    scene = box_scene_factory(room=(-3.0, -2.0, 3.0, 2.0), boxes=boxes)
+    grid = Grid2D.from_bounds(-3.0, -2.0, 3.0, 2.0, 0.05)
+    X, Y = grid.cell_centres()
+    occ = ~((X > -3) & (X < 3) & (Y > -2) & (Y < 2))
+    for lo, hi in boxes:
+        occ |= (X > lo[0]) & (X < hi[0]) & (Y > lo[1]) & (Y < hi[1])
+    return scene, grid, ~dilate_disk(occ, 0.17, 0.05)
+
+
+def test_exploration_covers_a_small_home(box_scene_factory):
+    scene, gt_grid, gt_free = _two_rooms(box_scene_factory)
+    K = intrinsics_from_hfov(160, 120, 79.0)
+    ex = Explorer()
+    x, y, yaw, pitch = -2.0, -1.0, 0.0, 0.0
+    for _ in range(1500):
+        T = camera_pose_from_base(x, y, yaw, 1.31, pitch)
+        st = ex.step(x, y, yaw, pitch, scene.render_depth(K, 160, 120, T, max_depth=5.0), K, T)
+        if not st.running:
+            break
+        c = st.command
+        assert abs(c.linear) <= 0.35 + 1e-9 and abs(c.angular) <= math.radians(60) + 1e-9
+        pitch += c.pitch
+        nx, ny, yaw = unicycle_step(x, y, yaw, c.linear, c.angular)
+        r, cc = gt_grid.world_to_cell(np.array([nx, ny]))
+        if gt_grid.contains(r, cc) and gt_free[r, cc]:  # the fake robot does not enter obstacles
+            x, y = nx, ny
+    assert ex.done_reason == "explored"
+    cov = coverage(ex.map.layers(), gt_grid, gt_free)
+    assert cov["fraction"] >= 0.9, cov
+    assert ex.image((x, y, yaw)).shape[2] == 3
+
+
+def test_budget_stops_exploration():
+    ex = Explorer(exploration=ExplorationConfig(budget_steps=3))
+    K = intrinsics_from_hfov(32, 24, 79.0)
+    depth = np.full((24, 32), 2.0, np.float32)
+    T = camera_pose_from_base(0, 0, 0, 1.31, -0.4)
+    reasons = [ex.step(0.0, 0.0, 0.0, -0.4, depth, K, T).done_reason for _ in range(5)]
+    assert reasons[-1] == "budget" and not ex.running
+    with pytest.raises(ValueError):
+        ex.step(0.0, 0.0, 0.0, 0.0, depth)
