@@ -259,7 +259,10 @@ def main(args) -> int:
     from shared.encoders import EncoderError, EncoderSettings, load_encoder
 
     torch.set_num_threads(2)
-    s = EncoderSettings(**({"name": args.encoder} if args.encoder else {}))
+    kw = {"name": args.encoder} if args.encoder else {}
+    if getattr(args, "allow_oracle", False):
+        kw["oracle_allowed"] = True
+    s = EncoderSettings(**kw)
     try:
         enc = load_encoder(s)
     except EncoderError as exc:

@@ -160,6 +160,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scene", default=None, help="simulator scene seed/name for the AUROC (default: a generated home)")
     p.add_argument("--auroc-keyframes", type=int, default=12, help="keyframes rendered in the home for AUROC")
     p.add_argument("--encoder", choices=_ENCODERS, default=None)
+    p.add_argument("--allow-oracle", action="store_true", help="permit the oracle (ground-truth AUROC check)")
     p.add_argument("--skip-auroc", action="store_true")
     p.add_argument("--json", type=Path, default=None)
     p.set_defaults(func=_bench)

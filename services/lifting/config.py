@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -26,3 +28,4 @@ class LiftingSettings(BaseSettings):
     numba_threads: int | None = Field(None, ge=1, description="numba threads of the renderer (default: numba's)")
     torch_threads: int = Field(1, ge=1, description="torch threads while lifting (numba renders beside it)")
     seed: int = Field(0, description="seed of the PCA cell sampling")
+    maps_dir: Path | None = Field(None, description="the node's map directories (default: <GSM_DATA_DIR>/maps)")

@@ -147,12 +147,13 @@ class LiftAccumulator:
         if idx_all.shape[0] != n_pix:
             raise LiftInputError("cell_weights were made for another render size")
         uniq, row = np.unique(gid, return_inverse=True)
-        data = (w[:, None] * wt_all[pix]).ravel()
-        rows = np.repeat(row, 4)
-        cols = idx_all[pix].ravel()
-        S = sp.csr_matrix((data, (rows, cols)), shape=(uniq.shape[0], n_cells))
-        S.sum_duplicates()
-        self.sums[uniq] += S @ cell_coords.astype(np.float64)
+        # features at the render's pixels (bilinear from the cells), then one sparse product over
+        # the contributions: sums[g] += sum_{(p, w) of g} w * F(p)
+        B = sp.csr_matrix((wt_all.ravel().astype(np.float64), (np.repeat(np.arange(n_pix), 4), idx_all.ravel())),
+                          shape=(n_pix, n_cells))
+        Fp = B @ cell_coords.astype(np.float64)  # [n_pix, d]
+        S = sp.csr_matrix((w, (row, pix)), shape=(uniq.shape[0], n_pix))
+        self.sums[uniq] += S @ Fp
         self.weight[uniq] += np.bincount(row, weights=w, minlength=uniq.shape[0])
         if keyframe_id is not None:
             self.keyframes.append(int(keyframe_id))

@@ -12,6 +12,8 @@ edge-aware seeding carries most of the quality.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -107,6 +109,10 @@ class MappingConfig(BaseSettings):
     seeding: SeedingConfig = Field(default_factory=SeedingConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
     merge: MergeConfig = Field(default_factory=MergeConfig)
-    queue_size: int = Field(64, ge=1, description="node: frames waiting for fusion before the oldest drop")
+    maps_dir: Path | None = Field(None, description="node: where maps live (default: <GSM_DATA_DIR>/maps); "
+                                                    "the node's map is <maps_dir>/<GSM_MAP_ID>")
+    queue_size: int = Field(16, ge=1, description="node: incoming frames buffered (oldest dropped and counted)")
+    fusion_queue_size: int = Field(32, ge=1, description="node: keyframes waiting for fusion; when full, new "
+                                                         "frames are dropped and counted")
     snapshot_every_keyframes: int = Field(10, ge=1, description="node: persist a snapshot this often")
     progress_every_frames: int = Field(10, ge=1, description="node: publish progress this often")

@@ -32,7 +32,7 @@ from shared.render import render_numpy
 
 from .config import MappingConfig
 from .frames import FrameRejected, MapFrame, RejectionStats, validate_frame
-from .optimize import SubmapModel, Target, prepare_target
+from .optimize import SubmapModel, Target, downscale_factor, prepare_target
 from .seeding import densify_mask, seed_gaussians
 
 STATE_ARTIFACT = "mapping/state.json"
@@ -133,6 +133,7 @@ class Mapper:
         self.total_steps = 0
         self.snapshots = 0
         self.t_fusion = 0.0
+        self.fused_kf_max = -1
         self._kf_since_snapshot = 0
 
     # ---- stats --------------------------------------------------------------------------------
@@ -155,22 +156,52 @@ class Mapper:
         }
 
     # ---- the main entry -----------------------------------------------------------------------
-    def add_frame(self, frame: MapFrame, force_keyframe: bool = False, _kf_id: int | None = None) -> FrameResult:
+    def add_frame(self, frame: MapFrame, force_keyframe: bool = False) -> FrameResult:
         """Validate and fuse one frame. Bad frames are counted and returned as not accepted
         (``reason``); the map is untouched by them."""
+        res, f = self.select(frame, force_keyframe)
+        if f is None:
+            return res
+        kf_id = self.store_keyframe(f)
+        return self.fuse_keyframe(f, kf_id)
+
+    def select(self, frame: MapFrame, force_keyframe: bool = False) -> tuple[FrameResult, MapFrame | None]:
+        """The fast half of :meth:`add_frame` (validation + keyframe selection, ~ms): returns the
+        result and, for a keyframe, the cleaned frame (depth quantised like the stored PNG) to
+        pass to :meth:`store_keyframe` / :meth:`fuse_keyframe`, else None."""
         self.frames_in += 1
         try:
             f = validate_frame(frame, self.cfg.input, self.last_stamp_ns, self.size)
         except FrameRejected as e:
             self.rejections.add(e)
-            return FrameResult(False, reason=str(e))
-        t0 = time.perf_counter()
+            return FrameResult(False, reason=str(e)), None
         self.frames_accepted += 1
         self.last_stamp_ns = f.stamp_ns
         self.size = (f.width, f.height)
-        res = FrameResult(True)
-        if force_keyframe or self._is_keyframe(f):
-            res = self._add_keyframe(f, kf_id=_kf_id)
+        if not (force_keyframe or self._is_keyframe(f)):
+            return FrameResult(True), None
+        depth = self._quantise_depth(f.depth)
+        f = MapFrame(f.rgb, depth, f.K, f.world_from_camera, f.stamp_ns, f.seq)
+        self.last_kf = {"pose": f.world_from_camera.copy(), "depth": depth, "K": f.K.copy(),
+                        "frame": self.frames_accepted, "id": None}
+        self._selected_frame_index = self.frames_accepted
+        return FrameResult(True, keyframe=True), f
+
+    def store_keyframe(self, f: MapFrame) -> int:
+        """Persist a selected keyframe in the map directory (if any); returns its id."""
+        kf_id = self.next_kf_id
+        if self.mapdir is not None:
+            kf_id = self.mapdir.add_keyframe(f.rgb, f.depth, f.K, f.world_from_camera, f.stamp_ns, kf_id=kf_id,
+                                             extra={"seq": int(f.seq), "frame_index": int(self.frames_accepted)})
+        self.next_kf_id = kf_id + 1
+        if self.last_kf is not None:
+            self.last_kf["id"] = kf_id
+        return kf_id
+
+    def fuse_keyframe(self, f: MapFrame, kf_id: int, frame_index: int | None = None) -> FrameResult:
+        """The slow half: submap decision, seeding / densification, budgeted optimisation."""
+        t0 = time.perf_counter()
+        res = self._add_keyframe(f, kf_id, frame_index if frame_index is not None else self.frames_accepted)
         self.t_fusion += time.perf_counter() - t0
         return res
 
@@ -187,11 +218,11 @@ class Mapper:
             return True
         return _overlap(f, lk["depth"], lk["K"], lk["pose"]) < k.min_overlap
 
-    def _need_new_submap(self, f: MapFrame) -> bool:
+    def _need_new_submap(self, f: MapFrame, frame_index: int) -> bool:
         if self.submap is None:
             return True
         s = self.cfg.submaps
-        if self.frames_accepted - self.submap.first_frame >= s.max_frames:
+        if frame_index - self.submap.first_frame >= s.max_frames:
             return True
         dt = float(np.linalg.norm(f.world_from_camera[:3, 3] - self.submap.first_pose[:3, 3]))
         dr = rotation_angle_deg(self.submap.first_pose[:3, :3], f.world_from_camera[:3, :3])
@@ -203,35 +234,29 @@ class Mapper:
         d = np.where(d < 65535.5, d, 0)
         return (d / 1000.0).astype(np.float32)
 
-    def _add_keyframe(self, f: MapFrame, kf_id: int | None = None) -> FrameResult:
-        depth = self._quantise_depth(f.depth)
-        f = MapFrame(f.rgb, depth, f.K, f.world_from_camera, f.stamp_ns, f.seq)
-        new_submap = self._need_new_submap(f)
+    def _add_keyframe(self, f: MapFrame, kf_id: int, frame_index: int) -> FrameResult:
+        depth = f.depth
+        new_submap = self._need_new_submap(f, frame_index)
         if new_submap:
             self._close_submap()
-            self.submap = SubmapState(self.next_submap_id, f.world_from_camera.copy(), self.frames_accepted)
+            self.submap = SubmapState(self.next_submap_id, f.world_from_camera.copy(), frame_index)
             self.next_submap_id += 1
             self.model = SubmapModel(self.cfg.optim, self.cfg.seeding)
             self.model.rng = np.random.default_rng(self.cfg.optim.seed + self.submap.id)
-        if kf_id is None:
-            kf_id = self.next_kf_id
-            if self.mapdir is not None:
-                kf_id = self.mapdir.add_keyframe(f.rgb, depth, f.K, f.world_from_camera, f.stamp_ns,
-                                                 submap=self.submap.id, kf_id=kf_id, extra={"seq": int(f.seq)})
-        self.next_kf_id = max(self.next_kf_id, kf_id + 1)
         self.num_keyframes += 1
+        self.fused_kf_max = max(self.fused_kf_max, kf_id)
         self.submap.kf_ids.append(kf_id)
-        self.last_kf = {"pose": f.world_from_camera.copy(), "depth": depth, "K": f.K.copy(),
-                        "frame": self.frames_accepted, "id": kf_id}
         sc = self.cfg.seeding
+        # seeding density follows the optimisation resolution (a 640-wide frame seeds like 320)
+        ds = downscale_factor(f.width, self.cfg.optim.max_opt_width)
         if new_submap or len(self.model) == 0:
-            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, stride=sc.stride, rng=self.rng,
+            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, stride=sc.stride * ds, rng=self.rng,
                                    first_id=self.next_gaussian_id, source=self.submap.id)
         else:
             _, rdepth, ralpha = render_numpy(self.model.to_gaussian_map(), f.world_from_camera, f.K, f.width, f.height,
                                              min_alpha=1e-3, backend="numba")
             mask = densify_mask(depth, ralpha, rdepth, sc)
-            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=mask, stride=sc.densify_stride,
+            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=mask, stride=sc.densify_stride * ds,
                                    rng=self.rng, first_id=self.next_gaussian_id, source=self.submap.id)
         self.next_gaussian_id += len(seeds)
         self.model.add(seeds)
@@ -304,6 +329,7 @@ class Mapper:
                 "pose": self.last_kf["pose"].tolist(), "frame": self.last_kf["frame"], "id": self.last_kf["id"]},
             "num_keyframes": self.num_keyframes,
             "next_kf_id": self.next_kf_id,
+            "fused_kf_max": self.fused_kf_max,
             "next_gaussian_id": self.next_gaussian_id,
             "closed_submaps": self.closed_submaps,
             "next_submap_id": self.next_submap_id,
@@ -351,6 +377,7 @@ class Mapper:
         m.size = tuple(st["size"]) if st["size"] else None
         m.num_keyframes = int(st["num_keyframes"])
         m.next_kf_id = int(st["next_kf_id"])
+        m.fused_kf_max = int(st.get("fused_kf_max", m.next_kf_id - 1))
         m.next_gaussian_id = int(st["next_gaussian_id"])
         m.closed_submaps = int(st["closed_submaps"])
         m.next_submap_id = int(st["next_submap_id"])
@@ -360,9 +387,10 @@ class Mapper:
         m.rng.bit_generator.state = st["rng"]
         if st["last_kf"] is not None:
             lk = st["last_kf"]
-            info = mapdir.keyframe_info(lk["id"])
-            kf = info.load()
-            m.last_kf = {"pose": np.array(lk["pose"]), "depth": kf.depth, "K": kf.K, "frame": lk["frame"], "id": lk["id"]}
+            if lk["id"] is not None and lk["id"] in set(mapdir.keyframe_ids()):
+                kf = mapdir.keyframe(lk["id"])
+                m.last_kf = {"pose": np.array(lk["pose"]), "depth": kf.depth, "K": kf.K, "frame": lk["frame"],
+                             "id": lk["id"]}
         if st["submap"] is not None:
             s = st["submap"]
             m.submap = SubmapState(int(s["id"]), np.array(s["first_pose"]), int(s["first_frame"]), list(s["kf_ids"]))
@@ -377,17 +405,29 @@ class Mapper:
                 m.model.targets.append(prepare_target(kid, kf.rgb, kf.depth, kf.K, kf.world_from_camera,
                                                       m.cfg.optim.max_opt_width))
         if refuse:
-            known = set(range(0, m.next_kf_id))
             for kid in mapdir.keyframe_ids():
-                if kid not in known:
+                if kid > m.fused_kf_max:
                     m._refuse(kid)
         return m
 
     def _refuse(self, kf_id: int) -> None:
+        """Fuse a keyframe that was stored but not fused before a restart."""
         kf = self.mapdir.keyframe(kf_id)
-        seq = int(kf.extra.get("seq", -1)) if isinstance(kf.extra, dict) else -1
-        self.add_frame(MapFrame(kf.rgb, kf.depth, kf.K, kf.world_from_camera, kf.stamp_ns, seq),
-                       force_keyframe=True, _kf_id=kf_id)
+        extra = kf.extra if isinstance(kf.extra, dict) else {}
+        f = MapFrame(kf.rgb, kf.depth, kf.K, kf.world_from_camera, kf.stamp_ns, int(extra.get("seq", -1)))
+        try:
+            f = validate_frame(f, self.cfg.input, None, None)
+        except FrameRejected as e:
+            self.rejections.add(e)
+            return
+        self.frames_accepted = max(self.frames_accepted, int(extra.get("frame_index", self.frames_accepted)))
+        if self.last_stamp_ns is None or f.stamp_ns > self.last_stamp_ns:
+            self.last_stamp_ns = f.stamp_ns
+        self.size = (f.width, f.height)
+        self.last_kf = {"pose": f.world_from_camera.copy(), "depth": f.depth, "K": f.K.copy(),
+                        "frame": self.frames_accepted, "id": kf_id}
+        self.next_kf_id = max(self.next_kf_id, kf_id + 1)
+        self.fuse_keyframe(f, kf_id, self.frames_accepted)
 
 
 def _save_map_npz(md: MapDir, name: str, g: GaussianMap) -> None:

@@ -1,7 +1,7 @@
 """Seeding: new Gaussians by back-projecting keyframe pixels at their depth.
 
-A uniform pixel grid (``stride``) plus every pixel at a strong colour edge (above the
-``edge_quantile`` of the frame's gradient magnitude), restricted to an optional mask (where the
+A uniform pixel grid (``stride``) plus the pixels of a twice denser grid at strong colour edges
+(above the ``edge_quantile`` of the frame's gradient magnitude), restricted to an optional mask (where the
 current map renders empty or too deep). Each seed gets the pixel's colour, an initial scale from
 the mean distance to its ``knn`` nearest seeds, and a flattened ellipsoid oriented along the
 surface normal estimated from the depth image.
@@ -31,15 +31,27 @@ def edge_mask(rgb: np.ndarray, valid: np.ndarray, quantile: float) -> np.ndarray
     return mag > thr
 
 
+def _one_sided(P: np.ndarray, axis: int) -> np.ndarray:
+    """Difference along ``axis`` taking, per pixel, the forward or backward neighbour whose depth
+    is closer (robust at depth discontinuities and image borders); NaN if neither exists."""
+    fwd = np.full_like(P, np.nan)
+    bwd = np.full_like(P, np.nan)
+    if axis == 1:
+        fwd[:, :-1] = P[:, 1:] - P[:, :-1]
+        bwd[:, 1:] = P[:, 1:] - P[:, :-1]
+    else:
+        fwd[:-1] = P[1:] - P[:-1]
+        bwd[1:] = P[1:] - P[:-1]
+    fz, bz = np.abs(fwd[..., 2]), np.abs(bwd[..., 2])
+    use_b = np.isnan(fz) | (bz < fz)
+    return np.where(use_b[..., None], bwd, fwd)
+
+
 def depth_normals(pts_cam: np.ndarray) -> np.ndarray:
-    """Camera-frame unit normals HxWx3 from back-projected points (central differences), facing
-    the camera; NaN where a neighbour is missing."""
+    """Camera-frame unit normals HxWx3 from back-projected points (one-sided differences toward
+    the nearer-depth neighbour), facing the camera; NaN where no neighbour exists."""
     P = pts_cam
-    dx = np.full_like(P, np.nan)
-    dy = np.full_like(P, np.nan)
-    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dy[1:-1] = P[2:] - P[:-2]
-    n = np.cross(dx, dy)
+    n = np.cross(_one_sided(P, 1), _one_sided(P, 0))
     norm = np.linalg.norm(n, axis=2, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         n = n / norm
@@ -87,7 +99,11 @@ def seed_gaussians(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from
     else:
         ou, ov = (int(x) for x in rng.integers(0, stride, 2))
     grid[ov::stride, ou::stride] = True
-    sel = valid & (grid | edge_mask(rgb, valid, cfg.edge_quantile))
+    # edges at twice the grid's density
+    es = max(1, stride // 2)
+    egrid = np.zeros((h, w), bool)
+    egrid[ov % es::es, ou % es::es] = True
+    sel = valid & (grid | (egrid & edge_mask(rgb, valid, cfg.edge_quantile)))
     pts = backproject_depth(depth, K)
     normals_c = depth_normals(pts)
     vs, us = np.nonzero(sel)

@@ -2,7 +2,9 @@
 
 1. *Planning time* on a 20 m x 20 m apartment at 5 cm (400 x 400 cells, target <= 50 ms): one
    :func:`~services.planning.planner.plan` call (Fast Marching travel time from the start, goal
-   selection, gradient descent), for point goals and for object goals, over random start/goal pairs.
+   selection, gradient descent), for point goals and for object goals, over random start/goal pairs,
+   with the speed field cached as the occupancy layers do (and, for point goals, also computed
+   inside the call).
 2. *Occupancy update per keyframe*: integrating one depth frame (ray casting) at 320x240 and
    640x480, deriving the layers, and splatting 100k / 300k Gaussians.
 3. *Exploration* of generated homes (the simulator's, ``services.sim``): coverage of the free space
@@ -100,7 +102,9 @@ def bench_planning(reps: int = 20, seeds: tuple[int, ...] = (0, 1, 2)) -> dict[s
     oc = OccupancyConfig()
     pc = PlannerConfig()
     res: dict[str, Any] = {"grid": "20 m x 20 m at 0.05 m (400 x 400)"}
-    t_point, t_obj, ratios, ratios_dist = [], [], [], []
+    from services.planning.planner import speed_field
+
+    t_point, t_cold, t_obj, ratios, ratios_dist = [], [], [], [], []
     # warm up the compiled kernels
     g0, o0 = synthetic_apartment(seed=99)
     tr0 = ~dilate_disk(o0, oc.inflation_radius, oc.cell_size)
@@ -110,14 +114,18 @@ def bench_planning(reps: int = 20, seeds: tuple[int, ...] = (0, 1, 2)) -> dict[s
         grid, occ = synthetic_apartment(seed=seed)
         inflated = dilate_disk(occ, oc.inflation_radius, oc.cell_size)
         trav = ~inflated
+        speed = speed_field(occ, grid.cell_size, oc.inflation_radius, pc)  # per map version, cached by the layers
         rng = np.random.default_rng(seed)
         for a, b in _pairs(trav, grid, reps, rng):
             try:
                 p = plan(grid, occ, trav, a, b, goal_is_object=False, config=pc,
-                         inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius)
+                         inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius, speed=speed)
+                pcold = plan(grid, occ, trav, a, b, goal_is_object=False, config=pc,
+                             inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius)
             except PlanningFailure:
                 continue
             t_point.append(p.planning_ms)
+            t_cold.append(pcold.planning_ms)
             # geodesic optimum: shortest free path between the same cells
             sr, sc = (int(v) for v in grid.world_to_cell(a))
             gm = np.zeros(grid.shape, bool)
@@ -137,7 +145,7 @@ def bench_planning(reps: int = 20, seeds: tuple[int, ...] = (0, 1, 2)) -> dict[s
             # object goal: the point b treated as an object to see (nearest viewpoint within 1 m)
             try:
                 po = plan(grid, occ, trav, a, np.r_[b, 0.5], goal_is_object=True, config=pc,
-                          inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius)
+                          inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius, speed=speed)
                 t_obj.append(po.planning_ms)
             except PlanningFailure:
                 pass
@@ -153,6 +161,7 @@ def bench_planning(reps: int = 20, seeds: tuple[int, ...] = (0, 1, 2)) -> dict[s
         tf.append((time.perf_counter() - t0) * 1000)
     res.update({
         "plan_point_ms_median": float(np.median(t_point)), "plan_point_ms_p90": float(np.percentile(t_point, 90)),
+        "plan_point_with_speed_field_ms_median": float(np.median(t_cold)),
         "plan_object_ms_median": float(np.median(t_obj)) if t_obj else None,
         "plan_object_ms_p90": float(np.percentile(t_obj, 90)) if t_obj else None,
         "fmm_full_grid_ms_median": float(np.median(tf)),

@@ -4,7 +4,7 @@
 
     gsm plan --map MAPDIR --start X,Y --goal X,Y,Z [--point] [--radius 1.0] [--json] [--png out.png]
     gsm plan occupancy --map MAPDIR [--png out.png] [--json]
-    gsm plan explore [--seed 0 | --scene SCENEDIR] [--budget 1500] [--png out.png] [--json]
+    gsm plan explore [--seed 0 | --scene SCENEDIR] [--budget 1500] [--image 160x90] [--png out.png] [--json]
     gsm plan bench [--quick] [--json out.json]
 
 ``gsm plan`` prints the path in the world frame (REP-103, metres). Exit status: 0 with a path,
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -35,11 +36,16 @@ def _xyz(text: str) -> list[float]:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("plan", help="plan a collision-free path on a map (Fast Marching); explore; bench",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    # "-1.2,0.5" is a coordinate list, not an option (argparse only knows plain negative numbers);
+    # "--start=-1.2,0.5" works everywhere as well
+    p._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.]+(,-?[\d.]+)+$")
     p.add_argument("--map", type=Path, help="map directory (gaussians.ply + keyframes)")
     p.add_argument("--start", type=_xy, help="robot position X,Y (world metres)")
     p.add_argument("--goal", type=_xyz, help="target X,Y[,Z] (world metres)")
     p.add_argument("--point", action="store_true", help="the goal is a floor point to reach, not an object to see")
     p.add_argument("--radius", type=float, default=None, help="object goals: success radius (m, default 1.0)")
+    p.add_argument("--extent", type=lambda t: parse_floats(t, 3, "extent"), default=None,
+                   help="object goals: the object's box size X,Y,Z (m) around the target, for line of sight")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--png", type=Path, default=None, help="write a top-down PNG of occupancy, path, robot, target")
     p.add_argument("--no-cache", action="store_true", help="rebuild the occupancy instead of reusing the cached one")
@@ -57,6 +63,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--seed", type=int, default=0, help="generated home seed")
     e.add_argument("--scene", type=Path, default=None, help="a saved scene folder instead of a generated home")
     e.add_argument("--budget", type=int, default=1500, help="step budget")
+    e.add_argument("--image", default="160x90", help="camera WIDTHxHEIGHT (the IIN embodiment's is 640x360)")
+    e.add_argument("--hfov", type=float, default=42.0, help="camera horizontal field of view (deg)")
     e.add_argument("--png", type=Path, default=None, dest="exp_png")
     e.add_argument("--json", action="store_true", dest="exp_json")
     e.set_defaults(func=_cmd_explore)
@@ -96,9 +104,12 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     goal_xy = None
     final_yaw = None
     try:
-        res = plan(L.grid, L.occupied, L.traversable(st.planner.unknown_is_traversable), args.start, goal,
-                   goal_is_object=not args.point, config=st.planner, inflation_radius=oc.inflation_radius,
-                   robot_radius=oc.robot_radius, success_radius=args.radius, unknown=L.unknown)
+        pc = st.planner
+        vis = None if args.point else om.visibility(goal, pc.camera_height, args.extent, pc.object_radius)
+        res = plan(L.grid, L.occupied, L.traversable(pc.unknown_is_traversable), args.start, goal,
+                   goal_is_object=not args.point, config=pc, inflation_radius=oc.inflation_radius,
+                   robot_radius=oc.robot_radius, success_radius=args.radius, unknown=L.unknown,
+                   visibility=vis, target_extent=args.extent)
         out = res.to_dict()
         path, goal_xy, final_yaw = res.waypoints, res.goal_xy, res.final_yaw
         rc = 0
@@ -170,8 +181,20 @@ def _cmd_explore(args: argparse.Namespace) -> int:
     from services.planning.simexplore import SimUnavailable, explore_sim_home
 
     try:
+        w, h = (int(v) for v in args.image.lower().split("x"))
+    except ValueError:
+        return _fail(f"--image must look like 160x90, got {args.image!r}")
+    if args.budget < 1:
+        return _fail("--budget must be >= 1")
+    try:
+        from services.sim.robot import RobotConfig, RobotError
+
+        try:
+            rc = RobotConfig(image_width=w, image_height=h, hfov_deg=args.hfov)
+        except RobotError as exc:
+            return _fail(str(exc))
         res = explore_sim_home(seed=args.seed, scene_dir=args.scene, budget=args.budget, progress=True,
-                               png=args.exp_png)
+                               png=args.exp_png, robot_config=rc)
     except SimUnavailable as exc:
         return _fail(str(exc))
     if args.exp_json:

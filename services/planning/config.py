@@ -73,7 +73,7 @@ class PlannerConfig(_Section):
                                                         "count as the object itself for line of sight (m)")
     unknown_is_traversable: bool = Field(False, description="plan through unknown cells (optimistic)")
     camera_height: float = Field(1.31, gt=0, description="camera above the floor, for 3-D line of sight (m)")
-    object_radius: float = Field(0.35, gt=0, description="without a known extent, the target object is taken "
+    object_radius: float = Field(0.5, gt=0, description="without a known extent, the target object is taken "
                                                          "as a ball of this radius around the target (m)")
     step_cells: float = Field(0.5, gt=0, le=0.5, description="gradient-descent step (cells)")
 
@@ -111,12 +111,13 @@ class ExplorationConfig(_Section):
     distance_weight: float = Field(1.0, ge=0, description="utility = gain_m2 - distance_weight * path_m")
     reach_radius: float = Field(0.6, gt=0, description="a frontier is reached when the robot is this close (m)")
     initial_spin: bool = Field(True, description="look around once at the start")
-    camera_pitch: float = Field(math.radians(-25.0), description="camera pitch held while exploring (rad)")
+    camera_pitch: float = Field(math.radians(-30.0), description="camera pitch held while exploring (rad)")
     blacklist_radius: float = Field(0.5, gt=0, description="frontiers near a failed goal are skipped (m)")
     stuck_steps: int = Field(8, ge=1, description="no progress for this many steps: blacklist the goal")
-    blind_radius: float = Field(
-        1.0, ge=0, description="the camera cannot see the floor right around the robot: unknown cells this "
-                               "close to it are drivable (if not inflated) and make no frontier")
+    blind_radius: float | None = Field(
+        None, ge=0, description="the camera cannot see the floor right around the robot: unknown cells this "
+                                "close to it are drivable unless inflated (m); None: from the camera (where its "
+                                "lowest ray comes down to free_ray_max_height) + 0.2 m")
     min_gain_m2: float = Field(0.05, ge=0, description="frontiers that can reveal less unknown area are ignored")
 
 
@@ -133,3 +134,8 @@ class PlanningSettings(BaseSettings):
     maps_dir: str | None = Field(None, description="folder with one map directory per map id (default: "
                                                    "<GSM_DATA_DIR>/maps)")
     image_max_px: int = Field(1200, ge=64, description="longest side of a top-down PNG")
+    step_timeout_s: float = Field(3.0, gt=0, description="driving loops wait this long for the robot's next "
+                                                         "state after a command, then go on with the latest one "
+                                                         "(a robot that does not count steps)")
+    drive_on_plan: bool = Field(False, description="after answering a plan request, drive the robot "
+                                                   "(GSM_ROBOT_ID) along it with the navigation loop")

@@ -91,7 +91,7 @@ def find_frontiers(
     grid = layers.grid
     cs = grid.cell_size
     rxy = np.asarray(robot_xy, dtype=np.float64)[:2]
-    blind = grid.disk_mask(rxy, cfg.blind_radius) & layers.unknown
+    blind = grid.disk_mask(rxy, 1.0 if cfg.blind_radius is None else cfg.blind_radius) & layers.unknown
     fm = frontier_mask(layers)
     trav = layers.traversable() | (blind & ~layers.inflated)
     sr, sc = (int(v) for v in grid.world_to_cell(rxy))
@@ -178,6 +178,7 @@ class Explorer:
         self.trail: list[tuple[float, float]] = []
         self._spin_left = int(math.ceil(2 * math.pi / self.controller_config.max_angular)) if self.config.initial_spin else 0
         self._planned_version = -1
+        self._blind = 1.0
         self._best_dist: float | None = None
         self._progress_step = 0
         self.num_frontiers = 0
@@ -193,6 +194,22 @@ class Explorer:
     def observe(self, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> None:
         """Integrate a depth frame (z-depth metres, optical camera) into the occupancy map."""
         self.map.integrate_depth(depth, K, world_from_camera)
+        if self.config.blind_radius is None:
+            self._blind = self._camera_blind_radius(np.asarray(depth).shape, K, world_from_camera)
+
+    def _camera_blind_radius(self, shape: tuple[int, ...], K: np.ndarray, T: np.ndarray) -> float:
+        """Horizontal distance at which the camera's lowest ray comes down to the free-evidence
+        height (nearer cells cannot be observed free), plus 0.2 m."""
+        H = shape[0]
+        K = np.asarray(K, dtype=np.float64)
+        T = np.asarray(T, dtype=np.float64)
+        ray = T[:3, :3] @ np.array([0.0, (H - 1 - K[1, 2]) / K[1, 1], 1.0])  # bottom row, image centre
+        down = -ray[2] / max(np.linalg.norm(ray[:2]), 1e-9)  # tan of the depression angle
+        f = self.map.floor_z if self.map.floor_z is not None else T[2, 3] - 1.31
+        h = T[2, 3] - (f + self.map.config.free_ray_max_height)
+        if down <= 1e-3:
+            return 3.0
+        return float(min(3.0, max(0.0, h / down) + 0.2))
 
     def _pitch_cmd(self, pitch: float) -> float:
         err = self.config.camera_pitch - pitch
@@ -246,7 +263,10 @@ class Explorer:
         return ExploreStep(cmd, True, None, self.frontier, self.path_xy, {"frontiers": self.num_frontiers})
 
     def _select(self, layers: OccupancyLayers, xy: np.ndarray, reached: bool) -> None:
-        fr, field_, _ = find_frontiers(layers, xy, self.config, self.map.config, self.planner_config, self.blacklist)
+        cfg = self.config
+        if cfg.blind_radius is None:
+            cfg = cfg.model_copy(update={"blind_radius": self._blind})
+        fr, field_, _ = find_frontiers(layers, xy, cfg, self.map.config, self.planner_config, self.blacklist)
         self.num_frontiers = len(fr)
         self._planned_version = layers.version
         if not fr:

@@ -16,7 +16,6 @@ the same loop drives the simulator in tests.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
@@ -75,14 +74,20 @@ class Navigator:
         self.steps = 0
         self.travelled_m = 0.0
         self._last_xy: np.ndarray | None = None
+        #: optional 3-D line-of-sight test for object goals (``OccupancyMap.visibility``), set by the caller
+        self.visibility: Any = None
+        self.target_extent: Any = None
 
-    def set_goal(self, goal_xyz: Any, goal_is_object: bool = True, success_radius: float | None = None) -> None:
+    def set_goal(self, goal_xyz: Any, goal_is_object: bool = True, success_radius: float | None = None,
+                 visibility: Any = None, target_extent: Any = None) -> None:
         g = np.asarray(goal_xyz, dtype=np.float64).reshape(-1)
         if g.shape not in ((2,), (3,)) or not np.all(np.isfinite(g)):
             raise ValueError(f"goal must be 2 or 3 finite numbers, got {goal_xyz!r}")
         self._goal = np.array([g[0], g[1], g[2] if len(g) == 3 else 0.0])
         self._is_object = bool(goal_is_object)
         self._radius = success_radius
+        self.visibility = visibility
+        self.target_extent = target_extent
         self.status = NavStatus.driving
         self.reason = None
         self.plan = None
@@ -111,7 +116,8 @@ class Navigator:
                     config=self.planner_config, inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius,
                     success_radius=self._radius, unknown=layers.unknown,
                     speed=layers.speed(self.planner_config, oc.inflation_radius) if self.planner_config.travel_time
-                    else None)
+                    else None, visibility=self.visibility if self._is_object else None,
+                    target_extent=self.target_extent)
 
     def step(self, x: float, y: float, yaw: float, layers: OccupancyLayers, collided: bool = False) -> NavStep:
         """One control step for a robot at ``(x, y)`` heading ``yaw`` on the current ``layers``."""

@@ -420,10 +420,12 @@ class OccupancyMap:
         if self._nbins:
             self._hist = np.zeros((H, W, self._nbins), dtype=np.uint16)
 
-    def _init_hist(self, floor_guess: float) -> None:
+    def _init_hist(self, lo: float, hi: float) -> None:
+        """Allocate the per-cell height histogram over absolute heights ``[lo, hi]`` (fixed for the
+        map's life: every later floor estimate is read against it)."""
         cfg = self.config
-        self._zlo = floor_guess - 0.5
-        self._nbins = int(math.ceil((0.5 + cfg.robot_height + 0.5) / cfg.height_bin))
+        self._zlo = float(lo)
+        self._nbins = int(math.ceil((hi - lo) / cfg.height_bin)) + 1
         if self.grid is not None:
             self._hist = np.zeros(self.grid.shape + (self._nbins,), dtype=np.uint16)
 
@@ -485,8 +487,9 @@ class OccupancyMap:
         self._zhist += np.bincount(idx, minlength=self._zh_bins)
         self._update_depth_floor()
         if self._zlo is None:
-            f = self.floor_z
-            self._init_hist(f if f is not None else cam[2] - 1.5)
+            # heights from 2.5 m below the first camera (floors lower than that are not expected)
+            # to 1 m above it (the robot's band ends near the camera)
+            self._init_hist(cam[2] - 2.5, cam[2] + 1.0)
         lo = np.minimum(pts[:, :2].min(0), cam[:2])
         hi = np.maximum(pts[:, :2].max(0), cam[:2])
         self.ensure_bounds(lo[0], lo[1], hi[0], hi[1])
@@ -591,7 +594,7 @@ class OccupancyMap:
         if self.floor_z is None:
             raise OccupancyError("cannot estimate the floor height: no Gaussian lies below the cameras")
         if self._zlo is None:
-            self._init_hist(self.floor_z)
+            self._init_hist(self.floor_z - 0.5, self.floor_z + self.config.robot_height + 0.5)
         lo, hi = self._g_means[:, :2].min(0), self._g_means[:, :2].max(0)
         self.ensure_bounds(lo[0], lo[1], hi[0], hi[1])
         if self._hist is None:

@@ -199,10 +199,11 @@ def first_visible(blocking: np.ndarray, target_mask: np.ndarray, cells: np.ndarr
 
 
 def _object_cells(occupied: np.ndarray, grid: Grid2D, target_xy: np.ndarray, extent: float,
-                  target_extent: Any = None) -> np.ndarray:
+                  target_extent: Any = None, radius: float = 0.5) -> np.ndarray:
     """The object itself on the grid, for the 2-D line of sight: with a known extent, the occupied
-    cells whose centre lies in its footprint (grown by a quarter cell); otherwise the occupied cells
-    within ``extent`` of the target that are 8-connected to the occupied cell nearest to it."""
+    cells whose centre lies in its footprint (grown by a quarter cell); otherwise, when an occupied
+    cell lies within ``radius`` of the target, the occupied cells within ``extent`` of the target
+    8-connected to the nearest one."""
     if target_extent is not None:
         half = 0.5 * np.abs(np.asarray(target_extent, dtype=np.float64).reshape(-1)[:2]) + 0.25 * grid.cell_size
         X, Y = grid.cell_centres()
@@ -216,7 +217,7 @@ def _object_cells(occupied: np.ndarray, grid: Grid2D, target_xy: np.ndarray, ext
     d2 = (X - target_xy[0]) ** 2 + (Y - target_xy[1]) ** 2
     d2 = np.where(near, d2, np.inf)
     i = np.unravel_index(int(np.argmin(d2)), d2.shape)
-    if d2[i] > (2 * grid.cell_size) ** 2:
+    if d2[i] > (radius + grid.cell_size) ** 2:
         return np.zeros_like(near)  # the target is not on an obstacle
     return lab == lab[i]
 
@@ -344,7 +345,7 @@ def plan(
                                                      f"({goal[0]:.2f}, {goal[1]:.2f}) are not connected to the start")
             raise PlanningFailure("no_viewpoint", f"no free cell within {radius:.2f} m of the target "
                                                   f"({goal[0]:.2f}, {goal[1]:.2f})")
-        obj = _object_cells(occupied, grid, goal[:2], cfg.object_extent, target_extent)
+        obj = _object_cells(occupied, grid, goal[:2], cfg.object_extent, target_extent, cfg.object_radius)
         cells = np.argwhere(cand)
         target_rc = grid.world_to_continuous(goal[:2])
         costs = field_[cells[:, 0], cells[:, 1]]

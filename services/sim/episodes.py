@@ -34,7 +34,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -254,13 +254,13 @@ class EpisodeSet:
         return out
 
     def save(self, path: str | Path) -> Path:
-        from shared.fsutil import atomic_write_bytes
+        from services.sim.scene import _write
 
         p = Path(path)
         data = json.dumps(self.to_habitat()).encode()
         if p.name.endswith(".gz"):
             data = gzip.compress(data, mtime=0)
-        atomic_write_bytes(p, data)
+        _write(p, data)
         return p
 
     @classmethod

@@ -832,7 +832,11 @@ def build(model: Model) -> MeshBuilder:
     cat = model.get("category")
     if cat not in _SPECS:
         raise FurnitureError(f"model has unknown category {cat!r}")
-    return _SPECS[cat][1](model)
+    b = _SPECS[cat][1](model)
+    zmin = float(b.bounds()[0][2])
+    if zmin < 0:  # a tilted part (splayed leg) dips below the floor: stand the object on it
+        b.translate((0.0, 0.0, -zmin))
+    return b
 
 
 def describe(model: Model) -> str:

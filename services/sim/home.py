@@ -33,7 +33,6 @@ from services.sim.mesh import MaterialTable, MeshBuilder, rot_z
 from services.sim.scene import Door, Room, Scene, SceneObject
 from services.sim.textures import (
     Material,
-    fabric_material,
     hsv,
     pattern_material,
     plain_material,
@@ -546,7 +545,7 @@ class _HomeBuilder:
             w = d.width / 2 - 0.05
             rect = np.array([c - along * w - nrm * 0.3, c + along * w - nrm * 0.3, c + along * w + nrm * 0.3, c - along * w + nrm * 0.3])
             walk |= occ.poly_mask(rect) & ~occ_all
-        r_cells = (self.cfg.robot_radius + 0.03) / occ.cell
+        r_cells = (self.cfg.robot_radius + 0.05) / occ.cell
         dist = ndimage.distance_transform_edt(walk)
         free = dist > r_cells
         lab, _ = ndimage.label(free, structure=np.ones((3, 3), bool))
@@ -907,7 +906,6 @@ def generate_home(seed: int, config: HomeConfig | None = None) -> Scene:
 def _blocked_doors(scene: Scene, hb: _HomeBuilder, radius: float) -> list[np.ndarray]:
     """Door approach points that are not free, or not connected to the first one."""
     fs = scene.free_space(cell_size=0.05, radius=radius)
-    labels = fs.labels()
     bad, first = [], None
     for p in hb.door_points:
         q = fs.nearest_free(p, max_dist=0.25)
@@ -919,7 +917,6 @@ def _blocked_doors(scene: Scene, hb: _HomeBuilder, radius: float) -> list[np.nda
             first = lab
         elif lab != first:
             bad.append(p)
-    del labels
     return bad
 
 

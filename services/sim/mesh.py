@@ -132,6 +132,11 @@ class MeshBuilder:
             raise ValueError("empty builder has no bounds")
         return v.min(axis=0), v.max(axis=0)
 
+    def translate(self, t) -> None:
+        """Move all geometry added so far by ``t`` (texture coordinates stay)."""
+        t = np.asarray(t, dtype=np.float64)
+        self._v = [v + t for v in self._v]
+
     def merge(self, other: "MeshBuilder", R: np.ndarray | None = None, t=(0.0, 0.0, 0.0),
               instance: int | None = None, semantic: int | None = None) -> None:
         """Append ``other``'s geometry moved by ``p -> R p + t``; materials are re-indexed into this

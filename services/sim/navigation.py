@@ -10,8 +10,11 @@ How the free space is made (:func:`compute_free_space`):
    ``step + 5 cm`` below it (there is floor under the robot, stairs/holes excluded);
 2. *occupied*: every triangle is clipped to the slab ``floor_z + step <= z <= floor_z + height``
    and its footprint rasterised (filled polygon plus outline, so thin legs mark their cells);
-3. *free*: cells farther than ``radius`` from any occupied or non-navigable cell (exact Euclidean
-   distance transform, :func:`shared.grid.dilate_disk`).
+3. *free*: cells whose centre is farther than ``radius + cell_size`` from the centre of any
+   occupied or non-navigable cell (exact Euclidean distance transform, :func:`shared.grid.dilate_disk`).
+   The extra cell makes the mask conservative for continuous positions: any point of a free cell
+   is at least ``radius`` from occupied geometry along the grid axes (``radius - 0.41 cell`` in the
+   worst diagonal case), so a robot checked against it never overlaps the scene.
 """
 
 from __future__ import annotations
@@ -48,7 +51,8 @@ class FreeSpace:
 
     Attributes:
         grid: the :class:`shared.grid.Grid2D` of all masks.
-        free: bool ``grid.shape``: a robot of ``radius`` centred in the cell touches nothing.
+        free: bool ``grid.shape``: a robot of ``radius`` anywhere in the cell touches nothing
+            (blocked cells inflated by ``radius + cell_size``, see the module docstring).
         navigable: bool: floor under the cell centre.
         occupied: bool: geometry between ``step`` and ``height`` above the floor in the cell.
         radius, height, step: the robot parameters used (metres).
@@ -269,7 +273,7 @@ def compute_free_space(scene: "Scene", cell_size: float = 0.05, radius: float = 
     navigable = ((hit["triangle"] >= 0) & (hit["t_hit"] <= step + 0.05)).reshape(grid.shape)
     occupied = rasterize_obstacles(scene.vertices, scene.triangles, grid, fz + step, fz + height)
     blocked = occupied | ~navigable
-    free = ~dilate_disk(blocked, radius, cell_size) if radius > 0 else ~blocked
+    free = ~dilate_disk(blocked, radius + cell_size, cell_size) if radius > 0 else ~blocked
     return FreeSpace(grid, free, navigable, occupied, float(radius), float(height), float(step), fz)
 
 

@@ -33,7 +33,7 @@ the true pose stays available as ``Observation.true_world_from_camera``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np

@@ -566,8 +566,6 @@ class Scene:
         """Write the scene folder (see the module docstring); returns its path."""
         import cv2
 
-        from shared.fsutil import atomic_write_bytes, atomic_write_json
-
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, np.ndarray] = {
@@ -582,7 +580,7 @@ class Scene:
 
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)
-        atomic_write_bytes(out / "geometry.npz", buf.getvalue())
+        _write(out / "geometry.npz", buf.getvalue())
         head = {
             "format": FORMAT_NAME, "version": FORMAT_VERSION, "meta": self.meta,
             "materials": [m.to_dict() for m in self.materials],
@@ -590,8 +588,8 @@ class Scene:
             "semantic_classes": list(SEMANTIC_CLASSES), "n_textures": len(self.textures),
             "conventions": "REP-103 world (x forward, y left, z up), metres, floor at z = 0",
         }
-        atomic_write_json(out / "scene.json", head)
-        atomic_write_json(out / "objects.json", {"scene": self.name, "objects": [o.to_dict() for o in self.objects]})
+        _write(out / "scene.json", (json.dumps(head, indent=2, default=str) + "\n").encode())
+        _write(out / "objects.json", (json.dumps({"scene": self.name, "objects": [o.to_dict() for o in self.objects]}, indent=2) + "\n").encode())
         if ply:
             write_ply(out / "mesh.ply", self.vertices, self.triangles, self.vertex_colors_baked())
         if topdown:
@@ -599,7 +597,7 @@ class Scene:
             ok, png = cv2.imencode(".png", img[:, :, ::-1])
             if not ok:
                 raise SceneError("could not encode the top-down PNG")
-            atomic_write_bytes(out / "topdown.png", png.tobytes())
+            _write(out / "topdown.png", png.tobytes())
         return out
 
     @classmethod
@@ -676,8 +674,7 @@ class Scene:
         vertex_color = None
         if mesh.has_triangle_uvs() and len(mesh.textures) > 0:
             tuv = np.asarray(mesh.triangle_uvs, dtype=np.float32).reshape(-1, 3, 2)
-            textures = [np.asarray(t)[..., :3].astype(np.uint8) if np.asarray(t).ndim == 3
-                        else np.repeat(np.asarray(t)[..., None], 3, axis=2).astype(np.uint8) for t in mesh.textures]
+            textures = [_texture_rgb(np.asarray(t)) for t in mesh.textures]
             mids = np.asarray(mesh.triangle_material_ids, dtype=np.int32)
             if len(mids) != len(T):
                 mids = np.zeros(len(T), np.int32)
@@ -707,11 +704,32 @@ class Scene:
 
 
 # -------------------------------------------------------------------------------------- helpers
+def _write(path: Path, data: bytes) -> None:
+    """Crash-safe write (``shared.fsutil``), then the usual 0644 mode (the temp file starts 0600)."""
+    import os
+
+    from shared.fsutil import atomic_write_bytes
+
+    atomic_write_bytes(path, data)
+    os.chmod(path, 0o644)
+
+
 def _rotate(d: np.ndarray, R: np.ndarray) -> np.ndarray:
     """``d @ R.T`` for float32 ``d [N, 3]`` without a BLAS call (BLAS threads thrash on small
     matrices under load)."""
     R = np.asarray(R, np.float32)
     return d[:, 0:1] * R[:, 0] + d[:, 1:2] * R[:, 1] + d[:, 2:3] * R[:, 2]
+
+
+def _texture_rgb(t: np.ndarray) -> np.ndarray:
+    """uint8 ``[h, w, 3]`` of an Open3D texture (grey, RGBA, 16-bit, or empty for an untextured material)."""
+    if t.ndim < 2 or t.size == 0:
+        return np.full((1, 1, 3), 180, np.uint8)
+    if t.dtype != np.uint8:
+        t = (t.astype(np.float64) / max(1.0, float(np.iinfo(t.dtype).max if t.dtype.kind in "ui" else 1.0)) * 255).astype(np.uint8)
+    if t.ndim == 2:
+        t = np.repeat(t[..., None], 3, axis=2)
+    return np.ascontiguousarray(t[..., :3])
 
 
 def _sample_texture(tex: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -765,8 +783,6 @@ def detect_ceiling(V: np.ndarray, T: np.ndarray, bin_m: float = 0.02) -> float:
 
 def write_ply(path: str | Path, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray) -> None:
     """Binary little-endian PLY with float xyz, uchar rgb per vertex and int vertex_indices per face."""
-    from shared.fsutil import atomic_write_bytes
-
     V = np.asarray(vertices, np.float32)
     T = np.asarray(triangles, np.int32)
     C = (np.clip(np.asarray(colors, np.float32), 0, 1) * 255 + 0.5).astype(np.uint8)
@@ -784,7 +800,7 @@ def write_ply(path: str | Path, vertices: np.ndarray, triangles: np.ndarray, col
     fa = np.empty(len(T), fdt)
     fa["n"] = 3
     fa["i"] = T
-    atomic_write_bytes(path, header + va.tobytes() + fa.tobytes())
+    _write(Path(path), header + va.tobytes() + fa.tobytes())
 
 
 def scene_from_arrays(vertices: np.ndarray, triangles: np.ndarray, material: Material | None = None,

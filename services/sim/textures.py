@@ -91,8 +91,8 @@ class Material:
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d["color_a"] = [round(x, 5) for x in self.color_a]
-        d["color_b"] = [round(x, 5) for x in self.color_b]
+        d["color_a"] = list(self.color_a)
+        d["color_b"] = list(self.color_b)
         return d
 
     @classmethod

@@ -103,11 +103,12 @@ def build_tiles(means2d, extent, order, width, height, ts):
 
 
 @njit(parallel=True, cache=True)
-def forward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, height, ts,
+def forward(tile_off, tile_g, prect, means2d, conics, opac, feats, dgrad, bg, width, height, ts,
             out, alpha_out, t_final, last):
-    """Composite feats (M, C) front to back. Writes out (H, W, C) float32 = sum w f + T bg,
-    alpha_out (H, W) float32 = 1 - T, t_final (H, W) float64, last (H, W) int64 (exclusive end
-    of each pixel's contributing range in tile_g)."""
+    """Composite feats (M, C) front to back. The last channel is affine over the splat when
+    dgrad (M, 2) is non-zero: f_last + gu dx + gv dy (planar depth). Writes out (H, W, C) float32
+    = sum w f + T bg, alpha_out (H, W) float32 = 1 - T, t_final (H, W) float64, last (H, W) int64
+    (exclusive end of each pixel's contributing range in tile_g)."""
     ntx = (width + ts - 1) // ts
     nty = (height + ts - 1) // ts
     nch = feats.shape[1]
@@ -139,6 +140,8 @@ def forward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, he
             o = np.float64(opac[g])
             mx = np.float64(means2d[g, 0])
             my = np.float64(means2d[g, 1])
+            gu = np.float64(dgrad[g, 0])
+            gv = np.float64(dgrad[g, 1])
             for py in range(gy0, gy1 + 1):
                 dy = py - my
                 for px in range(gx0, gx1 + 1):
@@ -162,6 +165,7 @@ def forward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, he
                     w = al * T[li]
                     for ch in range(nch):
                         acc[li, ch] += w * feats[g, ch]
+                    acc[li, nch - 1] += w * (gu * dx + gv * dy)
                     T[li] = nt
                     lst[li] = k + 1
             if ndone == npix:
@@ -177,10 +181,10 @@ def forward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, he
 
 
 @njit(parallel=True, cache=True)
-def backward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, height, ts,
+def backward(tile_off, tile_g, prect, means2d, conics, opac, feats, dgrad, bg, width, height, ts,
              t_final, last, g_out, g_alpha, g_isect):
-    """Analytic backward. g_isect (n_isect, 6 + C) float32 receives, per tile/Gaussian pair,
-    dL/d(mx, my, a, b, c, o, f_0..f_C-1); reduce with ``reduce_isect``."""
+    """Analytic backward. g_isect (n_isect, 8 + C) float32 receives, per tile/Gaussian pair,
+    dL/d(mx, my, a, b, c, o, gu, gv, f_0..f_C-1); reduce with ``reduce_isect``."""
     ntx = (width + ts - 1) // ts
     nty = (height + ts - 1) // ts
     nch = feats.shape[1]
@@ -208,7 +212,7 @@ def backward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, h
         df = np.zeros(nch)
         for k in range(tile_off[tile + 1] - 1, tile_off[tile] - 1, -1):
             g = tile_g[k]
-            for j in range(6 + nch):
+            for j in range(8 + nch):
                 g_isect[k, j] = 0.0
             gx0 = max(prect[g, 0], x0)
             gx1 = min(prect[g, 1], x1 - 1)
@@ -222,6 +226,10 @@ def backward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, h
             o = np.float64(opac[g])
             mx = np.float64(means2d[g, 0])
             my = np.float64(means2d[g, 1])
+            gu = np.float64(dgrad[g, 0])
+            gv = np.float64(dgrad[g, 1])
+            s_gu = 0.0
+            s_gv = 0.0
             s_mx = 0.0
             s_my = 0.0
             s_a = 0.0
@@ -256,10 +264,17 @@ def backward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, h
                     for ch in range(nch):
                         go = np.float64(g_out[py, px, ch])
                         f = np.float64(feats[g, ch])
+                        if ch == nch - 1:
+                            f += gu * dx + gv * dy
+                            wg = w * go
+                            s_gu += wg * dx
+                            s_gv += wg * dy
+                            s_mx -= wg * gu
+                            s_my -= wg * gv
                         df[ch] += w * go
                         dal += go * (f - R[li, ch])
                         R[li, ch] = al * f + one_m * R[li, ch]
-                    dal = dal * ti - np.float64(g_alpha[py, px]) * (-Tf[li] / one_m)
+                    dal = dal * ti + np.float64(g_alpha[py, px]) * Tf[li] / one_m
                     T[li] = ti
                     if not clamped:
                         s_o += dal * gval
@@ -276,13 +291,15 @@ def backward(tile_off, tile_g, prect, means2d, conics, opac, feats, bg, width, h
                 g_isect[k, 3] = s_b
                 g_isect[k, 4] = s_c
                 g_isect[k, 5] = s_o
+                g_isect[k, 6] = s_gu
+                g_isect[k, 7] = s_gv
                 for ch in range(nch):
-                    g_isect[k, 6 + ch] = df[ch]
+                    g_isect[k, 8 + ch] = df[ch]
 
 
 @njit(cache=True)
 def reduce_isect(tile_g, g_isect, m):
-    """Sum per-intersection gradients into per-Gaussian rows: (m, 6 + C) float32."""
+    """Sum per-intersection gradients into per-Gaussian rows: (m, 8 + C) float32."""
     out = np.zeros((m, g_isect.shape[1]), np.float64)
     for k in range(tile_g.shape[0]):
         g = tile_g[k]

@@ -39,8 +39,10 @@ class Projected:
     """Projected Gaussians, only the visible ones (``index`` into the input rows).
 
     means2d (M,2) pixels; conics (M,3) = (a, b, c) of Sigma2d^-1 = [[a, b], [b, c]]; depths (M,)
-    camera z (metres); cov2d (M,3) = (xx, xy, yy); extent (M,2) half-width/height of the alpha >=
-    1/255 box (no grad); index (M,) int64 rows of the input."""
+    camera z (metres); depth_grad (M,2) d(depth)/d(u, v) in metres per pixel of the plane through
+    the centre across the Gaussian's shortest axis (zeros for depth_mode="center"); cov2d (M,3) =
+    (xx, xy, yy); extent (M,2) half-width/height of the alpha >= 1/255 box (no grad); index (M,)
+    int64 rows of the input."""
 
     means2d: torch.Tensor
     conics: torch.Tensor
@@ -48,6 +50,7 @@ class Projected:
     cov2d: torch.Tensor
     extent: torch.Tensor
     index: torch.Tensor
+    depth_grad: torch.Tensor
 
 
 def project(
@@ -62,7 +65,14 @@ def project(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     eps2d: float = 0.3,
+    depth_mode: str = "plane",
+    max_tan: float = 5.0,
 ) -> Projected:
+    """Project (see the module docstring). ``depth_mode="plane"``: a Gaussian's depth varies over
+    its footprint like the plane through its centre normal to its shortest axis (blended from
+    centre depth for near-isotropic ones; slope capped at ``max_tan`` x depth / focal per
+    pixel), which removes the near-bias that constant centre depth has on oblique surfaces;
+    ``"center"``: constant camera z of the centre (gsplat's "RGB+D")."""
     dtype = means.dtype
     viewmat = viewmat.to(dtype)
     K = K.to(dtype)
@@ -77,7 +87,8 @@ def project(
     p = m @ R.T + t
     x, y, z = p.unbind(-1)
     Rg = quat_wxyz_to_rotmat_torch(quats.index_select(0, idx))
-    M = Rg * scales.index_select(0, idx)[:, None, :]
+    sc = scales.index_select(0, idx)
+    M = Rg * sc[:, None, :]
     cov3 = M @ M.transpose(1, 2)
     covc = R @ cov3 @ R.T
     tan_fovx = 0.5 * width / fx
@@ -108,11 +119,32 @@ def project(
     det = det.index_select(0, sel)
     sxx, sxy, syy = sxx.index_select(0, sel), sxy.index_select(0, sel), syy.index_select(0, sel)
     conics = torch.stack([syy / det, -sxy / det, sxx / det], -1)
+    zs = z.index_select(0, sel)
+    if depth_mode == "plane" and sel.numel():
+        ss, order = torch.sort(sc.index_select(0, sel), dim=1)
+        flat = ((1.0 - ss[:, 0] / ss[:, 1].clamp_min(1e-12)) / 0.5).clamp(0.0, 1.0)
+        Rs = Rg.index_select(0, sel)
+        nw = torch.gather(Rs, 2, order[:, 0].view(-1, 1, 1).expand(-1, 3, 1)).squeeze(2)
+        nc = nw @ R.T
+        ps = p.index_select(0, sel)
+        denom = nc[:, 0] * ps[:, 0] / zs + nc[:, 1] * ps[:, 1] / zs + nc[:, 2]
+        with torch.no_grad():
+            sgn = torch.where(denom >= 0, 1.0, -1.0).to(denom.dtype)
+        denom = sgn * denom.abs().clamp_min(1e-6)
+        lim_u, lim_v = max_tan * zs.detach() / fx, max_tan * zs.detach() / fy
+        gu = torch.maximum(torch.minimum(-zs * nc[:, 0] / fx / denom, lim_u), -lim_u) * flat
+        gv = torch.maximum(torch.minimum(-zs * nc[:, 1] / fy / denom, lim_v), -lim_v) * flat
+        depth_grad = torch.stack([gu, gv], -1)
+    elif depth_mode in ("plane", "center"):
+        depth_grad = torch.zeros(sel.numel(), 2, dtype=dtype, device=means.device)
+    else:
+        raise ValueError(f"depth_mode must be 'plane' or 'center', got {depth_mode!r}")
     return Projected(
         means2d=mean2d.index_select(0, sel),
         conics=conics,
-        depths=z.index_select(0, sel),
+        depths=zs,
         cov2d=torch.stack([sxx, sxy, syy], -1),
         extent=torch.stack([ex, ey], -1).index_select(0, sel),
         index=idx.index_select(0, sel),
+        depth_grad=depth_grad,
     )

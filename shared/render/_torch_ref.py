@@ -9,11 +9,13 @@ import torch
 from ._project import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 
-def rasterize_torch(means2d, conics, opac, feats, depths, width, height, bg, chunk: int = 256):
-    """Returns out (H, W, C) = sum w f + T bg and alpha (H, W)."""
+def rasterize_torch(means2d, conics, opac, feats, depths, width, height, bg, dgrad=None, chunk: int = 256):
+    """Returns out (H, W, C) = sum w f + T bg and alpha (H, W). With ``dgrad`` (M, 2) the last
+    channel is affine over each splat: f_last + gu (u - mx) + gv (v - my)."""
     dev, dt = means2d.device, means2d.dtype
     order = torch.argsort(depths.detach(), stable=True)
     m2, cn, op, ft = means2d[order], conics[order], opac[order], feats[order]
+    dg = None if dgrad is None else dgrad[order]
     vs, us = torch.meshgrid(torch.arange(height, device=dev, dtype=dt), torch.arange(width, device=dev, dtype=dt),
                             indexing="ij")
     pu, pv = us.reshape(-1, 1), vs.reshape(-1, 1)
@@ -42,6 +44,9 @@ def rasterize_torch(means2d, conics, opac, feats, depths, width, height, bg, chu
             valid = use & ~stopped & ~done[:, None]
         w = al * t_excl * valid
         out = out + w @ ft[s:e]
+        if dg is not None:
+            lin = (w * dx) @ dg[s:e, 0] + (w * dy) @ dg[s:e, 1]
+            out = out + torch.cat([torch.zeros_like(out[:, :-1]), lin[:, None]], dim=1)
         T = T - w.sum(1)
         done = done | stopped[:, -1]
     out = out + T[:, None] * bg[None]

@@ -60,11 +60,11 @@ def _check(means, quats, scales, opacities, colors, viewmat, K, width, height):
 
 class _NumbaRaster(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, opac, feats, depths, extent, bg, width, height, tile_size):
+    def forward(ctx, means2d, conics, opac, feats, dgrad, depths, extent, bg, width, height, tile_size):
         from . import _numba_kernels as nk
 
         f32 = lambda t: np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float32)  # noqa: E731
-        m2, cn, op, ft = f32(means2d), f32(conics), f32(opac), f32(feats)
+        m2, cn, op, ft, dg = f32(means2d), f32(conics), f32(opac), f32(feats), f32(dgrad)
         ext, bgn = f32(extent), f32(bg)
         order = np.argsort(depths.detach().cpu().numpy(), kind="stable").astype(np.int64)
         tile_off, tile_g, prect = nk.build_tiles(m2, ext, order, width, height, tile_size)
@@ -74,9 +74,9 @@ class _NumbaRaster(torch.autograd.Function):
         t_final = np.empty((height, width), np.float64)
         last = np.empty((height, width), np.int64)
         with nk.KERNEL_LOCK:
-            nk.forward(tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, tile_size, out, alpha, t_final,
+            nk.forward(tile_off, tile_g, prect, m2, cn, op, ft, dg, bgn, width, height, tile_size, out, alpha, t_final,
                        last)
-        ctx.saved = (tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, tile_size, t_final, last)
+        ctx.saved = (tile_off, tile_g, prect, m2, cn, op, ft, dg, bgn, width, height, tile_size, t_final, last)
         ctx.dtypes = (means2d.dtype, means2d.device)
         ctx.n_isect = int(tile_g.shape[0])
         dt, dev = means2d.dtype, means2d.device
@@ -86,18 +86,19 @@ class _NumbaRaster(torch.autograd.Function):
     def backward(ctx, g_out, g_alpha):
         from . import _numba_kernels as nk
 
-        tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, ts, t_final, last = ctx.saved
+        tile_off, tile_g, prect, m2, cn, op, ft, dg, bgn, width, height, ts, t_final, last = ctx.saved
         go = np.ascontiguousarray(g_out.detach().cpu().numpy(), dtype=np.float32) if g_out is not None \
             else np.zeros((height, width, ft.shape[1]), np.float32)
         ga = np.ascontiguousarray(g_alpha.detach().cpu().numpy(), dtype=np.float32) if g_alpha is not None \
             else np.zeros((height, width), np.float32)
-        g_isect = np.empty((tile_g.shape[0], 6 + ft.shape[1]), np.float32)
+        g_isect = np.empty((tile_g.shape[0], 8 + ft.shape[1]), np.float32)
         with nk.KERNEL_LOCK:
-            nk.backward(tile_off, tile_g, prect, m2, cn, op, ft, bgn, width, height, ts, t_final, last, go, ga, g_isect)
+            nk.backward(tile_off, tile_g, prect, m2, cn, op, ft, dg, bgn, width, height, ts, t_final, last, go, ga,
+                        g_isect)
         red = torch.from_numpy(nk.reduce_isect(tile_g, g_isect, m2.shape[0]))
         dt, dev = ctx.dtypes
         red = red.to(device=dev, dtype=dt)
-        return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:], None, None, None, None, None, None
+        return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 8:], red[:, 6:8], None, None, None, None, None, None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -159,6 +160,7 @@ def rasterize(
     eps2d: float = 0.3,
     background: torch.Tensor | None = None,
     with_depth: bool = True,
+    depth_mode: Literal["plane", "center"] = "plane",
     backend: Backend = "auto",
     tile_size: int = 16,
 ) -> Render:
@@ -181,6 +183,10 @@ def rasterize(
         eps2d: added to the diagonal of every 2-D covariance (pixels^2; gsplat's default 0.3).
         background: [D] value behind the Gaussians (default zeros).
         with_depth: also composite camera z (returned as accumulated depth).
+        depth_mode: ``"plane"`` (numba / torch): each Gaussian's depth varies over its footprint
+            like the plane through its centre normal to its shortest axis (flat splats render
+            oblique surfaces without the near-bias of constant depth); ``"center"``: constant
+            camera z of the centre, which is what the gsplat path always renders.
         backend: ``"auto"`` (numba on CPU tensors; gsplat on CUDA tensors when gsplat imports,
             else torch), ``"numba"``, ``"torch"`` (pure-torch reference, slow, any device), or
             ``"gsplat"`` (CUDA only).
@@ -209,7 +215,8 @@ def rasterize(
         c, d, a, nvis = rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height,
                                          near_plane, far_plane, eps2d, bg, with_depth, tile_size)
         return Render(c, d, a, "gsplat", None, {"num_visible": nvis})
-    pr = project(means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane, eps2d)
+    pr = project(means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane, eps2d,
+                 depth_mode=depth_mode if with_depth else "center")
     op = opacities.index_select(0, pr.index)
     ft = colors.index_select(0, pr.index)
     if with_depth:
@@ -221,11 +228,13 @@ def rasterize(
         out = bgf.expand(height, width, -1).clone() + 0.0 * ft.sum()
         alpha = torch.zeros(height, width, device=dev, dtype=dt)
     elif be == "torch":
-        out, alpha = rasterize_torch(pr.means2d, pr.conics, op, ft, pr.depths, width, height, bgf)
+        out, alpha = rasterize_torch(pr.means2d, pr.conics, op, ft, pr.depths, width, height, bgf,
+                                     dgrad=pr.depth_grad if with_depth else None)
     else:
         if dev.type != "cpu":
             raise RenderError("the numba backend needs CPU tensors")
-        out, alpha = _NumbaRaster.apply(pr.means2d, pr.conics, op, ft, pr.depths.detach(), pr.extent, bgf,
+        dg = pr.depth_grad if with_depth else torch.zeros(ft.shape[0], 2, dtype=dt, device=dev)
+        out, alpha = _NumbaRaster.apply(pr.means2d, pr.conics, op, ft, dg, pr.depths.detach(), pr.extent, bgf,
                                         width, height, int(tile_size))
     if with_depth:
         return Render(out[..., :D], out[..., D], alpha, be, pr.index, {"num_visible": int(pr.index.numel())})

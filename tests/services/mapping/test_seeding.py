@@ -42,8 +42,8 @@ def test_seeds_lie_on_the_known_surfaces_and_render_its_depth():
 
 
 def test_frontal_plane_depth_under_1cm():
-    room = BoxRoom(boxes=[])
-    T = look_at([0, 0, 1.2], [2.5, 0, 1.2])  # straight at the x = 2.5 wall, 2.5 m away
+    room = BoxRoom(hi=(2.5, 2.0, 3.0), boxes=[])  # tall: no ceiling crease in view
+    T = look_at([0, 0, 1.5], [2.5, 0, 1.5])  # straight at the x = 2.5 wall, 2.5 m away
     rgb, depth = render_room(room, T, K, W, H)
     g = seed_gaussians(rgb, depth, K, T, SeedingConfig())
     _, d, a = render_numpy(g, T, K, W, H)

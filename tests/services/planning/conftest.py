@@ -63,3 +63,42 @@ class BoxScene:
 @pytest.fixture
 def box_scene_factory():
     return BoxScene
+
+
+BOX = (np.array([0.52, -0.31, 0.0]), np.array([1.03, 0.33, 0.6]))
+
+
+def make_box_map(path, scene_cls=BoxScene):
+    """A map directory of the box scene: 18 depth keyframes from three places and Gaussians on the
+    box's vertical faces and the floor."""
+    import math
+
+    from shared.gaussians import GaussianMap
+    from shared.geometry import camera_pose_from_base, intrinsics_from_hfov
+    from shared.mapdir import MapDir
+
+    scene = scene_cls(boxes=[BOX])
+    md = MapDir.create(path)
+    K = intrinsics_from_hfov(160, 120, 79.0)
+    for i, (x, y) in enumerate([(-1.2, 0.0), (-1.0, 1.3), (1.6, -1.5)]):
+        for yaw in np.radians(np.arange(0, 360, 60)):
+            T = camera_pose_from_base(x, y, yaw, 1.31, math.radians(-25))
+            d = scene.render_depth(K, 160, 120, T, max_depth=5.0)
+            md.add_keyframe(np.zeros((120, 160, 3), np.uint8), d, K, T, stamp_ns=i)
+    rng = np.random.default_rng(0)
+    n = 3000
+    lo, hi = BOX
+    pts = lo + rng.random((n, 3)) * (hi - lo)
+    ax = rng.integers(0, 2, n)
+    side = rng.integers(0, 2, n)
+    pts[np.arange(n), ax] = np.where(side == 1, hi[ax], lo[ax])  # on the four vertical faces
+    fl = np.c_[rng.uniform(-2, 2, 5000), rng.uniform(-2, 2, 5000), np.zeros(5000)]
+    g = GaussianMap.from_activated(np.r_[pts, fl], np.full((n + 5000, 3), 0.5),
+                                   np.r_[np.full((n, 3), 0.015), np.tile([0.03, 0.03, 0.004], (5000, 1))], 0.85)
+    md.save_gaussians(g)
+    return md
+
+
+@pytest.fixture
+def box_map_factory():
+    return make_box_map

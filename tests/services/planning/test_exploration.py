@@ -84,3 +84,16 @@ def test_budget_stops_exploration():
     assert reasons[-1] == "budget" and not ex.running
     with pytest.raises(ValueError):
         ex.step(0.0, 0.0, 0.0, 0.0, depth)
+
+
+@pytest.mark.slow
+def test_exploration_of_a_small_generated_home_reaches_coverage_target(tmp_path):
+    pytest.importorskip("services.sim.home")
+    from services.planning.simexplore import explore_sim_home
+    from services.sim.home import HomeConfig
+
+    res = explore_sim_home(seed=0, budget=1500, home_config=HomeConfig(rooms=2, area_m2=35.0),
+                           png=tmp_path / "explore.png")
+    assert res["coverage"] >= 0.9, res
+    assert res["steps"] <= 1500 and res["done_reason"] in ("explored", "budget")
+    assert (tmp_path / "explore.png").stat().st_size > 1000

@@ -52,7 +52,7 @@ def test_cell_centres_formula():
     assert not np.allclose(cell_centres(m16, 509), 16 * np.arange(32) + 15)
 
 
-@pytest.mark.parametrize("H,W,i,j", [(640, 640, 20, 20), (383, 509, 12, 16)])
+@pytest.mark.parametrize("H,W,i,j", [(512, 512, 15, 15), (383, 509, 12, 16)])
 def test_cell_centres_match_the_receptive_field(H, W, i, j):
     torch.set_num_threads(2)
     m = build_lite0(default_weights_path(), 16)

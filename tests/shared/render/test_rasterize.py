@@ -186,7 +186,7 @@ def test_render_numpy_ids_unaffected_by_culling():
 def test_gsplat_agrees_with_numba():
     pytest.importorskip("gsplat")
     params = scene(n=400, seed=6)
-    rn = render(params, "numba")
+    rn = render(params, "numba", depth_mode="center")  # gsplat composites the centre depth
     rg = render([p.cuda() for p in params], "auto")
     assert rg.backend == "gsplat"
     diff = (rg.colors.cpu() - rn.colors).abs()
@@ -201,3 +201,33 @@ def test_gsplat_agrees_with_numba():
     leaf = [p.cuda().requires_grad_() for p in params]
     loss_of(render(leaf, "gsplat")).backward()
     assert all(torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0 for p in leaf)
+
+
+def test_plane_depth_mode_removes_the_oblique_bias():
+    # flat splats on a plane tilted 60 degrees away from the camera
+    u, v = np.meshgrid(np.linspace(-1.5, 1.5, 60), np.linspace(-1.5, 1.5, 60))
+    tilt = np.radians(60)
+    pts = np.c_[u.ravel(), v.ravel() * np.cos(tilt), 3.0 + v.ravel() * np.sin(tilt)]
+    n = len(pts)
+    # local z axis -> plane normal (0, -sin, cos): a rotation about x by the tilt
+    a = tilt
+    q = np.tile([np.cos(a / 2), np.sin(a / 2), 0, 0], (n, 1))
+    from shared.gaussians import quat_wxyz_to_rotmat
+    nrm = quat_wxyz_to_rotmat(q[0])[:, 2]
+    np.testing.assert_allclose(nrm, [0, -np.sin(tilt), np.cos(tilt)], atol=1e-9)
+    args = [torch.tensor(pts, dtype=torch.float32), torch.tensor(q, dtype=torch.float32),
+            torch.tensor([[0.04, 0.04, 0.004]]).repeat(n, 1), torch.full((n,), 0.8), torch.rand(n, 3)]
+    K = torch.tensor([[40.0, 0, 31.5], [0, 40.0, 23.5], [0, 0, 1]])
+    uu, vv = np.meshgrid(np.arange(64), np.arange(48))
+    ray = np.stack([(uu - 31.5) / 40, (vv - 23.5) / 40, np.ones_like(uu, float)], -1)
+    n_true = np.array([0, -np.sin(tilt), np.cos(tilt)])
+    true = 3.0 * n_true[2] / (ray @ n_true)
+    errs = {}
+    for be in ("numba", "torch"):
+        for mode in ("plane", "center"):
+            r = rasterize(*args, torch.eye(4), K, 64, 48, depth_mode=mode, backend=be)
+            ok = (r.alpha > 0.9).numpy()
+            errs[be, mode] = float(np.abs(r.expected_depth().numpy() - true)[ok].mean())
+    # what remains is the affine (first-order) approximation of the plane over each splat
+    assert errs["numba", "plane"] < 0.006 and errs["torch", "plane"] < 0.006
+    assert errs["numba", "center"] > 3 * errs["numba", "plane"]

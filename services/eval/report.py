@@ -1,0 +1,176 @@
+"""Aggregate evaluation episodes into the paper's tables: SR, SPL, soft SPL, distance to goal and
+localization error per method and category, with bootstrapped confidence intervals; JSON, Markdown and
+plots.
+
+Input is one :class:`EpisodeResult` per (method, episode); nothing here runs an episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class EpisodeResult:
+    """What one method did on one episode (SI units; errors NaN where undefined)."""
+
+    method: str
+    episode_id: str
+    scene_id: str
+    category: str
+    success: float  # 0 or 1
+    spl: float
+    soft_spl: float
+    distance_to_goal_m: float
+    num_steps: int
+    path_length_m: float
+    geodesic_m: float
+    loc_position_error_m: float = math.nan
+    loc_rotation_error_deg: float = math.nan
+    correct_instance: float = math.nan  # 1 if the chosen region holds the goal object
+    localize_ms: float = math.nan
+    timings_ms: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    def check(self) -> "EpisodeResult":
+        """Consistency that holds for any honest episode (raises ValueError otherwise)."""
+        if self.success not in (0.0, 1.0):
+            raise ValueError(f"{self.episode_id}: success must be 0 or 1")
+        if not 0.0 <= self.spl <= self.success + 1e-9:
+            raise ValueError(f"{self.episode_id}: SPL {self.spl} outside [0, success]")
+        if not 0.0 <= self.soft_spl <= 1.0 + 1e-9:
+            raise ValueError(f"{self.episode_id}: soft SPL {self.soft_spl} outside [0, 1]")
+        return self
+
+
+METRICS = ("success", "spl", "soft_spl", "distance_to_goal_m", "loc_position_error_m",
+           "loc_rotation_error_deg", "correct_instance", "localize_ms")
+MEDIANS = {"loc_position_error_m", "loc_rotation_error_deg", "localize_ms"}
+
+
+def bootstrap_ci(values: Sequence[float], stat=np.mean, n_boot: int = 2000, alpha: float = 0.05,
+                 seed: int = 0) -> tuple[float, float, float]:
+    """``(estimate, low, high)`` of ``stat`` over finite ``values`` with a percentile bootstrap."""
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return (math.nan, math.nan, math.nan)
+    est = float(stat(v))
+    if v.size == 1:
+        return (est, est, est)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, v.size, (n_boot, v.size))
+    boots = np.apply_along_axis(stat, 1, v[idx]) if stat is not np.mean else v[idx].mean(axis=1)
+    lo, hi = np.quantile(boots, [alpha / 2, 1 - alpha / 2])
+    return (est, float(lo), float(hi))
+
+
+def summarize(results: Iterable[EpisodeResult]) -> dict:
+    """``{method: {"overall": {...}, "per_category": {cat: {...}}, "n": int}}``, each metric as
+    ``{"value", "ci_low", "ci_high"}`` (means; medians for errors and latency)."""
+    by_method: dict[str, list[EpisodeResult]] = defaultdict(list)
+    for r in results:
+        by_method[r.method].append(r.check())
+    out: dict = {}
+    for method, rs in by_method.items():
+        def agg(items: list[EpisodeResult]) -> dict:
+            d = {"n": len(items)}
+            for m in METRICS:
+                est, lo, hi = bootstrap_ci([getattr(r, m) for r in items], np.median if m in MEDIANS else np.mean)
+                d[m] = {"value": est, "ci_low": lo, "ci_high": hi}
+            stages: dict[str, list[float]] = defaultdict(list)
+            for r in items:
+                for k, v in r.timings_ms.items():
+                    stages[k].append(v)
+            d["timings_ms_median"] = {k: float(np.median(v)) for k, v in stages.items()}
+            return d
+
+        cats: dict[str, list[EpisodeResult]] = defaultdict(list)
+        for r in rs:
+            cats[r.category].append(r)
+        out[method] = {"overall": agg(rs), "per_category": {c: agg(v) for c, v in sorted(cats.items())}, "n": len(rs)}
+    return out
+
+
+def _fmt(m: dict, digits: int = 3) -> str:
+    if not np.isfinite(m["value"]):
+        return "-"
+    return f"{m['value']:.{digits}f} [{m['ci_low']:.{digits}f}, {m['ci_high']:.{digits}f}]"
+
+
+def markdown(summary: dict, order: Sequence[str] | None = None, title: str = "") -> str:
+    """Tables shaped like the paper's: methods x (SR, SPL), then the extra metrics and per category."""
+    methods = [m for m in (order or summary) if m in summary]
+    lines = [f"### {title}" if title else "", "", "| Method | SR | SPL | soft SPL | DTG (m) | loc. err (m) | "
+             "loc. err (deg) | correct instance | localize (ms) | n |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for m in methods:
+        o = summary[m]["overall"]
+        lines.append(f"| {m} | {_fmt(o['success'])} | {_fmt(o['spl'])} | {_fmt(o['soft_spl'])} | "
+                     f"{_fmt(o['distance_to_goal_m'], 2)} | {_fmt(o['loc_position_error_m'], 2)} | "
+                     f"{_fmt(o['loc_rotation_error_deg'], 1)} | {_fmt(o['correct_instance'], 2)} | "
+                     f"{_fmt(o['localize_ms'], 0)} | {o['n']} |")
+    cats = sorted({c for m in methods for c in summary[m]["per_category"]})
+    if cats:
+        lines += ["", "SR / SPL per category:", "", "| Method | " + " | ".join(cats) + " |",
+                  "|---|" + "---|" * len(cats)]
+        for m in methods:
+            pc = summary[m]["per_category"]
+            cells = [f"{pc[c]['success']['value']:.2f} / {pc[c]['spl']['value']:.2f}" if c in pc else "-" for c in cats]
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines).strip() + "\n"
+
+
+def write_report(results: list[EpisodeResult], out_dir: Path, order: Sequence[str] | None = None,
+                 title: str = "Instance ImageNav on generated homes", extra: dict | None = None) -> dict:
+    """Write ``report.json``, ``report.md``, ``episodes.jsonl`` and plots into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(results)
+    (out_dir / "episodes.jsonl").write_text("".join(json.dumps(dataclasses.asdict(r)) + "\n" for r in results))
+    report = {"title": title, "summary": summary, **(extra or {})}
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True))
+    (out_dir / "report.md").write_text(markdown(summary, order, title))
+    plot(summary, results, out_dir, order)
+    return report
+
+
+def plot(summary: dict, results: list[EpisodeResult], out_dir: Path, order: Sequence[str] | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [m for m in (order or summary) if m in summary]
+    fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(methods)), 4))
+    x = np.arange(len(methods))
+    for i, (metric, label) in enumerate((("success", "SR"), ("spl", "SPL"))):
+        vals = [summary[m]["overall"][metric] for m in methods]
+        est = np.array([v["value"] for v in vals])
+        err = np.array([[v["value"] - v["ci_low"] for v in vals], [v["ci_high"] - v["value"] for v in vals]])
+        ax.bar(x + (i - 0.5) * 0.38, est, 0.38, yerr=err, capsize=3, label=label)
+    ax.set_xticks(x, methods, rotation=25, ha="right")
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("rate")
+    ax.legend()
+    ax.set_title("SR and SPL per method (95% bootstrap CI)")
+    fig.tight_layout()
+    fig.savefig(out_dir / "sr_spl.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for ax, metric, unit in ((axes[0], "loc_position_error_m", "m"), (axes[1], "loc_rotation_error_deg", "deg")):
+        for m in methods:
+            v = np.array([getattr(r, metric) for r in results if r.method == m])
+            v = v[np.isfinite(v)]
+            if v.size:
+                ax.hist(v, bins=20, histtype="step", label=m)
+        ax.set_xlabel(f"{metric} ({unit})")
+        ax.set_ylabel("episodes")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_dir / "errors.png", dpi=120)
+    plt.close(fig)

@@ -1,0 +1,88 @@
+"""``gsm map build`` (offline map from a recording / dataset) and ``gsm map bench``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from shared.cli_util import map_subparsers
+
+
+def _config(args):
+    from .config import MappingConfig
+
+    cfg = MappingConfig()
+    if args.iters_per_keyframe is not None:
+        cfg.optim.iters_per_keyframe = args.iters_per_keyframe
+    if args.iters_new_submap is not None:
+        cfg.optim.iters_new_submap = args.iters_new_submap
+    if args.max_opt_width is not None:
+        cfg.optim.max_opt_width = args.max_opt_width
+    return cfg
+
+
+def _build(args) -> int:
+    from shared.datasets import DatasetError, open_dataset
+
+    from .build import build_map
+
+    try:
+        ds = open_dataset(args.input, args.format)
+    except DatasetError as e:
+        print(f"gsm map build: {e}", file=sys.stderr)
+        return 2
+    if len(ds) == 0:
+        print(f"gsm map build: {args.input} has no frames", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.resume:
+        print(f"gsm map build: {out} exists and is not empty (use --resume to continue a build)", file=sys.stderr)
+        return 2
+    rep = build_map(ds, out, _config(args), holdout_every=args.holdout_every, frame_step=args.step,
+                    max_frames=args.max_frames, map_id=args.map_id, resume=args.resume, progress=not args.quiet,
+                    source=f"{args.format}:{args.input}")
+    for line in rep.lines():
+        print(line)
+    return 0
+
+
+def _bench(args) -> int:
+    from .bench import main
+
+    return main(args)
+
+
+def _add_budget(q):
+    q.add_argument("--iters-per-keyframe", type=int, default=None, help="optimisation steps per keyframe")
+    q.add_argument("--iters-new-submap", type=int, default=None, help="optimisation steps on a submap's first keyframe")
+    q.add_argument("--max-opt-width", type=int, default=None, help="keyframes are optimised at most this wide")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    sub = map_subparsers(subparsers)
+    q = sub.add_parser("build", help="build a Gaussian map directory from an RGB-D recording or dataset")
+    q.add_argument("--input", type=Path, required=True, help="dataset / recording folder")
+    q.add_argument("--format", default="auto", help="gsm, 7scenes, sun3d, tum, replica, nyu or auto")
+    q.add_argument("--out", type=Path, required=True, help="the map directory to write")
+    q.add_argument("--map-id", default=None)
+    q.add_argument("--holdout-every", type=int, default=10, help="keep every N-th frame out for evaluation (0: none)")
+    q.add_argument("--step", type=int, default=1, help="use every N-th frame")
+    q.add_argument("--max-frames", type=int, default=None)
+    q.add_argument("--resume", action="store_true", help="continue an interrupted build from its last snapshot")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_budget(q)
+    q.set_defaults(func=_build)
+
+    q = sub.add_parser("bench", help="renderer speed and map quality numbers (printed)")
+    q.add_argument("--input", type=Path, action="append", default=[], help="also build these recordings (repeatable)")
+    q.add_argument("--format", default="auto")
+    q.add_argument("--real-data", type=Path, default=None,
+                   help="folder with the small real sets (default: ../shared/data beside the repo, if present)")
+    q.add_argument("--skip-render", action="store_true")
+    q.add_argument("--skip-build", action="store_true")
+    q.add_argument("--quick", action="store_true", help="fewer iterations and frames")
+    q.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    q.add_argument("--work", type=Path, default=None, help="where bench maps are written (default: a temp dir)")
+    _add_budget(q)
+    q.set_defaults(func=_bench)

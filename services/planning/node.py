@@ -1,0 +1,420 @@
+"""Zenoh wiring of the planning service (the logic lives in the other modules of this package).
+
+Service ``planning`` (``shared.runtime.Service``), keys from ``shared.keys``:
+
+* answers ``map/<id>/plan`` (:class:`~shared.messages.PlanRequest` -> :class:`~shared.messages.PlannedPath`)
+  for any map in ``GSM_PLANNING_MAPS_DIR`` (default ``<GSM_DATA_DIR>/maps``): occupancy from the map
+  directory (cached, incremental: ``services.planning.maps``), Fast Marching path, 3-D line of sight
+  for object goals. No path is a *typed answer*, not an error: ``reachable=false`` with
+  ``reason="<code>: <why>"`` (codes: ``services.planning.planner.FAILURE_CODES``). Errors:
+  ``bad_request`` (malformed numbers, bad map id), ``not_found`` (no such map), ``not_ready`` (a map
+  without Gaussians or keyframes);
+* answers ``map/<id>/image`` (:class:`~shared.messages.ImageRequest` kinds ``topdown`` / ``occupancy``
+  -> :class:`~shared.messages.ImageReply` PNG): occupancy with the last planned path, the robot and the
+  target; for the map being explored, the exploration's live occupancy and frontiers. ``scores`` is
+  the localization service's picture: ``bad_request`` here;
+* subscribes ``map/*/updated``: that map's occupancy is brought up to date on the next request;
+* answers ``robot/<GSM_ROBOT_ID>/explore`` (:class:`~shared.messages.ExploreCommand` start / stop /
+  status -> :class:`~shared.messages.ExploreStatus`): frontier exploration that consumes
+  ``robot/<id>/rgbd`` and ``robot/<id>/state`` and publishes
+  :class:`~shared.messages.VelocityCommand` on ``robot/<id>/cmd_vel``, one command per robot step
+  (it waits for the robot's next state, ``step_timeout_s`` at most, so a robot that does not count
+  steps is driven at that period);
+* with ``GSM_PLANNING_DRIVE_ON_PLAN=true``, drives the robot along each reachable plan with the same
+  loop (:class:`~services.planning.navigation.Navigator`: replans on map change and deviation,
+  faces the target, sends ``stop``).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.planning.config import PlanningSettings
+from services.planning.exploration import Explorer
+from services.planning.maps import load_occupancy
+from services.planning.navigation import Navigator, NavStatus
+from services.planning.occupancy import OccupancyError, OccupancyMap
+from services.planning.planner import PlanningFailure, plan
+from services.planning.render import encode_png, topdown_image
+from shared import geometry, keys
+from shared.log import setup_logging
+from shared.messages import (
+    ErrorCode,
+    ExploreCommand,
+    ExploreStatus,
+    ImageReply,
+    ImageRequest,
+    MapUpdated,
+    PlannedPath,
+    PlanRequest,
+    Progress,
+    RgbdFrame,
+    RobotState,
+    VelocityCommand,
+    now_ns,
+)
+from shared.runtime import Service, ServiceError
+from shared.settings import CommonSettings
+
+log = logging.getLogger("gsm.planning")
+
+
+@dataclass
+class _MapEntry:
+    occupancy: OccupancyMap | None = None
+    dirty: bool = True
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    last_path: np.ndarray | None = None
+    last_target: list[float] | None = None
+    last_goal: np.ndarray | None = None
+
+
+class PlanningNode:
+    """The planning service (see the module docstring)."""
+
+    def __init__(self, settings: PlanningSettings | None = None, common: CommonSettings | None = None):
+        self.settings = settings or PlanningSettings()
+        self.common = common or CommonSettings()
+        self.maps_dir = Path(self.settings.maps_dir) if self.settings.maps_dir else self.common.data_dir / "maps"
+        self.robot_id = keys.check_chunk(self.common.robot_id, "robot_id")
+        self.service = Service("planning", self.common)
+        self._maps: dict[str, _MapEntry] = collections.defaultdict(_MapEntry)
+        self._maps_lock = threading.Lock()
+        self._cv = threading.Condition()
+        self._state: RobotState | None = None
+        self._frames: collections.deque[RgbdFrame] = collections.deque(maxlen=4)
+        self._loop: threading.Thread | None = None
+        self._loop_stop = threading.Event()
+        self._loop_kind: str | None = None
+        self.explorer: Explorer | None = None
+        self.navigator: Navigator | None = None
+        self._explore_status = ExploreStatus(robot_id=self.robot_id, running=False, steps=0)
+        self._pub_cmd = None
+        self._pub_progress = None
+
+    # ------------------------------------------------------------------------------ maps
+    def _entry(self, map_id: str) -> _MapEntry:
+        try:
+            keys.check_chunk(map_id, "map_id")
+        except ValueError as exc:
+            raise ServiceError(ErrorCode.bad_request, str(exc)) from None
+        with self._maps_lock:
+            return self._maps[map_id]
+
+    def occupancy(self, map_id: str) -> OccupancyMap:
+        """The map's occupancy, brought up to date if the map changed (typed errors otherwise)."""
+        from shared.mapdir import MapDirError
+
+        e = self._entry(map_id)
+        path = self.maps_dir / map_id
+        with e.lock:
+            if e.occupancy is not None and not e.dirty:
+                return e.occupancy
+            if not (path / "meta.json").is_file():
+                raise ServiceError(ErrorCode.not_found, f"no map {map_id!r} in {self.maps_dir}")
+            try:
+                e.occupancy = load_occupancy(path, self.settings.occupancy)
+            except MapDirError as exc:
+                raise ServiceError(ErrorCode.not_found, str(exc)) from None
+            except OccupancyError as exc:
+                raise ServiceError(ErrorCode.not_ready, str(exc)) from None
+            e.dirty = False
+            return e.occupancy
+
+    def _on_updated(self, msg: MapUpdated) -> None:
+        with self._maps_lock:
+            if msg.map_id in self._maps:
+                self._maps[msg.map_id].dirty = True
+
+    # ------------------------------------------------------------------------------ planning
+    def _on_plan(self, req: PlanRequest, ctx: Any) -> PlannedPath:
+        t0 = time.perf_counter()
+        om = self.occupancy(req.map_id)
+        L = om.layers()
+        st, oc, pc = self.settings, self.settings.occupancy, self.settings.planner
+        goal = list(req.goal)
+        vis = om.visibility(goal, pc.camera_height, None, pc.object_radius) if req.goal_is_object else None
+        e = self._entry(req.map_id)
+        try:
+            p = plan(L.grid, L.occupied, L.traversable(pc.unknown_is_traversable), req.start, goal,
+                     goal_is_object=req.goal_is_object, config=pc, inflation_radius=oc.inflation_radius,
+                     robot_radius=oc.robot_radius, success_radius=req.success_radius_m, unknown=L.unknown,
+                     speed=L.speed(pc, oc.inflation_radius) if pc.travel_time else None, visibility=vis)
+        except PlanningFailure as exc:
+            if exc.code == "bad_request":
+                raise ServiceError(ErrorCode.bad_request, exc.reason) from None
+            e.last_path, e.last_target, e.last_goal = None, goal, None
+            self.service.counters.inc("plan.unreachable")
+            return PlannedPath(request_id=req.request_id, map_id=req.map_id, reachable=False,
+                               reason=f"{exc.code}: {exc.reason}", planning_ms=(time.perf_counter() - t0) * 1e3)
+        e.last_path, e.last_target, e.last_goal = p.waypoints, goal, p.goal_xy
+        self.service.counters.inc("plan.reachable")
+        if st.drive_on_plan:
+            self.start_navigation(req.map_id, goal, req.goal_is_object, req.success_radius_m)
+        return PlannedPath(request_id=req.request_id, map_id=req.map_id, reachable=True,
+                           waypoints=[[float(x), float(y)] for x, y in p.waypoints],
+                           final_yaw_rad=p.final_yaw, length_m=float(p.length_m),
+                           planning_ms=(time.perf_counter() - t0) * 1e3)
+
+    def _on_image(self, req: ImageRequest, ctx: Any) -> ImageReply:
+        if req.kind == "scores":
+            raise ServiceError(ErrorCode.bad_request, "planning draws 'topdown' and 'occupancy' pictures; 'scores' "
+                                                      "come from the localization service")
+        robot = self._robot_pose()
+        ex = self.explorer
+        if ex is not None and req.map_id == self.common.map_id and ex.map.grid is not None:
+            img = ex.image(robot)
+        else:
+            om = self.occupancy(req.map_id)
+            L = om.layers()
+            e = self._entry(req.map_id)
+            show = req.kind == "topdown"
+            img = topdown_image(L.grid, L.state, L.inflated, path_xy=e.last_path if show else None,
+                                robot=robot if show else None, target_xyz=e.last_target if show else None,
+                                goal_xy=e.last_goal if show else None, max_px=self.settings.image_max_px)
+        return ImageReply(png=encode_png(img), width=int(img.shape[1]), height=int(img.shape[0]))
+
+    # ------------------------------------------------------------------------------ robot input
+    def _on_state(self, msg: RobotState) -> None:
+        if msg.robot_id != self.robot_id:
+            return
+        with self._cv:
+            self._state = msg
+            self._cv.notify_all()
+
+    def _on_frame(self, msg: RgbdFrame) -> None:
+        if msg.robot_id != self.robot_id:
+            return
+        with self._cv:
+            self._frames.append(msg)
+            self._cv.notify_all()
+
+    def _robot_pose(self) -> tuple[float, float, float] | None:
+        s = self._state
+        if s is None:
+            return None
+        p = s.world_from_base
+        return (float(p.position[0]), float(p.position[1]), geometry.yaw_from_quat_xyzw(p.orientation))
+
+    def _next_observation(self, after_step: int | None, after_stamp: int | None) -> tuple[RobotState, RgbdFrame | None] | None:
+        """The robot's state after the last command (a higher step count, or a newer stamp after
+        ``step_timeout_s``) and the frame published with it (or the newest one)."""
+        deadline = time.monotonic() + self.settings.step_timeout_s
+        with self._cv:
+            while not self._loop_stop.is_set():
+                s = self._state
+                if s is not None and (after_step is None or s.step > after_step):
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    if s is not None and (after_stamp is None or s.stamp_ns > after_stamp):
+                        break
+                    return None
+                self._cv.wait(min(left, 0.2))
+            else:
+                return None
+            frame = next((f for f in reversed(self._frames) if f.stamp_ns == s.stamp_ns), None)
+            if frame is None and self._frames:
+                frame = self._frames[-1]
+            return s, frame
+
+    def _send(self, linear: float, angular: float, pitch: float, stop: bool = False) -> None:
+        dt = self.settings.controller.step_s
+        self._pub_cmd.put(VelocityCommand(stamp_ns=now_ns(), robot_id=self.robot_id, linear_mps=linear / dt,
+                                          angular_radps=angular / dt, camera_pitch_radps=pitch / dt, duration_s=dt,
+                                          stop=stop))
+
+    # ------------------------------------------------------------------------------ exploration
+    def _on_explore(self, cmd: ExploreCommand, ctx: Any) -> ExploreStatus:
+        if cmd.robot_id != self.robot_id:
+            raise ServiceError(ErrorCode.bad_request, f"this planner drives {self.robot_id}, not {cmd.robot_id}")
+        if cmd.action == "start":
+            if self._loop is not None and self._loop.is_alive():
+                if self._loop_kind != "explore":
+                    raise ServiceError(ErrorCode.unavailable, f"the robot is busy ({self._loop_kind})")
+            else:
+                st = self.settings
+                ex_cfg = st.exploration.model_copy(update={"budget_steps": cmd.budget_steps})
+                self.explorer = Explorer(OccupancyMap(st.occupancy), ex_cfg, st.controller, st.planner)
+                self._start_loop("explore", self._explore_loop)
+        elif cmd.action == "stop":
+            self._stop_loop("stopped")
+        return self.explore_status()
+
+    def explore_status(self) -> ExploreStatus:
+        ex = self.explorer
+        if ex is None:
+            return ExploreStatus(robot_id=self.robot_id, running=False, steps=0)
+        running = self._loop is not None and self._loop.is_alive() and self._loop_kind == "explore" and ex.running
+        seen = 0.0
+        if ex.map.grid is not None:
+            seen = float(ex.map.layers().free.sum() * ex.map.config.cell_size**2)
+        return ExploreStatus(robot_id=self.robot_id, running=running, steps=ex.steps, coverage_m2=seen,
+                             frontiers=ex.num_frontiers, done_reason=None if running else (ex.done_reason or None))
+
+    def _explore_loop(self) -> None:
+        ex = self.explorer
+        assert ex is not None
+        last_step = last_stamp = None
+        waited = 0
+        while not self._loop_stop.is_set() and ex.running:
+            obs = self._next_observation(last_step, last_stamp)
+            if obs is None:
+                waited += 1
+                if waited * self.settings.step_timeout_s > 30.0:
+                    ex.stop("no robot state")
+                    break
+                continue
+            waited = 0
+            s, f = obs
+            x, y, yaw = self._xyyaw(s)
+            if f is not None:
+                res = ex.step(x, y, yaw, s.camera_pitch_rad, f.depth_m(), f.intrinsics.K_matrix(),
+                              f.world_from_camera.matrix())
+            else:
+                res = ex.step(x, y, yaw, s.camera_pitch_rad)
+            last_step, last_stamp = s.step, s.stamp_ns
+            if not res.running:
+                break
+            c = res.command
+            self._send(c.linear, c.angular, c.pitch)
+            if ex.steps % 10 == 0:
+                self._progress("exploration", min(1.0, ex.steps / max(1, ex.config.budget_steps)),
+                               f"{ex.steps} steps, {ex.num_frontiers} frontiers")
+        self._progress("exploration", 1.0, f"done: {ex.done_reason}")
+
+    @staticmethod
+    def _xyyaw(s: RobotState) -> tuple[float, float, float]:
+        p = s.world_from_base
+        return float(p.position[0]), float(p.position[1]), geometry.yaw_from_quat_xyzw(p.orientation)
+
+    # ------------------------------------------------------------------------------ navigation
+    def start_navigation(self, map_id: str, goal: list[float], goal_is_object: bool = True,
+                         success_radius: float | None = None) -> None:
+        """Drive the robot to ``goal`` on map ``map_id`` (the driving loop runs on its own thread)."""
+        self._stop_loop("replaced by a new goal")
+        st = self.settings
+        nav = Navigator(st.planner, st.controller, st.navigation, st.occupancy)
+        nav.set_goal(goal, goal_is_object, success_radius)
+        self.navigator = nav
+        self._start_loop("navigate", lambda: self._navigate_loop(map_id))
+
+    def _navigate_loop(self, map_id: str) -> None:
+        nav = self.navigator
+        assert nav is not None
+        last_step = last_stamp = None
+        while not self._loop_stop.is_set() and nav.status == NavStatus.driving:
+            obs = self._next_observation(last_step, last_stamp)
+            if obs is None:
+                continue
+            s, _ = obs
+            try:
+                om = self.occupancy(map_id)
+            except ServiceError as exc:
+                nav.cancel(exc.reason)
+                break
+            x, y, yaw = self._xyyaw(s)
+            pc = self.settings.planner
+            goal = nav.goal
+            nav.visibility = om.visibility(goal, pc.camera_height, None, pc.object_radius) if goal is not None else None
+            res = nav.step(x, y, yaw, om.layers(), collided=s.collided)
+            last_step, last_stamp = s.step, s.stamp_ns
+            c = res.command
+            if res.status == NavStatus.arrived:
+                self._send(0.0, 0.0, 0.0, stop=True)
+                break
+            if res.status == NavStatus.failed:
+                log.warning("navigation failed", extra={"reason": res.reason})
+                break
+            self._send(c.linear, c.angular, c.pitch)
+
+    # ------------------------------------------------------------------------------ loops
+    def _start_loop(self, kind: str, target: Any) -> None:
+        self._loop_stop.clear()
+        self._loop_kind = kind
+        self._loop = threading.Thread(target=self._run_loop, args=(target,), name=f"planning-{kind}", daemon=True)
+        self._loop.start()
+
+    def _run_loop(self, target: Any) -> None:
+        try:
+            target()
+        except Exception:  # noqa: BLE001 - a failed loop stops the robot, the service keeps serving
+            log.exception("driving loop failed")
+            if self.explorer is not None and self._loop_kind == "explore":
+                self.explorer.stop("internal error")
+
+    def _stop_loop(self, reason: str) -> None:
+        if self._loop is None:
+            return
+        self._loop_stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        self._loop.join(timeout=10.0)
+        if self._loop_kind == "explore" and self.explorer is not None:
+            self.explorer.stop(reason)
+        if self._loop_kind == "navigate" and self.navigator is not None:
+            self.navigator.cancel(reason)
+        self._loop = None
+
+    def _progress(self, stage: str, fraction: float, message: str) -> None:
+        if self._pub_progress is None:
+            return
+        try:
+            self._pub_progress.put(Progress(service="planning", map_id=self.common.map_id, stage=stage,
+                                            fraction=float(min(max(fraction, 0.0), 1.0)), message=message[:500],
+                                            stamp_ns=now_ns()))
+        except Exception:  # noqa: BLE001 - progress is best effort
+            log.debug("progress publish failed", exc_info=True)
+
+    # ------------------------------------------------------------------------------ lifecycle
+    def start(self) -> "PlanningNode":
+        svc = self.service.open()
+        rid = self.robot_id
+        self._pub_cmd = svc.publisher(keys.key("robot.cmd_vel", robot_id=rid), VelocityCommand)
+        self._pub_progress = svc.publisher(keys.key("map.progress", map_id=keys.check_chunk(self.common.map_id)),
+                                           Progress, block=False)
+        svc.subscribe(keys.key("robot.state", robot_id=rid), RobotState, self._on_state, queue_size=4, name="state")
+        svc.subscribe(keys.key("robot.rgbd", robot_id=rid), RgbdFrame, self._on_frame, queue_size=2, name="rgbd")
+        svc.subscribe(keys.key("map.updated", map_id="*"), MapUpdated, self._on_updated, queue_size=16, name="updated")
+        svc.queryable(keys.key("map.plan", map_id="*"), PlanRequest, self._on_plan, workers=1, name="plan")
+        svc.queryable(keys.key("map.image", map_id="*"), ImageRequest, self._on_image, workers=1, name="image")
+        svc.queryable(keys.key("robot.explore", robot_id=rid), ExploreCommand, self._on_explore, workers=1,
+                      name="explore")
+        svc.add_health_detail(self._detail)
+        svc.on_stop(lambda: self._stop_loop("shutting down"))
+        svc.ready()
+        return self
+
+    def _detail(self) -> dict[str, Any]:
+        st = self.explore_status()
+        d = {"maps_dir": str(self.maps_dir), "maps_cached": sorted(self._maps), "driving": self._loop_kind
+             if self._loop is not None and self._loop.is_alive() else None, "explore_steps": st.steps}
+        if self.navigator is not None:
+            d["navigation"] = {"status": self.navigator.status.value, "reason": self.navigator.reason,
+                               "steps": self.navigator.steps}
+        return d
+
+    def close(self) -> None:
+        self.service.shutdown()
+
+
+def main() -> int:
+    """``gsm node planning``: serve until SIGTERM / SIGINT."""
+    common = CommonSettings()
+    setup_logging(common.log_level, common.log_format, service="planning")
+    node = PlanningNode(PlanningSettings(), common)
+    node.start()
+    return node.service.run()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
+

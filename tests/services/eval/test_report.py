@@ -1,0 +1,49 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from services.eval.report import EpisodeResult, bootstrap_ci, summarize, write_report
+
+
+def ep(method, i, success, spl, cat="chair", err=0.2):
+    return EpisodeResult(method=method, episode_id=str(i), scene_id="s", category=cat, success=success, spl=spl,
+                         soft_spl=spl, distance_to_goal_m=0.5 if success else 3.0, num_steps=100, path_length_m=5,
+                         geodesic_m=4, loc_position_error_m=err, loc_rotation_error_deg=5.0, correct_instance=success,
+                         localize_ms=800.0, timings_ms={"localize": 800.0})
+
+
+def test_bootstrap_ci_brackets_the_mean():
+    v = np.random.default_rng(1).normal(3.0, 1.0, 200)
+    est, lo, hi = bootstrap_ci(v)
+    assert lo < est < hi and abs(est - 3.0) < 0.2 and hi - lo < 0.5
+    assert math.isnan(bootstrap_ci([math.nan])[0])
+    assert bootstrap_ci([2.0]) == (2.0, 2.0, 2.0)
+
+
+def test_summary_by_method_and_category():
+    rs = [ep("a", i, 1.0, 0.8, "chair" if i % 2 else "bed") for i in range(10)] + [ep("b", i, 0.0, 0.0) for i in range(5)]
+    s = summarize(rs)
+    assert s["a"]["overall"]["success"]["value"] == 1.0 and s["a"]["overall"]["spl"]["value"] == pytest.approx(0.8)
+    assert set(s["a"]["per_category"]) == {"bed", "chair"} and s["b"]["n"] == 5
+    assert s["a"]["overall"]["localize_ms"]["value"] == 800.0
+
+
+def test_inconsistent_episodes_rejected():
+    with pytest.raises(ValueError, match="SPL"):
+        summarize([ep("a", 0, 0.0, 0.5)])
+    with pytest.raises(ValueError, match="success"):
+        summarize([ep("a", 0, 0.5, 0.1)])
+
+
+def test_report_files(tmp_path):
+    rs = [ep("ours", i, float(i % 3 != 0), 0.6 * float(i % 3 != 0)) for i in range(9)] + [ep("peer", i, 0.0, 0.0) for i in range(9)]
+    write_report(rs, tmp_path, order=["ours", "peer"])
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["summary"]["ours"]["overall"]["success"]["value"] == pytest.approx(6 / 9)
+    md = (tmp_path / "report.md").read_text()
+    assert md.index("| ours |") < md.index("| peer |")
+    for png in ("sr_spl.png", "errors.png"):
+        assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 18

@@ -1,0 +1,84 @@
+"""The lifting worker and its node on a loopback Zenoh peer pair."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.lifting.config import LiftingSettings
+from services.lifting.errors import FieldNotFoundError
+from services.lifting.worker import LiftingWorker
+
+CFG = LiftingSettings(render_long_side=32, min_weight=0.02)
+
+
+def test_worker_lifts_scores_and_coalesces(tmp_path, oracle, map_kit):
+    md, g, label = map_kit.make_map(tmp_path / "maps" / "home1", n_keyframes=2)
+    seen = []
+    w = LiftingWorker(tmp_path / "maps", encoder=oracle, settings=CFG, progress=lambda m, f, s: seen.append((m, f)))
+    with pytest.raises(FieldNotFoundError):
+        w.score("home1", "chair")
+    rep = w.map_updated("home1")
+    assert rep.keyframes_lifted == 2 and seen[-1] == ("home1", 1.0)
+    s, enc = w.score("home1", "chair")
+    assert s.shape == (len(g),) and "oracle" in enc
+    ids = g.ids[[0, 5]]
+    s2, _ = w.score("home1", "chair", ids)
+    assert np.allclose(s2, s[[0, 5]])
+    # a concurrent update while lifting: coalesced into one more pass by the running thread
+    lock = w._lock("home1")
+    lock.acquire()
+    assert w.map_updated("home1") is None and "home1" in w._pending
+    lock.release()
+    with pytest.raises(Exception):
+        w.map_path("../etc")
+
+
+def test_node_answers_score_and_lifts_on_update(tmp_path, oracle, map_kit, port):
+    zenoh = pytest.importorskip("zenoh")
+    from services.lifting.node import LiftingNode
+    from shared import keys
+    from shared.messages import ErrorCode, MapUpdated, Progress, ScoreReply, ScoreRequest
+    from shared.runtime import RemoteError, Service
+    from shared.settings import CommonSettings
+
+    md, g, _ = map_kit.make_map(tmp_path / "maps" / "home2", n_keyframes=2)
+    ep = f"tcp/127.0.0.1:{port}"
+    node = LiftingNode(LiftingSettings(render_long_side=32, min_weight=0.02, maps_dir=tmp_path / "maps"),
+                       CommonSettings(zenoh_listen=[ep]), encoder=oracle)
+    node.start()
+    try:
+        with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
+            deadline = time.monotonic() + 10
+            while not cli.alive("lifting") and time.monotonic() < deadline:
+                time.sleep(0.1)
+            key = keys.key("map.score", map_id="home2")
+            with pytest.raises(RemoteError) as ei:
+                cli.query(key, ScoreRequest(map_id="home2", query="chair"), ScoreReply, timeout=10)
+            assert ei.value.reply.code == ErrorCode.not_ready
+            progress = []
+            done = threading.Event()
+
+            def on_prog(p: Progress) -> None:
+                progress.append(p)
+                if p.fraction >= 1.0:
+                    done.set()
+
+            cli.subscribe(keys.key("map.progress", map_id="home2"), Progress, on_prog)
+            time.sleep(0.5)
+            pub = cli.publisher(keys.key("map.updated", map_id="home2"), MapUpdated)
+            pub.put(MapUpdated(map_id="home2", stamp_ns=1, n_gaussians=len(g), n_keyframes=2, new_keyframes=[0, 1]))
+            assert done.wait(60), "no final progress message"
+            assert all(p.service == "lifting" and p.stage == "lifting" for p in progress)
+            reply = cli.query(key, ScoreRequest(map_id="home2", query="couch"), ScoreReply, timeout=10)
+            assert reply.scores.shape == (len(g),) and reply.scores.dtype == np.float32
+            with pytest.raises(RemoteError) as ei:
+                cli.query(key, ScoreRequest(map_id="home2", query="giraffe"), ScoreReply, timeout=10)
+            assert ei.value.reply.code == ErrorCode.unknown_category
+            with pytest.raises(RemoteError) as ei:
+                cli.query(key, ScoreRequest(map_id="home2", query="chair", gaussian_ids=np.array([-5])),
+                          ScoreReply, timeout=10)
+            assert ei.value.reply.code == ErrorCode.bad_request
+    finally:
+        node.service.shutdown()

@@ -1,0 +1,40 @@
+"""`gsm up`: services as their own processes on loopback, shown alive, stopped cleanly on Ctrl-C."""
+
+import signal
+import subprocess
+import time
+
+import httpx
+
+
+def test_up_starts_shows_alive_and_stops_on_ctrl_c(spawn, ports, tmp_path):
+    base, http = ports(2)
+    p = spawn("-m", "services.cli", "up", "--services", "gateway", "--base-port", str(base),
+              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+              env={"GSM_DATA_DIR": str(tmp_path), "GSM_GATEWAY_PORT": str(http), "GSM_LOG_FORMAT": "text"})
+    lines = []
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        line = p.stdout.readline()
+        lines.append(line)
+        if line.startswith("alive:") and "gateway" in line:
+            break
+    assert any("alive: gateway" in l for l in lines), "".join(lines)
+    assert httpx.get(f"http://127.0.0.1:{http}/healthz", timeout=5).json() == {"status": "ok"}
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0, out
+    assert "stopped: gateway exit 0" in out
+    with_key = httpx.Client(timeout=1)
+    try:
+        with_key.get(f"http://127.0.0.1:{http}/healthz")
+        raise AssertionError("gateway still serving after gsm up stopped")
+    except httpx.ConnectError:
+        pass
+
+
+def test_up_refuses_unknown_service(spawn):
+    p = spawn("-m", "services.cli", "up", "--services", "teleporter", stdout=subprocess.PIPE,
+              stderr=subprocess.PIPE, text=True)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 2 and "no node for teleporter" in err
