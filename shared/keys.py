@@ -38,6 +38,8 @@ KEYS: dict[str, KeySpec] = {
                 "the base pose and camera pitch after every step"),
         KeySpec("robot.cmd_vel", "robot/{robot_id}/cmd_vel", "publish", "VelocityCommand", None, "planning",
                 "velocity commands the robot obeys"),
+        KeySpec("robot.navigate", "robot/{robot_id}/navigate", "query", "NavigateCommand", "NavigateStatus",
+                "planning", "drive to a goal (go / cancel / status); the driving loop replans as the map grows"),
         KeySpec("robot.explore", "robot/{robot_id}/explore", "query", "ExploreCommand", "ExploreStatus", "planning",
                 "start / stop / status of frontier exploration"),
         KeySpec("maps.list", "maps", "query", "Empty", "MapList", "mapping", "every map this deployment holds"),
@@ -57,8 +59,9 @@ KEYS: dict[str, KeySpec] = {
                 "localize a goal image (any live replica answers)"),
         KeySpec("map.plan", "map/{map_id}/plan", "query", "PlanRequest", "PlannedPath", "planning",
                 "a collision-free path on the map's occupancy"),
-        KeySpec("map.image", "map/{map_id}/image", "query", "ImageRequest", "ImageReply", "planning / localization",
-                "top-down PNG of occupancy, path and scores"),
+        KeySpec("map.image", "map/{map_id}/image/{kind}", "query", "ImageRequest", "ImageReply",
+                "planning (topdown, occupancy) / localization (scores)",
+                "PNG pictures of a map; the kind chunk routes to the service that draws it"),
         KeySpec("service.health", "service/{service}/{instance}/health", "query", "Empty", "HealthStatus", "every service",
                 "health and counters of one service instance"),
         KeySpec("service.alive", "alive/{service}/{instance}", "liveliness", "", None, "every service",
@@ -66,7 +69,7 @@ KEYS: dict[str, KeySpec] = {
     ]
 }
 
-_FIELDS = ("robot_id", "map_id", "service", "instance")
+_FIELDS = ("robot_id", "map_id", "service", "instance", "kind")
 
 
 def check_chunk(value: str, what: str = "id") -> str:

@@ -363,6 +363,7 @@ class PlanRequest(Message):
     start: Vec2
     goal: Vec3
     goal_is_object: bool = True
+    target_extent: Vec3 | None = Field(None, description="object size (m) along world x, y, z, if known")
     success_radius_m: float = Field(1.0, gt=0, le=10)
 
 
@@ -375,6 +376,37 @@ class PlannedPath(Message):
     final_yaw_rad: float | None = None
     length_m: float = Field(0.0, ge=0)
     planning_ms: float = Field(0.0, ge=0)
+
+
+class NavigateCommand(Message):
+    """Drive a robot to a goal on a map (``go``), stop it (``cancel``), or ask how it goes (``status``)."""
+
+    robot_id: str = Field("robot0", max_length=64)
+    map_id: str = Field(max_length=128)
+    action: Literal["go", "cancel", "status"]
+    request_id: str | None = Field(None, max_length=64)
+    goal: Vec3 | None = None
+    goal_is_object: bool = True
+    target_extent: Vec3 | None = None
+    success_radius_m: float = Field(1.0, gt=0, le=10)
+    max_steps: int = Field(500, gt=0, le=100000)
+
+    @model_validator(mode="after")
+    def _goal_for_go(self) -> "NavigateCommand":
+        if self.action == "go" and self.goal is None:
+            raise ValueError("action go needs a goal")
+        return self
+
+
+class NavigateStatus(Message):
+    robot_id: str
+    map_id: str | None = None
+    request_id: str | None = None
+    state: Literal["idle", "driving", "arrived", "stopped", "failed"]
+    steps: int = Field(0, ge=0)
+    path_length_m: float = Field(0.0, ge=0, description="distance driven so far")
+    remaining_m: float | None = Field(None, description="planned distance still to go")
+    reason: str | None = None
 
 
 class ExploreCommand(Message):

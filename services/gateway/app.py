@@ -205,8 +205,8 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         responses={200: {"content": {"image/png": {}}}, **ERRORS},
     )
     def map_image(map_id: MapIdPath, kind: Annotated[str, PathParam(pattern="^(topdown|scores|occupancy)$")]) -> Response:
-        img: ImageReply = call(keys.key("map.image", map_id=map_id), ImageRequest(map_id=map_id, kind=kind),
-                               ImageReply, settings.query_timeout_s, "planning")
+        img: ImageReply = call(keys.key("map.image", map_id=map_id, kind=kind), ImageRequest(map_id=map_id, kind=kind),
+                               ImageReply, settings.query_timeout_s, "localization" if kind == "scores" else "planning")
         return Response(img.png, media_type="image/png")
 
     # ----------------------------------------------------------------------------------- goals
@@ -245,10 +245,12 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         if robot_pose is None:
             path_error = ErrorBody(code="no_robot_pose", reason=f"no pose given and none known for {robot_id}")
         else:
+            region = next((c for c in est.candidates if c.region_id == est.region_id), None)
             try:
                 path = call(keys.key("map.plan", map_id=map_id),
                             PlanRequest(request_id=request_id, map_id=map_id, start=robot_pose.position[:2],
-                                        goal=est.target_position, goal_is_object=True),
+                                        goal=est.target_position, goal_is_object=True,
+                                        target_extent=region.extent if region is not None else None),
                             PlannedPath, settings.plan_timeout_s, "planning")
             except ApiError as exc:
                 path_error = ErrorBody(code=exc.code, reason=exc.reason)

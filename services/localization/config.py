@@ -85,6 +85,10 @@ class ScorerConfig(_Section):
     colour_freqs: int = Field(6, ge=0, description="6DGS: 6")
     hidden: int = Field(128, ge=8, description="ray MLP width (6DGS: 512)")
     dim: int = Field(128, ge=8, description="attention dimension (6DGS: 384)")
+    feature_dim: int = Field(64, ge=4, description="PCA dimension of the backbone's patch tokens")
+    ray_features: bool = Field(True, description="rays carry their Gaussian's lifted token feature and the logits "
+                                                 "get a token-cosine prior (beyond the reference)")
+    prior_init: float = Field(8.0, gt=0, description="initial weight of the token-cosine prior in the logits")
     patch_pe_freqs: int = Field(4, ge=0, description="2-D positional encoding of the patch grid")
     patch_colour: bool = Field(True, description="add each patch's mean colour (encoded like the ray colours) to "
                                                  "its query: the same signal the rays carry, beyond the reference")

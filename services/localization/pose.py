@@ -20,7 +20,7 @@ import torch
 
 from services.localization.errors import DegenerateRaysError, InvalidInputError
 from services.localization.rays import RaySet, project_to_camera, triangulate_robust
-from services.localization.scorer import RayImageScorer
+from services.localization.scorer import Keys, Queries, RayImageScorer
 from shared.geometry import look_at, make_se3
 
 
@@ -32,22 +32,26 @@ class ScoredRays:
 
 
 @torch.no_grad()
-def encode_keys(net: RayImageScorer, rays: RaySet, chunk: int = 65536) -> torch.Tensor:
-    out = []
+def encode_keys(net: RayImageScorer, rays: RaySet, gaussian_features: np.ndarray | None, chunk: int = 65536) -> Keys:
+    ks, fs = [], []
     for s in range(0, len(rays), chunk):
         r = rays.subset(slice(s, s + chunk))
-        out.append(net.encode_rays(torch.from_numpy(r.origins), torch.from_numpy(r.directions),
-                                   torch.from_numpy(r.colours)))
-    return torch.cat(out) if out else torch.zeros((0, net.cfg.dim))
+        f = None if gaussian_features is None else torch.from_numpy(gaussian_features[r.gaussian_ids])
+        kk = net.encode_rays(torch.from_numpy(r.origins), torch.from_numpy(r.directions), torch.from_numpy(r.colours), f)
+        ks.append(kk.k)
+        fs.append(kk.f)
+    if not ks:
+        return Keys(torch.zeros((0, net.cfg.dim)), None)
+    return Keys(torch.cat(ks), None if fs[0] is None else torch.cat(fs))
 
 
 @torch.no_grad()
-def score_rays(net: RayImageScorer, q: torch.Tensor, rays: RaySet, keep_attention: bool = False,
-               keys: torch.Tensor | None = None) -> ScoredRays:
-    """Scores of ``rays`` for the image queries ``q[1, P, D]`` (softmax over exactly these rays)."""
+def score_rays(net: RayImageScorer, q: Queries, rays: RaySet, gaussian_features: np.ndarray | None = None,
+               keep_attention: bool = False, keys: Keys | None = None) -> ScoredRays:
+    """Scores of ``rays`` for the image queries ``q`` (batch of 1; softmax over exactly these rays)."""
     if len(rays) == 0:
         raise DegenerateRaysError("no rays to score")
-    k = encode_keys(net, rays) if keys is None else keys
+    k = encode_keys(net, rays, gaussian_features) if keys is None else keys
     att = net.attention(q, k)[0]  # [P, R]
     scores = att.sum(0).numpy().astype(np.float64)
     return ScoredRays(rays, scores, att.numpy() if keep_attention else None)

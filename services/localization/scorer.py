@@ -1,26 +1,35 @@
 """The ray / image cross-attention scorer (6DGS architecture, paper §3.4), in torch.
 
-* Ray encoder: positional encoding (sin/cos at ``2^k pi``, plus the raw value) of the origin
+* Ray encoder: positional encoding (the raw value, then sin/cos at ``2^k pi``) of the origin
   (normalised by the map's centre and scale), the direction and the colour, then an MLP with a skip
   connection (the input is concatenated again half way) -> ``dim``-D keys.
-* Image side: patch tokens of a frozen backbone (the encoder interface's ``patch_features``), each
-  projected to ``dim`` and added to an MLP of a 2-D positional encoding of the patch's *bearing*
-  ``((u - cx) / fx, (v - cy) / fy)`` (so goal images of another field of view line up) -> queries.
+* Image side: patch tokens of a frozen backbone (the encoder interface's ``patch_features``),
+  projected by a fixed PCA to ``feature_dim`` and L2-normalised, then a linear map to ``dim`` plus an
+  MLP of a 2-D positional encoding of the patch's *bearing* ``((u - cx) / fx, (v - cy) / fy)`` (so
+  goal images of another field of view line up) and of the patch's mean colour -> queries.
 * Single-head attention, softmax over the rays of ``q k^T / sqrt(dim)``: each patch distributes one
-  unit of attention over the rays; a ray's score is the sum over patches (so scores sum to the number of
-  patches, the scale of the 6DGS target).
-* Up head: from the mean of the queries, the world's up direction expressed in the camera frame (unit
-  3-vector; for an upright camera it is ``(0, -1, 0)``). It is image-predictable and the same in every
-  map, so it pre-trains across homes; with the view direction it fixes the camera roll.
+  unit of attention over the rays; a ray's score is the sum over patches (so scores sum to the number
+  of patches, the scale of the 6DGS target).
+* Beyond the reference (``cfg.ray_features``): each ray also carries its Gaussian's *token feature*,
+  the average PCA'd patch token of the keyframe pixels it projects to (lifted once per map, see
+  :func:`services.localization.train.lift_token_features`). It enters the ray MLP, and a learnable
+  multiple of the cosine between a patch's and a ray's token features is added to the attention
+  logits: a matching prior that holds from the first step and across viewpoints, which the 6DGS
+  inputs (position, direction, colour) alone have to learn per map.
+* Up head: from the mean of the queries, the world's up direction in the camera frame (unit
+  3-vector; an upright camera sees ``(0, -1, 0)``): image-predictable and the same in every map, so it
+  pre-trains across homes; with the view direction it fixes the camera roll.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from services.localization.config import ScorerConfig
 
@@ -39,43 +48,56 @@ def pe_dim(d: int, n_freqs: int) -> int:
     return d * (2 * n_freqs + 1) if n_freqs > 0 else d
 
 
+class Keys(NamedTuple):
+    k: torch.Tensor  # [R, dim]
+    f: torch.Tensor | None  # [R, feature_dim] unit token features (or None)
+
+
+class Queries(NamedTuple):
+    q: torch.Tensor  # [B, P, dim]
+    f: torch.Tensor  # [B, P, feature_dim] unit PCA'd tokens
+
+
 class RayEncoder(nn.Module):
     def __init__(self, cfg: ScorerConfig):
         super().__init__()
         self.cfg = cfg
         din = pe_dim(3, cfg.origin_freqs) + pe_dim(3, cfg.direction_freqs) + pe_dim(3, cfg.colour_freqs)
+        if cfg.ray_features:
+            din += cfg.feature_dim
         h = cfg.hidden
         self.l1 = nn.Linear(din, h)
         self.l2 = nn.Linear(h, h)
         self.l3 = nn.Linear(h + din, h)
         self.l4 = nn.Linear(h, cfg.dim)
-        self.act = nn.ReLU()
         self.in_dim = din
 
-    def forward(self, origins_n: torch.Tensor, dirs: torch.Tensor, colours: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([positional_encoding(origins_n, self.cfg.origin_freqs),
-                       positional_encoding(dirs, self.cfg.direction_freqs),
-                       positional_encoding(colours * 2.0 - 1.0, self.cfg.colour_freqs)], dim=-1)
-        h = self.act(self.l1(x))
-        h = self.act(self.l2(h))
-        h = self.act(self.l3(torch.cat([h, x], dim=-1)))
+    def forward(self, origins_n, dirs, colours, feats=None) -> torch.Tensor:
+        parts = [positional_encoding(origins_n, self.cfg.origin_freqs),
+                 positional_encoding(dirs, self.cfg.direction_freqs),
+                 positional_encoding(colours * 2.0 - 1.0, self.cfg.colour_freqs)]
+        if self.cfg.ray_features:
+            if feats is None:
+                raise ValueError("this scorer reads ray token features; pass feats[R, feature_dim]")
+            parts.append(feats)
+        x = torch.cat(parts, dim=-1)
+        h = F.relu(self.l1(x))
+        h = F.relu(self.l2(h))
+        h = F.relu(self.l3(torch.cat([h, x], dim=-1)))
         return self.l4(h)
 
 
 class PatchEncoder(nn.Module):
-    def __init__(self, cfg: ScorerConfig, token_dim: int):
+    def __init__(self, cfg: ScorerConfig):
         super().__init__()
         self.cfg = cfg
-        self.norm = nn.LayerNorm(token_dim)
-        self.proj = nn.Linear(token_dim, cfg.dim)
-        pdim = pe_dim(2, cfg.patch_pe_freqs)
-        self.pos = nn.Sequential(nn.Linear(pdim, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
+        self.proj = nn.Linear(cfg.feature_dim, cfg.dim)
+        self.pos = nn.Sequential(nn.Linear(pe_dim(2, cfg.patch_pe_freqs), cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
         self.col = nn.Linear(pe_dim(3, cfg.colour_freqs), cfg.dim) if cfg.patch_colour else None
         self.mix = nn.Sequential(nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
 
-    def forward(self, tokens: torch.Tensor, bearings: torch.Tensor, colours: torch.Tensor | None = None) -> torch.Tensor:
-        """``tokens[B, P, C]``, ``bearings[B, P, 2]``, ``colours[B, P, 3]`` -> queries ``[B, P, dim]``."""
-        h = self.proj(self.norm(tokens)) + self.pos(positional_encoding(bearings, self.cfg.patch_pe_freqs))
+    def forward(self, feats, bearings, colours=None) -> torch.Tensor:
+        h = self.proj(feats) + self.pos(positional_encoding(bearings, self.cfg.patch_pe_freqs))
         if self.col is not None:
             if colours is None:
                 raise ValueError("this scorer reads patch colours; pass colours[B, P, 3]")
@@ -91,39 +113,62 @@ class RayImageScorer(nn.Module):
         self.cfg = cfg
         self.token_dim = int(token_dim)
         self.rays = RayEncoder(cfg)
-        self.patches = PatchEncoder(cfg, token_dim)
+        self.patches = PatchEncoder(cfg)
         self.key = nn.Linear(cfg.dim, cfg.dim)
         self.query = nn.Linear(cfg.dim, cfg.dim)
         self.up_head = nn.Sequential(nn.Linear(cfg.dim, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, 3))
+        # softplus(prior_logit) multiplies the token-feature cosine in the logits
+        self.prior_logit = nn.Parameter(torch.tensor(float(np.log(np.expm1(cfg.prior_init)))))
+        # fixed per model: the PCA of the backbone tokens
+        self.register_buffer("token_mean", torch.zeros(self.token_dim))
+        self.register_buffer("token_proj", torch.eye(cfg.feature_dim, self.token_dim))
         # the map normalisation of ray origins (set per map by the fine-tuning)
         self.register_buffer("scene_centre", torch.zeros(3))
         self.register_buffer("scene_scale", torch.ones(()))
 
-    # -- helpers
+    # -- fixed parts
     def set_scene(self, centre: np.ndarray, scale: float) -> None:
         self.scene_centre.copy_(torch.as_tensor(np.asarray(centre, np.float32)))
         self.scene_scale.fill_(float(scale))
 
-    def encode_rays(self, origins: torch.Tensor, dirs: torch.Tensor, colours: torch.Tensor,
-                    centre: torch.Tensor | None = None, scale: torch.Tensor | float | None = None) -> torch.Tensor:
+    def set_token_pca(self, mean: np.ndarray, components: np.ndarray) -> None:
+        self.token_mean.copy_(torch.as_tensor(np.asarray(mean, np.float32)))
+        self.token_proj.copy_(torch.as_tensor(np.asarray(components, np.float32)))
+
+    def project_tokens_np(self, tokens: np.ndarray) -> np.ndarray:
+        """Backbone tokens ``[..., C]`` -> unit PCA features ``[..., feature_dim]`` (numpy)."""
+        m = self.token_mean.numpy()
+        W = self.token_proj.numpy()
+        t = np.asarray(tokens, np.float32)
+        t = t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-8)
+        f = (t - m) @ W.T
+        return (f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), 1e-8)).astype(np.float32)
+
+    # -- encoders
+    def encode_rays(self, origins, dirs, colours, feats=None, centre=None, scale=None) -> Keys:
         c = self.scene_centre if centre is None else centre
         s = self.scene_scale if scale is None else scale
-        return self.key(self.rays((origins - c) / s, dirs, colours))
+        k = self.key(self.rays((origins - c) / s, dirs, colours, feats if self.cfg.ray_features else None))
+        return Keys(k, feats if self.cfg.ray_features else None)
 
-    def encode_image(self, tokens: torch.Tensor, bearings: torch.Tensor, colours: torch.Tensor | None = None) -> torch.Tensor:
-        return self.query(self.patches(tokens, bearings, colours))
+    def encode_image(self, feats, bearings, colours=None) -> Queries:
+        """``feats[B, P, feature_dim]`` (from :meth:`project_tokens_np`), ``bearings[B, P, 2]``,
+        ``colours[B, P, 3]`` -> queries."""
+        return Queries(self.query(self.patches(feats, bearings, colours)), feats)
 
-    def logits(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """``q[B, P, D]``, ``k[R, D]`` (or ``[B, R, D]``) -> ``[B, P, R]``."""
-        kt = k.transpose(-1, -2)
-        return torch.matmul(q, kt) / math.sqrt(self.cfg.dim)
+    def logits(self, q: Queries, k: Keys) -> torch.Tensor:
+        """``[B, P, R]`` attention logits."""
+        out = torch.matmul(q.q, k.k.transpose(-1, -2)) / math.sqrt(self.cfg.dim)
+        if k.f is not None:
+            out = out + F.softplus(self.prior_logit) * torch.matmul(q.f, k.f.transpose(-1, -2))
+        return out
 
-    def attention(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    def attention(self, q: Queries, k: Keys) -> torch.Tensor:
         return torch.softmax(self.logits(q, k), dim=-1)
 
-    def up(self, q: torch.Tensor) -> torch.Tensor:
+    def up(self, q: Queries) -> torch.Tensor:
         """World up in the camera frame ``[B, 3]`` (unit)."""
-        u = self.up_head(q.mean(dim=1))
+        u = self.up_head(q.q.mean(dim=1))
         return u / u.norm(dim=-1, keepdim=True).clamp_min(1e-6)
 
     @staticmethod
@@ -133,7 +178,8 @@ class RayImageScorer(nn.Module):
 
     def describe(self) -> dict:
         return {"config": self.cfg.model_dump(), "token_dim": self.token_dim,
-                "parameters": int(sum(p.numel() for p in self.parameters()))}
+                "parameters": int(sum(p.numel() for p in self.parameters())),
+                "prior_weight": float(F.softplus(self.prior_logit).detach())}
 
 
 def build_scorer(cfg: ScorerConfig, token_dim: int, state: dict | None = None) -> RayImageScorer:

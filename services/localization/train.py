@@ -47,6 +47,7 @@ class TrainView:
     depth: np.ndarray | None
     visible: np.ndarray  # int64 ids of the ray-casting Gaussians the camera sees
     name: str = ""
+    feats: np.ndarray | None = None  # [P, feature_dim] unit PCA'd tokens
 
     @property
     def up_cam(self) -> np.ndarray:
@@ -61,6 +62,55 @@ class MapTrainingData:
     centre: np.ndarray
     scale: float
     name: str = ""
+    gaussian_features: np.ndarray | None = None  # [N, feature_dim] lifted token features (0 = never seen)
+
+
+# -------------------------------------------------------------------------------------- token features
+def fit_token_pca(token_sets: Sequence[np.ndarray], dim: int, seed: int = 0, max_rows: int = 20000
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """PCA (mean [C], components [dim, C]) of backbone tokens (rows L2-normalised first)."""
+    T = np.concatenate([np.asarray(t, np.float32) for t in token_sets])
+    T = T / np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-8)
+    rng = np.random.default_rng(seed)
+    if len(T) > max_rows:
+        T = T[rng.choice(len(T), max_rows, replace=False)]
+    mu = T.mean(0)
+    _, _, Vt = np.linalg.svd(T - mu, full_matrices=False)
+    d = min(dim, Vt.shape[0])
+    comps = np.zeros((dim, T.shape[1]), np.float32)
+    comps[:d] = Vt[:d]
+    return mu.astype(np.float32), comps
+
+
+def project_tokens(tokens: np.ndarray, mean: np.ndarray, comps: np.ndarray) -> np.ndarray:
+    t = np.asarray(tokens, np.float32)
+    t = t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-8)
+    f = (t - mean) @ comps.T
+    return (f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), 1e-8)).astype(np.float32)
+
+
+def lift_token_features(source: RaySource, views: Sequence[TrainView]) -> np.ndarray:
+    """Per-Gaussian token feature ``[N, F]``: the mean of the (bilinearly sampled) patch features of
+    every view at the pixel the Gaussian's centre projects to, over the views that see it (depth
+    tested); L2-normalised; zeros for Gaussians no view sees."""
+    n = len(source)
+    Fdim = views[0].feats.shape[1]
+    acc = np.zeros((n, Fdim), np.float64)
+    cnt = np.zeros(n, np.int64)
+    for v in views:
+        ids = v.visible
+        if ids.size == 0:
+            continue
+        T = v.world_from_camera
+        pc = (source.means[ids] - T[:3, 3]) @ T[:3, :3]
+        u = v.K[0, 0] * pc[:, 0] / pc[:, 2] + v.K[0, 2]
+        w = v.K[1, 1] * pc[:, 1] / pc[:, 2] + v.K[1, 2]
+        idx, wt = cell_bilinear(v.patches.xs, v.patches.ys, u, w)
+        acc[ids] += np.einsum("nk,nkc->nc", wt, v.feats[idx])
+        cnt[ids] += 1
+    out = acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-12)
+    out[cnt == 0] = 0.0
+    return out.astype(np.float32)
 
 
 def scene_normalisation(means: np.ndarray) -> tuple[np.ndarray, float]:
@@ -86,7 +136,7 @@ class Batch:
     rays: RaySet
     targets: np.ndarray  # [B, R]
     patch_targets: np.ndarray  # [B, P, R] rows sum to 1 (or 0 where the patch sees no positive ray)
-    tokens: np.ndarray  # [B, P, C]
+    feats: np.ndarray  # [B, P, F] unit PCA'd tokens
     bearings: np.ndarray  # [B, P, 2]
     colours: np.ndarray  # [B, P, 3]
     up: np.ndarray  # [B, 3]
@@ -130,7 +180,7 @@ def make_batch(data: MapTrainingData, view_ids: Sequence[int], rng: np.random.Ge
                rays_cfg: RayConfig, rays: RaySet | None = None) -> Batch:
     views = [data.views[i] for i in view_ids]
     P = views[0].patches.num_patches
-    if any(v.patches.num_patches != P or v.patches.tokens.shape[1] != views[0].patches.tokens.shape[1] for v in views):
+    if any(v.patches.num_patches != P for v in views):
         raise InvalidInputError("the views of one batch must have the same patch grid")
     if rays is None:
         rays = sample_training_rays(data, views, cfg.rays_per_step, rng, cfg, rays_cfg)
@@ -140,7 +190,7 @@ def make_batch(data: MapTrainingData, view_ids: Sequence[int], rng: np.random.Ge
                   for v in views]).astype(np.float32)
     PT = np.stack([patch_target_matrix(v, rays, t) for v, t in zip(views, T)]) if cfg.patch_loss_weight > 0 \
         else np.zeros((len(views), P, 0), np.float32)
-    return Batch(rays, T, PT, np.stack([v.patches.tokens for v in views]),
+    return Batch(rays, T, PT, np.stack([v.feats for v in views]),
                  np.stack([v.patches.bearings for v in views]),
                  np.stack([v.patches.colours for v in views]).astype(np.float32),
                  np.stack([v.up_cam for v in views]).astype(np.float32))
@@ -150,9 +200,10 @@ def make_batch(data: MapTrainingData, view_ids: Sequence[int], rng: np.random.Ge
 def batch_loss(net: RayImageScorer, batch: Batch, data: MapTrainingData, cfg: TrainConfig) -> tuple[torch.Tensor, dict]:
     r = batch.rays
     centre = torch.as_tensor(np.asarray(data.centre, np.float32))
+    rf = None if data.gaussian_features is None else torch.from_numpy(data.gaussian_features[r.gaussian_ids])
     k = net.encode_rays(torch.from_numpy(r.origins), torch.from_numpy(r.directions), torch.from_numpy(r.colours),
-                        centre, float(data.scale))
-    q = net.encode_image(torch.from_numpy(batch.tokens), torch.from_numpy(batch.bearings),
+                        rf, centre, float(data.scale))
+    q = net.encode_image(torch.from_numpy(batch.feats), torch.from_numpy(batch.bearings),
                          torch.from_numpy(batch.colours))
     logits = net.logits(q, k)  # [B, P, R]
     logA = torch.log_softmax(logits, dim=-1)
@@ -196,7 +247,7 @@ class TrainStats:
 def _group_views_by_grid(data: MapTrainingData) -> list[list[int]]:
     groups: dict[tuple, list[int]] = {}
     for i, v in enumerate(data.views):
-        groups.setdefault((v.patches.grid_hw, v.patches.tokens.shape[1]), []).append(i)
+        groups.setdefault(v.patches.grid_hw, []).append(i)
     return list(groups.values())
 
 
@@ -273,19 +324,28 @@ def train_scorer(net: RayImageScorer, datasets: Sequence[MapTrainingData], cfg: 
 
 
 def build_training_data(source: RaySource, frames: Iterable[tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray, str]],
-                        patch_fn: Callable[[np.ndarray, np.ndarray], ImagePatches], cfg: TrainConfig,
-                        *, progress: bool = False, name: str = "") -> MapTrainingData:
-    """Training data of one map from ``frames`` = (rgb, depth or None, K, world_from_camera, name)."""
-    views = []
+                        patch_fn: Callable[[np.ndarray, np.ndarray], ImagePatches], cfg: TrainConfig, *,
+                        pca: tuple[np.ndarray, np.ndarray] | None = None, feature_dim: int = 64,
+                        progress: bool = False, name: str = "") -> tuple[MapTrainingData, tuple[np.ndarray, np.ndarray]]:
+    """Training data of one map from ``frames`` = (rgb, depth or None, K, world_from_camera, name):
+    patch tokens of every frame, the token PCA (``pca`` given, e.g. a pre-trained model's, or fitted
+    here), what each camera sees, and the lifted per-Gaussian token features. Returns (data, pca)."""
     frames = list(frames)
     it = frames
     if progress:
         from tqdm import tqdm
 
         it = tqdm(frames, desc="encode keyframes", unit="img", leave=False)
-    for rgb, depth, K, T, nm in it:
-        p = patch_fn(rgb, K)
-        views.append(make_view(source, p, T, K, rgb.shape[1], rgb.shape[0], depth,
-                               use_depth=cfg.occlusion_from_depth and depth is not None, name=nm))
+    raw = [(patch_fn(rgb, K), rgb, depth, K, T, nm) for rgb, depth, K, T, nm in it]
+    if pca is None:
+        pca = fit_token_pca([p.tokens for p, *_ in raw], feature_dim, seed=cfg.seed)
+    views = []
+    for p, rgb, depth, K, T, nm in raw:
+        v = make_view(source, p, T, K, rgb.shape[1], rgb.shape[0], depth,
+                      use_depth=cfg.occlusion_from_depth and depth is not None, name=nm)
+        v.feats = project_tokens(p.tokens, *pca)
+        views.append(v)
     centre, scale = scene_normalisation(source.means[source.valid])
-    return MapTrainingData(source, views, centre, scale, name)
+    data = MapTrainingData(source, views, centre, scale, name)
+    data.gaussian_features = lift_token_features(source, views)
+    return data, pca

@@ -52,6 +52,8 @@ from shared.messages import (
     ExploreStatus,
     ImageReply,
     ImageRequest,
+    NavigateCommand,
+    NavigateStatus,
     MapUpdated,
     PlannedPath,
     PlanRequest,
@@ -99,6 +101,8 @@ class PlanningNode:
         self._explore_status = ExploreStatus(robot_id=self.robot_id, running=False, steps=0)
         self._pub_cmd = None
         self._pub_progress = None
+        self._nav_map: str | None = None
+        self._nav_request: str | None = None
 
     # ------------------------------------------------------------------------------ maps
     def _entry(self, map_id: str) -> _MapEntry:
@@ -147,7 +151,8 @@ class PlanningNode:
             p = plan(L.grid, L.occupied, L.traversable(pc.unknown_is_traversable), req.start, goal,
                      goal_is_object=req.goal_is_object, config=pc, inflation_radius=oc.inflation_radius,
                      robot_radius=oc.robot_radius, success_radius=req.success_radius_m, unknown=L.unknown,
-                     speed=L.speed(pc, oc.inflation_radius) if pc.travel_time else None, visibility=vis)
+                     speed=L.speed(pc, oc.inflation_radius) if pc.travel_time else None, visibility=vis,
+                     target_extent=req.target_extent)
         except PlanningFailure as exc:
             if exc.code == "bad_request":
                 raise ServiceError(ErrorCode.bad_request, exc.reason) from None
@@ -158,7 +163,7 @@ class PlanningNode:
         e.last_path, e.last_target, e.last_goal = p.waypoints, goal, p.goal_xy
         self.service.counters.inc("plan.reachable")
         if st.drive_on_plan:
-            self.start_navigation(req.map_id, goal, req.goal_is_object, req.success_radius_m)
+            self.start_navigation(req.map_id, goal, req.goal_is_object, req.success_radius_m, req.target_extent)
         return PlannedPath(request_id=req.request_id, map_id=req.map_id, reachable=True,
                            waypoints=[[float(x), float(y)] for x, y in p.waypoints],
                            final_yaw_rad=p.final_yaw, length_m=float(p.length_m),
@@ -298,14 +303,43 @@ class PlanningNode:
 
     # ------------------------------------------------------------------------------ navigation
     def start_navigation(self, map_id: str, goal: list[float], goal_is_object: bool = True,
-                         success_radius: float | None = None) -> None:
+                         success_radius: float | None = None, target_extent: list[float] | None = None,
+                         request_id: str | None = None, max_steps: int | None = None) -> None:
         """Drive the robot to ``goal`` on map ``map_id`` (the driving loop runs on its own thread)."""
         self._stop_loop("replaced by a new goal")
         st = self.settings
-        nav = Navigator(st.planner, st.controller, st.navigation, st.occupancy)
-        nav.set_goal(goal, goal_is_object, success_radius)
+        nav_cfg = st.navigation if max_steps is None else st.navigation.model_copy(update={"max_steps": max_steps})
+        nav = Navigator(st.planner, st.controller, nav_cfg, st.occupancy)
+        nav.set_goal(goal, goal_is_object, success_radius, target_extent=target_extent)
         self.navigator = nav
+        self._nav_map, self._nav_request = map_id, request_id
         self._start_loop("navigate", lambda: self._navigate_loop(map_id))
+
+    def _on_navigate(self, cmd: NavigateCommand, ctx: Any) -> NavigateStatus:
+        if cmd.robot_id != self.robot_id:
+            raise ServiceError(ErrorCode.bad_request, f"this planner drives {self.robot_id}, not {cmd.robot_id}")
+        if cmd.action == "go":
+            self.occupancy(cmd.map_id)  # typed not_found / not_ready before the robot moves
+            if self._loop is not None and self._loop.is_alive() and self._loop_kind == "explore":
+                raise ServiceError(ErrorCode.unavailable, "the robot is exploring: stop exploration first")
+            self.start_navigation(cmd.map_id, list(cmd.goal), cmd.goal_is_object, cmd.success_radius_m,
+                                  cmd.target_extent, cmd.request_id, cmd.max_steps)
+        elif cmd.action == "cancel" and self._loop_kind == "navigate":
+            self._stop_loop("cancelled")
+        return self.navigate_status()
+
+    def navigate_status(self) -> NavigateStatus:
+        nav = self.navigator
+        if nav is None:
+            return NavigateStatus(robot_id=self.robot_id, state="idle")
+        state = {NavStatus.idle: "idle", NavStatus.driving: "driving", NavStatus.arrived: "arrived",
+                 NavStatus.failed: "failed"}[nav.status]
+        if state == "failed" and nav.reason in ("cancelled", "shutting down", "replaced by a new goal"):
+            state = "stopped"
+        remaining = float(nav.plan.length_m) if getattr(nav, "plan", None) is not None else None
+        return NavigateStatus(robot_id=self.robot_id, map_id=self._nav_map, request_id=self._nav_request,
+                              state=state, steps=nav.steps, path_length_m=float(nav.travelled_m),
+                              remaining_m=remaining, reason=nav.reason)
 
     def _navigate_loop(self, map_id: str) -> None:
         nav = self.navigator
@@ -385,9 +419,13 @@ class PlanningNode:
         svc.subscribe(keys.key("robot.rgbd", robot_id=rid), RgbdFrame, self._on_frame, queue_size=2, name="rgbd")
         svc.subscribe(keys.key("map.updated", map_id="*"), MapUpdated, self._on_updated, queue_size=16, name="updated")
         svc.queryable(keys.key("map.plan", map_id="*"), PlanRequest, self._on_plan, workers=1, name="plan")
-        svc.queryable(keys.key("map.image", map_id="*"), ImageRequest, self._on_image, workers=1, name="image")
+        for kind in ("topdown", "occupancy"):  # "scores" pictures come from localization
+            svc.queryable(keys.key("map.image", map_id="*", kind=kind), ImageRequest, self._on_image, workers=1,
+                          name=f"image-{kind}")
         svc.queryable(keys.key("robot.explore", robot_id=rid), ExploreCommand, self._on_explore, workers=1,
                       name="explore")
+        svc.queryable(keys.key("robot.navigate", robot_id=rid), NavigateCommand, self._on_navigate, workers=1,
+                      name="navigate")
         svc.add_health_detail(self._detail)
         svc.on_stop(lambda: self._stop_loop("shutting down"))
         svc.ready()

@@ -15,7 +15,7 @@ Conventions: REP-103 world (x forward, y left, z up, metres), floor at z = 0, op
 Modules: :mod:`.scene` (Scene, rendering, persistence), :mod:`.home` (generator),
 :mod:`.furniture` (object models), :mod:`.textures` (materials), :mod:`.navigation` (free space,
 geodesics, coverage), :mod:`.robot`, :mod:`.episodes`, :mod:`.metrics`, :mod:`.survey`,
-:mod:`.categories`; ``cli.py`` and ``node.py`` are the command line and the Zenoh wiring.
+:mod:`.categories`, :mod:`.env` (a Habitat-like episode runner); ``cli.py`` and ``node.py`` are the command line and the Zenoh wiring.
 """
 
 from services.sim.categories import GOAL_CATEGORIES, SEMANTIC_CLASSES, SEMANTIC_ID, semantic_id
@@ -30,6 +30,7 @@ from services.sim.episodes import (
     goal_distance_field,
     sample_episodes,
 )
+from services.sim.env import EnvReset, EnvStep, IINEnv
 from services.sim.home import HomeConfig, HomeError, generate_home
 from services.sim.metrics import AgentStep, EpisodeContext, Measurements, evaluate_trajectory
 from services.sim.navigation import FreeSpace, GeodesicField, NavigationError
@@ -57,7 +58,7 @@ __all__ = [
     "FreeSpace", "GeodesicField", "NavigationError",
     "Robot", "RobotConfig", "RobotError", "Observation", "StepResult", "DepthNoise", "PoseNoise",
     "sample_episodes", "Episode", "EpisodeSet", "EpisodeConfig", "EpisodeError", "Goal", "ImageGoal", "ViewPoint",
-    "goal_distance_field",
+    "goal_distance_field", "IINEnv", "EnvReset", "EnvStep",
     "Measurements", "EpisodeContext", "AgentStep", "evaluate_trajectory",
     "SurveyConfig", "survey", "record_survey",
     "GOAL_CATEGORIES", "SEMANTIC_CLASSES", "SEMANTIC_ID", "semantic_id",

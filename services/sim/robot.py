@@ -389,13 +389,16 @@ class Robot:
         return self.move(linear_mps * dt, angular_radps * dt, camera_pitch_radps * dt)
 
     # ------------------------------------------------------------------------------ sensing
-    def observe(self, ids: bool = True) -> Observation:
-        """Render the camera at the current pose (with the configured noise)."""
+    def observe(self, ids: bool = True, rgb: bool = True) -> Observation:
+        """Render the camera at the current pose (with the configured noise). ``rgb=False`` skips the
+        colours (``Observation.rgb`` is then all zeros) for depth-only users, about 3x faster."""
         cfg = self.config
         K = cfg.K
         T = self.world_from_camera()
-        r = self.scene.render(K, cfg.image_width, cfg.image_height, T, ids=ids,
+        r = self.scene.render(K, cfg.image_width, cfg.image_height, T, ids=ids, rgb=rgb,
                               min_depth=cfg.min_depth, max_depth=cfg.max_depth)
+        if r.rgb is None:
+            r.rgb = np.zeros((cfg.image_height, cfg.image_width, 3), np.uint8)
         depth = r.depth
         if cfg.depth_noise is not None:
             depth = cfg.depth_noise.apply(depth, self._rng)

@@ -351,28 +351,31 @@ class Scene:
         width, height = int(width), int(height)
         if width <= 0 or height <= 0 or width * height > 64_000_000:
             raise SceneError(f"bad image size {width}x{height}")
-        dirs = _rotate(self._pixel_dirs(K, width, height), T[:3, :3])
-        hit = self._cast_dirs(T[:3, 3], dirs)
-        t_hit = hit["t_hit"]
-        tri = hit["triangle"]
-        ok = tri >= 0
-        depth = np.where(ok, t_hit, 0.0).astype(np.float32)
-        if min_depth > 0 or math.isfinite(max_depth):
-            depth[(depth < min_depth) | (depth > max_depth)] = 0.0
+        import open3d as o3d
+
+        from services.sim import _kernels as _k
+
+        rays = _k.make_rays(self._pixel_dirs(K, width, height), np.ascontiguousarray(T[:3, :3], np.float32),
+                            np.ascontiguousarray(T[:3, 3], np.float32))
+        cast = self._raycaster().cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit = cast["t_hit"].numpy()
+        prim = cast["primitive_ids"].numpy()
+        depth, inst, sem, hit = _k.gather_hits(t_hit, prim, self.tri_instance, self.tri_semantic,
+                                               np.float32(min_depth), np.float32(min(max_depth, 3e38)), bool(ids))
         out = RenderResult(rgb=None, depth=depth.reshape(height, width))
         if ids:
-            inst = np.zeros(len(tri), np.int32)
-            sem = np.zeros(len(tri), np.int32)
-            inst[ok] = self.tri_instance[tri[ok]]
-            sem[ok] = self.tri_semantic[tri[ok]]
             out.instance = inst.reshape(height, width)
             out.semantic = sem.reshape(height, width)
         if rgb:
-            col = np.zeros((len(tri), 3), np.float32)
-            idx = np.flatnonzero(ok)
-            if len(idx):
-                col[idx] = self.shade(tri[idx], hit["bary"][idx], hit["normal"][idx], dirs[idx].astype(np.float32))
-            out.rgb = (np.clip(col, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8).reshape(height, width, 3)
+            bary, nrm = cast["primitive_uvs"].numpy(), cast["primitive_normals"].numpy()
+            if hit.all():  # closed scenes: no gathering needed
+                col = self.shade(prim, bary, nrm, rays[:, 3:])
+            else:
+                col = np.zeros((len(t_hit), 3), np.float32)
+                idx = np.flatnonzero(hit)
+                if len(idx):
+                    col[idx] = self.shade(prim[idx], bary[idx], nrm[idx], rays[idx, 3:])
+            out.rgb = (np.clip(col, 0.0, 1.0) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8).reshape(height, width, 3)
         return out
 
     def render_ids_batch(self, K: np.ndarray, width: int, height: int, poses: np.ndarray) -> np.ndarray:
@@ -396,25 +399,26 @@ class Scene:
     def shade(self, tri: np.ndarray, bary: np.ndarray, normals: np.ndarray, view_dirs: np.ndarray) -> np.ndarray:
         """Colours ``[N, 3]`` float32 in [0, 1] of hits on triangles ``tri [N]`` with barycentric
         ``bary [N, 2]`` (hit = (1-a-b) v0 + a v1 + b v2), face ``normals [N, 3]``, ray ``view_dirs``."""
+        from services.sim import _kernels as _k
+
         if self._tri_uv is None:
-            self._tri_uv = self.vertex_uv[self.triangles]  # [T, 3, 2]
-        a = bary[:, 0:1].astype(np.float32)
-        b = bary[:, 1:2].astype(np.float32)
-        w0 = 1.0 - a - b
-        tuv = self._tri_uv[tri]
-        uv = w0 * tuv[:, 0] + a * tuv[:, 1] + b * tuv[:, 2]
-        mats = self.tri_material[tri]
+            self._tri_uv = np.ascontiguousarray(self.vertex_uv[self.triangles])  # [T, 3, 2]
+        tri = np.ascontiguousarray(tri)
+        bary = np.ascontiguousarray(bary, dtype=np.float32)
+        uv, mats = _k.interp_uv(tri, bary, self._tri_uv, self.tri_material)
         out = np.empty((len(tri), 3), np.float32)
         shading = np.ones(len(tri), np.float32)
         lit = np.zeros(len(tri), bool)
-        present = np.flatnonzero(np.bincount(mats, minlength=len(self.materials)))
-        for mi in present:
-            sel = np.flatnonzero(mats == mi) if len(present) > 1 else np.arange(len(tri))
+        order, starts = _k.group_by(mats, len(self.materials))
+        for mi in np.flatnonzero(np.diff(starts)):
+            sel = order[starts[mi]:starts[mi + 1]]
             m = self.materials[int(mi)]
             if m.kind == "vertex":
                 vc = self.vertex_color
                 corners = self.triangles[tri[sel]]
-                c = w0[sel] * vc[corners[:, 0]] + a[sel] * vc[corners[:, 1]] + b[sel] * vc[corners[:, 2]]
+                a = bary[sel, 0:1]
+                b = bary[sel, 1:2]
+                c = (1.0 - a - b) * vc[corners[:, 0]] + a * vc[corners[:, 1]] + b * vc[corners[:, 2]]
             elif m.kind == "image":
                 c = _sample_texture(self.textures[m.texture], uv[sel])
             else:

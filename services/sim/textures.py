@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from services.sim import _kernels as _k
+
 KINDS = (
     "plain", "noise", "wood", "fabric", "tiles", "stripes", "checker", "dots", "print",
     "marble", "brick", "carpet", "metal", "vertex", "image",
@@ -113,7 +115,6 @@ class Material:
 # ------------------------------------------------------------------------------------------- noise
 _M1 = np.uint32(0x8DA6B343)
 _M2 = np.uint32(0xD8163841)
-_M3 = np.uint32(0xCB1AB31F)
 _M4 = np.uint32(0x5BD1E995)
 
 
@@ -128,16 +129,18 @@ def _avalanche(h: np.ndarray) -> np.ndarray:
     return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
-def hash2(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
-    """Deterministic pseudo-random float32 in [0, 1) per integer lattice point (and seed)."""
+def hash2_numpy(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
+    """Deterministic pseudo-random float32 in [0, 1) per integer lattice point (and seed); the numpy
+    reference of the compiled :func:`hash2`."""
     with np.errstate(over="ignore"):
         hx = np.asarray(ix).astype(np.int64).astype(np.uint32) * _M1
         hy = np.asarray(iy).astype(np.int64).astype(np.uint32) * _M2
         return _avalanche(hx ^ hy ^ _seed_word(seed))
 
 
-def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
-    """Smooth value noise in [0, 1] on a unit lattice (float32 in, float32 out)."""
+def value_noise_numpy(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth value noise in [0, 1] on a unit lattice (float32); the numpy reference of the compiled
+    :func:`value_noise` (bit-identical)."""
     x = np.asarray(x, dtype=np.float32)
     y = np.asarray(y, dtype=np.float32)
     xf = np.floor(x)
@@ -161,6 +164,24 @@ def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
     top = a + (b - a) * sx
     bot = c + (d - c) * sx
     return top + (bot - top) * sy
+
+
+def hash2(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
+    """Deterministic pseudo-random float32 in [0, 1) per integer lattice point (and seed)."""
+    ix = np.asarray(ix)
+    shape = ix.shape
+    a = np.ascontiguousarray(ix, dtype=np.int64).reshape(-1)
+    b = np.ascontiguousarray(np.broadcast_to(np.asarray(iy), shape), dtype=np.int64).reshape(-1)
+    return _k.hash2(a, b, _seed_word(seed)).reshape(shape)
+
+
+def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth value noise in [0, 1] on a unit lattice (float32 in, float32 out; compiled)."""
+    x = np.asarray(x, dtype=np.float32)
+    shape = x.shape
+    xx = np.ascontiguousarray(x).reshape(-1)
+    yy = np.ascontiguousarray(np.broadcast_to(np.asarray(y, dtype=np.float32), shape)).reshape(-1)
+    return _k.value_noise(xx, yy, _seed_word(seed)).reshape(shape)
 
 
 def fbm(x: np.ndarray, y: np.ndarray, seed: int, octaves: int = 3) -> np.ndarray:
@@ -365,15 +386,13 @@ def lambert(normals: np.ndarray, view_dirs: np.ndarray) -> np.ndarray:
     both sides of a thin surface are lit consistently. The result does not depend on the viewpoint
     otherwise (a diffuse world, as a 3D Gaussian map assumes).
     """
-    n = np.asarray(normals, dtype=np.float32)
-    vd = np.asarray(view_dirs, dtype=np.float32)
-    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
-    sign = np.where(nx * vd[:, 0] + ny * vd[:, 1] + nz * vd[:, 2] > 0, np.float32(-1.0), np.float32(1.0))
-    out = np.full(n.shape[0], AMBIENT, dtype=np.float32)
-    for d, w in LIGHTS:
-        dot = (nx * np.float32(d[0]) + ny * np.float32(d[1]) + nz * np.float32(d[2])) * sign
-        out += np.float32(w) * np.maximum(dot, np.float32(0.0))
-    return out
+    n = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)
+    vd = np.ascontiguousarray(view_dirs, dtype=np.float32).reshape(-1, 3)
+    return _k.lambert(n, vd, _LIGHT_DIRS, _LIGHT_W, np.float32(AMBIENT))
+
+
+_LIGHT_DIRS = np.ascontiguousarray([d for d, _ in LIGHTS], dtype=np.float32)
+_LIGHT_W = np.asarray([w for _, w in LIGHTS], dtype=np.float32)
 
 
 # ------------------------------------------------------------------------------ material sampling

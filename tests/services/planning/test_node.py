@@ -52,11 +52,12 @@ def test_node_plans_draws_and_answers_typed_errors(tmp_path, box_map_factory, po
                 cli.query(key, PlanRequest(request_id="r4", map_id="Bad/Id", start=[0, 0], goal=[1, 1, 0]),
                           PlannedPath, timeout=30)
             assert ei.value.reply.code == ErrorCode.bad_request
-            img = cli.query(keys.key("map.image", map_id="home"), ImageRequest(map_id="home"), ImageReply, timeout=30)
+            img = cli.query(keys.key("map.image", map_id="home", kind="topdown"), ImageRequest(map_id="home"),
+                            ImageReply, timeout=30)
             assert img.png[:8] == b"\x89PNG\r\n\x1a\n" and img.width > 50
-            with pytest.raises(RemoteError) as ei:
-                cli.query(keys.key("map.image", map_id="home"), ImageRequest(map_id="home", kind="scores"), ImageReply,
-                          timeout=30)
+            with pytest.raises(RemoteError) as ei:  # a request whose kind disagrees with its key
+                cli.query(keys.key("map.image", map_id="home", kind="topdown"),
+                          ImageRequest(map_id="home", kind="scores"), ImageReply, timeout=30)
             assert ei.value.reply.code == ErrorCode.bad_request
             # an update marks the cached occupancy stale; the next plan still answers
             pub = cli.publisher(keys.key("map.updated", map_id="home"), MapUpdated)
@@ -110,7 +111,8 @@ def test_node_explores_the_simulated_robot_over_zenoh(tmp_path, ports):
             assert st.steps >= 25 or st.done_reason == "explored", st
             assert sim.robot.path_length > 0.5  # the simulated robot obeyed the commands
             assert st.coverage_m2 > 3.0
-            img = cli.query(keys.key("map.image", map_id="default"), ImageRequest(map_id="default"), ImageReply,
+            img = cli.query(keys.key("map.image", map_id="default", kind="topdown"), ImageRequest(map_id="default"),
+                            ImageReply,
                             timeout=30)
             assert img.png[:4] == b"\x89PNG"
             st = cli.query(key, ExploreCommand(action="stop"), ExploreStatus, timeout=30)
@@ -118,3 +120,67 @@ def test_node_explores_the_simulated_robot_over_zenoh(tmp_path, ports):
     finally:
         planner.close()
         sim.close()
+
+
+def test_navigate_drives_a_robot_to_the_object_over_the_bus(tmp_path, box_map_factory, ports):
+    """``robot/<id>/navigate``: go, status until arrived; the robot is a kinematic stand-in that obeys cmd_vel."""
+    import threading
+
+    from services.planning.node import PlanningNode
+    from shared import geometry, keys
+    from shared.messages import ErrorCode, NavigateCommand, NavigateStatus, Pose, RobotState, VelocityCommand, now_ns
+    from shared.runtime import RemoteError, Service
+    from shared.settings import CommonSettings
+
+    box_map_factory(tmp_path / "maps" / "home")
+    p_plan, p_bot = ports(2)
+    node = PlanningNode(PlanningSettings(maps_dir=str(tmp_path / "maps")),
+                        CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{p_plan}"]))
+    node.start()
+    robot = Service("robot", CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{p_bot}"],
+                                            zenoh_connect=[f"tcp/127.0.0.1:{p_plan}"])).open()
+    pose = {"x": -1.5, "y": 0.3, "yaw": 0.0, "step": 0, "stopped": False}
+    lock = threading.Lock()
+    state_pub = robot.publisher(keys.key("robot.state", robot_id="robot0"), RobotState)
+
+    def publish():
+        with lock:
+            q = geometry.quat_xyzw_from_yaw(pose["yaw"]).tolist()
+            msg = RobotState(stamp_ns=now_ns(), world_from_base=Pose(position=[pose["x"], pose["y"], 0.0], orientation=q),
+                             step=pose["step"])
+        state_pub.put(msg)
+
+    def on_cmd(c: VelocityCommand):
+        with lock:
+            pose["yaw"] += c.angular_radps * c.duration_s
+            pose["x"] += np.cos(pose["yaw"]) * c.linear_mps * c.duration_s
+            pose["y"] += np.sin(pose["yaw"]) * c.linear_mps * c.duration_s
+            pose["step"] += 1
+            pose["stopped"] = c.stop
+        publish()
+
+    robot.subscribe(keys.key("robot.cmd_vel", robot_id="robot0"), VelocityCommand, on_cmd)
+    try:
+        with Service("client", CommonSettings(zenoh_connect=[f"tcp/127.0.0.1:{p_plan}"])) as cli:
+            _wait_alive(cli, "planning")
+            key = keys.key("robot.navigate", robot_id="robot0")
+            with pytest.raises(RemoteError) as ei:
+                cli.query(key, NavigateCommand(map_id="attic", action="go", goal=[0, 0, 0]), NavigateStatus, timeout=30)
+            assert ei.value.reply.code == ErrorCode.not_found
+            assert cli.query(key, NavigateCommand(map_id="home", action="status"), NavigateStatus).state == "idle"
+            st = cli.query(key, NavigateCommand(map_id="home", action="go", goal=[0.77, 0.0, 0.3], request_id="g1"),
+                           NavigateStatus, timeout=30)
+            assert st.state == "driving" and st.request_id == "g1"
+            deadline = time.monotonic() + 90
+            while time.monotonic() < deadline:
+                publish()  # a real robot reports its state on its own, too
+                st = cli.query(key, NavigateCommand(map_id="home", action="status"), NavigateStatus, timeout=30)
+                if st.state != "driving":
+                    break
+                time.sleep(0.3)
+            assert st.state == "arrived", st
+            assert pose["stopped"] and st.steps > 0 and st.path_length_m > 0.3
+            assert np.hypot(pose["x"] - 0.77, pose["y"] - 0.0) <= 1.0 + 0.1
+    finally:
+        robot.shutdown()
+        node.close()

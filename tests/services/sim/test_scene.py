@@ -145,3 +145,26 @@ def test_textured_obj_mesh_uses_its_image(tmp_path):
     left, right = r.rgb[32, 5].astype(int), r.rgb[32, 58].astype(int)
     assert left[2] > 200 and left[0] < 60
     assert right[0] > 200 and right[2] < 60
+
+
+def test_y_up_mesh_is_turned_z_up_with_its_floor_at_zero(tmp_path):
+    import open3d as o3d
+
+    # a y-up file: floor quad at y = -1.2 (x/z plane), a box standing on it
+    floor = [[-3, -1.2, -3], [3, -1.2, -3], [3, -1.2, 3], [-3, -1.2, 3]]
+    box = [[x, y, z] for x in (0.5, 1.0) for y in (-1.2, 0.0) for z in (-0.5, 0.5)]
+    m = o3d.geometry.TriangleMesh()
+    m.vertices = o3d.utility.Vector3dVector(np.array(floor + box, float))
+    tris = [[0, 2, 1], [0, 3, 2]] + [[4 + a, 4 + b, 4 + c] for a, b, c in ((0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1),
+                                                                       (2, 3, 7), (2, 7, 6), (0, 2, 6), (0, 6, 4), (1, 5, 7), (1, 7, 3))]
+    m.triangles = o3d.utility.Vector3iVector(np.array(tris))
+    m.vertex_colors = o3d.utility.Vector3dVector(np.full((12, 3), 0.5))
+    p = tmp_path / "yup.ply"
+    o3d.io.write_triangle_mesh(str(p), m)
+    s = Scene.from_mesh(p, up="y")
+    lo, hi = s.bounds
+    assert lo[2] == pytest.approx(0.0, abs=1e-6) and hi[2] == pytest.approx(1.2, abs=1e-6)
+    W = np.asarray(s.meta["world_from_source"])
+    assert np.allclose(W[:3, :3] @ [0, 1, 0], [0, 0, 1]) and W[2, 3] == pytest.approx(1.2)
+    fs = s.free_space()
+    assert fs.free.sum() > 0 and not fs.is_free(W[:3, :3] @ [0.75, 0.0, 0.0])  # the box is an obstacle

@@ -1,0 +1,165 @@
+"""The mapping node on loopback Zenoh: stream in, queries out, SIGTERM and restart."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.mapping.config import MappingConfig
+from shared.mapdir import MapDir
+
+
+def _cfg(tmp_path):
+    cfg = MappingConfig(maps_dir=tmp_path / "maps")
+    cfg.optim.iters_new_submap = 4
+    cfg.optim.iters_per_keyframe = 2
+    cfg.optim.final_iters_per_keyframe = 0
+    cfg.snapshot_every_keyframes = 2
+    return cfg
+
+
+def _msg(f, robot="robot0"):
+    from shared.messages import CameraIntrinsics, Pose, RgbdFrame
+
+    h, w = f.depth.shape
+    return RgbdFrame(stamp_ns=f.stamp_ns, seq=max(f.seq, 0), robot_id=robot, rgb=f.rgb, depth=f.depth,
+                     world_from_camera=Pose.from_matrix(f.world_from_camera), intrinsics=CameraIntrinsics.from_K(f.K, w, h))
+
+
+def _wait(pred, timeout=30.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_node_streams_answers_and_restarts_with_the_same_gaussians(tmp_path, small_frames, port):
+    pytest.importorskip("zenoh")
+    from services.mapping.node import MappingNode
+    from shared import keys
+    from shared.messages import (ErrorCode, GaussianSet, MapInfo, MapRequest, MapUpdated, Pose, RenderReply,
+                                 RenderRequest, CameraIntrinsics)
+    from shared.runtime import RemoteError, Service
+    from shared.settings import CommonSettings
+
+    ep = f"tcp/127.0.0.1:{port}"
+    cfg = _cfg(tmp_path)
+    common = CommonSettings(zenoh_listen=[ep], map_id="home", shutdown_grace_s=6.0)
+    node = MappingNode(cfg, common).start()
+    try:
+        with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
+            assert _wait(lambda: cli.alive("mapping"), 10)
+            updates = []
+            cli.subscribe(keys.key("map.updated", map_id="home"), MapUpdated, updates.append)
+            time.sleep(0.3)
+            pub = cli.publisher(keys.key("robot.rgbd", robot_id="robot0"), RgbdFrame_cls())
+            for f in small_frames[:6]:
+                pub.put(_msg(f))
+            pub.put(_msg(small_frames[2]))  # out of order: rejected and counted
+            assert _wait(lambda: node.live.stats()["keyframes"] >= 3 and node.live.stats()["fusion_queue"] == 0
+                         and not node.live.stats()["fusing"], 60)
+            assert _wait(lambda: len(updates) >= 1, 30)
+            info = cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
+            assert info.n_gaussians > 500 and info.n_keyframes >= 3 and info.frames_received == 7
+            assert info.frames_rejected == 1 and info.bounds_min is not None
+            with pytest.raises(RemoteError) as ei:
+                cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="other"), MapInfo, timeout=10)
+            assert ei.value.reply.code == ErrorCode.not_found
+            f = small_frames[1]
+            rr = cli.query(keys.key("map.render", map_id="home"),
+                           RenderRequest(map_id="home", world_from_camera=Pose.from_matrix(f.world_from_camera),
+                                         intrinsics=CameraIntrinsics.from_K(f.K, 64, 48)), RenderReply, timeout=20)
+            assert rr.rgb.shape == (48, 64, 3) and rr.alpha.mean() > 0.8
+            assert np.mean(np.abs(rr.rgb.astype(float) - f.rgb)) < 40
+            v = (f.depth > 0) & (rr.alpha > 0.5)
+            assert np.median(np.abs(rr.depth - f.depth)[v]) < 0.1
+            gs = cli.query(keys.key("map.gaussians", map_id="home"), MapRequest(map_id="home"), GaussianSet, timeout=20)
+            assert len(gs.means) == info.n_gaussians
+            box = cli.query(keys.key("map.gaussians", map_id="home"),
+                            MapRequest(map_id="home", bounds_min=[0, -3, -1], bounds_max=[3, 3, 3], max_gaussians=100),
+                            GaussianSet, timeout=20)
+            assert 0 < len(box.means) <= 100 and np.all(box.means[:, 0] >= 0)
+    finally:
+        node.service.shutdown()
+    # the stop hook wrote a snapshot: the PLY on disk is the served map
+    md = MapDir.open(tmp_path / "maps" / "home")
+    g_disk = md.load_gaussians()
+    assert len(g_disk) == len(gs.means)
+    np.testing.assert_array_equal(g_disk.means, gs.means)
+    # a new process resumes with the same Gaussians
+    node2 = MappingNode(cfg, CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{port}"], map_id="home")).start()
+    try:
+        assert node2.live.view.allclose(g_disk) and np.array_equal(node2.live.view.ids, g_disk.ids)
+        assert node2.live.stats()["keyframes"] == info.n_keyframes
+        assert node2.live.stats()["rejected"]["total"] == 1
+    finally:
+        node2.service.shutdown()
+
+
+def RgbdFrame_cls():
+    from shared.messages import RgbdFrame
+
+    return RgbdFrame
+
+
+def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
+    """A real process: frames in, SIGTERM, exit 0, restart from the snapshot with the same Gaussians."""
+    pytest.importorskip("zenoh")
+    from shared import keys
+    from shared.messages import GaussianSet, MapInfo, MapRequest
+    from shared.runtime import Service
+    from shared.settings import CommonSettings
+
+    ep = f"tcp/127.0.0.1:{port}"
+    env = {**os.environ, "GSM_ZENOH_LISTEN": ep, "GSM_MAP_ID": "home", "GSM_DATA_DIR": str(tmp_path),
+           "GSM_MAPPING_OPTIM__ITERS_NEW_SUBMAP": "3", "GSM_MAPPING_OPTIM__ITERS_PER_KEYFRAME": "1",
+           "GSM_MAPPING_OPTIM__FINAL_ITERS_PER_KEYFRAME": "0", "GSM_LOG_LEVEL": "WARNING", "PYTHONUNBUFFERED": "1"}
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+    def start():
+        return subprocess.Popen([sys.executable, "-m", "services.cli", "node", "mapping"], cwd=repo, env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    p = start()
+    try:
+        with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
+            assert _wait(lambda: cli.alive("mapping"), 60), p.stderr.read().decode() if p.poll() is not None else ""
+            time.sleep(0.3)
+            pub = cli.publisher(keys.key("robot.rgbd", robot_id="robot0"), RgbdFrame_cls())
+            for f in small_frames[:4]:
+                pub.put(_msg(f))
+            q = lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
+            assert _wait(lambda: q().n_keyframes >= 2 and q().status.mapping.value == "ready", 90)
+            gs = cli.query(keys.key("map.gaussians", map_id="home"), MapRequest(map_id="home"), GaussianSet, timeout=20)
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=30) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    md = MapDir.open(tmp_path / "maps" / "home")
+    g_disk = md.load_gaussians()
+    np.testing.assert_array_equal(g_disk.means, gs.means)
+    assert md.meta["status"]["mapping"]["state"] == "running"
+    p2 = start()
+    try:
+        with Service("client2", CommonSettings(zenoh_connect=[ep])) as cli:
+            assert _wait(lambda: cli.alive("mapping"), 60)
+            gs2 = cli.query(keys.key("map.gaussians", map_id="home"), MapRequest(map_id="home"), GaussianSet, timeout=20)
+            np.testing.assert_array_equal(gs2.means, gs.means)
+            np.testing.assert_array_equal(gs2.ids, gs.ids)
+            np.testing.assert_array_equal(gs2.sh_dc, gs.sh_dc)
+    finally:
+        p2.send_signal(signal.SIGTERM)
+        try:
+            p2.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p2.kill()
+            p2.wait()
