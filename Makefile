@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export OMP_WAIT_POLICY ?= PASSIVE
 export HF_HUB_OFFLINE := 1
 
-.PHONY: setup demo demo-quick test bench bench-bus schemas
+.PHONY: setup demo demo-quick test bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize schemas
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -26,4 +26,20 @@ schemas: setup
 bench-bus: setup
 	$(GSM) bench bus --frames 300 --rate 30
 
-bench: bench-bus
+bench-sim: setup
+	$(GSM) sim bench
+
+bench-map: setup
+	$(GSM) map bench
+
+bench-lift: setup
+	$(GSM) lift bench
+
+bench-plan: setup
+	$(GSM) plan bench
+
+bench-localize: setup
+	$(GSM) localize bench
+
+# Every benchmark, in pipeline order (each prints its numbers; none asserts).
+bench: bench-bus bench-sim bench-map bench-lift bench-plan bench-localize

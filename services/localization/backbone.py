@@ -112,3 +112,77 @@ def image_patches(encoder: PatchEncoderLike, rgb: np.ndarray, K: np.ndarray, lon
     colours = (small.astype(np.float32) / 255.0)
     return ImagePatches(tokens, pixels.astype(np.float32), bearings.astype(np.float32), (int(gh), int(gw)),
                         xs, ys, (H, W), K, colours)
+
+
+class EfficientNetMidLevel:
+    """Patch tokens from *mid-level* blocks of the lifting side's frozen EfficientNet-Lite.
+
+    The encoder interface's ``patch_features`` of EfficientNet-Lite are its 1280-d head features,
+    trained for ImageNet classes: a probe (synthetic room, 48 keyframes; prior-only matching of goal
+    patches to lifted Gaussian features) found them a poor *local* descriptor (median correspondence
+    error 0.60 m on the mapped frames, 22 % within 0.25 m) and the 112-channel output of block 10 (stride
+    16) far better (0.17 m, 64 %), with block 7 (80 channels) adding a little on novel views. So for this
+    backbone the tokens are the L2-normalised outputs of ``blocks`` (pooled to the stride-16 grid of
+    the head), concatenated; the same frozen weights, read earlier. Other encoders (DINOv2, CLIP) keep
+    their own ``patch_features``.
+    """
+
+    def __init__(self, encoder, blocks: tuple[int, ...] = (7, 10), long_side: int = 160):
+        import torch  # noqa: F401
+
+        self.encoder = encoder
+        self.model = encoder.model
+        self.blocks = tuple(int(b) for b in blocks)
+        nb = len(self.model._blocks)
+        if not self.blocks or any(b < 0 or b >= nb for b in self.blocks):
+            raise InvalidInputError(f"blocks must lie in 0..{nb - 1}, got {self.blocks}")
+        self.long_side = int(long_side)
+
+    @property
+    def identity(self) -> dict:
+        ident = getattr(self.encoder, "identity", None)
+        base = ident.to_dict() if ident is not None else {"name": type(self.encoder).__name__}
+        return {"encoder": base, "reader": "efficientnet-mid-level", "blocks": list(self.blocks),
+                "long_side": self.long_side}
+
+    def patch_features(self, rgb: np.ndarray):
+        import torch
+        import torch.nn.functional as F
+
+        from shared.encoders.base import PatchFeatures
+        from shared.encoders.efficientnet import cell_centres
+
+        H, W = rgb.shape[:2]
+        s = self.long_side / max(H, W)
+        img = rgb
+        if abs(s - 1.0) > 1e-6:
+            img = cv2.resize(rgb, (max(8, int(round(W * s))), max(8, int(round(H * s)))),
+                             interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+        m = self.model
+        dev = next(m.parameters()).device
+        x = (torch.from_numpy(np.ascontiguousarray(img)).to(dev).permute(2, 0, 1)[None].float() - 127.0) / 128.0
+        outs = {}
+        last = max(self.blocks)
+        with torch.inference_mode():
+            x = m._swish(m._bn0(m._conv_stem(x)))
+            for i, blk in enumerate(m._blocks):
+                x = blk(x)
+                if i in self.blocks:
+                    outs[i] = x
+                if i >= last:
+                    break
+            # the head grid: stride 16 of the (dilated) network
+            xs = cell_centres(m, img.shape[1])
+            ys = cell_centres(m, img.shape[0])
+            gh, gw = len(ys), len(xs)
+            parts = []
+            for b in self.blocks:
+                t = outs[b]
+                if t.shape[2:] != (gh, gw):
+                    t = F.adaptive_avg_pool2d(t, (gh, gw))
+                t = t[0].permute(1, 2, 0).reshape(gh * gw, -1)
+                parts.append(t / t.norm(dim=1, keepdim=True).clamp_min(1e-6))
+            tok = torch.cat(parts, dim=1).cpu().numpy().astype(np.float32)
+        xs = (xs + 0.5) * (W / img.shape[1]) - 0.5
+        ys = (ys + 0.5) * (H / img.shape[0]) - 0.5
+        return PatchFeatures(tokens=tok, grid_hw=(gh, gw), xs=xs, ys=ys, image_hw=(H, W))

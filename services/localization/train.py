@@ -188,8 +188,16 @@ def make_batch(data: MapTrainingData, view_ids: Sequence[int], rng: np.random.Ge
                                 scale=cfg.target_scale, fov_limited=cfg.fov_limited,
                                 depth=v.depth if cfg.occlusion_from_depth else None, n_patches=P)
                   for v in views]).astype(np.float32)
-    PT = np.stack([patch_target_matrix(v, rays, t) for v, t in zip(views, T)]) if cfg.patch_loss_weight > 0 \
-        else np.zeros((len(views), P, 0), np.float32)
+    if cfg.patch_loss_weight > 0:
+        if cfg.patch_target == "origin":
+            vis = [(sixdgs_target(rays.origins, rays.directions, v.world_from_camera, v.K, v.width, v.height,
+                                  scale=1e6, fov_limited=True, depth=v.depth if cfg.occlusion_from_depth else None) > 0)
+                   .astype(np.float32) for v in views]
+            PT = np.stack([patch_target_matrix(v, rays, t) for v, t in zip(views, vis)])
+        else:
+            PT = np.stack([patch_target_matrix(v, rays, t) for v, t in zip(views, T)])
+    else:
+        PT = np.zeros((len(views), P, 0), np.float32)
     return Batch(rays, T, PT, np.stack([v.feats for v in views]),
                  np.stack([v.patches.bearings for v in views]),
                  np.stack([v.patches.colours for v in views]).astype(np.float32),
@@ -211,7 +219,7 @@ def batch_loss(net: RayImageScorer, batch: Batch, data: MapTrainingData, cfg: Tr
     B, P, R = logits.shape
     tgt = torch.from_numpy(batch.targets)
     mse = torch.mean(((scores - tgt) * (R / P)) ** 2)
-    loss = mse
+    loss = cfg.mse_weight * mse
     info = {"mse": float(mse.detach())}
     if cfg.patch_loss_weight > 0 and batch.patch_targets.shape[-1] == R:
         PT = torch.from_numpy(batch.patch_targets)

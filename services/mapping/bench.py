@@ -46,7 +46,8 @@ def _bench_map(n: int, width: int, height: int):
     return g, poses[0], Kt
 
 
-def bench_render(n: int = 50_000, sizes=((160, 120), (320, 240)), iters: int = 10, backend: str = "numba"):
+def bench_render(n: int = 50_000, sizes=((160, 120), (320, 240)), iters: int = 10, backend: str = "numba",
+                 device: str = "cpu"):
     from shared.render import rasterize
 
     out = {}
@@ -54,13 +55,14 @@ def bench_render(n: int = 50_000, sizes=((160, 120), (320, 240)), iters: int = 1
         g, T, K = _bench_map(n, w, h)
         p = {"means": torch.tensor(g.means), "quats": torch.tensor(g.quats_wxyz), "ls": torch.tensor(g.log_scales),
              "op": torch.tensor(g.opacity_logits), "col": torch.tensor(g.colors())}
+        p = {k: v.to(device) for k, v in p.items()}
         for v in p.values():
             v.requires_grad_(True)
         opt = torch.optim.Adam(list(p.values()), lr=1e-3)
-        vm = torch.tensor(np.linalg.inv(T), dtype=torch.float32)
-        Kt = torch.tensor(K, dtype=torch.float32)
-        gt = torch.rand(h, w, 3)
-        gd = torch.full((h, w), 2.0)
+        vm = torch.tensor(np.linalg.inv(T), dtype=torch.float32, device=device)
+        Kt = torch.tensor(K, dtype=torch.float32, device=device)
+        gt = torch.rand(h, w, 3, device=device)
+        gd = torch.full((h, w), 2.0, device=device)
         times = []
         nvis = 0
         for it in range(iters + 1):
@@ -71,11 +73,13 @@ def bench_render(n: int = 50_000, sizes=((160, 120), (320, 240)), iters: int = 1
             opt.zero_grad()
             loss.backward()
             opt.step()
+            if device != "cpu":
+                torch.cuda.synchronize()
             if it:  # the first call may compile / load the numba cache
                 times.append(time.perf_counter() - t0)
             nvis = r.info.get("num_visible", -1)
         out[f"{w}x{h}"] = {"ms_per_iter": 1000 * float(np.median(times)), "ms_min": 1000 * float(np.min(times)),
-                           "gaussians": n, "visible": nvis, "backend": backend}
+                           "gaussians": n, "visible": nvis, "backend": r.backend, "device": device}
     return out
 
 
@@ -155,6 +159,11 @@ def main(args) -> int:
         for k, v in r.items():
             print(f"renderer numba {k}: {v['ms_per_iter']:.0f} ms/iteration (min {v['ms_min']:.0f}; fwd+bwd+Adam, "
                   f"{v['gaussians']} Gaussians, {v['visible']} visible)")
+        if cfg.optim.device != "cpu":
+            rg = bench_render(iters=max(it, 20), backend="auto", device=cfg.optim.device)
+            res["render_cuda"] = rg
+            for k, v in rg.items():
+                print(f"renderer {v['backend']} on {cfg.optim.device} {k}: {v['ms_per_iter']:.1f} ms/iteration")
         ref = bench_render(n=20_000 if not args.quick else 5_000, sizes=((160, 120),), iters=2, backend="torch")
         res["render_torch_reference"] = ref
         for k, v in ref.items():

@@ -19,6 +19,8 @@ def _config(args):
         cfg.optim.iters_new_submap = args.iters_new_submap
     if args.max_opt_width is not None:
         cfg.optim.max_opt_width = args.max_opt_width
+    if getattr(args, "device", None):
+        cfg.optim.device = args.device
     return cfg
 
 
@@ -57,6 +59,7 @@ def _add_budget(q):
     q.add_argument("--iters-per-keyframe", type=int, default=None, help="optimisation steps per keyframe")
     q.add_argument("--iters-new-submap", type=int, default=None, help="optimisation steps on a submap's first keyframe")
     q.add_argument("--max-opt-width", type=int, default=None, help="keyframes are optimised at most this wide")
+    q.add_argument("--device", default=None, help="cpu (numba renderer, default) or cuda (gsplat's rasteriser)")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -46,8 +46,11 @@ class SubmapConfig(_Section):
     """When to start a new submap (digest §5)."""
 
     max_frames: int = Field(50, ge=1, description="new submap after this many accepted frames")
-    max_translation_m: float = Field(0.5, gt=0, description="... or this far from the submap's first keyframe")
-    max_rotation_deg: float = Field(50.0, gt=0, description="... or rotated this much from it")
+    max_translation_m: float = Field(1.0, gt=0, description="... or this far from the submap's first keyframe "
+                                                            "(digest: 0.5 m handheld; a robot steps 0.25 m)")
+    max_rotation_deg: float = Field(180.0, gt=0, description="... or rotated this much from it (digest: 50 deg; a "
+                                                             "robot turning on the spot would open a submap every "
+                                                             "second frame)")
 
 
 class SeedingConfig(_Section):
@@ -72,14 +75,15 @@ class SeedingConfig(_Section):
 class OptimConfig(_Section):
     """Optimisation budget and loss (per submap, against its own keyframes)."""
 
-    iters_per_keyframe: int = Field(12, ge=0, description="Adam steps after each new keyframe")
-    iters_new_submap: int = Field(20, ge=0, description="Adam steps after a submap's first keyframe")
-    final_iters_per_keyframe: int = Field(4, ge=0, description="extra steps per keyframe when a submap closes")
-    time_budget_per_keyframe_s: float = Field(3.0, gt=0, description="stop a keyframe's steps after this")
+    iters_per_keyframe: int = Field(5, ge=0, description="Adam steps after each new keyframe")
+    iters_new_submap: int = Field(10, ge=0, description="Adam steps after a submap's first keyframe")
+    final_iters_per_keyframe: int = Field(2, ge=0, description="extra steps per keyframe when a submap closes")
+    time_budget_per_keyframe_s: float = Field(1.5, gt=0, description="stop a keyframe's steps after this")
     max_opt_width: int = Field(320, ge=16, description="keyframes are downscaled to at most this width")
     current_keyframe_prob: float = Field(0.4, ge=0, le=1, description="chance a step uses the newest keyframe")
     lambda_color: float = 1.0
     lambda_ssim: float = Field(0.2, ge=0, le=1, description="colour loss = (1-l) L1 + l (1 - SSIM)")
+    ssim_full_res_max_width: int = Field(200, ge=0, description="wider targets compute SSIM at half resolution")
     lambda_depth: float = Field(1.0, ge=0)
     lambda_scale: float = Field(10.0, ge=0, description="penalty on scales above seeding.max_scale_m")
     lr_means: float = 2e-4
@@ -90,6 +94,8 @@ class OptimConfig(_Section):
     prune_opacity: float = Field(0.05, ge=0, lt=1, description="prune Gaussians less opaque than this")
     prune_scale_m: float = Field(0.5, gt=0, description="prune Gaussians larger than this")
     torch_threads: int = Field(1, ge=1, description="torch threads beside numba's (2-core machines: 1)")
+    device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$", description="where the optimiser runs: cpu (numba "
+                                                                        "renderer) or cuda (gsplat when installed)")
     seed: int = 0
 
 

@@ -249,18 +249,23 @@ class Mapper:
         sc = self.cfg.seeding
         # seeding density follows the optimisation resolution (a 640-wide frame seeds like 320)
         ds = downscale_factor(f.width, self.cfg.optim.max_opt_width)
+        # what the closed submaps already explain is left to them: no seeds there, no loss there
+        own, own_seed = self._own_pixels(f)
         if new_submap or len(self.model) == 0:
-            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, stride=sc.stride * ds, rng=self.rng,
-                                   first_id=self.next_gaussian_id, source=self.submap.id)
+            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=own_seed, stride=sc.stride * ds,
+                                   rng=self.rng, first_id=self.next_gaussian_id, source=self.submap.id)
         else:
             _, rdepth, ralpha = render_numpy(self.model.to_gaussian_map(), f.world_from_camera, f.K, f.width, f.height,
                                              min_alpha=1e-3, backend="numba")
             mask = densify_mask(depth, ralpha, rdepth, sc)
+            if own_seed is not None:
+                mask &= own_seed
             seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=mask, stride=sc.densify_stride * ds,
                                    rng=self.rng, first_id=self.next_gaussian_id, source=self.submap.id)
         self.next_gaussian_id += len(seeds)
         self.model.add(seeds)
-        target = prepare_target(kf_id, f.rgb, depth, f.K, f.world_from_camera, self.cfg.optim.max_opt_width)
+        target = prepare_target(kf_id, f.rgb, depth, f.K, f.world_from_camera, self.cfg.optim.max_opt_width,
+                                self.cfg.optim.device, own=own)
         self.model.targets.append(target)
         o = self.cfg.optim
         iters = o.iters_new_submap if new_submap else o.iters_per_keyframe
@@ -268,6 +273,30 @@ class Mapper:
         self.total_steps += steps
         self._kf_since_snapshot += 1
         return FrameResult(True, keyframe=True, new_submap=new_submap, kf_id=kf_id, added=len(seeds), steps=steps)
+
+    def _own_pixels(self, f: MapFrame) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(loss mask, seeding mask) of the pixels the closed submaps do not explain yet: rendered
+        alpha below ``densify_alpha`` or rendered depth behind the sensor's; None if there are no
+        closed submaps."""
+        if len(self.frozen) == 0:
+            return None, None
+        sc = self.cfg.seeding
+        g = self.frozen
+        T = f.world_from_camera
+        pc = (g.means.astype(np.float64) - T[:3, 3]) @ T[:3, :3]
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = f.K[0, 0] * pc[:, 0] / z + f.K[0, 2]
+            v = f.K[1, 1] * pc[:, 1] / z + f.K[1, 2]
+        m = max(f.width, f.height) * 0.25
+        near = (z > 0.01) & (z < self.cfg.input.max_depth_m + 1.0) & (u > -m) & (u < f.width + m) & (v > -m) \
+            & (v < f.height + m)
+        if not near.any():
+            return np.ones(f.depth.shape, bool), None
+        _, rdepth, ralpha = render_numpy(g.subset(near), T, f.K, f.width, f.height, min_alpha=1e-3, backend="numba")
+        seed = densify_mask(f.depth, ralpha, rdepth, sc)
+        own = seed | ((f.depth <= 0) & (ralpha < sc.densify_alpha))
+        return own, seed
 
     def _close_submap(self) -> None:
         if self.model is None or self.submap is None:
@@ -402,8 +431,9 @@ class Mapper:
             m.model.add(cur)
             for kid in m.submap.kf_ids:
                 kf = mapdir.keyframe(kid)
+                own, _ = m._own_pixels(MapFrame(kf.rgb, kf.depth, kf.K, kf.world_from_camera, kf.stamp_ns))
                 m.model.targets.append(prepare_target(kid, kf.rgb, kf.depth, kf.K, kf.world_from_camera,
-                                                      m.cfg.optim.max_opt_width))
+                                                      m.cfg.optim.max_opt_width, m.cfg.optim.device, own=own))
         if refuse:
             for kid in mapdir.keyframe_ids():
                 if kid > m.fused_kf_max:

@@ -39,6 +39,9 @@ class Target:
     viewmat: torch.Tensor  # (4, 4) camera_from_world
     width: int
     height: int
+    own: torch.Tensor | None = None  # (h, w) bool: pixels this submap must explain (None: all)
+    rgb_half: torch.Tensor | None = None  # cached half-resolution copies for SSIM
+    own_half: torch.Tensor | None = None
 
 
 def downscale_factor(width: int, max_width: int) -> int:
@@ -46,7 +49,9 @@ def downscale_factor(width: int, max_width: int) -> int:
 
 
 def prepare_target(kf_id: int, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray,
-                   max_width: int) -> Target:
+                   max_width: int, device: str = "cpu", own: np.ndarray | None = None) -> Target:
+    """Downscale a keyframe for optimisation. ``own`` (HxW bool): the pixels the submap must
+    explain (the rest is already explained by closed submaps and left out of the loss)."""
     h, w = depth.shape
     f = downscale_factor(w, max_width)
     K2 = np.asarray(K, dtype=np.float64).copy()
@@ -57,25 +62,37 @@ def prepare_target(kf_id: int, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray
         d = depth[: h2 * f, : w2 * f].reshape(h2, f, w2, f)
         cnt = (d > 0).sum(axis=(1, 3))
         depth = np.where(cnt > 0, d.sum(axis=(1, 3)) / np.maximum(cnt, 1), 0).astype(np.float32)
+        if own is not None:
+            own = own[: h2 * f, : w2 * f].reshape(h2, f, w2, f).mean(axis=(1, 3)) >= 0.5
         K2[0, 0] /= f
         K2[1, 1] /= f
         K2[0, 2] = (K2[0, 2] + 0.5) / f - 0.5
         K2[1, 2] = (K2[1, 2] + 0.5) / f - 0.5
         w, h = w2, h2
-    d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
+    d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)).to(device)
     return Target(
         kf_id=int(kf_id),
-        rgb=torch.from_numpy(np.ascontiguousarray(rgb)).float() / 255.0,
+        rgb=torch.from_numpy(np.ascontiguousarray(rgb)).to(device).float() / 255.0,
         depth=d,
         valid=d > 0,
-        K=torch.tensor(K2, dtype=torch.float32),
-        viewmat=torch.tensor(np.linalg.inv(world_from_camera), dtype=torch.float32),
+        K=torch.tensor(K2, dtype=torch.float32, device=device),
+        viewmat=torch.tensor(np.linalg.inv(world_from_camera), dtype=torch.float32, device=device),
         width=int(w),
         height=int(h),
+        own=None if own is None else torch.from_numpy(np.ascontiguousarray(own, dtype=bool)).to(device),
     )
 
 
-def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 7) -> torch.Tensor:
+def _box1d(x: torch.Tensor, window: int, dim: int) -> torch.Tensor:
+    """Mean over a sliding ``window`` along ``dim`` (valid part only)."""
+    c = torch.cumsum(x, dim=dim)
+    zero = torch.zeros_like(c.narrow(dim, 0, 1))
+    c = torch.cat([zero, c], dim=dim)
+    n = x.shape[dim] - window + 1
+    return (c.narrow(dim, window, n) - c.narrow(dim, 0, n)) / window
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 7, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Mean SSIM of two (H, W, C) images in [0, 1] with a uniform ``window`` x ``window`` window
     (one batched box filter: depthwise Gaussian convolutions are ~10x slower on these CPUs)."""
     x = a.permute(2, 0, 1)[None]
@@ -83,13 +100,16 @@ def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 7) -> torch.Tensor:
     c = x.shape[1]
     p = window // 2
     stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)
-    m = F.avg_pool2d(F.pad(stack, (p, p, p, p), mode="reflect"), window, stride=1)
+    # separable box filter by running sums (torch's CPU avg_pool2d is ~10x slower here)
+    m = _box1d(_box1d(F.pad(stack, (p, p, p, p), mode="reflect"), window, 3), window, 2)
     mx, my, exx, eyy, exy = m.split(c, dim=1)
     sxx = exx - mx * mx
     syy = eyy - my * my
     sxy = exy - mx * my
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    if mask is not None:
+        return s[0].permute(1, 2, 0)[mask].mean()
     return s.mean()
 
 
@@ -113,7 +133,8 @@ class SubmapModel:
         self.targets: list[Target] = []
         self.ids = np.zeros(0, np.int64)
         self.source = np.zeros(0, np.int32)
-        self.params = {k: torch.zeros((0,) + s, dtype=torch.float32, requires_grad=True)
+        self.device = torch.device(cfg.device)
+        self.params = {k: torch.zeros((0,) + s, dtype=torch.float32, device=self.device, requires_grad=True)
                        for k, s in zip(_PARAMS, [(3,), (4,), (3,), (), (3,)])}
         lrs = [cfg.lr_means, cfg.lr_quats, cfg.lr_log_scales, cfg.lr_opacity, cfg.lr_colors]
         self.opt = torch.optim.Adam([{"params": [self.params[k]], "lr": lr, "name": k} for k, lr in zip(_PARAMS, lrs)],
@@ -137,7 +158,7 @@ class SubmapModel:
             if st:
                 for key in ("exp_avg", "exp_avg_sq"):
                     v = st[key] if keep is None else st[key][keep]
-                    st[key] = torch.cat([v, torch.zeros((n_add,) + v.shape[1:], dtype=v.dtype)])
+                    st[key] = torch.cat([v, torch.zeros((n_add,) + v.shape[1:], dtype=v.dtype, device=v.device)])
                 self.opt.state[p] = st
             group["params"][0] = p
             self.params[k] = p
@@ -147,7 +168,8 @@ class SubmapModel:
             return
         add = {"means": g.means, "quats": g.quats_wxyz, "log_scales": g.log_scales,
                "opacity_logits": g.opacity_logits, "sh_dc": g.sh_dc}
-        new = {k: torch.cat([self.params[k].detach(), torch.from_numpy(np.ascontiguousarray(add[k]))]) for k in _PARAMS}
+        new = {k: torch.cat([self.params[k].detach(), torch.from_numpy(np.ascontiguousarray(add[k])).to(self.device)])
+               for k in _PARAMS}
         self._replace(new, None, len(g))
         self.ids = np.concatenate([self.ids, g.ids if g.ids is not None else np.full(len(g), -1, np.int64)])
         src = g.extra.get("source", np.full(len(g), -1, np.int32))
@@ -158,7 +180,7 @@ class SubmapModel:
         mask = np.asarray(mask, bool)
         if mask.all():
             return 0
-        idx = torch.from_numpy(np.nonzero(mask)[0])
+        idx = torch.from_numpy(np.nonzero(mask)[0]).to(self.device)
         new = {k: self.params[k].detach()[idx] for k in _PARAMS}
         self._replace(new, idx, 0)
         self.ids = self.ids[mask]
@@ -167,13 +189,13 @@ class SubmapModel:
 
     def prune(self) -> int:
         with torch.no_grad():
-            op = torch.sigmoid(self.params["opacity_logits"]).numpy()
-            smax = torch.exp(self.params["log_scales"]).max(dim=1).values.numpy()
-            fin = torch.isfinite(torch.cat([self.params[k].reshape(len(self), -1) for k in _PARAMS], 1)).all(1).numpy()
+            op = torch.sigmoid(self.params["opacity_logits"]).cpu().numpy()
+            smax = torch.exp(self.params["log_scales"]).max(dim=1).values.cpu().numpy()
+            fin = torch.isfinite(torch.cat([self.params[k].reshape(len(self), -1) for k in _PARAMS], 1)).all(1).cpu().numpy()
         return self.keep((op >= self.cfg.prune_opacity) & (smax <= self.cfg.prune_scale_m) & fin)
 
     def to_gaussian_map(self) -> GaussianMap:
-        p = {k: v.detach().numpy().copy() for k, v in self.params.items()}
+        p = {k: v.detach().cpu().numpy().copy() for k, v in self.params.items()}
         return GaussianMap(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], p["sh_dc"],
                            ids=self.ids.copy(), extra={"source": self.source.copy()})
 
@@ -184,24 +206,44 @@ class SubmapModel:
         with ctx:
             colors = 0.5 + SH_C0 * p["sh_dc"]
             return rasterize(p["means"], p["quats"], torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"]),
-                             colors, t.viewmat, t.K, t.width, t.height, backend="numba")
+                             colors, t.viewmat, t.K, t.width, t.height, backend="auto")
 
     def loss(self, t: Target) -> tuple[torch.Tensor, dict[str, float]]:
         c = self.cfg
         r = self.render(t)
-        l1 = (r.colors - t.rgb).abs().mean()
+        own = t.own
+        if own is not None and not bool(own.any()):
+            own = None
+        err = (r.colors - t.rgb).abs()
+        l1 = err[own].mean() if own is not None else err.mean()
         lc = (1 - c.lambda_ssim) * l1
         if c.lambda_ssim > 0:
-            lc = lc + c.lambda_ssim * (1 - ssim(r.colors, t.rgb))
-        if bool(t.valid.any()):
-            ld = (r.depth - t.depth).abs()[t.valid].mean()
+            lc = lc + c.lambda_ssim * (1 - self._ssim(r.colors, t, own))
+        dmask = t.valid if own is None else (t.valid & own)
+        if bool(dmask.any()):
+            ld = (r.depth - t.depth).abs()[dmask].mean()
         else:
-            ld = torch.zeros(())
+            ld = torch.zeros((), device=self.device)
         excess = F.relu(torch.exp(self.params["log_scales"]) - self.seeding.max_scale_m)
-        ls = excess.mean() if len(self) else torch.zeros(())
+        ls = excess.mean() if len(self) else torch.zeros((), device=self.device)
         total = c.lambda_color * lc + c.lambda_depth * ld + c.lambda_scale * ls
         return total, {"loss": float(total.detach()), "l1": float(l1.detach()), "depth_l1": float(ld.detach()),
                        "scale": float(ls.detach())}
+
+    def _ssim(self, img: torch.Tensor, t: Target, own: torch.Tensor | None) -> torch.Tensor:
+        """SSIM at half resolution above ``ssim_full_res_max_width`` (torch's elementwise work on
+        15 full-size channels costs more than the rasteriser on these CPUs)."""
+        if t.width <= self.cfg.ssim_full_res_max_width:
+            return ssim(img, t.rgb, mask=own)
+        a = F.avg_pool2d(img.permute(2, 0, 1)[None], 2)[0].permute(1, 2, 0)
+        if t.rgb_half is None:
+            t.rgb_half = F.avg_pool2d(t.rgb.permute(2, 0, 1)[None], 2)[0].permute(1, 2, 0)
+            if own is not None:
+                t.own_half = F.avg_pool2d(own.float()[None, None], 2)[0, 0] >= 0.5
+        m = t.own_half if own is not None else None
+        if m is not None and not bool(m.any()):
+            m = None
+        return ssim(a, t.rgb_half, mask=m)
 
     def step(self, t: Target) -> dict[str, float]:
         if len(self) == 0:

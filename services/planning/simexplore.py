@@ -38,7 +38,7 @@ def explore_robot(robot: Any, explorer: Explorer, budget: int, progress: bool = 
     t0 = time.perf_counter()
     collisions = 0
     for _ in range(budget):
-        obs = robot.observe(ids=False)
+        obs = robot.observe(ids=False, rgb=False)  # the explorer uses depth only; no colours (~3x faster)
         o = robot.odom  # the reported pose (= true pose without pose noise)
         st = explorer.step(o.x, o.y, o.yaw, o.pitch, obs.depth, obs.K, obs.world_from_camera)
         if not st.running:

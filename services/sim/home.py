@@ -47,6 +47,11 @@ ROOM_PROGRAMS = {
     5: ["living", "bedroom", "kitchen", "bedroom", "bathroom"],
     6: ["living", "kitchen", "bedroom", "bedroom", "office", "bathroom"],
 }
+# Chair kinds (services.sim.furniture.CHAIR_KINDS) per room program, with their shares.
+DINING_CHAIRS = {"dining": 0.72, "shell": 0.18, "folding": 0.1}
+LIVING_CHAIRS = {"armchair": 0.5, "rocking": 0.15, "shell": 0.15, "dining": 0.2}
+BEDROOM_CHAIRS = {"armchair": 0.3, "dining": 0.25, "rocking": 0.1, "folding": 0.15, "shell": 0.2}
+SPARE_CHAIRS = {"folding": 0.4, "dining": 0.35, "shell": 0.25}
 ROOM_NAMES = {"studio": "studio", "living": "living room", "bedroom": "bedroom", "kitchen": "kitchen",
               "bathroom": "bathroom", "office": "office"}
 
@@ -582,6 +587,7 @@ class _HomeBuilder:
         if side_filter is not None:
             sides = [s for s in sides if side_filter(s)]
         t2 = self.cfg.wall_thickness / 2
+        built: dict[int, tuple] = {}  # group members' geometry, built once (members share models)
         for _ in range(tries):
             if at is not None:
                 x, y = at
@@ -615,8 +621,10 @@ class _HomeBuilder:
             if group:
                 R = rot_z(yw)[:2, :2]
                 for (gcat, gmodel, dx, dy, dyaw) in group:
-                    gb = F.build(gmodel)
-                    glo, ghi = gb.bounds()
+                    if id(gmodel) not in built:
+                        gb = F.build(gmodel)
+                        built[id(gmodel)] = (gb, gb.bounds())
+                    gb, (glo, ghi) = built[id(gmodel)]
                     gp = np.array([x, y]) + R @ np.array([dx, dy])
                     placements.append((gcat, gmodel, gb, (float(glo[0]), float(ghi[0]), float(glo[1]), float(ghi[1])), float(gp[0]), float(gp[1]), yw + dyaw))
             union = np.zeros_like(self.occ.occ, dtype=bool)
@@ -705,7 +713,8 @@ class _HomeBuilder:
             elif tvm["kind"] == "wall":
                 self.try_place("tv", tvm, room, mode="wall", side_filter=facing, clearance=0.0, commit=False, check_nav=False)
             for _ in range(int(rng.integers(0, 3))):
-                self.try_place("chair", self.model("chair", "armchair"), room, mode="free", clearance=0.1)
+                kind = self._pick(LIVING_CHAIRS)
+                self.try_place("chair", self.model("chair", kind), room, mode="free", clearance=0.1)
         if rng.random() < 0.6:
             st = self.try_place("table", self.model("table", "side"), room, mode="wall")
             if st is not None and rng.random() < 0.6:
@@ -725,11 +734,30 @@ class _HomeBuilder:
         self.items.append(it)
         return it
 
+    def _pick(self, shares: dict[str, float]) -> str:
+        """A kind drawn with the given shares."""
+        kinds = list(shares)
+        p = np.array([shares[k] for k in kinds], dtype=np.float64)
+        return kinds[int(self.rng.choice(len(kinds), p=p / p.sum()))]
+
     def _dining(self, room: Room, max_chairs: int = 6) -> None:
+        """A dining set: a table with a group of equal chairs (sometimes two colours of one model);
+        a smaller table with fewer chairs when the first does not fit."""
         rng = self.rng
         tm = self.model("table", "dining")
-        chair = self.model("chair", "dining")
+        chair = self.model("chair", self._pick(DINING_CHAIRS))
         alt = F.vary_model(chair, rng, "colour") if rng.random() < 0.3 else chair
+        yaw = float(rng.choice([0.0, math.pi / 2]))
+        if self._dining_set(room, tm, chair, alt, max_chairs, yaw) is None:
+            small = dict(tm, width=float(max(0.8, 0.6 * tm["width"])), depth=float(max(0.7, 0.85 * tm["depth"])))
+            if self._dining_set(room, small, chair, alt, min(4, max_chairs), yaw + math.pi / 2) is None:
+                # a small table against a wall; the chairs that would stand in the wall are dropped
+                self._dining_set(room, small, chair, alt, min(4, max_chairs), None)
+
+    def _dining_set(self, room: Room, tm: dict, chair: dict, alt: dict, max_chairs: int, yaw: float | None) -> _Item | None:
+        """Place the table ``tm`` with its chairs (free in the room at ``yaw``, or against a wall
+        when ``yaw`` is None)."""
+        rng = self.rng
         cd = chair["seat_d"]
         group = []
         if tm["round"]:
@@ -750,7 +778,13 @@ class _HomeBuilder:
                     d = tm["depth"] / 2 + cd / 2 - 0.08
                     group.append(("chair", alt if k % 2 else chair, side * d, float(yy), math.pi if side > 0 else 0.0))
                     k += 1
-        self.try_place("table", tm, room, mode="free", clearance=0.05, group=group, yaw=float(rng.choice([0.0, math.pi / 2])), tries=40)
+            for side in (1, -1):  # chairs at the ends of the table, facing along it
+                if len(group) < max_chairs and (per == 1 or yaw is None):
+                    d = tm["width"] / 2 + cd / 2 - 0.08
+                    group.append(("chair", chair, 0.0, side * d, -side * math.pi / 2))
+        if yaw is None:
+            return self.try_place("table", tm, room, mode="wall", clearance=0.05, group=group, tries=30)
+        return self.try_place("table", tm, room, mode="free", clearance=0.05, group=group, yaw=yaw, tries=40)
 
     def _bed(self, room: Room) -> None:
         rng = self.rng
@@ -779,12 +813,14 @@ class _HomeBuilder:
     # room types
     def _furnish_living(self, room: Room) -> None:
         self._couch_tv(room)
+        if not any(r.type == "kitchen" for r in self.rooms) and self.rng.random() < 0.65:
+            self._dining(room, max_chairs=4)  # a living-dining room
         self._extras(room, (1, 3), 2, ("shelf", "lamp", "cabinet", "shelf"))
 
     def _furnish_studio(self, room: Room) -> None:
         self._bed(room)
         self._couch_tv(room)
-        if self.rng.random() < 0.7:
+        if self.rng.random() < 0.85:
             self._dining(room, max_chairs=4)
         self._extras(room, (1, 2), 1, ("shelf", "lamp"))
 
@@ -802,12 +838,14 @@ class _HomeBuilder:
             dr = self.try_place("cabinet", self.model("cabinet", "dresser" if rng.random() < 0.6 else "wardrobe"), room, mode="wall")
             if dr is not None and dr.model["kind"] == "dresser" and rng.random() < 0.5:
                 self.put_on("tv", self.model("tv", "stand"), dr)
+        if rng.random() < 0.3:
+            self._desk(room)
         if rng.random() < 0.5:
-            self.try_place("chair", self.model("chair", str(rng.choice(["armchair", "dining"]))), room, mode="wall")
+            self.try_place("chair", self.model("chair", self._pick(BEDROOM_CHAIRS)), room, mode="wall")
         self._extras(room, (0, 2), 1, ("shelf", "lamp"))
 
-    def _furnish_office(self, room: Room) -> None:
-        rng = self.rng
+    def _desk(self, room: Room) -> _Item | None:
+        """A desk against a wall with a monitor and an office chair in front of it."""
         desk = self.try_place("table", self.model("table", "desk"), room, mode="wall", clearance=0.05)
         if desk is not None:
             self.put_on("tv", self.model("tv", "monitor"), desk, dx=desk.bounds[0] + 0.18)
@@ -815,6 +853,13 @@ class _HomeBuilder:
             fwd = np.array([math.cos(desk.yaw), math.sin(desk.yaw)])
             p = np.array([desk.x, desk.y]) + fwd * (desk.bounds[1] + chair["seat_d"] / 2 + 0.08)
             self.try_place("chair", chair, room, at=(float(p[0]), float(p[1])), yaw=desk.yaw + math.pi, tries=1, clearance=0.0)
+        return desk
+
+    def _furnish_office(self, room: Room) -> None:
+        rng = self.rng
+        self._desk(room)
+        if rng.random() < 0.4:  # a spare chair against a wall
+            self.try_place("chair", self.model("chair", self._pick(SPARE_CHAIRS)), room, mode="wall")
         for _ in range(int(rng.integers(1, 3))):
             self.try_place("shelf", self.model("shelf"), room, mode="wall")
         if rng.random() < 0.4:

@@ -132,6 +132,13 @@ class MeshBuilder:
             raise ValueError("empty builder has no bounds")
         return v.min(axis=0), v.max(axis=0)
 
+    def part_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds ``(lo [P, 3], hi [P, 3])`` of every part added so far (one per
+        primitive call), e.g. to check that an object's parts touch each other."""
+        if not self._v:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        return np.stack([v.min(axis=0) for v in self._v]), np.stack([v.max(axis=0) for v in self._v])
+
     def translate(self, t) -> None:
         """Move all geometry added so far by ``t`` (texture coordinates stay)."""
         t = np.asarray(t, dtype=np.float64)

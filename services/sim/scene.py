@@ -289,19 +289,6 @@ class Scene:
         prim[miss] = -1
         return {"t_hit": t_hit, "triangle": prim, "bary": out["primitive_uvs"].numpy(), "normal": out["primitive_normals"].numpy()}
 
-    def _cast_dirs(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
-        """Rays from one origin along ``dirs [N, 3]`` float32 (see :meth:`cast_rays`)."""
-        import open3d as o3d
-
-        rays = np.empty((len(dirs), 6), np.float32)
-        rays[:, :3] = np.asarray(origin, np.float32)
-        rays[:, 3:] = dirs
-        out = self._raycaster().cast_rays(o3d.core.Tensor.from_numpy(rays))
-        prim = out["primitive_ids"].numpy().astype(np.int64)
-        t_hit = out["t_hit"].numpy()
-        prim[~np.isfinite(t_hit)] = -1
-        return {"t_hit": t_hit, "triangle": prim, "bary": out["primitive_uvs"].numpy(), "normal": out["primitive_normals"].numpy()}
-
     def _pixel_dirs(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
         key = (width, height, K.tobytes())
         d = self._dir_cache.get(key)

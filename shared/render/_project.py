@@ -80,8 +80,19 @@ def project(
     t = viewmat[:3, 3]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     with torch.no_grad():
-        z_all = means.detach() @ R[2].detach() + t[2].detach()
+        # cheap pre-cull before the covariance work: in front, opaque enough, and the centre
+        # within (its largest 3.5-sigma radius + 1.3x the field of view) of the image
+        pc = means.detach() @ R.detach().T + t.detach()
+        z_all = pc[:, 2]
         keep = (z_all > near_plane) & (z_all < far_plane) & (opacities.detach() * 255.0 > 1.0)
+        zc = z_all.clamp_min(near_plane)
+        rad = 3.5 * scales.detach().max(dim=1).values
+        fxd, fyd, cxd, cyd = float(fx), float(fy), float(cx), float(cy)
+        u = fxd * pc[:, 0] / zc + cxd
+        v = fyd * pc[:, 1] / zc + cyd
+        mu = 0.3 * width + fxd * rad / zc
+        mv = 0.3 * height + fyd * rad / zc
+        keep &= (u > -mu) & (u < width + mu) & (v > -mv) & (v < height + mv)
         idx = torch.nonzero(keep).squeeze(1)
     m = means.index_select(0, idx)
     p = m @ R.T + t

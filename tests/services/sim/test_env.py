@@ -12,25 +12,34 @@ from services.sim.episodes import EpisodeError, goal_distance_field
 from services.sim.robot import RobotConfig
 
 
+def _greedy_action(env, field) -> str:
+    """The discrete action of a geodesic follower: the heading (in 30 deg turns from the current
+    one) whose whole 0.25 m forward step stays in free space and ends nearest to the goal."""
+    r = env.robot.state
+    best = None
+    for k in range(-5, 7):  # k > 0: to the left
+        a = r.yaw + k * math.radians(30)
+        vals = [field.at((r.x + s * math.cos(a), r.y + s * math.sin(a))) for s in np.linspace(0.02, 0.25, 12)]
+        if np.all(np.isfinite(vals)) and (best is None or vals[-1] < best[0] - 1e-9):
+            best = (vals[-1], k)
+    k = 0 if best is None else best[1]
+    return "move_forward" if k == 0 else "turn_left" if k > 0 else "turn_right"
+
+
 def test_scripted_agent_succeeds_and_metrics_add_up(small_home, small_episodes):
     env = IINEnv(small_home, small_episodes, RobotConfig(image_width=32, image_height=24))
     first = env.reset(0)
     assert first.goal_image.shape == (512, 512, 3) and first.category == first.episode.object_category
     assert first.observation.rgb.shape == (24, 32, 3)
     field = goal_distance_field(small_home, small_episodes.goal_of(first.episode))
-    path = field.path_from(first.episode.start_xy)
-    k = 1
+    step = None
     for _ in range(400):
         r = env.robot.state
         if field.at((r.x, r.y)) < 0.6:
             step = env.step("stop")
             break
-        while k < len(path) - 1 and math.hypot(path[k][0] - r.x, path[k][1] - r.y) < 0.2:
-            k += 1
-        want = math.atan2(path[k][1] - r.y, path[k][0] - r.x)
-        err = math.atan2(math.sin(want - r.yaw), math.cos(want - r.yaw))
-        step = env.step("turn_left" if err > math.radians(20) else "turn_right" if err < -math.radians(20) else "move_forward")
-    assert step.done and step.result.stopped
+        step = env.step(_greedy_action(env, field))
+    assert step is not None and step.done and step.result.stopped
     m = env.metrics()
     assert m["success"] == 1.0 and m["distance_to_goal"] < 1.0
     assert 0.3 < m["spl"] <= 1.0 and m["soft_spl"] > 0.3

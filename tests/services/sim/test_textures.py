@@ -51,14 +51,15 @@ def test_compiled_lambert_and_grouping():
 
 @pytest.mark.parametrize("kind", [k for k in KINDS if k not in ("vertex", "image")])
 def test_every_pattern_is_bounded_deterministic_and_textured(kind):
-    m = Material(kind, (0.8, 0.3, 0.2), (0.1, 0.4, 0.7), scale=0.1, p1=0.2, p2=0.5, seed=3)
+    p1 = 0.01 if kind in ("tiles", "brick") else 0.2  # grout / mortar width in metres
+    m = Material(kind, (0.8, 0.3, 0.2), (0.1, 0.4, 0.7), scale=0.1, p1=p1, p2=0.5, seed=3)
     u, v = np.meshgrid(np.linspace(0, 1, 64, dtype=np.float32), np.linspace(0, 1, 64, dtype=np.float32))
     c = shade_material(m, u.ravel(), v.ravel())
     assert c.shape == (64 * 64, 3) and c.dtype == np.float32
     assert c.min() >= 0 and c.max() <= 1
     assert np.array_equal(c, shade_material(m, u.ravel(), v.ravel()))
     assert c.std(axis=0).max() > 0.005  # never a flat colour: features exist
-    other = shade_material(Material(kind, (0.8, 0.3, 0.2), (0.1, 0.4, 0.7), scale=0.1, p1=0.2, p2=0.5, seed=4), u.ravel(), v.ravel())
+    other = shade_material(Material(kind, (0.8, 0.3, 0.2), (0.1, 0.4, 0.7), scale=0.1, p1=p1, p2=0.5, seed=4), u.ravel(), v.ravel())
     if kind not in ("dots", "checker", "stripes", "tiles", "brick"):  # seeded noise differs between seeds
         assert not np.array_equal(c, other)
 
