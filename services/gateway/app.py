@@ -34,7 +34,7 @@ from shared import codec, geometry, keys
 from shared.fsutil import atomic_write_bytes
 from shared.messages import (
     Empty, ErrorCode, ExploreCommand, ExploreStatus, GaussianSet, GoalQuery, ImageReply, ImageRequest, MapInfo,
-    MapList, MapRequest, PlannedPath, PlanRequest, Pose, RobotState, TargetEstimate,
+    MapList, MapRequest, NavigateCommand, NavigateStatus, PlannedPath, PlanRequest, Pose, RobotState, TargetEstimate,
 )
 from shared.runtime import RemoteError, ServiceTimeout
 
@@ -185,6 +185,13 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         return call(keys.key("map.info", map_id=map_id), MapRequest(map_id=map_id), MapInfo,
                     settings.query_timeout_s, "mapping")
 
+    @app.post("/v1/maps/{map_id}/finalize", response_model=MapInfo, tags=["maps"], dependencies=auth,
+              responses=ERRORS)
+    def finalize_map(map_id: MapIdPath) -> MapInfo:
+        """The robot is done exploring: mapping closes the map; lifting and training follow on their own."""
+        return call(keys.key("map.finalize", map_id=map_id), MapRequest(map_id=map_id), MapInfo,
+                    settings.ply_timeout_s, "mapping")
+
     @app.get(
         "/v1/maps/{map_id}/gaussians.ply", tags=["maps"], dependencies=auth, response_class=Response,
         responses={200: {"content": {"application/octet-stream": {}}, "description": "standard 3DGS binary PLY"},
@@ -274,6 +281,15 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         if command.robot_id != robot_id:
             raise ApiError(422, "bad_request", f"command is for {command.robot_id}, path names {robot_id}")
         return call(keys.key("robot.explore", robot_id=robot_id), command, ExploreStatus,
+                    settings.query_timeout_s, "planning")
+
+    @app.post("/v1/robots/{robot_id}/navigate", response_model=NavigateStatus, tags=["robots"], dependencies=auth,
+              responses=ERRORS)
+    def navigate(robot_id: Annotated[str, PathParam(pattern=MAP_ID)], command: NavigateCommand) -> NavigateStatus:
+        """Drive the robot to a goal (e.g. a goal request's target), cancel, or ask how it goes."""
+        if command.robot_id != robot_id:
+            raise ApiError(422, "bad_request", f"command is for {command.robot_id}, path names {robot_id}")
+        return call(keys.key("robot.navigate", robot_id=robot_id), command, NavigateStatus,
                     settings.query_timeout_s, "planning")
 
     return app

@@ -9,7 +9,13 @@ detail (the instance ambiguity Instance ImageNav is about), and :func:`build` tu
 
 Categories: the six goal categories (chair, couch, potted plant, bed, toilet, tv) and the
 distractors (table, shelf, cabinet, lamp). Sub-kinds (``model["kind"]``) pick a family, e.g. a
-``dining`` / ``office`` / ``armchair`` chair or a ``floor`` / ``table`` lamp.
+``floor`` / ``table`` lamp. Chairs come in the kinds of real homes (:data:`CHAIR_KINDS`, with their
+shares): ``dining`` (four legs, seat, raked back of slats, ladder rails, vertical slats, spindles, a
+panel or upholstery; wood, painted or metal), ``office`` (five-star base on casters, gas column,
+bowed mesh / padded / high back, optional armrests), ``folding`` (steel tubes, plate / slat / padded
+seat), ``shell`` (moulded seat-and-back on metal, wooden or wire legs or a sled), ``armchair``
+(club, wingback, lounge), ``rocking`` and ``bar`` (counter height, foot rest); parts are placed
+between points with :mod:`services.sim.parts`.
 """
 
 from __future__ import annotations

@@ -12,7 +12,10 @@ its own room's material; doorways cut both slabs up to ``door_height`` with a li
 
 Furniture: each room type has a program (a couch facing a TV, a dining set, a bed with
 nightstands, a toilet with a vanity, a desk with a chair and a monitor, ...) plus plants, lamps,
-shelves and cabinets. Models come from a per-home catalogue (:mod:`services.sim.furniture`), so a
+shelves and cabinets. Chairs are of the kinds that fit the room (:data:`DINING_CHAIRS` around a
+dining table, in the kitchen, the studio or a living-dining room when the home has no kitchen;
+:data:`LIVING_CHAIRS` by the couch; an office chair at every desk; :data:`BEDROOM_CHAIRS`,
+:data:`SPARE_CHAIRS`), so a home usually holds a set of equal chairs in one room. Models come from a per-home catalogue (:mod:`services.sim.furniture`), so a
 home holds several instances of a category that differ only in colour, texture or one shape detail,
 often in the same room. Every placement is checked on a 10 cm occupancy grid: the footprint must
 lie inside its room, off door approaches, and keep all doorways connected for the robot; the

@@ -25,8 +25,9 @@ import time
 from services.sim.config import ReplaySettings, SimSettings
 from shared import keys
 from shared.log import setup_logging
-from shared.messages import CameraIntrinsics, Pose, RgbdFrame, RobotState, VelocityCommand
-from shared.runtime import Service
+from services.sim.robot import RobotError
+from shared.messages import CameraIntrinsics, ErrorCode, Pose, RgbdFrame, RobotState, VelocityCommand
+from shared.runtime import Service, ServiceError
 from shared.settings import CommonSettings
 
 log = logging.getLogger("gsm.sim")
@@ -94,6 +95,23 @@ class SimNode:
             self.service.counters.inc("cmd.applied")
         self.publish()
 
+    def on_reset(self, pose: Pose, ctx) -> RobotState:
+        """Simulator only: put the robot at ``pose`` (world_from_base; x, y and yaw are used)."""
+        from shared.geometry import yaw_from_quat_xyzw
+
+        x, y = float(pose.position[0]), float(pose.position[1])
+        with self._lock:
+            try:
+                self.robot.reset(x, y, yaw_from_quat_xyzw(pose.orientation))
+            except RobotError as exc:
+                raise ServiceError(ErrorCode.bad_request, str(exc)) from None
+            self._collided = False
+            self.service.counters.inc("cmd.resets")
+        self.publish()
+        return RobotState(stamp_ns=time.time_ns(), robot_id=self.robot_id,
+                          world_from_base=Pose.from_matrix(self.robot.world_from_base(reported=True)),
+                          camera_pitch_rad=self.robot.odom.pitch, step=self.robot.steps)
+
     def _detail(self) -> dict:
         s = self.robot.state
         return {"scene": self.scene.name, "x": round(s.x, 3), "y": round(s.y, 3), "yaw": round(s.yaw, 4),
@@ -115,6 +133,7 @@ class SimNode:
         self.pub_rgbd = svc.publisher(keys.key("robot.rgbd", robot_id=self.robot_id), RgbdFrame)
         self.pub_state = svc.publisher(keys.key("robot.state", robot_id=self.robot_id), RobotState)
         svc.subscribe(keys.key("robot.cmd_vel", robot_id=self.robot_id), VelocityCommand, self.on_command, queue_size=8)
+        svc.queryable(keys.key("sim.reset", robot_id=self.robot_id), Pose, self.on_reset)
         svc.add_health_detail(self._detail)
         self._thread = threading.Thread(target=self._idle, name="sim-idle", daemon=True)
         self._thread.start()

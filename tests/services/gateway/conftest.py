@@ -10,8 +10,8 @@ from services.gateway.app import create_app
 from services.gateway.config import GatewaySettings
 from shared import keys
 from shared.messages import (
-    ErrorCode, ErrorReply, ExploreStatus, GaussianSet, ImageReply, MapInfo, MapList, PlannedPath, Pose, RobotState,
-    TargetEstimate,
+    ErrorCode, ErrorReply, ExploreStatus, GaussianSet, ImageReply, MapInfo, MapList, NavigateStatus, PlannedPath, Pose,
+    RobotState, TargetEstimate,
 )
 from shared.runtime import RemoteError
 
@@ -51,6 +51,9 @@ class FakeBus:
                                sh_dc=np.zeros((n, 3), np.float32))
         if reply_type is ImageReply:
             return ImageReply(png=b"\x89PNG\r\n\x1a\nfake", width=1, height=1)
+        if reply_type is NavigateStatus:
+            return NavigateStatus(robot_id=request.robot_id, map_id=map_id, state="driving" if request.action == "go"
+                                  else "idle")
         if reply_type is ExploreStatus:
             return ExploreStatus(robot_id=request.robot_id, running=request.action == "start", steps=0)
         raise AssertionError(f"unexpected query {key_expr}")

@@ -34,5 +34,5 @@ def test_no_server_errors_on_generated_requests(bus, tmp_path, api_key):
                     assert "error" in response.json(), (op.label, response.text)
 
         run()
-    assert len(seen) == 9
+    assert len(seen) == 11
     assert len(bus.calls) > 20  # generated requests reached the bus, not just the validators

@@ -30,7 +30,8 @@ def test_every_other_route_needs_a_key(client, api_key):
     anon = TestClient(client.app)
     for method, url in [("get", "/v1/maps"), ("get", "/v1/maps/home"), ("get", "/v1/maps/home/gaussians.ply"),
                         ("get", "/v1/maps/home/images/topdown.png"), ("post", "/v1/maps/home/goals"),
-                        ("get", "/v1/robots/robot0/state"), ("post", "/v1/robots/robot0/explore")]:
+                        ("get", "/v1/robots/robot0/state"), ("post", "/v1/robots/robot0/explore"),
+                        ("post", "/v1/maps/home/finalize"), ("post", "/v1/robots/robot0/navigate")]:
         r = getattr(anon, method)(url)
         assert r.status_code == 401, url
         assert r.json()["error"]["code"] == "unauthorized"
@@ -101,6 +102,13 @@ def test_robot_routes(client):
     assert r.status_code == 200 and r.json()["running"] is True
     assert client.post("/v1/robots/robot0/explore", json={"robot_id": "robot1", "action": "start"}).status_code == 422
     assert client.post("/v1/robots/robot0/explore", json={"action": "fly"}).status_code == 422
+    r = client.post("/v1/robots/robot0/navigate", json={"map_id": "home", "action": "go", "goal": [4, 1, 0.5]})
+    assert r.status_code == 200 and r.json()["state"] == "driving"
+    r = client.post("/v1/robots/robot0/navigate", json={"map_id": "home", "action": "go"})
+    assert r.status_code == 422 and "needs a goal" in r.json()["error"]["reason"]
+    assert client.post("/v1/robots/robot0/navigate", json={"map_id": "attic", "action": "status"}).status_code == 404
+    assert client.post("/v1/maps/home/finalize").json()["map_id"] == "home"
+    assert client.post("/v1/maps/attic/finalize").status_code == 404
 
 
 def test_openapi_is_committed_with_stable_operation_ids():
@@ -108,4 +116,4 @@ def test_openapi_is_committed_with_stable_operation_ids():
     assert committed == json.loads(json.dumps(schema_files()["openapi.json"]))
     ids = sorted(o["operationId"] for p in committed["paths"].values() for o in p.values())
     assert ids == sorted(["healthz", "readyz", "list_maps", "get_map", "download_ply", "post_goal", "map_image",
-                          "robot_state", "explore"])
+                          "robot_state", "explore", "navigate", "finalize_map"])

@@ -109,3 +109,28 @@ def test_replay_publishes_the_recorded_frames_with_their_poses(port):
         assert np.allclose(f.world_from_camera.matrix(), ds.poses[k], atol=1e-6)
         assert f.rgb.shape == (480, 640, 3) and f.depth.dtype == np.float32
     assert np.allclose(got[0].intrinsics.K_matrix(), ds.K)
+
+
+def test_sim_reset_puts_the_robot_at_an_episode_start(port):
+    from shared.geometry import quat_xyzw_from_yaw, yaw_from_quat_xyzw
+    from shared.messages import ErrorCode, Pose
+    from shared.runtime import RemoteError
+
+    ep = f"tcp/127.0.0.1:{port}"
+    node = SimNode(SimSettings(width=32, height=24, idle_rate_hz=0.0, start_x=0.0, start_y=0.0),
+                   CommonSettings(zenoh_listen=[ep]), scene=_room())
+    node.open()
+    try:
+        with Service("tester", CommonSettings(zenoh_connect=[ep])) as cli:
+            key = keys.key("sim.reset", robot_id="robot0")
+            assert _wait(lambda: bool(cli.alive("sim")))
+            st = cli.query(key, Pose(position=[1.5, -1.0, 0.0], orientation=quat_xyzw_from_yaw(0.5).tolist()),
+                           RobotState, timeout=10)
+            assert st.world_from_base.position[:2] == pytest.approx([1.5, -1.0])
+            assert yaw_from_quat_xyzw(st.world_from_base.orientation) == pytest.approx(0.5)
+            assert node.robot.steps == 0 and node.robot.path_length == 0.0
+            with pytest.raises(RemoteError) as ei:  # inside a wall
+                cli.query(key, Pose(position=[4.0, 0.0, 0.0]), RobotState, timeout=10)
+            assert ei.value.reply.code == ErrorCode.bad_request and "not free" in ei.value.reply.reason
+    finally:
+        node.close()
