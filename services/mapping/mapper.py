@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -65,16 +66,35 @@ def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
 
 def merge_into(global_map: GaussianMap, global_keys: np.ndarray, sub: GaussianMap, voxel: float
                ) -> tuple[GaussianMap, np.ndarray, int]:
-    """Append ``sub`` to ``global_map`` without the Gaussians whose voxel is already occupied.
-    Returns (merged map, merged sorted unique voxel keys, number dropped)."""
+    """Append ``sub`` to ``global_map``, de-duplicating voxels that both occupy: per shared voxel
+    the side with the smaller mean Gaussian size (the closer, finer observation) is kept.
+    Returns (merged map, sorted unique voxel keys of the result, number of Gaussians dropped)."""
     if len(sub) == 0:
         return global_map, global_keys, 0
-    k = voxel_keys(sub.means, voxel)
-    dup = np.isin(k, global_keys, assume_unique=False)
-    kept = sub.subset(~dup)
-    merged = GaussianMap.concat([global_map, kept]) if len(global_map) else kept
-    keys = np.union1d(global_keys, k[~dup])
-    return merged, keys, int(dup.sum())
+    k_new = voxel_keys(sub.means, voxel)
+    if len(global_map) == 0:
+        return sub.copy(), np.unique(k_new), 0
+    shared = np.intersect1d(np.unique(k_new), global_keys, assume_unique=True)
+    if len(shared) == 0:
+        merged = GaussianMap.concat([global_map, sub])
+        return merged, np.union1d(global_keys, k_new), 0
+    k_old = voxel_keys(global_map.means, voxel)
+    in_old = np.isin(k_old, shared)
+    in_new = np.isin(k_new, shared)
+    s_old = global_map.log_scales[in_old].max(axis=1)
+    s_new = sub.log_scales[in_new].max(axis=1)
+    pos_old = np.searchsorted(shared, k_old[in_old])
+    pos_new = np.searchsorted(shared, k_new[in_new])
+    m_old = np.bincount(pos_old, weights=s_old, minlength=len(shared)) / np.maximum(np.bincount(pos_old, minlength=len(shared)), 1)
+    m_new = np.bincount(pos_new, weights=s_new, minlength=len(shared)) / np.maximum(np.bincount(pos_new, minlength=len(shared)), 1)
+    new_wins = m_new < m_old + np.log(0.7)  # clearly finer (30 % smaller)
+    drop_old = np.zeros(len(global_map), bool)
+    drop_old[np.nonzero(in_old)[0][new_wins[pos_old]]] = True
+    drop_new = np.zeros(len(sub), bool)
+    drop_new[np.nonzero(in_new)[0][~new_wins[pos_new]]] = True
+    merged = GaussianMap.concat([global_map.subset(~drop_old), sub.subset(~drop_new)])
+    keys = np.unique(np.concatenate([k_old[~drop_old], k_new[~drop_new]]))
+    return merged, keys, int(drop_old.sum() + drop_new.sum())
 
 
 def _overlap(frame: MapFrame, kf_depth: np.ndarray, kf_K: np.ndarray, kf_pose: np.ndarray, step: int = 8) -> float:
@@ -293,8 +313,14 @@ class Mapper:
             & (v < f.height + m)
         if not near.any():
             return np.ones(f.depth.shape, bool), None
-        _, rdepth, ralpha = render_numpy(g.subset(near), T, f.K, f.width, f.height, min_alpha=1e-3, backend="numba")
+        rrgb, rdepth, ralpha = render_numpy(g.subset(near), T, f.K, f.width, f.height, min_alpha=1e-3,
+                                            backend="numba")
         seed = densify_mask(f.depth, ralpha, rdepth, sc)
+        if sc.takeover_color_error > 0:
+            # where the closed submaps render this view badly (seen from afar, too coarse), the
+            # new submap takes over; the merge keeps the finer of the two per voxel
+            err = cv2.blur(np.abs(rrgb - f.rgb.astype(np.float32) / 255.0).mean(axis=2), (5, 5))
+            seed |= (f.depth > 0) & (err > sc.takeover_color_error)
         own = seed | ((f.depth <= 0) & (ralpha < sc.densify_alpha))
         return own, seed
 

@@ -188,6 +188,8 @@ class SubmapModel:
         return int((~mask).sum())
 
     def prune(self) -> int:
+        if len(self) == 0:
+            return 0
         with torch.no_grad():
             op = torch.sigmoid(self.params["opacity_logits"]).cpu().numpy()
             smax = torch.exp(self.params["log_scales"]).max(dim=1).values.cpu().numpy()

@@ -677,6 +677,15 @@ class _HomeBuilder:
         order = sorted(self.rooms, key=lambda r: {"studio": 0, "living": 0, "kitchen": 1, "bedroom": 2, "office": 3, "bathroom": 4}[r.type])
         for r in order:
             getattr(self, f"_furnish_{r.type}")(r)
+        # chairs are the most common goal category of real homes: a home without one gets a small
+        # dining set (or at least a chair) in its largest living space
+        living = sorted((r for r in self.rooms if r.type != "bathroom"), key=lambda r: -r.area)
+        for r in living:
+            if any(it.category == "chair" for it in self.items):
+                break
+            self._dining(r, max_chairs=2)
+            if not any(it.category == "chair" for it in self.items):
+                self.try_place("chair", self.model("chair", self._pick(SPARE_CHAIRS)), r, mode="wall")
 
     def _extras(self, room: Room, n_plants: tuple[int, int], n_other: int, others=("shelf", "lamp", "cabinet")) -> None:
         rng, c = self.rng, self.cfg.clutter
@@ -700,7 +709,7 @@ class _HomeBuilder:
             tbl = self.model("table", "coffee")
             gap = couch.bounds[1] + 0.45 + tbl["depth"] / 2
             p = np.array([couch.x, couch.y]) + fwd * gap
-            self.try_place("table", tbl, room, at=(float(p[0]), float(p[1])), yaw=couch.yaw, tries=1, clearance=0.0)
+            ct = self.try_place("table", tbl, room, at=(float(p[0]), float(p[1])), yaw=couch.yaw, tries=1, clearance=0.0)
             # TV facing the couch: on the wall its front looks at
             def facing(s: _Side) -> bool:
                 return float(s.inward @ fwd) < -0.9
@@ -715,9 +724,18 @@ class _HomeBuilder:
                     self.put_on("tv", tvm, stand, dx=-0.05)
             elif tvm["kind"] == "wall":
                 self.try_place("tv", tvm, room, mode="wall", side_filter=facing, clearance=0.0, commit=False, check_nav=False)
+            ends = [1.0, -1.0]
             for _ in range(int(rng.integers(0, 3))):
-                kind = self._pick(LIVING_CHAIRS)
-                self.try_place("chair", self.model("chair", kind), room, mode="free", clearance=0.1)
+                chair = self.model("chair", self._pick(LIVING_CHAIRS))
+                placed = None
+                while ct is not None and ends and placed is None:  # at an end of the coffee table, facing it
+                    e = ends.pop(0)
+                    side = np.array([-math.sin(ct.yaw), math.cos(ct.yaw)])
+                    q = np.array([ct.x, ct.y]) + side * e * (ct.bounds[3] + chair["seat_d"] / 2 + 0.35)
+                    placed = self.try_place("chair", chair, room, at=(float(q[0]), float(q[1])), yaw=ct.yaw - e * math.pi / 2,
+                                            tries=1, clearance=0.05)
+                if placed is None:
+                    self.try_place("chair", chair, room, mode="wall", clearance=0.1)
         if rng.random() < 0.6:
             st = self.try_place("table", self.model("table", "side"), room, mode="wall")
             if st is not None and rng.random() < 0.6:
@@ -818,6 +836,8 @@ class _HomeBuilder:
         self._couch_tv(room)
         if not any(r.type == "kitchen" for r in self.rooms) and self.rng.random() < 0.65:
             self._dining(room, max_chairs=4)  # a living-dining room
+        if not any(r.type == "office" for r in self.rooms) and self.rng.random() < 0.25:
+            self._desk(room)  # a home-office corner
         self._extras(room, (1, 3), 2, ("shelf", "lamp", "cabinet", "shelf"))
 
     def _furnish_studio(self, room: Room) -> None:
@@ -841,21 +861,21 @@ class _HomeBuilder:
             dr = self.try_place("cabinet", self.model("cabinet", "dresser" if rng.random() < 0.6 else "wardrobe"), room, mode="wall")
             if dr is not None and dr.model["kind"] == "dresser" and rng.random() < 0.5:
                 self.put_on("tv", self.model("tv", "stand"), dr)
-        if rng.random() < 0.3:
+        if rng.random() < 0.4:
             self._desk(room)
         if rng.random() < 0.5:
             self.try_place("chair", self.model("chair", self._pick(BEDROOM_CHAIRS)), room, mode="wall")
         self._extras(room, (0, 2), 1, ("shelf", "lamp"))
 
     def _desk(self, room: Room) -> _Item | None:
-        """A desk against a wall with a monitor and an office chair in front of it."""
-        desk = self.try_place("table", self.model("table", "desk"), room, mode="wall", clearance=0.05)
+        """A desk against a wall with a monitor, and an office chair pulled up to it (placed as a
+        group, so that the chair's base may reach under the desk as real ones do)."""
+        dm = self.model("table", "desk")
+        chair = self.model("chair", "office")
+        dx = dm["depth"] / 2 + chair["seat_d"] / 2 - 0.05
+        desk = self.try_place("table", dm, room, mode="wall", clearance=0.05, group=[("chair", chair, dx, 0.0, math.pi)])
         if desk is not None:
             self.put_on("tv", self.model("tv", "monitor"), desk, dx=desk.bounds[0] + 0.18)
-            chair = self.model("chair", "office")
-            fwd = np.array([math.cos(desk.yaw), math.sin(desk.yaw)])
-            p = np.array([desk.x, desk.y]) + fwd * (desk.bounds[1] + chair["seat_d"] / 2 + 0.08)
-            self.try_place("chair", chair, room, at=(float(p[0]), float(p[1])), yaw=desk.yaw + math.pi, tries=1, clearance=0.0)
         return desk
 
     def _furnish_office(self, room: Room) -> None:

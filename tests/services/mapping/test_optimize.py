@@ -52,3 +52,11 @@ def test_ssim_psnr_and_downscale(small_frames):
     t = prepare_target(0, f.rgb, f.depth, f.K, f.world_from_camera, 32)
     assert (t.width, t.height) == (32, 24)
     assert abs(float(t.K[0, 2]) - ((f.K[0, 2] + 0.5) / 2 - 0.5)) < 1e-5
+
+
+def test_empty_submap_is_harmless(small_frames):
+    m = SubmapModel(OptimConfig(), SeedingConfig())
+    f = small_frames[0]
+    m.targets.append(prepare_target(0, f.rgb, f.depth, f.K, f.world_from_camera, 320))
+    assert m.prune() == 0 and m.optimise(3) == 0 and len(m.to_gaussian_map()) == 0
+    assert m.keep(np.zeros(0, bool)) == 0

@@ -1,0 +1,213 @@
+"""The whole system on one generated home, driven the way a user drives it: services as their own
+processes on a loopback Zenoh mesh, the REST gateway for everything a client does, the bus only for
+what a client of a simulator does (reset the robot to an episode's start, watch its state).
+
+Used by ``gsm demo`` (one goal) and ``gsm eval iin`` (many episodes and methods per home).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import secrets
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from services.up import Topology, launch
+from shared import geometry, keys
+from shared.messages import Pose, RobotState
+from shared.runtime import Service
+from shared.settings import CommonSettings
+
+log = logging.getLogger("gsm.eval")
+SERVICES = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
+
+
+class PipelineError(RuntimeError):
+    """A stage of the pipeline failed or timed out (the message says which and why)."""
+
+
+def free_ports(n: int) -> list[int]:
+    socks, ports = [], []
+    for _ in range(n):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+@dataclass
+class Trajectory:
+    """Robot base positions (world x, y) from the bus, in step order."""
+
+    positions: list[tuple[float, float]] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    recording: bool = False
+    last: RobotState | None = None
+
+    def on_state(self, s: RobotState) -> None:
+        with self.lock:
+            if self.last is None or s.stamp_ns >= self.last.stamp_ns:
+                self.last = s
+            if self.recording and (not self.steps or s.step > self.steps[-1]):
+                self.positions.append((float(s.world_from_base.position[0]), float(s.world_from_base.position[1])))
+                self.steps.append(s.step)
+
+    def start(self, xy: tuple[float, float], step: int) -> None:
+        with self.lock:
+            self.positions, self.steps, self.recording = [xy], [step], True
+
+    def stop(self) -> np.ndarray:
+        with self.lock:
+            self.recording = False
+            return np.asarray(self.positions, np.float64)
+
+
+class Deployment:
+    """Every service of one home as processes, an HTTP client of the gateway and a bus observer."""
+
+    def __init__(self, out: Path, scene_dir: Path, map_id: str, start_xyyaw: tuple[float, float, float],
+                 sim_size: tuple[int, int] = (320, 240), sim_hfov: float = 79.0, extra_env: dict[str, str] | None = None):
+        import httpx
+
+        self.out, self.map_id = out, map_id
+        self.api_key = secrets.token_urlsafe(24)
+        base, self.http_port = free_ports(2)
+        env = {
+            "GSM_DATA_DIR": str(out / "data"), "GSM_MAP_ID": map_id, "GSM_ROBOT_ID": "robot0",
+            "GSM_LOG_FORMAT": "json", "GSM_SIM_SCENE": str(scene_dir),
+            "GSM_SIM_START_X": str(start_xyyaw[0]), "GSM_SIM_START_Y": str(start_xyyaw[1]),
+            "GSM_SIM_START_YAW": str(start_xyyaw[2]), "GSM_SIM_WIDTH": str(sim_size[0]),
+            "GSM_SIM_HEIGHT": str(sim_size[1]), "GSM_SIM_HFOV_DEG": str(sim_hfov),
+            "GSM_GATEWAY_PORT": str(self.http_port), "GSM_GATEWAY_API_KEYS": self.api_key,
+            "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "120", "OMP_WAIT_POLICY": "PASSIVE",
+            **(extra_env or {}),
+        }
+        self.topology: Topology = launch(SERVICES, base_port=base, extra_env=env, log_dir=out / "logs")
+        self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.http_port}", timeout=180.0,
+                                 headers={"X-API-Key": self.api_key})
+        peers = [f"tcp/127.0.0.1:{p}" for p in self.topology.ports.values()]
+        self.bus = Service("eval", CommonSettings(zenoh_listen=[self.topology.launcher_endpoint], zenoh_connect=peers))
+        self.bus.open()
+        self.trajectory = Trajectory()
+        self.bus.subscribe(keys.key("robot.state", robot_id="robot0"), RobotState, self.trajectory.on_state,
+                           queue_size=256)
+
+    # -------------------------------------------------------------------------------- helpers
+    def _check(self, r, what: str) -> Any:
+        if r.status_code >= 400:
+            raise PipelineError(f"{what}: HTTP {r.status_code} {r.text[:500]}")
+        return r.json() if r.headers.get("content-type", "").startswith("application/json") else r.content
+
+    def _dead(self) -> list[str]:
+        return [s for s, p in self.topology.procs.items() if p.poll() is not None]
+
+    def wait_ready(self, timeout_s: float = 180.0) -> None:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self._dead():
+                raise PipelineError(f"services exited: {', '.join(self._dead())} (logs in {self.out / 'logs'})")
+            with contextlib.suppress(Exception):
+                if self.http.get("/readyz", timeout=5).status_code == 200 and self.trajectory.last is not None:
+                    return
+            time.sleep(0.5)
+        raise PipelineError(f"services not ready within {timeout_s:.0f} s")
+
+    # --------------------------------------------------------------------------------- stages
+    def explore(self, budget_steps: int, progress: Callable[[dict], None] | None = None,
+                timeout_s: float = 1800.0) -> dict:
+        url = "/v1/robots/robot0/explore"
+        self._check(self.http.post(url, json={"robot_id": "robot0", "action": "start", "budget_steps": budget_steps}),
+                    "start exploration")
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            st = self._check(self.http.post(url, json={"robot_id": "robot0", "action": "status"}), "exploration status")
+            if progress:
+                progress(st)
+            if not st["running"] and st["steps"] > 0:
+                return st
+            if self._dead():
+                raise PipelineError(f"services exited during exploration: {', '.join(self._dead())}")
+            time.sleep(1.0)
+        self.http.post(url, json={"robot_id": "robot0", "action": "stop"})
+        raise PipelineError(f"exploration did not finish within {timeout_s:.0f} s")
+
+    def finalize_and_wait(self, progress: Callable[[dict], None] | None = None, timeout_s: float = 1800.0) -> dict:
+        self._check(self.http.post(f"/v1/maps/{self.map_id}/finalize"), "finalize map")
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            info = self._check(self.http.get(f"/v1/maps/{self.map_id}"), "map info")
+            if progress:
+                progress(info)
+            st = info["status"]
+            if "failed" in (st["mapping"], st["lifting"], st["training"]):
+                raise PipelineError(f"map {self.map_id} failed: {st}")
+            if st["mapping"] == st["lifting"] == st["training"] == "ready":
+                return info
+            if self._dead():
+                raise PipelineError(f"services exited while the map was prepared: {', '.join(self._dead())}")
+            time.sleep(1.0)
+        raise PipelineError(f"map not ready within {timeout_s:.0f} s")
+
+    def reset_robot(self, x: float, y: float, yaw: float) -> RobotState:
+        pose = Pose(position=[x, y, 0.0], orientation=geometry.quat_xyzw_from_yaw(yaw).tolist())
+        return self.bus.query(keys.key("sim.reset", robot_id="robot0"), pose, RobotState, timeout=30)
+
+    def localize(self, image_png: bytes, method: str = "gauscoremap", category: str | None = None,
+                 robot_xyyaw: tuple[float, float, float] | None = None) -> dict:
+        data: dict[str, str] = {"method": method}
+        if category:
+            data["category"] = category
+        if robot_xyyaw is not None:
+            data.update(robot_x=str(robot_xyyaw[0]), robot_y=str(robot_xyyaw[1]), robot_yaw=str(robot_xyyaw[2]))
+        r = self.http.post(f"/v1/maps/{self.map_id}/goals", files={"image": ("goal.png", image_png, "image/png")},
+                           data=data)
+        return self._check(r, f"goal request ({method})")
+
+    def navigate(self, goal: list[float], extent: list[float] | None, max_steps: int = 500,
+                 timeout_s: float = 900.0) -> dict:
+        url = "/v1/robots/robot0/navigate"
+        body = {"robot_id": "robot0", "map_id": self.map_id, "action": "go", "goal": goal, "goal_is_object": True,
+                "target_extent": extent, "max_steps": max_steps}
+        self._check(self.http.post(url, json=body), "navigate")
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            st = self._check(self.http.post(url, json={"robot_id": "robot0", "map_id": self.map_id,
+                                                       "action": "status"}), "navigation status")
+            if st["state"] != "driving":
+                time.sleep(0.5)  # the last state message (after STOP) lands
+                return st
+            time.sleep(0.5)
+        self.http.post(url, json={"robot_id": "robot0", "map_id": self.map_id, "action": "cancel"})
+        raise PipelineError(f"navigation did not finish within {timeout_s:.0f} s")
+
+    def image(self, kind: str) -> bytes | None:
+        r = self.http.get(f"/v1/maps/{self.map_id}/images/{kind}.png")
+        return r.content if r.status_code == 200 else None
+
+    def download_ply(self, path: Path) -> Path:
+        path.write_bytes(self._check(self.http.get(f"/v1/maps/{self.map_id}/gaussians.ply"), "PLY download"))
+        return path
+
+    def close(self) -> dict[str, int]:
+        with contextlib.suppress(Exception):
+            self.http.close()
+        with contextlib.suppress(Exception):
+            self.bus.shutdown()
+        return self.topology.stop(grace_s=20.0)
+
+    def __enter__(self) -> "Deployment":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
