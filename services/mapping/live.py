@@ -69,6 +69,8 @@ class LiveMapper:
         self._new_kf: list[int] = []
         self._stop = threading.Event()
         self._fusing = False
+        # A finalized map (the robot is done exploring) is frozen: later frames are counted, not fused.
+        self.finalized = self.mapdir.status("mapping") == "done"
         self._thread = threading.Thread(target=self._work, name="mapping-fusion", daemon=True)
         self._thread.start()
 
@@ -76,6 +78,9 @@ class LiveMapper:
     def submit(self, frame: MapFrame) -> FrameResult:
         """Validate / select / store on the caller's thread; queue keyframes for fusion."""
         with self._sel_lock:
+            if self.finalized:
+                self.mapper.frames_in += 1
+                return FrameResult(False, reason="map finalized: frames are no longer fused")
             if self._q.full():
                 self.dropped_busy += 1
                 self.mapper.frames_in += 1
@@ -127,6 +132,20 @@ class LiveMapper:
         self._emit(ev)
         return v
 
+    def finalize(self, drain_timeout_s: float = 600.0) -> int:
+        """Fuse what is queued, close the open submap (final refinement, prune, merge), snapshot with
+        mapping status ``done`` and freeze the map. Idempotent; returns the map version."""
+        with self._sel_lock:
+            if self.finalized:
+                return int(self.mapdir.reload().meta.get("version", 0))
+            self.finalized = True  # no new keyframes from here on
+        if not self.wait_idle(drain_timeout_s):
+            raise TimeoutError(f"fusion queue did not drain within {drain_timeout_s:.0f} s")
+        with self._map_lock:
+            self.mapper.finish()
+            self._view = self.mapper.global_map()
+        return self.snapshot(status="done")
+
     def wait_idle(self, timeout: float) -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
@@ -142,7 +161,7 @@ class LiveMapper:
             self.wait_idle(drain_s)
         self._stop.set()
         self._thread.join()
-        self.snapshot(status="running")
+        self.snapshot(status="done" if self.finalized else "running")
 
     # ---- queries ------------------------------------------------------------------------------
     @property

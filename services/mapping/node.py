@@ -6,7 +6,9 @@
 * publishes :class:`~shared.messages.Progress` (stage ``mapping``) after every fused keyframe and
   :class:`~shared.messages.MapUpdated` after every snapshot (``gaussians.ply`` on disk changed);
 * answers ``map.info`` (MapInfo), ``maps.list`` (MapList), ``map.render`` (RenderReply: colour,
-  depth, alpha at a pose) and ``map.gaussians`` (GaussianSet, optionally a box / a cap);
+  depth, alpha at a pose), ``map.gaussians`` (GaussianSet, optionally a box / a cap) and
+  ``map.finalize`` (the robot is done exploring: close the last submap, snapshot with mapping status
+  ``done``; the map is frozen from then on, later frames are counted, not fused);
 * the map lives in ``<maps_dir>/<GSM_MAP_ID>``; on start it restarts from the last snapshot (and
   fuses keyframes stored after it); on SIGTERM it drains briefly, then snapshots.
 """
@@ -74,6 +76,7 @@ class MappingNode:
         svc.queryable(keys.key("maps.list"), Empty, self._on_list, name="list")
         svc.queryable(keys.key("map.render", map_id=self.map_id), RenderRequest, self._on_render, name="render")
         svc.queryable(keys.key("map.gaussians", map_id=self.map_id), MapRequest, self._on_gaussians, name="gaussians")
+        svc.queryable(keys.key("map.finalize", map_id=self.map_id), MapRequest, self._on_finalize, name="finalize")
         svc.add_health_detail(lambda: {"mapping": self.live.stats() if self.live else {}})
         svc.on_stop(self._stop)
         svc.ready()
@@ -118,8 +121,9 @@ class MappingNode:
         meta = self.live.mapdir.reload().meta
         g = self.live.view
         lo, hi = g.bounds()
-        mapping = MapStage.running if (st["fusion_queue"] or st["fusing"]) else (
-            MapStage.ready if len(g) else MapStage.empty)
+        # ready = finalized (the robot finished exploring); until then a map with data is still growing.
+        mapping = MapStage.ready if self.live.finalized else (MapStage.running if len(g) or st["fusion_queue"]
+                                                               else MapStage.empty)
         status = meta.get("status", {})
         c = self.service.counters
         return MapInfo(
@@ -137,6 +141,16 @@ class MappingNode:
 
     def _on_info(self, req: MapRequest, ctx: QueryContext) -> MapInfo:
         self._check_map(req.map_id)
+        return self.info()
+
+    def _on_finalize(self, req: MapRequest, ctx: QueryContext) -> MapInfo:
+        self._check_map(req.map_id)
+        if len(self.live.view) == 0 and not self.live.stats()["fusion_queue"]:
+            raise ServiceError(ErrorCode.not_ready, f"map {self.map_id!r} has no keyframes to finalize")
+        try:
+            self.live.finalize()
+        except TimeoutError as exc:
+            raise ServiceError(ErrorCode.timeout, str(exc)) from None
         return self.info()
 
     def _on_list(self, req: Empty, ctx: QueryContext) -> MapList:

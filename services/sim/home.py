@@ -685,7 +685,9 @@ class _HomeBuilder:
                 break
             self._dining(r, max_chairs=2)
             if not any(it.category == "chair" for it in self.items):
-                self.try_place("chair", self.model("chair", self._pick(SPARE_CHAIRS)), r, mode="wall")
+                spare = self.model("chair", self._pick(SPARE_CHAIRS))
+                if self.try_place("chair", spare, r, mode="wall") is None:
+                    self.try_place("chair", spare, r, mode="free")
 
     def _extras(self, room: Room, n_plants: tuple[int, int], n_other: int, others=("shelf", "lamp", "cabinet")) -> None:
         rng, c = self.rng, self.cfg.clutter

@@ -163,3 +163,47 @@ def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
         except subprocess.TimeoutExpired:
             p2.kill()
             p2.wait()
+
+
+def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, port):
+    from services.mapping.node import MappingNode
+    from shared import keys
+    from shared.messages import ErrorCode, MapInfo, MapRequest, MapStage, RgbdFrame
+    from shared.runtime import RemoteError, Service
+    from shared.settings import CommonSettings
+
+    ep = f"tcp/127.0.0.1:{port}"
+    cfg = _cfg(tmp_path)
+    node = MappingNode(cfg, CommonSettings(zenoh_listen=[ep], map_id="home")).start()
+    try:
+        with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
+            assert _wait(lambda: cli.alive("mapping"), 10)
+            fin = keys.key("map.finalize", map_id="home")
+            with pytest.raises(RemoteError) as ei:  # nothing to finalize yet
+                cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=10)
+            assert ei.value.reply.code == ErrorCode.not_ready
+            pub = cli.publisher(keys.key("robot.rgbd", robot_id="robot0"), RgbdFrame)
+            time.sleep(0.3)
+            for f in small_frames[:4]:
+                pub.put(_msg(f))
+            assert _wait(lambda: node.live.stats()["keyframes"] >= 2, 60)
+            info = cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
+            assert info.status.mapping == MapStage.running
+            info = cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=120)
+            assert info.status.mapping == MapStage.ready and info.n_gaussians > 0
+            assert MapDir.open(tmp_path / "maps" / "home").status("mapping") == "done"
+            n_kf = node.live.stats()["keyframes"]
+            for f in small_frames[4:6]:  # frozen: counted, not fused
+                pub.put(_msg(f))
+            assert _wait(lambda: node.service.counters.get("frames.not_fused") >= 2, 30)
+            assert node.live.stats()["keyframes"] == n_kf
+            assert cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=30).status.mapping == MapStage.ready
+    finally:
+        node.service.shutdown()
+    from services.mapping.live import LiveMapper
+
+    live = LiveMapper(tmp_path / "maps" / "home", "home", cfg)
+    try:
+        assert live.finalized
+    finally:
+        live.stop()
