@@ -322,6 +322,9 @@ class GoalQuery(Message):
     robot_pose: Pose | None = None
     method: str = Field("gauscoremap", max_length=64)
     hfov_deg: float | None = Field(None, gt=0, lt=180)
+    oracle_position: Vec3 | None = Field(
+        None, description="evaluation only (simulator ground truth): the goal object's position, read by the "
+                          "gt_region ablation and ignored by every other method")
 
     @field_validator("image")
     @classmethod
