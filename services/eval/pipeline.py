@@ -91,6 +91,8 @@ class Deployment:
             "GSM_SIM_HEIGHT": str(sim_size[1]), "GSM_SIM_HFOV_DEG": str(sim_hfov),
             "GSM_GATEWAY_PORT": str(self.http_port), "GSM_GATEWAY_API_KEYS": self.api_key,
             "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "120", "OMP_WAIT_POLICY": "PASSIVE",
+            # The simulated robot moves faster than real time; let fusion lag instead of dropping keyframes.
+            "GSM_MAPPING_QUEUE_SIZE": "256", "GSM_MAPPING_FUSION_QUEUE_SIZE": "4096",
             **(extra_env or {}),
         }
         self.topology: Topology = launch(SERVICES, base_port=base, extra_env=env, log_dir=out / "logs")

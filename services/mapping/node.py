@@ -136,6 +136,7 @@ class MappingNode:
             frames_received=c.get("sub.rgbd.received"),
             frames_dropped=c.get("sub.rgbd.dropped") + st["dropped_busy"],
             frames_rejected=int(st["rejected"]["total"]) + c.get("sub.rgbd.malformed"),
+            encoder=status.get("lifting", {}).get("encoder"),
             updated_ns=int(meta.get("updated_ns", 0)),
         )
 
