@@ -63,7 +63,7 @@ class SeedingConfig(_Section):
     densify_alpha: float = Field(0.6, ge=0, le=1, description="densify where the submap's alpha is below")
     densify_depth_rel: float = Field(0.1, ge=0, description="... or its depth exceeds the sensor's by this fraction")
     densify_depth_abs_m: float = Field(0.05, ge=0, description="... plus this many metres")
-    takeover_color_error: float = Field(0.08, ge=0, description="a new submap also seeds where the closed submaps "
+    takeover_color_error: float = Field(0.0, ge=0, description="a new submap also seeds where the closed submaps "
                                                                 "render the view with a mean colour error above "
                                                                 "this (0: off)")
     init_opacity: float = Field(0.7, gt=0, lt=1, description="digest: 0.5; denser seeding with smaller splats covers better at 0.7")

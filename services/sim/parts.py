@@ -1,4 +1,4 @@
-"""Furniture parts between points: rods, bars, swept profiles and arcs on a :class:`MeshBuilder`.
+"""Furniture parts between points: rods, bars and swept profiles on a :class:`MeshBuilder`.
 
 The primitives of :mod:`services.sim.mesh` are placed by centre and rotation; furniture is easier to
 describe by where a part starts and ends (a leg from the floor to the seat, a tube from the seat to
@@ -14,7 +14,7 @@ import numpy as np
 
 from services.sim.mesh import MeshBuilder
 
-__all__ = ["frame_along", "rod", "bar", "sweep", "arc_points"]
+__all__ = ["frame_along", "rod", "bar", "sweep"]
 
 
 def frame_along(direction, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -78,11 +78,3 @@ def sweep(b: MeshBuilder, profile_xz: Sequence[Sequence[float]], width: float, t
         R = np.stack([xa, ya, za], axis=1)
         c = np.array([(x0 + x1) / 2, y0, (z0 + z1) / 2])
         b.box((L + thickness * 0.9, width, thickness), c, material, R=R)
-
-
-def arc_points(center_xz, radius: float, a0: float, a1: float, n: int) -> np.ndarray:
-    """``n + 1`` points ``(x, z)`` on a circle in the x-z plane from angle ``a0`` to ``a1`` (radians,
-    0 = +x, pi/2 = +z)."""
-    a = np.linspace(a0, a1, n + 1)
-    cx, cz = center_xz
-    return np.stack([cx + radius * np.cos(a), cz + radius * np.sin(a)], axis=1)

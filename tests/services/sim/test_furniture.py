@@ -161,3 +161,25 @@ def test_bowl_pots_are_open_bowls():
         pot = [i for i, mm in enumerate(b.table.materials) if mm.to_dict() == m["materials"]["pot"]]
         z = a["vertices"][a["triangles"][np.isin(a["tri_material"], pot)]][..., 2]
         assert z.max() <= m["pot_h"] + 1e-4 and z.min() >= -1e-6
+
+
+def test_parts_run_between_their_end_points():
+    from services.sim import parts as P
+
+    p0, p1 = np.array([0.1, -0.2, 0.0]), np.array([-0.3, 0.4, 0.9])
+    axis = (p1 - p0) / np.linalg.norm(p1 - p0)
+    for make in (lambda b: P.rod(b, p0, p1, 0.02, Material("plain")), lambda b: P.bar(b, p0, p1, 0.04, 0.03, Material("plain"))):
+        b = MeshBuilder()
+        make(b)
+        t = (b.vertices() - p0) @ axis  # position along the part
+        assert abs(t.min()) < 1e-9 and abs(t.max() - np.linalg.norm(p1 - p0)) < 1e-9
+        radial = np.linalg.norm((b.vertices() - p0) - t[:, None] * axis, axis=1)
+        assert radial.max() < 0.03  # thin across
+    b = MeshBuilder()
+    P.sweep(b, [(0.0, 0.0), (0.3, 0.0), (0.4, 0.2)], 0.5, 0.02, Material("plain"))
+    lo, hi = b.bounds()
+    assert np.allclose([lo[1], hi[1]], [-0.25, 0.25]) and hi[2] > 0.2 and lo[0] < 0.0 < 0.4 < hi[0]
+    with pytest.raises(ValueError):
+        P.rod(MeshBuilder(), p0, p0, 0.01, Material("plain"))
+    with pytest.raises(ValueError):
+        P.sweep(MeshBuilder(), [(0.0, 0.0)], 0.5, 0.02, Material("plain"))

@@ -1,0 +1,536 @@
+"""One interface for every goal localizer, and the GauScoreMap pipeline (paper §3.3-3.4) with its ablations.
+
+:class:`Localizer` ``.localize(goal_rgb, category=None, robot_pose=None, hfov_deg=None) -> Estimate``.
+:func:`make_localizer` picks the implementation by method name:
+
+=================  ======================================================================================
+``gauscoremap``    goal category -> per-Gaussian semantic scores of the lifted field -> global scoring
+                   (threshold, diffusion, connected components: candidate regions) -> sparse rays of every
+                   region scored *together* by the trained ray/image network (one softmax over all rays, so
+                   the regions compete for each patch's attention); region score = sum of its rays' scores;
+                   best region wins -> dense rays in and around it -> top-k rays -> robust line intersection
+                   (camera centre), one round of rays re-cast at that centre, rotation from the patches'
+                   attended points (or 6DGS's mean direction) plus the predicted up vector.
+``no_global``      the same ray stages over the whole map (no semantic prefilter, no regions)
+``no_local``       the best semantic region's centre; pose = a camera looking at it from the robot's side
+``no_finetune``    ``gauscoremap`` with the scorer's weights before the per-map fine-tuning
+``gt_region``      ``gauscoremap`` with the region chosen by an oracle position (evaluation only)
+``gaussnav``       the GaussNav-style peer (:mod:`services.localization.peers`)
+``retrieval``      the retrieval floor (:mod:`services.localization.peers`)
+=================  ======================================================================================
+
+Target position (the object the goal image shows) from the winning region: the opacity-weighted
+centroid of the region's Gaussians that the *estimated* goal camera sees (inside its image, in front
+of it), i.e. the part of the object the goal image shows; the whole region's centroid when the camera
+sees fewer than 10 of them (``pose.target_from_region``). Without regions (``no_global``): the
+attention-weighted point the goal image's central patches look at.
+
+Confidence: the share of the goal image's attention that the winning region gets in the sparse pass
+(1 with a single candidate) times the region's mean semantic score clipped to [0, 1].
+"""
+
+from __future__ import annotations
+
+import abc
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from services.localization.backbone import check_goal_rgb
+from services.localization.config import LocalizationSettings
+from services.localization.errors import (
+    DegenerateRaysError, InvalidInputError, LocalizationError, NoCandidatesError, NotLiftedError,
+    UnknownCategoryError,
+)
+from shared.geometry import intrinsics_from_hfov, look_at, matrix_to_pose
+
+#: default goal-image field of view when the caller gives none (the middle of IIN's 60-120 deg)
+DEFAULT_HFOV_DEG = 90.0
+#: the ``no_local`` camera: this far (m, horizontally) from the region centre, at this height (m):
+#: the middle of the IIN goal-image statistics (0.5-2.0 m away, 0.78-1.56 m high)
+NO_LOCAL_DISTANCE_M = 1.25
+NO_LOCAL_HEIGHT_M = 1.17
+
+SCORER_METHODS = ("gauscoremap", "no_global", "no_finetune", "gt_region")
+METHODS = ("gauscoremap", "no_global", "no_local", "no_finetune", "gt_region", "gaussnav", "retrieval")
+
+
+class UnknownMethodError(LocalizationError):
+    """A method name that is not one of :data:`METHODS`."""
+
+    code = "unknown_method"
+
+
+# ----------------------------------------------------------------------------------------------- result
+@dataclass
+class CandidateScore:
+    region_id: int
+    centroid: np.ndarray
+    extent: np.ndarray
+    n_gaussians: int
+    semantic_score: float
+    geometric_score: float | None = None
+
+    def to_dict(self) -> dict:
+        return {"region_id": int(self.region_id), "centroid": [float(v) for v in self.centroid],
+                "extent": [float(v) for v in self.extent], "n_gaussians": int(self.n_gaussians),
+                "semantic_score": float(self.semantic_score),
+                "geometric_score": None if self.geometric_score is None else float(self.geometric_score)}
+
+
+@dataclass
+class Estimate:
+    """A localization result: ``world_from_camera`` (4x4, optical) of the goal camera, the target
+    object's world position, a confidence in [0, 1], the chosen region and the candidates."""
+
+    method: str
+    category: str
+    world_from_camera: np.ndarray
+    target_position: np.ndarray
+    confidence: float
+    region_id: int | None = None
+    candidates: list[CandidateScore] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    compute: dict[str, float] = field(default_factory=dict)  # work per goal (rays scored, views matched, ...)
+    details: dict[str, Any] = field(default_factory=dict)
+    # per-Gaussian scores of this goal (for the score pictures); not serialised
+    semantic_scores: np.ndarray | None = None
+    geometric_scores: np.ndarray | None = None
+
+    @property
+    def position(self) -> np.ndarray:
+        return np.asarray(self.world_from_camera, np.float64)[:3, 3]
+
+    def to_dict(self) -> dict:
+        p, q = matrix_to_pose(self.world_from_camera)
+        return {"method": self.method, "category": self.category,
+                "goal_camera": {"position": [float(v) for v in p], "orientation_xyzw": [float(v) for v in q],
+                                "world_from_camera": np.asarray(self.world_from_camera, float).tolist()},
+                "target_position": [float(v) for v in self.target_position], "confidence": float(self.confidence),
+                "region_id": None if self.region_id is None else int(self.region_id),
+                "candidates": [c.to_dict() for c in self.candidates],
+                "timings_ms": {k: round(float(v), 3) for k, v in self.timings_ms.items()},
+                "compute": dict(self.compute), "details": _jsonable(self.details)}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
+class Timer:
+    """Per-stage wall-clock timings in ms."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+
+    @contextmanager
+    def stage(self, name: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[name] = self.ms.get(name, 0.0) + (time.perf_counter() - t) * 1e3
+
+    def total(self) -> dict[str, float]:
+        out = dict(self.ms)
+        out["total"] = (time.perf_counter() - self._t0) * 1e3
+        return out
+
+
+# -------------------------------------------------------------------------------------------- helpers
+def goal_intrinsics(rgb: np.ndarray, hfov_deg: float | None) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    hf = DEFAULT_HFOV_DEG if hfov_deg is None else float(hfov_deg)
+    if not (0.0 < hf < 180.0):
+        raise InvalidInputError(f"hfov_deg must be in (0, 180), got {hfov_deg}")
+    return intrinsics_from_hfov(w, h, hf)
+
+
+def robot_xy(robot_pose) -> np.ndarray | None:
+    """The robot's floor position from ``robot_pose``: a 4x4 world_from_base / camera matrix, or
+    (x, y[, yaw]) / (x, y, z)."""
+    if robot_pose is None:
+        return None
+    a = np.asarray(robot_pose, dtype=np.float64)
+    if a.shape == (4, 4):
+        xy = a[:2, 3]
+    elif a.ndim == 1 and a.size in (2, 3):
+        xy = a[:2]
+    else:
+        raise InvalidInputError(f"robot_pose must be a 4x4 matrix or (x, y[, yaw]), got shape {a.shape}")
+    if not np.all(np.isfinite(xy)):
+        raise InvalidInputError("robot_pose is not finite")
+    return xy
+
+
+def goal_category(encoder, rgb: np.ndarray, category: str | None) -> tuple[str, str]:
+    """(category, source) of a goal image: the caller's, else the encoder's classification."""
+    from shared.encoders.errors import EncoderError
+    from shared.encoders.errors import UnknownCategoryError as EncUnknown
+
+    try:
+        c = encoder.goal_category(rgb, category)
+    except EncUnknown as exc:
+        raise UnknownCategoryError(str(exc)) from None
+    except EncoderError as exc:
+        if category is None:
+            raise InvalidInputError(f"the goal image's category cannot be determined ({exc}); pass category=") from None
+        raise
+    return c.category, c.source
+
+
+def category_scores(ctx, encoder, category: str, method: str) -> np.ndarray:
+    """Per-Gaussian semantic score ``[N]`` of ``category`` (through the field's projection)."""
+    from services.lifting.errors import FieldMismatchError
+    from services.lifting.field import score_gaussians
+    from shared.encoders.errors import UnknownCategoryError as EncUnknown
+
+    try:
+        q = encoder.text_query(category)
+    except EncUnknown as exc:
+        raise UnknownCategoryError(str(exc)) from None
+    try:
+        return score_gaussians(ctx.field, q, method).astype(np.float64)
+    except FieldMismatchError as exc:
+        raise NotLiftedError(f"the map was lifted with another encoder than the query's: {exc} (re-lift it)") from None
+
+
+def candidate_list(regions, geo: dict[int, float] | None = None) -> list[CandidateScore]:
+    return [CandidateScore(r.id, r.centroid, r.extent, r.size, r.mean_score,
+                           None if geo is None else geo.get(r.id)) for r in regions]
+
+
+def region_by_oracle(regions, means: np.ndarray, oracle_position, *, margin: float = 0.3, max_dist: float = 1.0,
+                     radius: float = 0.6):
+    """The candidate region that holds the oracle position (box + ``margin``), else the one whose
+    centroid is nearest within ``max_dist``; else a region made of the Gaussians within ``radius``."""
+    from services.localization.global_scoring import region_from_ids
+
+    p = np.asarray(oracle_position, dtype=np.float64).reshape(-1)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise InvalidInputError(f"oracle_position must be a finite 3-vector, got {oracle_position!r}")
+    inside = [r for r in regions if np.all(p >= r.bbox_min - margin) and np.all(p <= r.bbox_max + margin)]
+    if inside:
+        return min(inside, key=lambda r: float(np.linalg.norm(r.centroid - p)))
+    if regions:
+        best = min(regions, key=lambda r: float(np.linalg.norm(r.centroid - p)))
+        if np.linalg.norm(best.centroid - p) <= max_dist:
+            return best
+    ids = np.flatnonzero(np.linalg.norm(means - p, axis=1) <= radius)
+    if ids.size < 3:
+        raise NoCandidatesError(f"no Gaussians within {radius} m of the oracle position {p.tolist()}")
+    return region_from_ids(len(regions), ids, means, None)
+
+
+# ------------------------------------------------------------------------------------------ interface
+class Localizer(abc.ABC):
+    """Localizes a goal image in one map."""
+
+    method: str = "abstract"
+
+    @abc.abstractmethod
+    def localize(self, goal_rgb: np.ndarray, category: str | None = None, robot_pose=None,
+                 hfov_deg: float | None = None, *, oracle_position=None) -> Estimate:
+        """The goal camera's pose and the target's position (see :class:`Estimate`)."""
+
+
+class GauScoreMapLocalizer(Localizer):
+    """The paper's pipeline and its ablations (see the module docstring)."""
+
+    def __init__(self, ctx, text_encoder, backbone, settings: LocalizationSettings | None = None,
+                 method: str = "gauscoremap"):
+        if method not in SCORER_METHODS + ("no_local",):
+            raise UnknownMethodError(f"GauScoreMapLocalizer does not run method {method!r}")
+        self.ctx = ctx
+        self.encoder = text_encoder
+        self.backbone = backbone
+        self.settings = settings or ctx.settings
+        self.method = method
+
+    # -- stages
+    def _global(self, timer: Timer, category: str):
+        from services.localization.global_scoring import global_scoring
+
+        gs_cfg = self.settings.global_scoring
+        with timer.stage("semantic_scores"):
+            s = category_scores(self.ctx, self.encoder, category, gs_cfg.score)
+        with timer.stage("graph"):
+            graph = self.ctx.graph()  # cached after the first goal of a map
+        with timer.stage("global_scoring"):
+            res = global_scoring(s, graph, gs_cfg)
+        return s, res
+
+    def _net(self):
+        trained = self.ctx.trained
+        if self.backbone.identity != trained.backbone and trained.backbone:
+            from services.localization.errors import NotTrainedError
+
+            raise NotTrainedError(f"the map's scorer was trained with backbone {trained.backbone}, this service "
+                                  f"runs {self.backbone.identity}: retrain (gsm map train)")
+        return trained, trained.net(finetuned=self.method != "no_finetune")
+
+    def _queries(self, net, patches):
+        import torch
+
+        feats = net.project_tokens_np(patches.tokens)
+        q = net.encode_image(torch.from_numpy(feats[None]), torch.from_numpy(patches.bearings[None]),
+                             torch.from_numpy(np.asarray(patches.colours, np.float32)[None]))
+        return q
+
+    def _sample(self, src, ids: np.ndarray, n_rays: int, rng: np.random.Generator):
+        from services.localization.rays import sample_rays
+
+        rc = self.settings.rays
+        ids = np.asarray(ids, np.int64)
+        ids = ids[src.valid[ids]]
+        if ids.size == 0:
+            from services.localization.rays import RaySet
+
+            return RaySet.empty()
+        n_g = max(1, n_rays // rc.rays_per_gaussian)
+        pick = rng.choice(ids, size=n_g, replace=ids.size < n_g)
+        return sample_rays(src, pick, rc.rays_per_gaussian, rng, max_offset=rc.max_offset)
+
+    def _pose(self, timer: Timer, net, q, patches, pool: np.ndarray, rng: np.random.Generator, compute: dict):
+        """Dense rays from ``pool`` -> camera centre (+ re-cast rounds) -> rotation. Returns (T, sr, info)."""
+        import torch
+
+        from services.localization.pose import (
+            camera_centre, orientation_from_correspondences, orientation_from_mean_direction, pose_matrix, score_rays,
+        )
+        from services.localization.rays import RaySet, rays_toward
+
+        rc = self.settings.rays
+        src = self.ctx.ray_source()
+        gf = self.ctx.trained.gaussian_features
+        with timer.stage("dense_rays"):
+            rays = self._sample(src, pool, rc.dense_rays, rng)
+            if len(rays) < 2:
+                raise DegenerateRaysError("the winning region casts no rays (no valid Gaussians)")
+            sr = score_rays(net, q, rays, gf, keep_attention=True)
+            compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
+        with timer.stage("triangulate"):
+            centre, idx = camera_centre(sr, rc.top_k, rc.robust_iters)
+        for _ in range(rc.recast_rounds):
+            with timer.stage("recast"):
+                pv = pool[src.valid[pool]]
+                gid = rng.choice(pv, size=rc.recast_rays, replace=pv.size < rc.recast_rays)
+                tgt = centre[None, :] + rng.normal(scale=rc.recast_spread, size=(len(gid), 3))
+                extra = rays_toward(src, gid, tgt, max_offset=rc.max_offset)
+                if len(extra) == 0:
+                    break
+                both = RaySet.concat([rays, extra])
+                sr2 = score_rays(net, q, both, gf, keep_attention=True)
+                compute["rays_scored"] += len(both)
+                try:
+                    centre2, idx2 = camera_centre(sr2, rc.top_k, rc.robust_iters)
+                except DegenerateRaysError:
+                    break
+                rays, sr, centre, idx = both, sr2, centre2, idx2
+        with timer.stage("orientation"):
+            up = None
+            if rc.up_source == "network":
+                with torch.no_grad():
+                    up = net.up(q)[0].numpy().astype(np.float64)
+            how = rc.orientation
+            try:
+                if rc.orientation == "correspondence":
+                    R = orientation_from_correspondences(centre, sr, patches.bearings.astype(np.float64), up)
+                else:
+                    R = orientation_from_mean_direction(centre, sr, idx, up)
+            except DegenerateRaysError:
+                how = "mean_direction"
+                R = orientation_from_mean_direction(centre, sr, idx, up)
+        return pose_matrix(R, centre), sr, {"orientation": how, "top_rays": int(len(idx))}
+
+    @staticmethod
+    def _geometric_per_gaussian(n: int, *srs) -> np.ndarray:
+        g = np.zeros(n)
+        for sr in srs:
+            if sr is not None:
+                np.add.at(g, sr.rays.gaussian_ids, sr.scores)
+        return g
+
+    def _gaze_point(self, sr, patches, T: np.ndarray) -> np.ndarray:
+        """Where the goal image's central patches look: attention-weighted points of the patches,
+        weighted by a Gaussian of their distance to the image centre."""
+        from services.localization.pose import patch_points
+
+        X, conf = patch_points(sr)
+        b = patches.bearings.astype(np.float64)
+        w = conf * np.exp(-0.5 * np.sum((b / 0.25) ** 2, axis=1))
+        front = ((X - T[:3, 3]) @ T[:3, 2]) > 0.1
+        if np.any(front):
+            X, w = X[front], w[front]
+        return np.average(X, axis=0, weights=w + 1e-12)
+
+    # -- the pipeline
+    def localize(self, goal_rgb, category=None, robot_pose=None, hfov_deg=None, *, oracle_position=None) -> Estimate:
+        from services.localization.pose import target_from_region
+
+        timer = Timer()
+        rng = np.random.default_rng(self.settings.localizer.seed)
+        rgb = check_goal_rgb(goal_rgb)
+        K = goal_intrinsics(rgb, hfov_deg)
+        H, W = rgb.shape[:2]
+        rxy = robot_xy(robot_pose)
+        if self.method == "gt_region" and oracle_position is None:
+            raise InvalidInputError("method gt_region needs the oracle position of the goal object (oracle_position)")
+        with timer.stage("category"):
+            cat, cat_src = goal_category(self.encoder, rgb, category)
+        compute: dict[str, float] = {}
+        details: dict[str, Any] = {"category_source": cat_src, "hfov_deg": DEFAULT_HFOV_DEG if hfov_deg is None else hfov_deg}
+        sem = None
+        regions = []
+        if self.method != "no_global":
+            sem, gres = self._global(timer, cat)
+            regions = gres.regions
+            details["threshold"] = float(gres.threshold)
+            compute["regions"] = len(regions)
+
+        # ---- without local scoring: the best semantic region, seen from the robot's side
+        if self.method == "no_local":
+            if not regions:
+                raise NoCandidatesError(f"global scoring found no {cat!r} region in map {self.ctx.map_id!r}")
+            r = regions[0]
+            with timer.stage("pose"):
+                tgt, how = target_from_region(self.ctx.means, self.ctx.opacities, r.gaussian_ids, None, None, W, H)
+                T = self._look_from_side(tgt, rxy)
+            details["target_rule"] = how
+            return Estimate(self.method, cat, T, tgt, float(np.clip(r.mean_score, 0, 1)), r.id, candidate_list(regions),
+                            timer.total(), compute, details, sem, None)
+
+        trained, net = self._net()
+        src = self.ctx.ray_source()
+        with timer.stage("patches"):
+            patches = self.backbone.patches(rgb, K)
+            q = self._queries(net, patches)
+        compute["patches"] = int(patches.num_patches)
+
+        # ---- region selection
+        winner, geo, share, sparse_sr = None, None, 1.0, None
+        if self.method == "no_global":
+            pool = np.flatnonzero(src.valid)
+        else:
+            if not regions:
+                details["fallback"] = "no candidate region: rays over the whole map"
+                pool = np.flatnonzero(src.valid)
+            elif self.method == "gt_region":
+                winner = region_by_oracle(regions, self.ctx.means, oracle_position)
+                pool = self._dense_pool(winner)
+            else:
+                winner, geo, share, sparse_sr = self._select(timer, net, q, regions, src, rng, compute)
+                pool = self._dense_pool(winner)
+        T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute)
+        details.update(pinfo)
+        with timer.stage("target"):
+            if winner is not None:
+                tgt, how = target_from_region(self.ctx.means, self.ctx.opacities, winner.gaussian_ids, T, K, W, H)
+            else:
+                tgt, how = self._gaze_point(dense_sr, patches, T), "gaze_point"
+        details["target_rule"] = how
+        sem_factor = 1.0 if winner is None else float(np.clip(winner.mean_score, 0.0, 1.0))
+        conf = float(np.clip(share * sem_factor, 0.0, 1.0)) if winner is not None else float(
+            np.clip(self._gaze_confidence(dense_sr), 0.0, 1.0))
+        geo_g = self._geometric_per_gaussian(len(self.ctx.means), sparse_sr, dense_sr)
+        return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, None if winner is None else int(winner.id),
+                        candidate_list(regions, geo), timer.total(), compute, details, sem, geo_g)
+
+    def _gaze_confidence(self, sr) -> float:
+        """Without regions: how concentrated the top rays are (share of the score in the top 1 %)."""
+        s = np.sort(sr.scores)[::-1]
+        k = max(1, len(s) // 100)
+        return float(s[:k].sum() / max(s.sum(), 1e-12))
+
+    def _dense_pool(self, region) -> np.ndarray:
+        m = self.settings.rays.dense_margin
+        P = self.ctx.means
+        inside = np.all((P >= region.bbox_min - m) & (P <= region.bbox_max + m), axis=1)
+        pool = np.flatnonzero(inside)
+        return np.union1d(pool, region.gaussian_ids)
+
+    def _select(self, timer: Timer, net, q, regions, src, rng, compute):
+        """Sparse rays of every region, scored together; region score = sum of its rays' scores."""
+        from services.localization.pose import score_rays
+        from services.localization.rays import RaySet
+
+        rc = self.settings.rays
+        gf = self.ctx.trained.gaussian_features
+        with timer.stage("sparse_rays"):
+            sets, owner = [], []
+            for r in regions:
+                rs = self._sample(src, r.gaussian_ids, rc.sparse_rays_per_region, rng)
+                sets.append(rs)
+                owner.append(np.full(len(rs), r.id))
+            allr = RaySet.concat(sets)
+            if len(allr) == 0:
+                raise DegenerateRaysError("no candidate region casts rays")
+            own = np.concatenate(owner)
+            sr = score_rays(net, q, allr, gf)
+            compute["rays_scored"] = compute.get("rays_scored", 0) + len(allr)
+        total = float(sr.scores.sum())
+        geo = {r.id: float(sr.scores[own == r.id].sum()) / max(total, 1e-12) for r in regions}
+        best = max(regions, key=lambda r: geo[r.id])
+        return best, geo, geo[best.id], sr
+
+    def _look_from_side(self, target: np.ndarray, rxy: np.ndarray | None) -> np.ndarray:
+        """A camera ``NO_LOCAL_DISTANCE_M`` from ``target`` toward the robot (else toward the nearest
+        keyframe camera: the side the map was observed from) at ``NO_LOCAL_HEIGHT_M``, looking at it."""
+        t = np.asarray(target, float)
+        if rxy is not None:
+            side = np.asarray(rxy, float) - t[:2]
+        else:
+            cams = self.ctx.cameras()
+            if cams:
+                cc = np.stack([c.centre for c in cams])
+                side = cc[int(np.argmin(np.linalg.norm(cc[:, :2] - t[:2], axis=1))), :2] - t[:2]
+            else:
+                side = np.array([1.0, 0.0])
+        n = np.linalg.norm(side)
+        side = side / n if n > 1e-6 else np.array([1.0, 0.0])
+        eye = np.array([t[0] + NO_LOCAL_DISTANCE_M * side[0], t[1] + NO_LOCAL_DISTANCE_M * side[1], NO_LOCAL_HEIGHT_M])
+        return look_at(eye, t)
+
+
+def make_localizer(method: str, ctx, text_encoder, backbone, settings: LocalizationSettings | None = None) -> Localizer:
+    """The localizer of ``method`` (one of :data:`METHODS`) on the map ``ctx``
+    (:class:`~services.localization.mapstate.MapContext`); :class:`UnknownMethodError` otherwise."""
+    if method in SCORER_METHODS or method == "no_local":
+        return GauScoreMapLocalizer(ctx, text_encoder, backbone, settings, method)
+    if method == "gaussnav":
+        from services.localization.peers import GaussNavLocalizer
+
+        return GaussNavLocalizer(ctx, text_encoder, settings)
+    if method == "retrieval":
+        from services.localization.peers import RetrievalLocalizer
+
+        return RetrievalLocalizer(ctx, text_encoder, backbone, settings)
+    raise UnknownMethodError(f"unknown localization method {method!r}; known: {', '.join(METHODS)}")
+
+
+def methods_needing(method: str) -> set[str]:
+    """What a method needs of a map: ``lifted`` and/or ``trained``."""
+    if method in SCORER_METHODS:
+        return {"lifted", "trained"}
+    if method in ("no_local", "gaussnav"):
+        return {"lifted"}
+    if method == "retrieval":
+        return set()
+    raise UnknownMethodError(f"unknown localization method {method!r}; known: {', '.join(METHODS)}")
+
+
+__all__ = ["Localizer", "GauScoreMapLocalizer", "Estimate", "CandidateScore", "UnknownMethodError", "METHODS",
+           "SCORER_METHODS", "make_localizer", "methods_needing", "goal_intrinsics", "goal_category",
+           "category_scores", "region_by_oracle", "DEFAULT_HFOV_DEG", "Timer"]
