@@ -127,7 +127,7 @@ class EfficientNetMidLevel:
     their own ``patch_features``.
     """
 
-    def __init__(self, encoder, blocks: tuple[int, ...] = (7, 10), long_side: int = 160):
+    def __init__(self, encoder, blocks: tuple[int, ...] = (10,), long_side: int | None = None):
         import torch  # noqa: F401
 
         self.encoder = encoder
@@ -136,7 +136,7 @@ class EfficientNetMidLevel:
         nb = len(self.model._blocks)
         if not self.blocks or any(b < 0 or b >= nb for b in self.blocks):
             raise InvalidInputError(f"blocks must lie in 0..{nb - 1}, got {self.blocks}")
-        self.long_side = int(long_side)
+        self.long_side = None if long_side is None else int(long_side)
 
     @property
     def identity(self) -> dict:
@@ -146,6 +146,7 @@ class EfficientNetMidLevel:
                 "long_side": self.long_side}
 
     def patch_features(self, rgb: np.ndarray):
+        """Tokens of ``rgb`` (resized to ``long_side`` when set, else as given)."""
         import torch
         import torch.nn.functional as F
 
@@ -153,7 +154,7 @@ class EfficientNetMidLevel:
         from shared.encoders.efficientnet import cell_centres
 
         H, W = rgb.shape[:2]
-        s = self.long_side / max(H, W)
+        s = 1.0 if self.long_side is None else self.long_side / max(H, W)
         img = rgb
         if abs(s - 1.0) > 1e-6:
             img = cv2.resize(rgb, (max(8, int(round(W * s))), max(8, int(round(H * s)))),
@@ -186,3 +187,14 @@ class EfficientNetMidLevel:
         xs = (xs + 0.5) * (W / img.shape[1]) - 0.5
         ys = (ys + 0.5) * (H / img.shape[0]) - 0.5
         return PatchFeatures(tokens=tok, grid_hw=(gh, gw), xs=xs, ys=ys, image_hw=(H, W))
+
+
+def make_patch_backbone(encoder, blocks: tuple[int, ...]):
+    """The patch reader for ``encoder``: mid-level blocks for EfficientNet-Lite, the encoder's own
+    ``patch_features`` otherwise. Returns (backbone, identity dict)."""
+    if getattr(encoder, "name", "") == "efficientnet-lite0" and hasattr(encoder, "model"):
+        bb = EfficientNetMidLevel(encoder, tuple(blocks))
+        return bb, bb.identity
+    ident = getattr(encoder, "identity", None)
+    return encoder, {"encoder": ident.to_dict() if ident is not None else {"name": type(encoder).__name__},
+                     "reader": "patch_features"}

@@ -59,7 +59,15 @@ class RayConfig(_Section):
     min_opacity: float = Field(0.1, ge=0, le=1, description="Gaussians below this opacity cast no rays")
     max_scale: float = Field(0.5, gt=0, description="Gaussians with a larger sigma (m) cast no rays")
     max_offset: float = Field(0.1, gt=0, description="origins at most this far from the centre (m)")
-    rays_per_gaussian: int = Field(4, ge=1, description="rays per sampled Gaussian")
+    rays_per_gaussian: int = Field(2, ge=1, description="rays per sampled Gaussian in training")
+    infer_rays_per_gaussian: int | None = Field(None, ge=1, description="rays per Gaussian at inference (None: 1 for "
+                                                                       "the pnp solver, 4 for the rays solver)")
+    pose_solver: Literal["pnp", "rays"] = Field(
+        "pnp", description="pnp: PnP-RANSAC on the patch -> attended-origin correspondences (beyond the paper); "
+                           "rays: 6DGS least-squares intersection of the top rays plus orientation")
+    pnp_threshold_cells: float = Field(1.5, gt=0, description="RANSAC reprojection threshold in patch cells")
+    pnp_min_inliers: int = Field(8, ge=4)
+    pnp_top_m: int = Field(4, ge=1, description="attended rays averaged into each patch's 3-D point")
     sparse_rays_per_region: int = Field(1536, ge=16, description="rays per candidate region in the selection pass")
     dense_rays: int = Field(24576, ge=64, description="rays inside the winning region for the pose")
     dense_margin: float = Field(0.75, ge=0, description="the dense pass also casts from Gaussians this close (m) "
@@ -92,8 +100,13 @@ class ScorerConfig(_Section):
     patch_pe_freqs: int = Field(4, ge=0, description="2-D positional encoding of the patch grid")
     patch_colour: bool = Field(True, description="add each patch's mean colour (encoded like the ray colours) to "
                                                  "its query: the same signal the rays carry, beyond the reference")
-    image_long_side: int = Field(320, ge=32, description="the goal / keyframe image is resized to this long side "
-                                                         "before the frozen backbone")
+    keyframe_long_side: int = Field(320, ge=32, description="keyframes enter the backbone at this long side")
+    goal_long_side: int = Field(256, ge=32, description="goal images enter the backbone at this long side (smaller "
+                                                        "than the keyframes': goals are taken 0.5-2 m from the object, "
+                                                        "closer than the survey, and a probe found 224-256 px matched "
+                                                        "the keyframe features' scale best)")
+    patch_blocks: tuple[int, ...] = Field((10,), description="EfficientNet-Lite blocks whose outputs are the patch "
+                                                             "tokens (see backbone.EfficientNetMidLevel)")
 
 
 class TrainConfig(_Section):

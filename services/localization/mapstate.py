@@ -53,35 +53,30 @@ BUILTIN_WEIGHTS = Path(__file__).resolve().parent / "weights" / "scorer_pretrain
 
 # --------------------------------------------------------------------------------------------- backbone
 class Backbone:
-    """The frozen image backbone of the scorer (the ``patch`` role of ``shared.encoders``): the
-    EfficientNet-Lite encoder is read at its mid-level blocks
-    (:class:`~services.localization.backbone.EfficientNetMidLevel`), any other encoder through its own
-    ``patch_features``. ``identity`` is stored with the trained scorer: a scorer trained on another
-    backbone is refused."""
+    """The frozen image backbone of the scorer (the ``patch`` role of ``shared.encoders``), read through
+    :func:`services.localization.backbone.make_patch_backbone` (EfficientNet-Lite at its mid-level
+    blocks, any other encoder through its own ``patch_features``). ``identity`` is stored with the
+    trained scorer: a scorer trained on another backbone is refused."""
 
-    def __init__(self, reader, identity: dict, long_side: int = 320):
+    def __init__(self, reader, identity: dict):
         self.reader = reader
-        self.identity = identity
-        self.long_side = int(long_side)
+        self.identity = dict(identity)
         self._lock = threading.Lock()
 
-    def patches(self, rgb: np.ndarray, K: np.ndarray) -> ImagePatches:
+    def patches(self, rgb: np.ndarray, K: np.ndarray, long_side: int) -> ImagePatches:
+        """Patch tokens of ``rgb`` resized to ``long_side`` (bearings from ``K`` of the original)."""
         with self._lock:  # torch modules are not re-entrant across our worker threads
-            return image_patches(self.reader, rgb, K, long_side=self.long_side)
+            return image_patches(self.reader, rgb, K, long_side=int(long_side))
 
 
-def load_backbone(encoder_settings=None, long_side: int = 320) -> Backbone:
-    from services.localization.backbone import EfficientNetMidLevel
+def load_backbone(encoder_settings=None, blocks: tuple[int, ...] | None = None) -> Backbone:
+    from services.localization.backbone import make_patch_backbone
+    from services.localization.config import ScorerConfig
     from shared.encoders import load_encoder
 
     enc = load_encoder(encoder_settings, role="patch")
-    if enc.name == "efficientnet-lite0":
-        reader = EfficientNetMidLevel(enc)
-        ident = reader.identity
-    else:
-        reader = enc
-        ident = {"encoder": enc.identity.to_dict(), "reader": "patch_features"}
-    return Backbone(reader, ident, long_side)
+    reader, ident = make_patch_backbone(enc, tuple(blocks if blocks is not None else ScorerConfig().patch_blocks))
+    return Backbone(reader, ident)
 
 
 def load_text_encoder(encoder_settings=None):
@@ -402,7 +397,7 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
     kf_ids = md.keyframe_ids()
     if not kf_ids:
         raise NotTrainedError(f"map {md.map_id!r} has no keyframes to train on")
-    backbone = backbone or load_backbone(long_side=cfg.scorer.image_long_side)
+    backbone = backbone or load_backbone(blocks=cfg.scorer.patch_blocks)
     version = md.version
     md.set_status("training", "running", map_version=version, pid=os.getpid(), host=socket.gethostname(),
                   started_ns=time.time_ns())
@@ -428,7 +423,12 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         frames = [(k.rgb, k.depth, k.K, k.world_from_camera, f"kf{k.id}") for k in kfs]
         if callback:
             callback(0.02, f"encoding {len(frames)} keyframes")
-        data, pca = build_training_data(src, frames, backbone.patches, cfg.train, pca=pca,
+        kf_side = scorer_cfg.keyframe_long_side
+
+        def patch_fn(rgb, K):
+            return backbone.patches(rgb, K, kf_side)
+
+        data, pca = build_training_data(src, frames, patch_fn, cfg.train, pca=pca,
                                         feature_dim=scorer_cfg.feature_dim, progress=progress, name=md.map_id)
         token_dim = int(pca[0].shape[0])
         torch.manual_seed(cfg.train.seed)
@@ -450,7 +450,7 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         ckpt = {"format": SCORER_FORMAT, "format_version": SCORER_FORMAT_VERSION,
                 "scorer_config": scorer_cfg.model_dump(), "token_dim": token_dim,
                 "finetuned": net.state_dict(), "pretrained": init_state, "pretrained_source": pre_desc,
-                "backbone": backbone.identity, "map_version": version, "stats": stats.to_dict(),
+                "backbone": backbone.identity, "keyframe_long_side": kf_side, "map_version": version, "stats": stats.to_dict(),
                 "train_config": cfg.train.model_dump(), "rays_config": cfg.rays.model_dump()}
         with atomic_output(md.artifact_path(SCORER_ARTIFACT)) as tmp:
             torch.save(ckpt, tmp)

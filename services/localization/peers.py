@@ -292,7 +292,7 @@ class RetrievalLocalizer(Localizer):
             for info in self.ctx.keyframe_infos:
                 kf = info.load()
                 ids.append(kf.id)
-                D.append(self.backbone.patches(kf.rgb, kf.K).descriptor())
+                D.append(self.backbone.patches(kf.rgb, kf.K, self.settings.scorer.keyframe_long_side).descriptor())
             if not ids:
                 raise NoCandidatesError(f"map {self.ctx.map_id!r} has no keyframes")
             return np.asarray(ids, np.int64), np.stack(D).astype(np.float32)
@@ -311,7 +311,7 @@ class RetrievalLocalizer(Localizer):
         with timer.stage("keyframe_descriptors"):
             ids, D = self.descriptors()
         with timer.stage("goal_descriptor"):
-            g = self.backbone.patches(rgb, K).descriptor()
+            g = self.backbone.patches(rgb, K, self.settings.scorer.goal_long_side).descriptor()
         with timer.stage("nearest"):
             sim = D @ g
             j = int(np.argmax(sim))

@@ -24,13 +24,13 @@ def rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width,
     """Returns (colors (H,W,D), depth (H,W) accumulated or None, alpha (H,W), num_visible)."""
     from gsplat import rasterization
 
-    K2 = K.to(means.dtype).clone()
+    K2 = K.to(device=means.device, dtype=means.dtype).clone()
     K2[0, 2] = K2[0, 2] + 0.5
     K2[1, 2] = K2[1, 2] + 0.5
     bgs = None if background is None else background.reshape(1, -1).to(means.dtype)
     rc, ra, meta = rasterization(
         means, quats, scales, opacities, colors,
-        viewmat.to(means.dtype)[None], K2[None], int(width), int(height),
+        viewmat.to(device=means.device, dtype=means.dtype)[None], K2[None], int(width), int(height),
         near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, packed=False, tile_size=tile_size,
         backgrounds=bgs, render_mode="RGB+D" if with_depth else "RGB",
     )

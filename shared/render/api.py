@@ -203,6 +203,8 @@ def rasterize(
     viewmat, K = _check(means, quats, scales, opacities, colors, viewmat, K, width, height)
     width, height = int(width), int(height)
     dev, dt = means.device, means.dtype
+    viewmat = viewmat.to(device=dev, dtype=dt)
+    K = K.to(device=dev, dtype=dt)
     D = colors.shape[1]
     bg = torch.zeros(D, device=dev, dtype=dt) if background is None else \
         torch.as_tensor(background, device=dev, dtype=dt).reshape(-1)

@@ -136,7 +136,8 @@ def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
             for f in small_frames[:4]:
                 pub.put(_msg(f))
             q = lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
-            assert _wait(lambda: q().n_keyframes >= 2 and q().status.mapping.value == "ready", 90)
+            # fused and drained: the status message counts the queued keyframes
+            assert _wait(lambda: (lambda i: i.n_keyframes >= 2 and " 0 keyframes queued" in i.status.message)(q()), 90)
             gs = cli.query(keys.key("map.gaussians", map_id="home"), MapRequest(map_id="home"), GaussianSet, timeout=20)
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=30) == 0

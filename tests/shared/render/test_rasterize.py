@@ -21,9 +21,9 @@ def scene(n=120, seed=0, dtype=torch.float32):
 
 def loss_of(r, seed=1):
     g = torch.Generator().manual_seed(seed)
-    wc = torch.rand(r.colors.shape, generator=g).to(r.colors.dtype)
-    wd = torch.rand(r.alpha.shape, generator=g).to(r.colors.dtype)
-    wa = torch.rand(r.alpha.shape, generator=g).to(r.colors.dtype)
+    wc = torch.rand(r.colors.shape, generator=g).to(r.colors)
+    wd = torch.rand(r.alpha.shape, generator=g).to(r.colors)
+    wa = torch.rand(r.alpha.shape, generator=g).to(r.colors)
     return (r.colors * wc).sum() + (r.depth * wd).sum() + (r.alpha * wa).sum()
 
 

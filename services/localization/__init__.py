@@ -1,0 +1,14 @@
+"""The localization service: where a goal image was taken and where its object is, in a lifted Gaussian map.
+
+Pure logic (no Zenoh): :mod:`.global_scoring`, :mod:`.rays`, :mod:`.scorer`, :mod:`.train`, :mod:`.pose`
+(the research core), :mod:`.localizer` (the :class:`~.localizer.Localizer` interface, the GauScoreMap
+pipeline and its ablations), :mod:`.peers` (GaussNav-style matching and the retrieval floor),
+:mod:`.mapstate` (per-map state, artifacts and fine-tuning), :mod:`.service` (maps, readiness, typed
+errors, background training, score pictures). :mod:`.node` is the Zenoh wiring, :mod:`.cli` the
+``gsm map train`` / ``gsm localize`` commands, :mod:`.bench` the side-by-side benchmark.
+
+>>> from services.localization.service import LocalizationService
+>>> svc, mid = LocalizationService.for_map_dir("maps/home")
+>>> est = svc.localize(mid, goal_rgb, category="chair", method="gauscoremap")
+>>> est.world_from_camera, est.target_position, est.region_id, est.confidence
+"""

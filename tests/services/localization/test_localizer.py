@@ -1,0 +1,154 @@
+"""The Localizer interface: method switches, typed errors, the target-position rule, the estimate's format."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.localization.errors import InvalidInputError, UnknownCategoryError, UnreadableImageError
+from services.localization.localizer import (
+    METHODS, NO_LOCAL_DISTANCE_M, NO_LOCAL_HEIGHT_M, UnknownMethodError, make_localizer, methods_needing,
+)
+from services.localization.mapstate import MapContext
+
+HFOV = 75.0
+
+
+@pytest.fixture(scope="module")
+def ctx(room_map):
+    return MapContext(room_map.path, room_map.settings)
+
+
+def _box(room, label, margin=0.0):
+    lo, hi = (np.asarray(v, float) for v in room.objects[label])
+    return lo - margin, hi + margin
+
+
+def _inside(p, box):
+    return bool(np.all(p >= box[0]) and np.all(p <= box[1]))
+
+
+def _region_of(est, room, label):
+    """The candidate whose centroid lies in the object's box (None if none)."""
+    box = _box(room, label, 0.2)
+    hits = [c.region_id for c in est.candidates if _inside(np.asarray(c.centroid), box)]
+    return hits[0] if hits else None
+
+
+def test_unknown_method_and_bad_inputs_are_typed_errors(ctx, oracle, backbone, goal_views):
+    with pytest.raises(UnknownMethodError) as ei:
+        make_localizer("sixdgs-magic", ctx, oracle, backbone)
+    assert "gauscoremap" in str(ei.value) and ei.value.code == "unknown_method"
+    with pytest.raises(UnknownMethodError):
+        methods_needing("nope")
+    loc = make_localizer("gauscoremap", ctx, oracle, backbone)
+    rgb, _ = goal_views[1][0]
+    with pytest.raises(UnreadableImageError):
+        loc.localize(rgb.astype(np.float32), "chair")
+    with pytest.raises(UnreadableImageError):
+        loc.localize(rgb[:8, :8], "chair")
+    with pytest.raises(UnknownCategoryError):
+        loc.localize(rgb, "spaceship")
+    with pytest.raises(InvalidInputError):
+        loc.localize(rgb, "chair", hfov_deg=190.0)
+    with pytest.raises(InvalidInputError):  # the oracle cannot classify an RGB image: the caller must say
+        loc.localize(rgb, None, hfov_deg=HFOV)
+    with pytest.raises(InvalidInputError):  # gt_region without its oracle
+        make_localizer("gt_region", ctx, oracle, backbone).localize(rgb, "chair", hfov_deg=HFOV)
+    assert set(METHODS) >= {"gauscoremap", "no_global", "no_local", "no_finetune", "gt_region", "gaussnav", "retrieval"}
+
+
+def test_ablation_switches_select_different_paths(ctx, oracle, backbone, goal_views, room_map):
+    rgb, T_true = goal_views[2][0]
+    room = room_map.room
+    out = {m: make_localizer(m, ctx, oracle, backbone).localize(rgb, "chair", hfov_deg=HFOV,
+                                                                  robot_pose=np.array([3.0, 2.0, 0.0]),
+                                                                  oracle_position=np.mean(_box(room, 2), axis=0))
+           for m in ("gauscoremap", "no_global", "no_local", "no_finetune", "gt_region")}
+    for m, e in out.items():
+        assert e.method == m and e.category == "chair"
+        assert np.allclose(e.world_from_camera[:3, :3] @ e.world_from_camera[:3, :3].T, np.eye(3), atol=1e-6)
+        assert 0.0 <= e.confidence <= 1.0 and np.all(np.isfinite(e.target_position))
+    g = out["gauscoremap"]
+    # two chair regions found by global scoring, each scored by the sparse ray pass
+    assert len(g.candidates) == 2 and all(c.geometric_score is not None for c in g.candidates)
+    assert abs(sum(c.geometric_score for c in g.candidates) - 1.0) < 1e-6
+    assert g.region_id in {c.region_id for c in g.candidates}
+    assert {"semantic_scores", "global_scoring", "patches", "sparse_rays", "dense_rays"} <= set(g.timings_ms)
+    assert "pnp" in g.timings_ms or "triangulate" in g.timings_ms
+    # without global scoring: no regions, rays over the whole map, the target is where the image looks
+    ng = out["no_global"]
+    assert ng.region_id is None and ng.candidates == [] and "sparse_rays" not in ng.timings_ms
+    assert "semantic_scores" not in ng.timings_ms and ng.details["target_rule"] == "gaze_point"
+    # without local scoring: no network at all; the best semantic region, seen from the robot's side
+    nl = out["no_local"]
+    assert "patches" not in nl.timings_ms and "dense_rays" not in nl.timings_ms
+    best = max(g.candidates, key=lambda c: c.semantic_score)
+    assert nl.region_id == best.region_id
+    eye = nl.world_from_camera[:3, 3]
+    assert eye[2] == pytest.approx(NO_LOCAL_HEIGHT_M)
+    assert np.linalg.norm(eye[:2] - nl.target_position[:2]) == pytest.approx(NO_LOCAL_DISTANCE_M)
+    to_robot = np.array([3.0, 2.0]) - nl.target_position[:2]
+    assert np.dot(eye[:2] - nl.target_position[:2], to_robot) > 0  # on the robot's side
+    view = nl.target_position - eye
+    assert np.dot(nl.world_from_camera[:3, 2], view / np.linalg.norm(view)) > 0.999  # optical axis at the target
+    # without fine-tuning: the same stages with the initial weights -> other ray scores
+    nf = out["no_finetune"]
+    assert set(nf.timings_ms) == set(g.timings_ms)
+    assert not np.allclose(nf.geometric_scores, g.geometric_scores)
+    assert [c.geometric_score for c in nf.candidates] != [c.geometric_score for c in g.candidates]
+    # the oracle region: the candidate that holds the oracle position, whatever the network says
+    gt = out["gt_region"]
+    assert gt.region_id == _region_of(g, room, 2)
+    assert "sparse_rays" not in gt.timings_ms
+
+
+def test_target_position_rule(ctx, oracle, backbone, goal_views, room_map):
+    """The target is the opacity-weighted centroid of the winning region's Gaussians inside the
+    estimated camera's image (the part of the object the goal image shows); the region's centroid
+    when the camera sees too few of them."""
+    from services.localization.global_scoring import global_scoring
+    from services.localization.localizer import category_scores, goal_intrinsics
+    from services.localization.rays import project_to_camera
+
+    room = room_map.room
+    for label in (1, 2):
+        rgb, T_true = goal_views[label][1]
+        e = make_localizer("gt_region", ctx, oracle, backbone).localize(
+            rgb, "chair", hfov_deg=HFOV, oracle_position=np.mean(_box(room, label), axis=0))
+        regions = global_scoring(category_scores(ctx, oracle, "chair", "cosine"), ctx.graph(),
+                                 room_map.settings.global_scoring).regions
+        r = next(r for r in regions if r.id == e.region_id)
+        P = ctx.means[r.gaussian_ids]
+        w = ctx.opacities[r.gaussian_ids]
+        K = goal_intrinsics(rgb, HFOV)
+        _, _, inside = project_to_camera(P, e.world_from_camera, K, rgb.shape[1], rgb.shape[0])
+        if inside.sum() >= 10:
+            expect, rule = np.average(P[inside], axis=0, weights=w[inside]), "region_in_view"
+        else:
+            expect, rule = np.average(P, axis=0, weights=w), "region"
+        assert e.details["target_rule"] == rule
+        assert np.allclose(e.target_position, expect, atol=1e-9)
+        # either way the target lies on the goal object (its box, a few cm of Gaussian offsets)
+        assert _inside(e.target_position, _box(room, label, 0.1))
+        # and the estimate of the camera that saw it exactly would give the in-view rule
+        _, _, seen = project_to_camera(P, T_true, K, rgb.shape[1], rgb.shape[0])
+        assert seen.sum() >= 10
+
+
+def test_estimate_serialises_with_xyzw_quaternion(ctx, oracle, backbone, goal_views):
+    from shared.geometry import quat_xyzw_to_rotmat
+
+    rgb, _ = goal_views[1][0]
+    e = make_localizer("gauscoremap", ctx, oracle, backbone).localize(rgb, "chair", hfov_deg=HFOV)
+    d = e.to_dict()
+    q = np.asarray(d["goal_camera"]["orientation_xyzw"])
+    assert abs(np.linalg.norm(q) - 1) < 1e-9 and q[3] >= 0
+    assert np.allclose(quat_xyzw_to_rotmat(q), e.world_from_camera[:3, :3], atol=1e-9)
+    assert np.allclose(d["goal_camera"]["position"], e.world_from_camera[:3, 3])
+    assert np.allclose(d["goal_camera"]["world_from_camera"], e.world_from_camera)
+    assert d["region_id"] == e.region_id and len(d["candidates"]) == len(e.candidates)
+    assert d["timings_ms"]["total"] > 0 and d["compute"]["rays_scored"] > 0
+    import json
+
+    json.dumps(d)

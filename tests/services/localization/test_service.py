@@ -1,0 +1,123 @@
+"""LocalizationService: readiness and typed errors, the once-per-map background training, score pictures."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from lochelpers import build_room_map, lifted_field_from_labels, tiny_settings
+from services.localization.errors import (
+    InvalidInputError, NoMapError, NotLiftedError, NotTrainedError, UnknownCategoryError, UnreadableImageError,
+)
+from services.localization.localizer import UnknownMethodError
+from services.localization.service import LocalizationService, error_code
+from shared.mapdir import MapDir
+
+HFOV = 75.0
+
+
+@pytest.fixture(scope="module")
+def svc(room_map, oracle, backbone):
+    return LocalizationService(room_map.root, room_map.settings, text_encoder=oracle, backbone=backbone,
+                               auto_train=False)
+
+
+def test_typed_errors_name_their_wire_codes(svc, room_map, goal_views, tmp_path):
+    rgb, _ = goal_views[1][0]
+    cases = [
+        (NoMapError, "not_found", lambda: svc.localize("nowhere", rgb, "chair")),
+        (InvalidInputError, "bad_request", lambda: svc.localize("Bad/Id", rgb, "chair")),
+        (UnknownMethodError, "bad_request", lambda: svc.localize("room", rgb, "chair", method="magic")),
+        (UnknownCategoryError, "unknown_category", lambda: svc.localize("room", rgb, "spaceship", hfov_deg=HFOV)),
+        (UnreadableImageError, "unreadable_image", lambda: svc.localize("room", b"not an image", "chair")),
+        (UnreadableImageError, "unreadable_image", lambda: svc.localize("room", b"", "chair")),
+    ]
+    for cls, code, fn in cases:
+        with pytest.raises(cls) as ei:
+            fn()
+        assert error_code(ei.value) == code, (cls, ei.value)
+    # encoded PNG bytes are accepted like an array
+    ok, png = cv2.imencode(".png", rgb[:, :, ::-1])
+    e = svc.localize("room", png.tobytes(), "chair", hfov_deg=HFOV)
+    assert e.method == "gauscoremap" and np.all(np.isfinite(e.world_from_camera))
+
+
+def test_readiness_gates_each_method(room_map, oracle, backbone, goal_views, tmp_path):
+    """Not lifted -> not_ready for every method that needs the field; lifted but not trained ->
+    not_ready for the scorer methods while the peers already answer."""
+    root = tmp_path / "maps"
+    md, room = build_room_map(root / "fresh", n_keyframes=8, lifted=False)
+    s = LocalizationService(root, tiny_settings(), text_encoder=oracle, backbone=backbone, auto_train=False)
+    rgb, _ = goal_views[2][0]
+    with pytest.raises(NotLiftedError) as ei:
+        s.localize("fresh", rgb, "chair", hfov_deg=HFOV)
+    assert error_code(ei.value) == "not_ready" and "lifting is absent" in str(ei.value)
+    with pytest.raises(NotLiftedError):
+        s.localize("fresh", rgb, "chair", hfov_deg=HFOV, method="gaussnav")
+    e = s.localize("fresh", rgb, "chair", hfov_deg=HFOV, method="retrieval")  # needs neither
+    assert e.details["target_rule"] == "keyframe_centre_depth"
+    lifted_field_from_labels(md, room.labels, oracle)
+    with pytest.raises(NotTrainedError) as ei:
+        s.localize("fresh", rgb, "chair", hfov_deg=HFOV)
+    assert error_code(ei.value) == "not_ready"
+    for m in ("no_local", "gaussnav"):
+        assert s.localize("fresh", rgb, "chair", hfov_deg=HFOV, method=m).region_id is not None
+    # a map whose Gaussians changed after lifting is not lifted any more
+    md.save_gaussians(md.load_gaussians())
+    with pytest.raises(NotLiftedError) as ei:
+        s.localize("fresh", rgb, "chair", hfov_deg=HFOV, method="no_local")
+    assert "stale" in str(ei.value) and "version 1" in str(ei.value)
+
+
+def test_training_runs_once_in_the_background_when_mapping_and_lifting_are_done(room_map, oracle, backbone,
+                                                                               goal_views, tmp_path):
+    root = tmp_path / "maps"
+    shutil.copytree(room_map.path, root / "copy")
+    md = MapDir.open(root / "copy")
+    # forget the trained scorer: the copy is mapped and lifted, not trained
+    for a in ("localization/scorer.pt", "localization/rays.npz"):
+        md.artifact_path(a).unlink()
+    md.set_status("training", "absent")
+    events = []
+    s = LocalizationService(root, tiny_settings(iterations=3), text_encoder=oracle, backbone=backbone,
+                            progress=lambda m, f, msg: events.append((m, f, msg)))
+    md.set_status("mapping", "running")
+    assert s.on_map_event("copy") is False  # mapping still running: not yet
+    md.set_status("mapping", "done")
+    assert s.on_map_event("copy") is True
+    assert s.on_map_event("copy") is False  # already training
+    assert s.wait_training(120)
+    assert s.trainings == 1 and not s.train_errors
+    st = MapDir.open(root / "copy").meta["status"]["training"]
+    assert st["state"] == "done" and st["map_version"] == md.version and st["steps"] == 3
+    assert s.on_map_event("copy") is False and s.scan() == []  # once per map version
+    assert events and events[-1][0] == "copy" and events[-1][1] == 1.0
+    assert [f for _, f, _ in events] == sorted(f for _, f, _ in events)
+    rgb, _ = goal_views[1][0]
+    e = s.localize("copy", rgb, "chair", hfov_deg=HFOV)
+    assert e.region_id is not None
+
+
+def test_score_pictures_and_plys(svc, goal_views, tmp_path):
+    from shared.gaussians import load_ply
+
+    fresh = LocalizationService(svc.maps_dir, svc.settings, text_encoder=svc.text_encoder, backbone=svc.backbone,
+                                auto_train=False)
+    with pytest.raises(NotTrainedError):  # nothing localized yet on this service
+        fresh.scores_png("room")
+    rgb, _ = goal_views[2][1]
+    e = fresh.localize("room", rgb, "chair", hfov_deg=HFOV)
+    png = fresh.scores_png("room")
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[1] > img.shape[0] and img.std() > 10
+    files = fresh.write_score_files("room", tmp_path / "scores")
+    sem = load_ply(files["semantic"])
+    geo = load_ply(files["geometric"])
+    assert len(sem) == len(e.semantic_scores) == len(geo)
+    # the chairs' Gaussians are coloured differently from the walls' in the semantic PLY
+    hi = e.semantic_scores > np.percentile(e.semantic_scores, 95)
+    assert np.abs(sem.colors()[hi].mean(0) - sem.colors()[~hi].mean(0)).sum() > 0.3
+    assert (tmp_path / "scores" / "scores.png").is_file()
