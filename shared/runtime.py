@@ -499,7 +499,12 @@ def query(session: zenoh.Session, key_expr: str, request: Message, reply_type: t
     for reply in replies:
         if reply.ok is not None:
             return codec.decode(reply.ok.payload.to_bytes(), reply_type)
-        err = codec.decode(reply.err.payload.to_bytes(), ErrorReply)
+        raw = reply.err.payload.to_bytes()
+        try:
+            err = codec.decode(raw, ErrorReply)
+        except codec.CodecError:
+            # Not one of ours: zenoh itself answers "Timeout" when a queryable is too slow.
+            raise ServiceTimeout(f"{key_expr}: {raw[:200].decode(errors='replace')} after {timeout:.1f} s") from None
         raise RemoteError(err)
     raise ServiceTimeout(f"no reply on {key_expr} within {timeout:.1f} s")
 

@@ -121,7 +121,8 @@ class TrainConfig(_Section):
     lr: float = Field(1e-3, gt=0)
     lr_final_factor: float = Field(0.1, gt=0, le=1, description="cosine decay of the learning rate to lr x factor")
     images_per_step: int = Field(4, ge=1, description="images scored against one shared ray set per step")
-    rays_per_step: int = Field(6144, ge=64)
+    rays_per_step: int = Field(4096, ge=64)
+    patches_per_view: int | None = Field(96, ge=1, description="patches of each view used per step (None: all)")
     frustum_fraction: float = Field(0.75, ge=0, le=1, description="share of a step's rays cast from Gaussians the "
                                                                   "step's cameras see (the rest from anywhere)")
     resample_every: int = Field(1, ge=1, description="draw a new ray set every this many steps (6DGS: 10)")

@@ -8,9 +8,12 @@
                    (threshold, diffusion, connected components: candidate regions) -> sparse rays of every
                    region scored *together* by the trained ray/image network (one softmax over all rays, so
                    the regions compete for each patch's attention); region score = sum of its rays' scores;
-                   best region wins -> dense rays in and around it -> top-k rays -> robust line intersection
-                   (camera centre), one round of rays re-cast at that centre, rotation from the patches'
-                   attended points (or 6DGS's mean direction) plus the predicted up vector.
+                   best region wins -> dense rays in and around it -> the pose: with
+                   ``RayConfig.pose_solver="pnp"`` (default, beyond the paper) PnP-RANSAC on each patch's
+                   pixel vs the point its most attended rays start from; with ``"rays"`` (6DGS) the robust
+                   line intersection of the top-k rays (camera centre), one round of rays re-cast at that
+                   centre, rotation from the patches' attended points (or 6DGS's mean direction) plus the
+                   predicted up vector. PnP falls back to the rays solver when too few patches agree.
 ``no_global``      the same ray stages over the whole map (no semantic prefilter, no regions)
 ``no_local``       the best semantic region's centre; pose = a camera looking at it from the robot's side
 ``no_finetune``    ``gauscoremap`` with the scorer's weights before the per-map fine-tuning
@@ -299,9 +302,16 @@ class GauScoreMapLocalizer(Localizer):
             from services.localization.rays import RaySet
 
             return RaySet.empty()
-        n_g = max(1, n_rays // rc.rays_per_gaussian)
+        rpg = self._infer_rpg()
+        n_g = max(1, n_rays // rpg)
         pick = rng.choice(ids, size=n_g, replace=ids.size < n_g)
-        return sample_rays(src, pick, rc.rays_per_gaussian, rng, max_offset=rc.max_offset)
+        return sample_rays(src, pick, rpg, rng, max_offset=rc.max_offset)
+
+    def _infer_rpg(self) -> int:
+        rc = self.settings.rays
+        if rc.infer_rays_per_gaussian is not None:
+            return int(rc.infer_rays_per_gaussian)
+        return 1 if rc.pose_solver == "pnp" else 4
 
     def _pose(self, timer: Timer, net, q, patches, pool: np.ndarray, rng: np.random.Generator, compute: dict):
         """Dense rays from ``pool`` -> camera centre (+ re-cast rounds) -> rotation. Returns (T, sr, info)."""
@@ -321,6 +331,12 @@ class GauScoreMapLocalizer(Localizer):
                 raise DegenerateRaysError("the winning region casts no rays (no valid Gaussians)")
             sr = score_rays(net, q, rays, gf, keep_attention=True)
             compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
+        if rc.pose_solver == "pnp":
+            with timer.stage("pnp"):
+                T, info = self._pnp(sr, patches)
+            if T is not None:
+                return T, sr, info
+            compute["pnp_fallback"] = 1
         with timer.stage("triangulate"):
             centre, idx = camera_centre(sr, rc.top_k, rc.robust_iters)
         for _ in range(rc.recast_rounds):
@@ -353,7 +369,37 @@ class GauScoreMapLocalizer(Localizer):
             except DegenerateRaysError:
                 how = "mean_direction"
                 R = orientation_from_mean_direction(centre, sr, idx, up)
-        return pose_matrix(R, centre), sr, {"orientation": how, "top_rays": int(len(idx))}
+        return pose_matrix(R, centre), sr, {"pose_solver": "rays", "orientation": how, "top_rays": int(len(idx))}
+
+    def _pnp(self, sr, patches) -> tuple[np.ndarray | None, dict]:
+        """PnP-RANSAC on the patch -> attended-point correspondences: each patch's centre pixel and the
+        attention-weighted origin of its ``pnp_top_m`` most attended rays (beyond the paper; see
+        ``RayConfig.pose_solver``). None when fewer than ``pnp_min_inliers`` agree."""
+        import cv2
+
+        from services.localization.pose import patch_points
+
+        rc = self.settings.rays
+        X, conf = patch_points(sr, top_m=rc.pnp_top_m)
+        uv = np.asarray(patches.pixels, np.float64)
+        cell = float(np.median(np.diff(patches.xs))) if len(patches.xs) > 1 else 16.0
+        ok = np.all(np.isfinite(X), axis=1)
+        if ok.sum() < max(6, rc.pnp_min_inliers):
+            return None, {"pnp_inliers": 0}
+        K = np.asarray(patches.K, np.float64)
+        good, rvec, tvec, inl = cv2.solvePnPRansac(X[ok], uv[ok], K, None, reprojectionError=rc.pnp_threshold_cells * cell,
+                                                   iterationsCount=500, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+        n_in = 0 if inl is None else int(len(inl))
+        if not good or n_in < rc.pnp_min_inliers:
+            return None, {"pnp_inliers": n_in}
+        idx = inl.ravel()
+        good, rvec, tvec = cv2.solvePnP(X[ok][idx], uv[ok][idx], K, None, rvec, tvec, useExtrinsicGuess=True,
+                                        flags=cv2.SOLVEPNP_ITERATIVE)
+        R, _ = cv2.Rodrigues(rvec)
+        c = -R.T @ tvec.ravel()
+        if not (good and np.all(np.isfinite(c))):
+            return None, {"pnp_inliers": n_in}
+        return pose_matrix_np(R.T, c), {"pose_solver": "pnp", "pnp_inliers": n_in, "patches": int(ok.sum())}
 
     @staticmethod
     def _geometric_per_gaussian(n: int, *srs) -> np.ndarray:
@@ -415,7 +461,7 @@ class GauScoreMapLocalizer(Localizer):
         trained, net = self._net()
         src = self.ctx.ray_source()
         with timer.stage("patches"):
-            patches = self.backbone.patches(rgb, K)
+            patches = self.backbone.patches(rgb, K, self.settings.scorer.goal_long_side)
             q = self._queries(net, patches)
         compute["patches"] = int(patches.num_patches)
 
@@ -502,6 +548,13 @@ class GauScoreMapLocalizer(Localizer):
         side = side / n if n > 1e-6 else np.array([1.0, 0.0])
         eye = np.array([t[0] + NO_LOCAL_DISTANCE_M * side[0], t[1] + NO_LOCAL_DISTANCE_M * side[1], NO_LOCAL_HEIGHT_M])
         return look_at(eye, t)
+
+
+def pose_matrix_np(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = centre
+    return T
 
 
 def make_localizer(method: str, ctx, text_encoder, backbone, settings: LocalizationSettings | None = None) -> Localizer:

@@ -6,7 +6,7 @@ Service ``localization`` (``shared.runtime.Service``), keys from ``shared.keys``
   for any map in ``GSM_LOCALIZATION_MAPS_ROOT`` (relative to ``GSM_DATA_DIR``; default ``<GSM_DATA_DIR>/maps``); typed errors:
   ``not_found`` (no such map), ``not_ready`` (not lifted / not trained yet), ``unknown_category``,
   ``unreadable_image``, ``bad_request`` (unknown method, bad map id, a map id that disagrees with the key,
-  ``gt_region``: GoalQuery carries no oracle position);
+  ``gt_region`` without ``oracle_position``); ``oracle_position`` is read by ``gt_region`` only;
 * answers ``map/<id>/image/scores`` (:class:`~shared.messages.ImageRequest` -> :class:`~shared.messages.ImageReply`
   PNG): the last goal's semantic and geometric scores from above;
 * subscribes ``map/*/updated`` and ``map/*/progress``: a map whose mapping and lifting are done (for
@@ -101,11 +101,10 @@ class LocalizationNode:
     def _on_localize(self, req: GoalQuery, ctx) -> TargetEstimate:
         self._check_key(req.map_id, ctx)
         robot = None if req.robot_pose is None else req.robot_pose.matrix()
-        if req.method == "gt_region":
-            raise ServiceError(ErrorCode.bad_request, "gt_region needs the goal object's oracle position, which a "
-                                                      "GoalQuery does not carry (use the CLI / Python API)")
+        oracle = req.oracle_position if req.method == "gt_region" else None  # evaluation only
         try:
-            est = self.core.localize(req.map_id, req.image, req.category, robot, req.hfov_deg, req.method)
+            est = self.core.localize(req.map_id, req.image, req.category, robot, req.hfov_deg, req.method,
+                                     oracle_position=oracle)
         except LocalizationError as exc:
             self.service.counters.inc(f"localize.{exc.code}")
             raise ServiceError(ErrorCode(error_code(exc)), str(exc)) from None

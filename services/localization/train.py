@@ -198,10 +198,28 @@ def make_batch(data: MapTrainingData, view_ids: Sequence[int], rng: np.random.Ge
             PT = np.stack([patch_target_matrix(v, rays, t) for v, t in zip(views, T)])
     else:
         PT = np.zeros((len(views), P, 0), np.float32)
-    return Batch(rays, T, PT, np.stack([v.feats for v in views]),
-                 np.stack([v.patches.bearings for v in views]),
-                 np.stack([v.patches.colours for v in views]).astype(np.float32),
-                 np.stack([v.up_cam for v in views]).astype(np.float32))
+    feats = np.stack([v.feats for v in views])
+    bearings = np.stack([v.patches.bearings for v in views])
+    colours = np.stack([v.patches.colours for v in views]).astype(np.float32)
+    S = cfg.patches_per_view
+    if S and S < P:
+        # a random subset of each view's patches (those with a target first): patches are independent
+        # given the rays (softmax over rays), so this is an unbiased, cheaper estimate of the patch loss
+        sel = []
+        for b in range(len(views)):
+            has = np.flatnonzero(PT[b].sum(-1) > 0) if PT.shape[-1] else np.zeros(0, np.int64)
+            rest = np.setdiff1d(np.arange(P), has)
+            a = rng.permutation(has)[:S]
+            if a.size < S:
+                a = np.concatenate([a, rng.permutation(rest)[: S - a.size]])
+            sel.append(np.sort(a))
+        sel = np.stack(sel)
+        take = lambda X: np.take_along_axis(X, sel.reshape(sel.shape + (1,) * (X.ndim - 2)), axis=1)  # noqa: E731
+        feats, bearings, colours = take(feats), take(bearings), take(colours)
+        if PT.shape[-1]:
+            PT = take(PT)
+        T = T * (S / P)
+    return Batch(rays, T, PT, feats, bearings, colours, np.stack([v.up_cam for v in views]).astype(np.float32))
 
 
 # ------------------------------------------------------------------------------------------------- loss

@@ -164,7 +164,9 @@ def main(args) -> int:
             res["render_cuda"] = rg
             for k, v in rg.items():
                 print(f"renderer {v['backend']} on {cfg.optim.device} {k}: {v['ms_per_iter']:.1f} ms/iteration")
-        ref = bench_render(n=20_000 if not args.quick else 5_000, sizes=((160, 120),), iters=2, backend="torch")
+        # the dense reference holds a (pixels x Gaussians) autograd graph (~1 GB per 1000 Gaussians
+        # at 160x120): keep it small
+        ref = bench_render(n=1_000, sizes=((160, 120),), iters=2, backend="torch")
         res["render_torch_reference"] = ref
         for k, v in ref.items():
             print(f"renderer torch reference {k}: {v['ms_per_iter']:.0f} ms/iteration ({v['gaussians']} Gaussians)")

@@ -71,6 +71,8 @@ class LiveMapper:
         self._fusing = False
         # A finalized map (the robot is done exploring) is frozen: later frames are counted, not fused.
         self.finalized = self.mapdir.status("mapping") == "done"
+        self.final_done = self.finalized  # the final snapshot is on disk
+        self.final_error: str | None = None
         self._thread = threading.Thread(target=self._work, name="mapping-fusion", daemon=True)
         self._thread.start()
 
@@ -132,19 +134,32 @@ class LiveMapper:
         self._emit(ev)
         return v
 
-    def finalize(self, drain_timeout_s: float = 600.0) -> int:
-        """Fuse what is queued, close the open submap (final refinement, prune, merge), snapshot with
-        mapping status ``done`` and freeze the map. Idempotent; returns the map version."""
+    def finalize(self, drain_timeout_s: float = 3600.0, wait: bool = True) -> None:
+        """Freeze the map now (later frames are counted, not fused); then fuse what is queued, close
+        the open submap (final refinement, prune, merge) and snapshot with mapping status ``done``
+        (``final_done``). Idempotent. ``wait=False`` does the second part on a background thread."""
         with self._sel_lock:
             if self.finalized:
-                return int(self.mapdir.reload().meta.get("version", 0))
-            self.finalized = True  # no new keyframes from here on
-        if not self.wait_idle(drain_timeout_s):
-            raise TimeoutError(f"fusion queue did not drain within {drain_timeout_s:.0f} s")
-        with self._map_lock:
-            self.mapper.finish()
-            self._view = self.mapper.global_map()
-        return self.snapshot(status="done")
+                return
+            self.finalized = True
+
+        def finish() -> None:
+            try:
+                if not self.wait_idle(drain_timeout_s):
+                    raise TimeoutError(f"fusion queue did not drain within {drain_timeout_s:.0f} s")
+                with self._map_lock:
+                    self.mapper.finish()
+                    self._view = self.mapper.global_map()
+                self.snapshot(status="done")
+                self.final_done = True
+            except Exception as exc:  # noqa: BLE001 - reported through map info, the service keeps serving
+                self.final_error = f"{type(exc).__name__}: {exc}"
+                log.exception("finalize failed")
+
+        if wait:
+            finish()
+        else:
+            threading.Thread(target=finish, name="mapping-finalize", daemon=True).start()
 
     def wait_idle(self, timeout: float) -> bool:
         end = time.monotonic() + timeout
@@ -161,7 +176,7 @@ class LiveMapper:
             self.wait_idle(drain_s)
         self._stop.set()
         self._thread.join()
-        self.snapshot(status="done" if self.finalized else "running")
+        self.snapshot(status="done" if self.final_done else "running")
 
     # ---- queries ------------------------------------------------------------------------------
     @property

@@ -122,8 +122,12 @@ class MappingNode:
         g = self.live.view
         lo, hi = g.bounds()
         # ready = finalized (the robot finished exploring); until then a map with data is still growing.
-        mapping = MapStage.ready if self.live.finalized else (MapStage.running if len(g) or st["fusion_queue"]
-                                                               else MapStage.empty)
+        if self.live.final_error:
+            mapping = MapStage.failed
+        elif self.live.final_done:
+            mapping = MapStage.ready
+        else:
+            mapping = MapStage.running if len(g) or st["fusion_queue"] else MapStage.empty
         status = meta.get("status", {})
         c = self.service.counters
         return MapInfo(
@@ -132,7 +136,8 @@ class MappingNode:
             status=MapStatus(mapping=mapping,
                              lifting=_STAGE.get(status.get("lifting", {}).get("state", "absent"), MapStage.empty),
                              training=_STAGE.get(status.get("training", {}).get("state", "absent"), MapStage.empty),
-                             message=f"{st['submaps']} submaps, {st['fusion_queue']} keyframes queued"),
+                             message=self.live.final_error or f"{st['submaps']} submaps, {st['fusion_queue']} "
+                                                                 f"keyframes queued"),
             frames_received=c.get("sub.rgbd.received"),
             frames_dropped=c.get("sub.rgbd.dropped") + st["dropped_busy"],
             frames_rejected=int(st["rejected"]["total"]) + c.get("sub.rgbd.malformed"),
@@ -148,10 +153,9 @@ class MappingNode:
         self._check_map(req.map_id)
         if len(self.live.view) == 0 and not self.live.stats()["fusion_queue"]:
             raise ServiceError(ErrorCode.not_ready, f"map {self.map_id!r} has no keyframes to finalize")
-        try:
-            self.live.finalize()
-        except TimeoutError as exc:
-            raise ServiceError(ErrorCode.timeout, str(exc)) from None
+        # Answer at once: the map is frozen now, the final merge runs in the background and map info
+        # says mapping "ready" when it is on disk (then lifting and training follow).
+        self.live.finalize(wait=False)
         return self.info()
 
     def _on_list(self, req: Empty, ctx: QueryContext) -> MapList:

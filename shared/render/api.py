@@ -140,7 +140,8 @@ def resolve_backend(backend: Backend, device: torch.device) -> str:
     if device.type == "cuda":
         from ._gsplat import gsplat_available
 
-        return "gsplat" if gsplat_available() else "torch"
+        # without gsplat: numba through host copies (the dense torch reference would not fit)
+        return "gsplat" if gsplat_available() else "numba"
     return "numba"
 
 
@@ -188,7 +189,8 @@ def rasterize(
             oblique surfaces without the near-bias of constant depth); ``"center"``: constant
             camera z of the centre, which is what the gsplat path always renders.
         backend: ``"auto"`` (numba on CPU tensors; gsplat on CUDA tensors when gsplat imports,
-            else torch), ``"numba"``, ``"torch"`` (pure-torch reference, slow, any device), or
+            else numba through host copies), ``"numba"``, ``"torch"`` (the dense pure-torch
+            reference: the test oracle, memory ~ pixels x Gaussians, small cases only), or
             ``"gsplat"`` (CUDA only).
         tile_size: tile edge in pixels (numba / gsplat).
 
@@ -233,8 +235,6 @@ def rasterize(
         out, alpha = rasterize_torch(pr.means2d, pr.conics, op, ft, pr.depths, width, height, bgf,
                                      dgrad=pr.depth_grad if with_depth else None)
     else:
-        if dev.type != "cpu":
-            raise RenderError("the numba backend needs CPU tensors")
         dg = pr.depth_grad if with_depth else torch.zeros(ft.shape[0], 2, dtype=dt, device=dev)
         out, alpha = _NumbaRaster.apply(pr.means2d, pr.conics, op, ft, dg, pr.depths.detach(), pr.extent, bgf,
                                         width, height, int(tile_size))

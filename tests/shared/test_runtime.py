@@ -138,3 +138,16 @@ def test_query_nobody_serves_times_out(port):
         with pytest.raises(ServiceTimeout):
             svc.query(keys.key("map.plan", map_id="x"), MapRequest(map_id="x"), MapInfo, timeout=0.5)
         assert time.monotonic() - t0 < 3.0
+
+
+def test_slow_queryable_is_a_timeout_not_a_garbled_reply(ports):
+    a, b = ports(2)
+    with Service("slow", CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{a}"])) as slow, \
+         Service("asker", CommonSettings(zenoh_connect=[f"tcp/127.0.0.1:{a}"])) as asker:
+        slow.queryable(keys.key("map.info", map_id="*"), MapRequest,
+                       lambda r, c: (time.sleep(2.0), MapInfo(map_id=r.map_id))[1])
+        end = time.monotonic() + 10
+        while not asker.alive("slow") and time.monotonic() < end:
+            time.sleep(0.1)
+        with pytest.raises(ServiceTimeout):
+            asker.query(keys.key("map.info", map_id="m"), MapRequest(map_id="m"), MapInfo, timeout=0.5)

@@ -79,10 +79,16 @@ def test_node_localizes_draws_and_trains_over_zenoh(room_map, oracle, backbone, 
                     cli.query(keys.key("map.localize", map_id=q.map_id), q, TargetEstimate, timeout=60)
                 assert ei.value.reply.code == ErrorCode(code), (code, ei.value.reply)
                 assert ei.value.reply.request_id == q.request_id
-            with pytest.raises(RemoteError) as ei:  # gt_region needs an oracle position GoalQuery lacks
+            with pytest.raises(RemoteError) as ei:  # gt_region needs the oracle position
                 cli.query(key, GoalQuery(request_id="e5", map_id="room", image=rgb, category="chair",
                                          method="gt_region"), TargetEstimate, timeout=60)
             assert ei.value.reply.code == ErrorCode.bad_request
+            lo, hi = (np.asarray(v) for v in room_map.room.objects[2])
+            gt = cli.query(key, GoalQuery(request_id="g4", map_id="room", image=rgb, category="chair", method="gt_region",
+                                          hfov_deg=HFOV, oracle_position=((lo + hi) / 2).tolist()), TargetEstimate,
+                           timeout=60)
+            win = next(c for c in gt.candidates if c.region_id == gt.region_id)
+            assert np.all(np.abs(np.asarray(win.centroid)[:2] - (lo + hi)[:2] / 2) < 0.4)
             img = cli.query(keys.key("map.image", map_id="room", kind="scores"), ImageRequest(map_id="room", kind="scores"),
                             ImageReply, timeout=30)
             assert img.png[:8] == b"\x89PNG\r\n\x1a\n" and img.width > img.height > 20

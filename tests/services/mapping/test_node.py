@@ -190,8 +190,10 @@ def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, po
             assert _wait(lambda: node.live.stats()["keyframes"] >= 2, 60)
             info = cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
             assert info.status.mapping == MapStage.running
-            info = cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=120)
-            assert info.status.mapping == MapStage.ready and info.n_gaussians > 0
+            info = cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=30)
+            assert info.status.mapping in (MapStage.running, MapStage.ready)  # answered at once
+            assert _wait(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
+                                           timeout=10).status.mapping == MapStage.ready, 120)
             assert MapDir.open(tmp_path / "maps" / "home").status("mapping") == "done"
             n_kf = node.live.stats()["keyframes"]
             for f in small_frames[4:6]:  # frozen: counted, not fused
