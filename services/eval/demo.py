@@ -31,10 +31,11 @@ class DemoConfig:
     explore_steps: int = 900
     sim_size: tuple[int, int] = (320, 240)
     nav_max_steps: int = 500
+    train_budget_s: float = 150.0  # per-map fine-tuning of the scorer (the localization service's budget)
 
     @classmethod
     def quick(cls, seed: int = 7) -> "DemoConfig":
-        return cls(seed=seed, rooms=2, area_m2=32.0, explore_steps=300, sim_size=(160, 120))
+        return cls(seed=seed, rooms=2, area_m2=32.0, explore_steps=300, sim_size=(160, 120), train_budget_s=40.0)
 
 
 class Stages:
@@ -130,7 +131,8 @@ def run(out: Path, cfg: DemoConfig) -> dict:
           file=sys.stderr)
     start = (float(ep.start_position[0]), float(ep.start_position[1]), float(ep.start_yaw))
     result: dict = {"seed": cfg.seed, "episode_id": ep.episode_id, "category": ep.object_category}
-    dep = st.run("start services", Deployment, out, out / "scene", "demo", start, sim_size=cfg.sim_size)
+    dep = st.run("start services", Deployment, out, out / "scene", "demo", start, sim_size=cfg.sim_size,
+                 extra_env={"GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S": str(cfg.train_budget_s)})
     try:
         st.run("wait for services", dep.wait_ready)
         ex = st.run("explore", dep.explore, cfg.explore_steps,

@@ -44,7 +44,10 @@ def test_localize_prints_the_estimate_as_json(room_map, goal_views, tmp_path, ca
         _run(base + ["--method", "nope"])
 
 
-def test_map_train_writes_the_scorer_and_the_status(room_map, tmp_path, capsys):
+def test_map_train_writes_the_scorer_and_the_status(room_map, tmp_path, capsys, monkeypatch):
+    # the command reads its settings from the environment: keep the run tiny
+    for k, v in {"MAX_KEYFRAMES": "6", "RAYS_PER_STEP": "1024", "IMAGES_PER_STEP": "2"}.items():
+        monkeypatch.setenv(f"GSM_LOCALIZATION_TRAIN__{k}", v)
     shutil.copytree(room_map.path, tmp_path / "m")
     md = MapDir.open(tmp_path / "m")
     md.artifact_path("localization/scorer.pt").unlink()
