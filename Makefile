@@ -30,7 +30,7 @@ bench-sim: setup
 	$(GSM) sim bench
 
 bench-map: setup
-	$(GSM) map bench
+	$(GSM) map bench --quick
 
 bench-lift: setup
 	$(GSM) lift bench

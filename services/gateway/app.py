@@ -145,16 +145,26 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         log.exception("unhandled error in gateway")
         return JSONResponse({"error": {"code": "internal", "reason": type(exc).__name__}}, status_code=500)
 
-    def call(key_expr: str, request: Any, reply_type: type, timeout: float, what: str) -> Any:
-        try:
-            return bus.query(key_expr, request, reply_type, timeout)
-        except RemoteError as exc:
-            r = exc.reply
-            raise ApiError(HTTP_OF.get(r.code, 502), r.code.value, f"{r.service or what}: {r.reason}") from None
-        except ServiceTimeout:
-            raise ApiError(503, "unavailable", f"{what} did not answer within {timeout:.1f} s") from None
-        except codec.CodecError as exc:
-            raise ApiError(502, "bad_gateway", f"{what} sent an unreadable reply: {exc}") from None
+    def call(key_expr: str, request: Any, reply_type: type, timeout: float, what: str, idempotent: bool = False) -> Any:
+        """One bus query as an HTTP answer. An idempotent query whose replica vanished mid-request (the
+        query ends early without a reply) is sent again, within the same deadline, to a live replica."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                return bus.query(key_expr, request, reply_type, max(0.1, left))
+            except RemoteError as exc:
+                r = exc.reply
+                if idempotent and r.code == ErrorCode.shutting_down and deadline - time.monotonic() > 0.5:
+                    continue
+                raise ApiError(HTTP_OF.get(r.code, 502), r.code.value, f"{r.service or what}: {r.reason}") from None
+            except ServiceTimeout:
+                if idempotent and deadline - time.monotonic() > 0.5:
+                    time.sleep(0.1)
+                    continue
+                raise ApiError(503, "unavailable", f"{what} did not answer within {timeout:.1f} s") from None
+            except codec.CodecError as exc:
+                raise ApiError(502, "bad_gateway", f"{what} sent an unreadable reply: {exc}") from None
 
     MapIdPath = Annotated[str, PathParam(pattern=MAP_ID, description="map id: lowercase letters, digits, _ . -")]
 
@@ -246,7 +256,7 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         goal = GoalQuery(request_id=request_id, map_id=map_id, image=rgb, category=category or None,
                          robot_pose=robot_pose, method=method, hfov_deg=hfov_deg)
         est: TargetEstimate = call(keys.key("map.localize", map_id=map_id), goal, TargetEstimate,
-                                   settings.localize_timeout_s, "localization")
+                                   settings.localize_timeout_s, "localization", idempotent=True)
         t_loc = time.perf_counter()
         path = path_error = None
         if robot_pose is None:

@@ -192,3 +192,78 @@ def target_from_region(means: np.ndarray, weights: np.ndarray | None, region_ids
         if inside.sum() >= min_in_view:
             return np.average(P[inside], axis=0, weights=w[inside] + 1e-12), "region_in_view"
     return np.average(P, axis=0, weights=w + 1e-12), "region"
+
+
+def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cell_px: float,
+                       threshold_cells: float = 1.5, min_inliers: int = 8, top_m: int = 4,
+                       iterations: int = 1000, seed: int = 0) -> tuple[np.ndarray, dict]:
+    """Goal camera (world_from_camera) by PnP-RANSAC on the patch -> attended-origin correspondences.
+
+    Each patch's 3-D point is the attention-weighted origin of its ``top_m`` most attended rays
+    (:func:`patch_points`); ``pixels[P, 2]`` are the patch centres in the goal image with intrinsics
+    ``K``; the RANSAC threshold is ``threshold_cells`` patch cells (``cell_px`` pixels each). EPnP
+    inside RANSAC, then Levenberg-Marquardt on the inliers. Raises :class:`DegenerateRaysError`
+    with fewer than ``min_inliers`` inliers.
+
+    Why (beyond the 6DGS rule of intersecting the top rays): a ray's score mixes *which* surface point
+    a patch sees -- appearance, which holds across viewpoints -- with *which direction* the camera lies
+    in, which the network can only infer from the whole image like an absolute pose regressor and which
+    fails on viewpoints far from the keyframes. On a generated home (24 goal images from the
+    simulator's episodes, viewpoints no keyframe took) the top-ray intersection was 1.5-1.8 m off,
+    PnP on the same attention 0.2-0.35 m (median), see the README.
+    """
+    import cv2
+
+    X, conf = patch_points(sr, top_m=top_m)
+    px = np.asarray(pixels, np.float64)
+    if X.shape[0] != px.shape[0]:
+        raise InvalidInputError(f"{X.shape[0]} patch points for {px.shape[0]} pixels")
+    if X.shape[0] < max(4, min_inliers):
+        raise DegenerateRaysError(f"only {X.shape[0]} patches")
+    cv2.setRNGSeed(int(seed))
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(X.astype(np.float64), px, np.asarray(K, np.float64), None,
+                                             reprojectionError=float(threshold_cells * cell_px),
+                                             iterationsCount=int(iterations), confidence=0.999,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    n_in = 0 if inl is None else int(len(inl))
+    if not ok or n_in < min_inliers:
+        raise DegenerateRaysError(f"PnP-RANSAC found {n_in} inliers among {X.shape[0]} patches (< {min_inliers})")
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(X[inl].astype(np.float64), px[inl], np.asarray(K, np.float64), None, rvec, tvec)
+    Rcw, _ = cv2.Rodrigues(rvec)
+    T = make_se3(Rcw.T, -Rcw.T @ tvec.ravel())
+    if not np.all(np.isfinite(T)):
+        raise DegenerateRaysError("PnP returned a non-finite pose")
+    return T, {"inliers": n_in, "inlier_ratio": n_in / float(X.shape[0]), "patches": int(X.shape[0]),
+               "mean_confidence": float(np.mean(conf[inl]))}
+
+
+def region_scores(net: RayImageScorer, q: Queries, source, regions: list[np.ndarray], rays_per_region: int,
+                  rng: np.random.Generator, gaussian_features: np.ndarray | None = None, *,
+                  rays_per_gaussian: int = 1, max_offset: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Local scoring for region selection (paper §3.4.1): ``rays_per_region`` rays from each region's
+    Gaussians (``regions``: index arrays into ``source``), all scored *together* (one softmax over every
+    ray, so the regions compete for each patch's attention); a region's score is the sum of its rays'
+    scores. Returns (scores[n_regions], shares[n_regions] summing to 1)."""
+    from services.localization.rays import RaySet, sample_rays
+
+    sets = []
+    for ids in regions:
+        ids = np.asarray(ids, np.int64)
+        ids = ids[source.valid[ids]]
+        if ids.size == 0:
+            sets.append(RaySet.empty())
+            continue
+        n_g = max(1, rays_per_region // rays_per_gaussian)
+        g = rng.choice(ids, size=n_g, replace=ids.size < n_g)
+        sets.append(sample_rays(source, g, rays_per_gaussian, rng, max_offset=max_offset))
+    allr = RaySet.concat(sets)
+    if len(allr) == 0:
+        raise DegenerateRaysError("no region casts rays")
+    sr = score_rays(net, q, allr, gaussian_features)
+    out, s0 = [], 0
+    for rs in sets:
+        out.append(float(sr.scores[s0:s0 + len(rs)].sum()))
+        s0 += len(rs)
+    out = np.asarray(out)
+    return out, out / max(out.sum(), 1e-12)

@@ -116,6 +116,11 @@ class RayImageScorer(nn.Module):
         self.patches = PatchEncoder(cfg)
         self.key = nn.Linear(cfg.dim, cfg.dim)
         self.query = nn.Linear(cfg.dim, cfg.dim)
+        if cfg.ray_features:
+            # the learned term starts at zero: an untrained scorer is exactly the token-similarity prior,
+            # and training can only add to it (random keys would add noise to a good prior)
+            nn.init.zeros_(self.key.weight)
+            nn.init.zeros_(self.key.bias)
         self.up_head = nn.Sequential(nn.Linear(cfg.dim, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, 3))
         # softplus(prior_logit) multiplies the token-feature cosine in the logits
         self.prior_logit = nn.Parameter(torch.tensor(float(np.log(np.expm1(cfg.prior_init)))))

@@ -1,0 +1,96 @@
+"""On a small generated home, the trained scorer picks the right one of two same-class objects, and its
+attention gives a usable goal pose (PnP on the patch correspondences).
+
+The home (simulator seed 9, 2 rooms, 30 m^2) holds two chairs in one room, about 1 m apart, that differ
+in shape and colour (a blue club armchair and a striped dining chair). Goal images are the simulator's
+IIN goal views of each chair (0.5-2 m away, HFOV 60-120 deg): viewpoints no survey frame took.
+Training is capped at 150 steps (about a minute on 2 free cores).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def trained_home():
+    import torch
+
+    from services.localization.backbone import image_patches, make_patch_backbone
+    from services.localization.config import RayConfig, ScorerConfig, TrainConfig
+    from services.localization.mapdata import ray_source_from_map
+    from services.localization.rays import CameraView
+    from services.localization.scorer import build_scorer
+    from services.localization.train import build_training_data, train_scorer
+    from shared.encoders.config import EncoderSettings
+    from shared.encoders.factory import load_encoder
+    from simhome import build_sim_home, same_class_pair
+
+    torch.set_num_threads(2)
+    home = build_sim_home(seed=9, every=3)
+    pair = same_class_pair(home, "chair")
+    assert len(pair) == 2, pair
+    scfg = ScorerConfig()
+    bb, _ = make_patch_backbone(load_encoder(EncoderSettings(), "patch"), scfg.patch_blocks)
+    cams = [CameraView(T, K, rgb.shape[1], rgb.shape[0], d) for rgb, d, K, T, _ in home.keyframes]
+    src = ray_source_from_map(home.gmap, cams, RayConfig())
+    tcfg = TrainConfig(iterations=150, time_budget_s=120.0, pretrained=None)
+    data, pca = build_training_data(src, home.keyframes, lambda rgb, K: image_patches(bb, rgb, K, scfg.keyframe_long_side),
+                                    tcfg, feature_dim=scfg.feature_dim)
+    net = build_scorer(scfg, pca[0].shape[0])
+    net.set_token_pca(*pca)
+    net.set_scene(data.centre, data.scale)
+    stats = train_scorer(net, [data], tcfg, RayConfig(), progress=False)
+    return home, pair, src, data, net, bb, stats
+
+
+def _queries(net, bb, rgb, K, long_side):
+    import torch
+
+    from services.localization.backbone import image_patches
+
+    p = image_patches(bb, rgb, K, long_side)
+    f = torch.from_numpy(net.project_tokens_np(p.tokens))[None]
+    return p, net.encode_image(f, torch.from_numpy(p.bearings)[None], torch.from_numpy(p.colours)[None])
+
+
+def test_trained_scorer_picks_the_right_chair_and_poses_the_goal(trained_home):
+    from services.localization import pose as P
+    from services.localization.config import ScorerConfig
+    from services.localization.rays import sample_rays
+    from simhome import goal_images
+
+    home, pair, src, data, net, bb, stats = trained_home
+    assert stats.steps >= 20
+    regions = [np.flatnonzero(home.instance == i) for i in pair]
+    side = ScorerConfig().goal_long_side
+    rng = np.random.default_rng(0)
+    picks, pos_err = [], []
+    for k, oid in enumerate(pair):
+        for rgb, K, T in goal_images(home, oid, 2, seed=k):
+            p, q = _queries(net, bb, rgb, K, side)
+            scores, shares = P.region_scores(net, q, src, regions, 768, rng, data.gaussian_features)
+            picks.append(int(np.argmax(scores)) == k)
+            # fine pose from the winner's surroundings
+            r = regions[int(np.argmax(scores))]
+            lo, hi = home.gmap.means[r].min(0) - 0.75, home.gmap.means[r].max(0) + 0.75
+            pool = np.flatnonzero(np.all((home.gmap.means >= lo) & (home.gmap.means <= hi), axis=1) & src.valid)
+            dense = sample_rays(src, rng.choice(pool, 8192), 1, rng)
+            sd = P.score_rays(net, q, dense, data.gaussian_features, keep_attention=True)
+            try:
+                Te, _ = P.pnp_from_attention(sd, p.pixels, K, cell_px=float(np.median(np.diff(p.xs))))
+                pos_err.append(float(np.linalg.norm(Te[:3, 3] - T[:3, 3])))
+            except Exception:  # noqa: BLE001 - a failed solve counts as a large error
+                pos_err.append(np.inf)
+    assert len(picks) == 4
+    assert all(picks), picks
+    # the goal camera is found to well under the 1 m success radius for most goals
+    assert np.median(pos_err) < 0.6, pos_err
