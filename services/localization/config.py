@@ -65,7 +65,10 @@ class RayConfig(_Section):
     pose_solver: Literal["pnp", "rays"] = Field(
         "pnp", description="pnp: PnP-RANSAC on the patch -> attended-origin correspondences (beyond the paper); "
                            "rays: 6DGS least-squares intersection of the top rays plus orientation")
-    pnp_threshold_cells: float = Field(1.5, gt=0, description="RANSAC reprojection threshold in patch cells")
+    pnp_threshold_cells: tuple[float, ...] = Field((1.0, 1.5, 2.5), min_length=1,
+                                                   description="RANSAC reprojection thresholds (patch cells), one "
+                                                               "hypothesis each; the one with most inliers that sees "
+                                                               "the winning region wins")
     pnp_min_inliers: int = Field(8, ge=4)
     pnp_top_m: int = Field(4, ge=1, description="attended rays averaged into each patch's 3-D point")
     sparse_rays_per_region: int = Field(1536, ge=16, description="rays per candidate region in the selection pass")
@@ -136,6 +139,10 @@ class TrainConfig(_Section):
     novel_views: int = Field(0, ge=0, description="extra training views rendered from the map at poses away from "
                                                   "the keyframes (needs the mapping renderer)")
     max_keyframes: int = Field(400, ge=1, description="keyframes used for training (evenly spaced)")
+    crops_per_keyframe: int = Field(1, ge=0, description="extra training views per keyframe: random zoomed crops "
+                                                         "(goal images are taken closer to objects than the survey)")
+    crop_scale: tuple[float, float] = Field((0.45, 0.8), description="crop side as a fraction of the keyframe's")
+    lift_crops: bool = Field(True, description="the crops also feed the lifted token features (multi-scale)")
     seed: int = 0
     pretrained: str | None = Field("builtin", description="initial weights: 'builtin' (shipped, if present), a path, "
                                                           "or None for random")

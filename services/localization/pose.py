@@ -194,16 +194,46 @@ def target_from_region(means: np.ndarray, weights: np.ndarray | None, region_ids
     return np.average(P, axis=0, weights=w + 1e-12), "region"
 
 
+def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed):
+    import cv2
+
+    cv2.setRNGSeed(int(seed))
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(X, px, K, None, reprojectionError=float(thr_px),
+                                             iterationsCount=int(iterations), confidence=0.999,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    n_in = 0 if inl is None else int(len(inl))
+    if not ok or n_in < min_inliers:
+        return None
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(X[inl], px[inl], K, None, rvec, tvec)
+    # re-select the inliers at half the RANSAC threshold (wrong correspondences that happen to land
+    # within the coarse threshold pull the least squares), then polish again
+    proj, _ = cv2.projectPoints(X, rvec, tvec, K, None)
+    err = np.linalg.norm(proj.reshape(-1, 2) - px, axis=1)
+    tight = np.flatnonzero(err < 0.5 * thr_px)
+    if tight.size >= min_inliers:
+        inl = tight
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], px[inl], K, None, rvec, tvec)
+    Rcw, _ = cv2.Rodrigues(rvec)
+    T = make_se3(Rcw.T, -Rcw.T @ tvec.ravel())
+    if not np.all(np.isfinite(T)):
+        return None
+    return T, inl
+
+
 def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cell_px: float,
-                       threshold_cells: float = 1.5, min_inliers: int = 8, top_m: int = 4,
-                       iterations: int = 1000, seed: int = 0) -> tuple[np.ndarray, dict]:
+                       threshold_cells: float | tuple[float, ...] = (1.0, 1.5, 2.5), min_inliers: int = 8,
+                       top_m: int = 4, iterations: int = 1000, seed: int = 0, must_see: np.ndarray | None = None,
+                       image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, dict]:
     """Goal camera (world_from_camera) by PnP-RANSAC on the patch -> attended-origin correspondences.
 
     Each patch's 3-D point is the attention-weighted origin of its ``top_m`` most attended rays
     (:func:`patch_points`); ``pixels[P, 2]`` are the patch centres in the goal image with intrinsics
-    ``K``; the RANSAC threshold is ``threshold_cells`` patch cells (``cell_px`` pixels each). EPnP
-    inside RANSAC, then Levenberg-Marquardt on the inliers. Raises :class:`DegenerateRaysError`
-    with fewer than ``min_inliers`` inliers.
+    ``K``. One hypothesis per RANSAC threshold in ``threshold_cells`` (patch cells of ``cell_px``
+    pixels): EPnP inside RANSAC, Levenberg-Marquardt on the inliers, inliers re-selected at half the
+    threshold and polished again. With ``must_see`` (a world point, e.g. the winning region's centroid)
+    and ``image_size`` (w, h), a hypothesis whose camera does not see that point is dropped. The
+    hypothesis with the most inliers wins; :class:`DegenerateRaysError` when none has ``min_inliers``.
 
     Why (beyond the 6DGS rule of intersecting the top rays): a ray's score mixes *which* surface point
     a patch sees -- appearance, which holds across viewpoints -- with *which direction* the camera lies
@@ -212,30 +242,35 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     simulator's episodes, viewpoints no keyframe took) the top-ray intersection was 1.5-1.8 m off,
     PnP on the same attention 0.2-0.35 m (median), see the README.
     """
-    import cv2
-
     X, conf = patch_points(sr, top_m=top_m)
+    X = X.astype(np.float64)
     px = np.asarray(pixels, np.float64)
+    Kd = np.asarray(K, np.float64)
     if X.shape[0] != px.shape[0]:
         raise InvalidInputError(f"{X.shape[0]} patch points for {px.shape[0]} pixels")
     if X.shape[0] < max(4, min_inliers):
         raise DegenerateRaysError(f"only {X.shape[0]} patches")
-    cv2.setRNGSeed(int(seed))
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(X.astype(np.float64), px, np.asarray(K, np.float64), None,
-                                             reprojectionError=float(threshold_cells * cell_px),
-                                             iterationsCount=int(iterations), confidence=0.999,
-                                             flags=cv2.SOLVEPNP_EPNP)
-    n_in = 0 if inl is None else int(len(inl))
-    if not ok or n_in < min_inliers:
-        raise DegenerateRaysError(f"PnP-RANSAC found {n_in} inliers among {X.shape[0]} patches (< {min_inliers})")
-    inl = inl.ravel()
-    rvec, tvec = cv2.solvePnPRefineLM(X[inl].astype(np.float64), px[inl], np.asarray(K, np.float64), None, rvec, tvec)
-    Rcw, _ = cv2.Rodrigues(rvec)
-    T = make_se3(Rcw.T, -Rcw.T @ tvec.ravel())
-    if not np.all(np.isfinite(T)):
-        raise DegenerateRaysError("PnP returned a non-finite pose")
-    return T, {"inliers": n_in, "inlier_ratio": n_in / float(X.shape[0]), "patches": int(X.shape[0]),
-               "mean_confidence": float(np.mean(conf[inl]))}
+    thrs = (threshold_cells,) if np.isscalar(threshold_cells) else tuple(threshold_cells)
+    best, why = None, []
+    for k, t in enumerate(thrs):
+        h = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k)
+        if h is None:
+            why.append(f"{t:g} cells: < {min_inliers} inliers")
+            continue
+        T, inl = h
+        if must_see is not None and image_size is not None:
+            _, _, inside = project_to_camera(np.asarray(must_see, np.float64).reshape(1, 3), T, Kd,
+                                             int(image_size[0]), int(image_size[1]))
+            if not inside[0]:
+                why.append(f"{t:g} cells: the pose does not see the region")
+                continue
+        if best is None or len(inl) > len(best[1]):
+            best = (T, inl, t)
+    if best is None:
+        raise DegenerateRaysError("PnP on the attention found no pose: " + "; ".join(why))
+    T, inl, t = best
+    return T, {"inliers": int(len(inl)), "inlier_ratio": len(inl) / float(X.shape[0]), "patches": int(X.shape[0]),
+               "threshold_cells": float(t), "mean_confidence": float(np.mean(conf[inl])), "rejected": why}
 
 
 def region_scores(net: RayImageScorer, q: Queries, source, regions: list[np.ndarray], rays_per_region: int,

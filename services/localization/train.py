@@ -357,11 +357,17 @@ def build_training_data(source: RaySource, frames: Iterable[tuple[np.ndarray, np
     patch tokens of every frame, the token PCA (``pca`` given, e.g. a pre-trained model's, or fitted
     here), what each camera sees, and the lifted per-Gaussian token features. Returns (data, pca)."""
     frames = list(frames)
-    it = frames
+    rng = np.random.default_rng(cfg.seed + 17)
+    jobs = []
+    for rgb, depth, K, T, nm in frames:
+        jobs.append((rgb, depth, np.asarray(K, np.float64), T, nm))
+        for c in range(cfg.crops_per_keyframe):
+            jobs.append(zoom_crop(rgb, depth, K, T, f"{nm}/crop{c}", rng, cfg.crop_scale))
+    it = jobs
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(frames, desc="encode keyframes", unit="img", leave=False)
+        it = tqdm(jobs, desc="encode keyframes", unit="img", leave=False)
     raw = [(patch_fn(rgb, K), rgb, depth, K, T, nm) for rgb, depth, K, T, nm in it]
     if pca is None:
         pca = fit_token_pca([p.tokens for p, *_ in raw], feature_dim, seed=cfg.seed)
@@ -373,5 +379,24 @@ def build_training_data(source: RaySource, frames: Iterable[tuple[np.ndarray, np
         views.append(v)
     centre, scale = scene_normalisation(source.means[source.valid])
     data = MapTrainingData(source, views, centre, scale, name)
-    data.gaussian_features = lift_token_features(source, views)
+    lift_from = views if cfg.lift_crops else [v for v in views if "/crop" not in v.name]
+    data.gaussian_features = lift_token_features(source, lift_from)
     return data, pca
+
+
+def zoom_crop(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, T: np.ndarray, name: str,
+              rng: np.random.Generator, scale: tuple[float, float]):
+    """A random crop of a keyframe (same aspect, ``scale`` of its size, anywhere in it) with its
+    intrinsics: the same camera with a narrower field of view, i.e. the scene seen larger, as goal
+    images taken closer to objects than the survey see it. The backbone resizes it to the keyframes'
+    long side, so its patches see the scene at a larger scale."""
+    H, W = rgb.shape[:2]
+    s = float(rng.uniform(*scale))
+    w, h = max(16, int(round(W * s))), max(16, int(round(H * s)))
+    x0 = int(rng.integers(0, W - w + 1))
+    y0 = int(rng.integers(0, H - h + 1))
+    K2 = np.asarray(K, np.float64).copy()
+    K2[0, 2] -= x0
+    K2[1, 2] -= y0
+    d = None if depth is None else np.ascontiguousarray(depth[y0:y0 + h, x0:x0 + w])
+    return np.ascontiguousarray(rgb[y0:y0 + h, x0:x0 + w]), d, K2, T, name

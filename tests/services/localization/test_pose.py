@@ -1,0 +1,111 @@
+"""Pose from scored rays: Kabsch, PnP on attention correspondences, target rule, region scores."""
+
+import numpy as np
+import pytest
+import torch
+
+from services.localization import pose as P
+from services.localization.config import ScorerConfig
+from services.localization.errors import DegenerateRaysError
+from services.localization.rays import RaySet, RaySource
+from services.localization.scorer import build_scorer
+from shared.geometry import intrinsics_from_hfov, look_at, rotation_angle_deg
+
+
+def _rot(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    from shared.geometry import quat_xyzw_to_rotmat
+
+    return quat_xyzw_to_rotmat(q)
+
+
+def test_kabsch_recovers_a_rotation_from_noisy_vectors():
+    rng = np.random.default_rng(0)
+    R = _rot(rng)
+    a = rng.normal(size=(50, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = a @ R.T + rng.normal(scale=0.01, size=a.shape)
+    Re = P.kabsch(a, b, np.ones(50))
+    assert rotation_angle_deg(Re, R) < 1.0
+    with pytest.raises(DegenerateRaysError):
+        P.kabsch(np.tile([[0, 0, 1.0]], (5, 1)), np.tile([[1.0, 0, 0]], (5, 1)), np.ones(5))
+
+
+def _attention_case(rng, outlier_frac=0.0, n=120):
+    """A camera, n patches seeing points on a wall 3 m away; ray j starts at patch j's point."""
+    W, H = 320, 240
+    K = intrinsics_from_hfov(W, H, 80.0)
+    T = look_at([0.3, -0.2, 1.2], [3.0, 0.5, 1.0])
+    px = np.column_stack([rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)])
+    z = rng.uniform(2.0, 4.0, n)
+    pc = np.column_stack([(px[:, 0] - K[0, 2]) / K[0, 0] * z, (px[:, 1] - K[1, 2]) / K[1, 1] * z, z])
+    Xw = pc @ T[:3, :3].T + T[:3, 3]
+    rays = RaySet(Xw.astype(np.float32), np.tile([[1.0, 0, 0]], (n, 1)).astype(np.float32),
+                  np.full((n, 3), 0.5, np.float32), np.arange(n))
+    A = np.full((n, n), 0.1 / (n - 1))
+    np.fill_diagonal(A, 0.9)
+    bad = rng.random(n) < outlier_frac
+    for j in np.flatnonzero(bad):
+        A[j] = np.full(n, 0.1 / (n - 1))
+        A[j, rng.integers(n)] = 0.9
+    return P.ScoredRays(rays, A.sum(0), A), px, K, T
+
+
+def test_pnp_from_attention_recovers_the_goal_camera():
+    rng = np.random.default_rng(1)
+    sr, px, K, T = _attention_case(rng)
+    Te, info = P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1)
+    assert np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 1e-3
+    assert rotation_angle_deg(Te[:3, :3], T[:3, :3]) < 0.05
+    # a third of the patches attend to wrong rays: RANSAC keeps the rest
+    sr, px, K, T = _attention_case(rng, outlier_frac=0.33)
+    Te, info = P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1)
+    assert np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 1e-2
+    assert 0.55 < info["inlier_ratio"] < 0.8
+    # nothing consistent: refused
+    sr, px, K, T = _attention_case(rng, outlier_frac=1.0, n=40)
+    with pytest.raises(DegenerateRaysError):
+        P.pnp_from_attention(sr, px, K, cell_px=2.0, top_m=1, min_inliers=12)
+
+
+def test_target_is_the_part_of_the_region_the_goal_camera_sees():
+    rng = np.random.default_rng(2)
+    A = rng.normal([3.0, 0.0, 0.5], 0.1, size=(200, 3))  # in front of the camera
+    B = rng.normal([0.0, 3.0, 0.5], 0.1, size=(100, 3))  # off to the side, outside the view
+    means = np.vstack([A, B])
+    ids = np.arange(len(means))
+    K = intrinsics_from_hfov(160, 120, 60.0)
+    T = look_at([0.0, 0.0, 1.0], [3.0, 0.0, 0.5])
+    tgt, how = P.target_from_region(means, None, ids, T, K, 160, 120)
+    assert how == "region_in_view" and np.linalg.norm(tgt - A.mean(0)) < 1e-9
+    # no camera: the whole region's (opacity-weighted) centroid
+    w = np.ones(len(means))
+    w[200:] = 3.0
+    tgt, how = P.target_from_region(means, w, ids, None, None, 0, 0)
+    assert how == "region" and np.allclose(tgt, np.average(means, axis=0, weights=w))
+    # a camera that sees none of it: the whole region
+    T_away = look_at([0.0, 0.0, 1.0], [-3.0, -3.0, 1.0])
+    _, how = P.target_from_region(means, None, ids, T_away, K, 160, 120)
+    assert how == "region"
+
+
+def test_region_scores_prefer_the_region_the_image_shows():
+    rng = np.random.default_rng(3)
+    n = 400
+    means = np.vstack([rng.normal([2, 0, 0.5], 0.2, (n, 3)), rng.normal([0, 2, 0.5], 0.2, (n, 3))])
+    N = len(means)
+    src = RaySource(means, np.tile(np.eye(3), (N, 1, 1)), np.full((N, 3), 0.01), np.tile([0, 0, 1.0], (N, 1)),
+                    np.zeros((N, 3)))
+    cfg = ScorerConfig(feature_dim=8)
+    f = np.zeros((N, 8), np.float32)
+    f[:n, 0] = 1.0  # region A's token feature
+    f[n:, 1] = 1.0  # region B's
+    f += rng.normal(scale=0.05, size=f.shape).astype(np.float32)
+    f /= np.linalg.norm(f, axis=1, keepdims=True)
+    torch.manual_seed(0)
+    net = build_scorer(cfg, 8).eval()  # untrained: the token-similarity prior alone
+    patches = np.tile(f[:1], (20, 1))[None]  # an image that shows region A only
+    q = net.encode_image(torch.from_numpy(patches), torch.zeros(1, 20, 2), torch.full((1, 20, 3), 0.5))
+    scores, shares = P.region_scores(net, q, src, [np.arange(n), np.arange(n, N)], 256, rng, f)
+    assert shares[0] > 0.95 and abs(scores.sum() - 20.0) < 1e-3
