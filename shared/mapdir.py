@@ -33,11 +33,9 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import io
 import json
 import os
 import re
-import secrets
 import shutil
 import tarfile
 import tempfile
@@ -70,77 +68,8 @@ class MapDirError(ValueError):
     """A map directory that is missing, malformed, or a request that does not fit it."""
 
 
-# ----------------------------------------------------------------------------------------------
-# atomic file writes
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(str(path), os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success it is fsynced and renamed onto ``path``
-    (parents created); on an exception it is removed and ``path`` is untouched. ``suffix``
-    (default: ``path``'s own suffix) lets libraries that pick a format by extension work."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    sfx = path.suffix if suffix is None else suffix
-    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}{sfx}"
-    try:
-        yield tmp
-        if not tmp.exists():
-            raise MapDirError(f"nothing was written to the temporary file for {path}")
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    finally:
-        if tmp.exists():
-            try:
-                tmp.unlink()
-            except OSError:
-                pass
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    path = Path(path)
-    with atomic_output(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-    return path
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
-    return atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n").encode())
-
-
-def atomic_write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
-    bio = io.BytesIO()
-    np.savez(bio, **arrays)
-    return atomic_write_bytes(path, bio.getvalue())
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+# atomic file writes live in shared.fsutil (re-exported here for the map's users)
+from shared.fsutil import _fsync_dir, atomic_output, atomic_write_bytes, atomic_write_json, atomic_write_npz  # noqa: E402,F401
 
 
 # ----------------------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ from services.eval.demo import localization_errors
 from services.eval.pipeline import Deployment, PipelineError
 from services.eval.report import EpisodeResult, write_report
 
-METHODS = ["gauscoremap", "gaussnav", "no_global", "no_local", "no_finetune", "gt_region", "gt_global"]
+METHODS = ["gauscoremap", "gaussnav", "retrieval", "no_global", "no_local", "no_finetune", "gt_region", "gt_global"]
 LABELS = {
     "gauscoremap": "GauScoreMap", "gaussnav": "GaussNav-style", "no_global": "w.o. Global Semantic Scoring",
     "no_local": "w.o. Local Geometric Scoring", "no_finetune": "w.o. Finetuning", "gt_region": "w. GT Match",

@@ -97,6 +97,10 @@ class ScorerConfig(_Section):
     hidden: int = Field(128, ge=8, description="ray MLP width (6DGS: 512)")
     dim: int = Field(128, ge=8, description="attention dimension (6DGS: 384)")
     feature_dim: int = Field(64, ge=4, description="PCA dimension of the backbone's patch tokens")
+    ray_origin: bool = Field(True, description="the ray encoder reads the origin (6DGS)")
+    ray_direction: bool = Field(True, description="the ray encoder reads the direction (6DGS)")
+    query_bearing: bool = Field(True, description="the patch queries read the 2-D positional encoding of their "
+                                                  "bearing (6DGS)")
     ray_features: bool = Field(True, description="rays carry their Gaussian's lifted token feature and the logits "
                                                  "get a token-cosine prior (beyond the reference)")
     prior_init: float = Field(8.0, gt=0, description="initial weight of the token-cosine prior in the logits")
@@ -143,6 +147,8 @@ class TrainConfig(_Section):
                                                          "(goal images are taken closer to objects than the survey)")
     crop_scale: tuple[float, float] = Field((0.45, 0.8), description="crop side as a fraction of the keyframe's")
     lift_crops: bool = Field(True, description="the crops also feed the lifted token features (multi-scale)")
+    holdout_lifting: bool = Field(True, description="train each view against token features lifted from the other "
+                                                    "half of the keyframes (no view matches its own features)")
     seed: int = 0
     pretrained: str | None = Field("builtin", description="initial weights: 'builtin' (shipped, if present), a path, "
                                                           "or None for random")

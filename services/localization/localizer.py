@@ -210,6 +210,34 @@ def category_scores(ctx, encoder, category: str, method: str) -> np.ndarray:
         raise NotLiftedError(f"the map was lifted with another encoder than the query's: {exc} (re-lift it)") from None
 
 
+def global_regions(ctx, encoder, category: str, cfg, timer: "Timer | None" = None):
+    """(semantic scores [N], GlobalScoringResult) of ``category`` on the map: they depend on the map and
+    the category only (not on the goal image), so they are computed once per map version and category
+    and cached in the map's context; ``timer`` gets the stages of a cache miss."""
+    from services.localization.global_scoring import global_scoring
+
+    def make():
+        t = timer or Timer()
+        with t.stage("semantic_scores"):
+            s = category_scores(ctx, encoder, category, cfg.score)
+        with t.stage("graph"):
+            graph = ctx.graph()  # query independent: built once per map version
+        with t.stage("global_scoring"):
+            res = global_scoring(s, graph, cfg)
+        return s, res
+
+    computed = []
+
+    def make_once():
+        computed.append(True)
+        return make()
+
+    out = ctx.cached(f"global:{category}:{cfg.model_dump_json()}", make_once)
+    if not computed and timer is not None:
+        timer.ms["global_cached"] = 0.0
+    return out
+
+
 def candidate_list(regions, geo: dict[int, float] | None = None) -> list[CandidateScore]:
     return [CandidateScore(r.id, r.centroid, r.extent, r.size, r.mean_score,
                            None if geo is None else geo.get(r.id)) for r in regions]
@@ -264,16 +292,7 @@ class GauScoreMapLocalizer(Localizer):
 
     # -- stages
     def _global(self, timer: Timer, category: str):
-        from services.localization.global_scoring import global_scoring
-
-        gs_cfg = self.settings.global_scoring
-        with timer.stage("semantic_scores"):
-            s = category_scores(self.ctx, self.encoder, category, gs_cfg.score)
-        with timer.stage("graph"):
-            graph = self.ctx.graph()  # cached after the first goal of a map
-        with timer.stage("global_scoring"):
-            res = global_scoring(s, graph, gs_cfg)
-        return s, res
+        return global_regions(self.ctx, self.encoder, category, self.settings.global_scoring, timer)
 
     def _net(self):
         trained = self.ctx.trained
@@ -313,7 +332,8 @@ class GauScoreMapLocalizer(Localizer):
             return int(rc.infer_rays_per_gaussian)
         return 1 if rc.pose_solver == "pnp" else 4
 
-    def _pose(self, timer: Timer, net, q, patches, pool: np.ndarray, rng: np.random.Generator, compute: dict):
+    def _pose(self, timer: Timer, net, q, patches, pool: np.ndarray, rng: np.random.Generator, compute: dict,
+              must_see: np.ndarray | None = None, image_size: tuple[int, int] | None = None):
         """Dense rays from ``pool`` -> camera centre (+ re-cast rounds) -> rotation. Returns (T, sr, info)."""
         import torch
 
@@ -332,11 +352,20 @@ class GauScoreMapLocalizer(Localizer):
             sr = score_rays(net, q, rays, gf, keep_attention=True)
             compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
         if rc.pose_solver == "pnp":
+            from services.localization.pose import pnp_from_attention
+
             with timer.stage("pnp"):
-                T, info = self._pnp(sr, patches)
-            if T is not None:
-                return T, sr, info
-            compute["pnp_fallback"] = 1
+                cell = float(np.median(np.diff(patches.xs))) if len(patches.xs) > 1 else 16.0
+                try:
+                    T, info = pnp_from_attention(sr, patches.pixels, patches.K, cell_px=cell,
+                                                 threshold_cells=rc.pnp_threshold_cells, min_inliers=rc.pnp_min_inliers,
+                                                 top_m=rc.pnp_top_m, seed=self.settings.localizer.seed,
+                                                 must_see=must_see, image_size=image_size)
+                    return T, sr, {"pose_solver": "pnp", "pnp_inliers": info["inliers"],
+                                   "pnp_threshold_cells": info["threshold_cells"]}
+                except DegenerateRaysError as exc:
+                    compute["pnp_fallback"] = 1
+                    fallback_reason = str(exc)
         with timer.stage("triangulate"):
             centre, idx = camera_centre(sr, rc.top_k, rc.robust_iters)
         for _ in range(rc.recast_rounds):
@@ -369,37 +398,10 @@ class GauScoreMapLocalizer(Localizer):
             except DegenerateRaysError:
                 how = "mean_direction"
                 R = orientation_from_mean_direction(centre, sr, idx, up)
-        return pose_matrix(R, centre), sr, {"pose_solver": "rays", "orientation": how, "top_rays": int(len(idx))}
-
-    def _pnp(self, sr, patches) -> tuple[np.ndarray | None, dict]:
-        """PnP-RANSAC on the patch -> attended-point correspondences: each patch's centre pixel and the
-        attention-weighted origin of its ``pnp_top_m`` most attended rays (beyond the paper; see
-        ``RayConfig.pose_solver``). None when fewer than ``pnp_min_inliers`` agree."""
-        import cv2
-
-        from services.localization.pose import patch_points
-
-        rc = self.settings.rays
-        X, conf = patch_points(sr, top_m=rc.pnp_top_m)
-        uv = np.asarray(patches.pixels, np.float64)
-        cell = float(np.median(np.diff(patches.xs))) if len(patches.xs) > 1 else 16.0
-        ok = np.all(np.isfinite(X), axis=1)
-        if ok.sum() < max(6, rc.pnp_min_inliers):
-            return None, {"pnp_inliers": 0}
-        K = np.asarray(patches.K, np.float64)
-        good, rvec, tvec, inl = cv2.solvePnPRansac(X[ok], uv[ok], K, None, reprojectionError=rc.pnp_threshold_cells * cell,
-                                                   iterationsCount=500, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-        n_in = 0 if inl is None else int(len(inl))
-        if not good or n_in < rc.pnp_min_inliers:
-            return None, {"pnp_inliers": n_in}
-        idx = inl.ravel()
-        good, rvec, tvec = cv2.solvePnP(X[ok][idx], uv[ok][idx], K, None, rvec, tvec, useExtrinsicGuess=True,
-                                        flags=cv2.SOLVEPNP_ITERATIVE)
-        R, _ = cv2.Rodrigues(rvec)
-        c = -R.T @ tvec.ravel()
-        if not (good and np.all(np.isfinite(c))):
-            return None, {"pnp_inliers": n_in}
-        return pose_matrix_np(R.T, c), {"pose_solver": "pnp", "pnp_inliers": n_in, "patches": int(ok.sum())}
+        info = {"pose_solver": "rays", "orientation": how, "top_rays": int(len(idx))}
+        if rc.pose_solver == "pnp":
+            info["pnp_fallback"] = fallback_reason
+        return pose_matrix(R, centre), sr, info
 
     @staticmethod
     def _geometric_per_gaussian(n: int, *srs) -> np.ndarray:
@@ -479,7 +481,8 @@ class GauScoreMapLocalizer(Localizer):
             else:
                 winner, geo, share, sparse_sr = self._select(timer, net, q, regions, src, rng, compute)
                 pool = self._dense_pool(winner)
-        T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute)
+        T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute,
+                                        None if winner is None else winner.centroid, (W, H))
         details.update(pinfo)
         with timer.stage("target"):
             if winner is not None:
@@ -508,28 +511,19 @@ class GauScoreMapLocalizer(Localizer):
         return np.union1d(pool, region.gaussian_ids)
 
     def _select(self, timer: Timer, net, q, regions, src, rng, compute):
-        """Sparse rays of every region, scored together; region score = sum of its rays' scores."""
-        from services.localization.pose import score_rays
-        from services.localization.rays import RaySet
+        """Sparse rays of every region, scored together (``pose.region_scores``: one softmax over all
+        rays); region score = sum of its rays' scores, shown as each region's share."""
+        from services.localization.pose import region_scores
 
         rc = self.settings.rays
-        gf = self.ctx.trained.gaussian_features
         with timer.stage("sparse_rays"):
-            sets, owner = [], []
-            for r in regions:
-                rs = self._sample(src, r.gaussian_ids, rc.sparse_rays_per_region, rng)
-                sets.append(rs)
-                owner.append(np.full(len(rs), r.id))
-            allr = RaySet.concat(sets)
-            if len(allr) == 0:
-                raise DegenerateRaysError("no candidate region casts rays")
-            own = np.concatenate(owner)
-            sr = score_rays(net, q, allr, gf)
-            compute["rays_scored"] = compute.get("rays_scored", 0) + len(allr)
-        total = float(sr.scores.sum())
-        geo = {r.id: float(sr.scores[own == r.id].sum()) / max(total, 1e-12) for r in regions}
+            _, shares = region_scores(net, q, src, [r.gaussian_ids for r in regions], rc.sparse_rays_per_region, rng,
+                                      self.ctx.trained.gaussian_features, rays_per_gaussian=self._infer_rpg(),
+                                      max_offset=rc.max_offset)
+        compute["rays_scored"] = compute.get("rays_scored", 0) + rc.sparse_rays_per_region * len(regions)
+        geo = {r.id: float(sh) for r, sh in zip(regions, shares)}
         best = max(regions, key=lambda r: geo[r.id])
-        return best, geo, geo[best.id], sr
+        return best, geo, geo[best.id], None
 
     def _look_from_side(self, target: np.ndarray, rxy: np.ndarray | None) -> np.ndarray:
         """A camera ``NO_LOCAL_DISTANCE_M`` from ``target`` toward the robot (else toward the nearest
@@ -548,13 +542,6 @@ class GauScoreMapLocalizer(Localizer):
         side = side / n if n > 1e-6 else np.array([1.0, 0.0])
         eye = np.array([t[0] + NO_LOCAL_DISTANCE_M * side[0], t[1] + NO_LOCAL_DISTANCE_M * side[1], NO_LOCAL_HEIGHT_M])
         return look_at(eye, t)
-
-
-def pose_matrix_np(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = centre
-    return T
 
 
 def make_localizer(method: str, ctx, text_encoder, backbone, settings: LocalizationSettings | None = None) -> Localizer:
@@ -586,4 +573,4 @@ def methods_needing(method: str) -> set[str]:
 
 __all__ = ["Localizer", "GauScoreMapLocalizer", "Estimate", "CandidateScore", "UnknownMethodError", "METHODS",
            "SCORER_METHODS", "make_localizer", "methods_needing", "goal_intrinsics", "goal_category",
-           "category_scores", "region_by_oracle", "DEFAULT_HFOV_DEG", "Timer"]
+           "category_scores", "global_regions", "region_by_oracle", "DEFAULT_HFOV_DEG", "Timer"]

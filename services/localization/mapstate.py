@@ -332,8 +332,16 @@ class MapContext:
         return self._get("raysource", make)
 
     def cached(self, name: str, make: Callable[[], Any]) -> Any:
-        """A per-map cache for the peers (keyframe features, descriptors)."""
-        return self._get("x:" + name, make)
+        """A per-map-version cache (keyframe features, descriptors, per-category regions). ``make``
+        returning None caches nothing."""
+        with self._lock:
+            k = "x:" + name
+            if k not in self._cache:
+                v = make()
+                if v is None:
+                    return None
+                self._cache[k] = v
+            return self._cache[k]
 
 
 # -------------------------------------------------------------------------------------------- training

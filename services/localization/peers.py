@@ -30,7 +30,7 @@ from services.localization.backbone import check_goal_rgb
 from services.localization.config import LocalizationSettings
 from services.localization.errors import InvalidInputError, NoCandidatesError
 from services.localization.localizer import (
-    Estimate, Localizer, Timer, candidate_list, category_scores, goal_category, goal_intrinsics,
+    Estimate, Localizer, Timer, candidate_list, goal_category, goal_intrinsics, global_regions,
 )
 from services.localization.rays import CameraView, visible_mask
 from shared.geometry import look_at, se3_inverse
@@ -145,29 +145,45 @@ class GaussNavLocalizer(Localizer):
         self.cfg = self.settings.gaussnav
 
     # -- views of a region
+    def _small_cameras(self) -> list[tuple[int, CameraView]]:
+        """Every keyframe as a camera with its depth at ~80 px wide (cached per map): occlusion tests of
+        all keyframes stay cheap."""
+        def make():
+            out = []
+            for info in self.ctx.keyframe_infos:
+                kf = info.load()
+                f = max(1, int(kf.width) // 80)
+                d = np.ascontiguousarray(kf.depth[::f, ::f])
+                K = kf.K.copy()
+                K[0, :] /= f
+                K[1, :] /= f
+                out.append((kf.id, CameraView(kf.world_from_camera, K, d.shape[1], d.shape[0], d)))
+            return out
+
+        return self.ctx.cached("gaussnav:small_cameras", make)
+
     def _keyframe_views(self, region, compute: dict) -> list[View]:
+        """The ``views_per_instance`` keyframes that see most of the region (inside the image and not
+        behind the keyframe's depth); when none does, those that have it in their frustum."""
         ids = np.asarray(region.gaussian_ids)
         rng = np.random.default_rng(0)
         if ids.size > 400:
             ids = rng.choice(ids, 400, replace=False)
         P = self.ctx.means[ids]
-        infos = self.ctx.keyframe_infos
-        counts = []
-        for info in infos:
-            cam = CameraView(info.world_from_camera, info.K, info.width, info.height)
-            counts.append(int(visible_mask(P, cam, max_depth=8.0).sum()))
-        counts = np.asarray(counts)
-        order = [i for i in np.argsort(-counts, kind="stable") if counts[i] >= max(3, 0.05 * len(P))]
-        order = order[: 2 * self.cfg.views_per_instance]
-        scored = []
-        for i in order:
-            kf = self._keyframe(infos[i].id)
-            cam = CameraView(kf.world_from_camera, kf.K, kf.width, kf.height, kf.depth)
-            scored.append((int(visible_mask(P, cam, max_depth=8.0).sum()), kf))
-        compute["visibility_checks"] = compute.get("visibility_checks", 0) + len(infos) + len(order)
-        scored.sort(key=lambda t: -t[0])
-        return [View(f"kf{kf.id}", kf.rgb, kf.depth, kf.K, kf.world_from_camera, kf.id)
-                for n, kf in scored[: self.cfg.views_per_instance] if n > 0]
+        cams = self._small_cameras()
+        seen = np.array([int(visible_mask(P, cam, max_depth=8.0).sum()) for _, cam in cams])
+        compute["visibility_checks"] = compute.get("visibility_checks", 0) + len(cams)
+        need = max(3, int(0.05 * len(P)))
+        order = [i for i in np.argsort(-seen, kind="stable") if seen[i] >= need]
+        if not order:
+            frustum = np.array([int(visible_mask(P, CameraView(c.world_from_camera, c.K, c.width, c.height),
+                                                 max_depth=8.0).sum()) for _, c in cams])
+            order = [i for i in np.argsort(-frustum, kind="stable") if frustum[i] > 0]
+        out = []
+        for i in order[: self.cfg.views_per_instance]:
+            kf = self._keyframe(cams[i][0])
+            out.append(View(f"kf{kf.id}", kf.rgb, kf.depth, kf.K, kf.world_from_camera, kf.id))
+        return out
 
     def _keyframe(self, kf_id: int):
         return self.ctx.md.keyframe(kf_id)  # not cached: a map's keyframes can exceed the memory
@@ -199,7 +215,7 @@ class GaussNavLocalizer(Localizer):
         return detect(view.rgb, self.cfg.features, self.cfg.long_side)
 
     def localize(self, goal_rgb, category=None, robot_pose=None, hfov_deg=None, *, oracle_position=None) -> Estimate:
-        from services.localization.global_scoring import global_scoring, region_from_ids
+        from services.localization.global_scoring import region_from_ids
         from services.localization.pose import target_from_region
 
         timer = Timer()
@@ -209,11 +225,8 @@ class GaussNavLocalizer(Localizer):
         compute: dict[str, float] = {}
         with timer.stage("category"):
             cat, cat_src = goal_category(self.encoder, rgb, category)
-        gs = self.settings.global_scoring
-        with timer.stage("semantic_scores"):
-            s = category_scores(self.ctx, self.encoder, cat, gs.score)
-        with timer.stage("global_scoring"):
-            regions = global_scoring(s, self.ctx.graph(), gs).regions
+        s, gres = global_regions(self.ctx, self.encoder, cat, self.settings.global_scoring, timer)
+        regions = gres.regions
         details: dict[str, Any] = {"category_source": cat_src, "features": self.cfg.features,
                                    "view_source": self.cfg.view_source}
         search = regions
@@ -322,10 +335,8 @@ class RetrievalLocalizer(Localizer):
         with timer.stage("target"):
             tgt = None
             try:
-                from services.localization.global_scoring import global_scoring
-
-                s = category_scores(self.ctx, self.encoder, cat, self.settings.global_scoring.score)
-                regions = global_scoring(s, self.ctx.graph(), self.settings.global_scoring).regions
+                s, gres = global_regions(self.ctx, self.encoder, cat, self.settings.global_scoring)
+                regions = gres.regions
             except Exception as exc:  # noqa: BLE001 - no lifted field: the target comes from the depth below
                 details["regions_unavailable"] = f"{type(exc).__name__}: {exc}"
             if regions:

@@ -62,7 +62,11 @@ class RayEncoder(nn.Module):
     def __init__(self, cfg: ScorerConfig):
         super().__init__()
         self.cfg = cfg
-        din = pe_dim(3, cfg.origin_freqs) + pe_dim(3, cfg.direction_freqs) + pe_dim(3, cfg.colour_freqs)
+        din = pe_dim(3, cfg.colour_freqs)
+        if cfg.ray_origin:
+            din += pe_dim(3, cfg.origin_freqs)
+        if cfg.ray_direction:
+            din += pe_dim(3, cfg.direction_freqs)
         if cfg.ray_features:
             din += cfg.feature_dim
         h = cfg.hidden
@@ -73,9 +77,11 @@ class RayEncoder(nn.Module):
         self.in_dim = din
 
     def forward(self, origins_n, dirs, colours, feats=None) -> torch.Tensor:
-        parts = [positional_encoding(origins_n, self.cfg.origin_freqs),
-                 positional_encoding(dirs, self.cfg.direction_freqs),
-                 positional_encoding(colours * 2.0 - 1.0, self.cfg.colour_freqs)]
+        parts = [positional_encoding(colours * 2.0 - 1.0, self.cfg.colour_freqs)]
+        if self.cfg.ray_origin:
+            parts.append(positional_encoding(origins_n, self.cfg.origin_freqs))
+        if self.cfg.ray_direction:
+            parts.append(positional_encoding(dirs, self.cfg.direction_freqs))
         if self.cfg.ray_features:
             if feats is None:
                 raise ValueError("this scorer reads ray token features; pass feats[R, feature_dim]")
@@ -92,12 +98,15 @@ class PatchEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.proj = nn.Linear(cfg.feature_dim, cfg.dim)
-        self.pos = nn.Sequential(nn.Linear(pe_dim(2, cfg.patch_pe_freqs), cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
+        self.pos = nn.Sequential(nn.Linear(pe_dim(2, cfg.patch_pe_freqs), cfg.dim), nn.ReLU(),
+                                 nn.Linear(cfg.dim, cfg.dim)) if cfg.query_bearing else None
         self.col = nn.Linear(pe_dim(3, cfg.colour_freqs), cfg.dim) if cfg.patch_colour else None
         self.mix = nn.Sequential(nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
 
     def forward(self, feats, bearings, colours=None) -> torch.Tensor:
-        h = self.proj(feats) + self.pos(positional_encoding(bearings, self.cfg.patch_pe_freqs))
+        h = self.proj(feats)
+        if self.pos is not None:
+            h = h + self.pos(positional_encoding(bearings, self.cfg.patch_pe_freqs))
         if self.col is not None:
             if colours is None:
                 raise ValueError("this scorer reads patch colours; pass colours[B, P, 3]")

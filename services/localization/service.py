@@ -65,6 +65,16 @@ def error_code(exc: BaseException) -> str:
     return "internal"
 
 
+def _inference_threads(n: int = 1) -> None:
+    """One torch thread for a goal: the per-goal tensors are small, and on shared cores a second
+    intra-op thread spin-waits (measured on the 2-core VM: the goal's backbone pass 0.04 s with one
+    thread, 0.8-1.6 s with two while other processes ran)."""
+    import torch
+
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
 class TrainingCancelled(Exception):
     """Raised from the training callback when the service shuts down."""
 
@@ -185,6 +195,7 @@ class LocalizationService:
         if isinstance(image, (bytes, bytearray, memoryview)):
             image = decode_image(bytes(image))
         self._check_ready(map_id, method)
+        _inference_threads()
         ctx = self.context(map_id)
         loc = make_localizer(method, ctx, self.text_encoder, self.backbone if method != "no_local" else None,
                              self.settings)

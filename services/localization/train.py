@@ -63,6 +63,9 @@ class MapTrainingData:
     scale: float
     name: str = ""
     gaussian_features: np.ndarray | None = None  # [N, feature_dim] lifted token features (0 = never seen)
+    # held-out lifting: features lifted from the views of the *other* fold, used while training on a fold
+    fold_features: list[np.ndarray] | None = None
+    view_fold: np.ndarray | None = None  # [n_views] fold of each view
 
 
 # -------------------------------------------------------------------------------------- token features
@@ -223,10 +226,14 @@ def make_batch(data: MapTrainingData, view_ids: Sequence[int], rng: np.random.Ge
 
 
 # ------------------------------------------------------------------------------------------------- loss
-def batch_loss(net: RayImageScorer, batch: Batch, data: MapTrainingData, cfg: TrainConfig) -> tuple[torch.Tensor, dict]:
+def batch_loss(net: RayImageScorer, batch: Batch, data: MapTrainingData, cfg: TrainConfig,
+               fold: int | None = None) -> tuple[torch.Tensor, dict]:
     r = batch.rays
     centre = torch.as_tensor(np.asarray(data.centre, np.float32))
-    rf = None if data.gaussian_features is None else torch.from_numpy(data.gaussian_features[r.gaussian_ids])
+    gf = data.gaussian_features
+    if fold is not None and data.fold_features is not None:
+        gf = data.fold_features[fold]
+    rf = None if gf is None else torch.from_numpy(gf[r.gaussian_ids])
     k = net.encode_rays(torch.from_numpy(r.origins), torch.from_numpy(r.directions), torch.from_numpy(r.colours),
                         rf, centre, float(data.scale))
     q = net.encode_image(torch.from_numpy(batch.feats), torch.from_numpy(batch.bearings),
@@ -270,11 +277,13 @@ class TrainStats:
                 "final": self.history[-1] if self.history else {}, "first": self.history[0] if self.history else {}}
 
 
-def _group_views_by_grid(data: MapTrainingData) -> list[list[int]]:
+def _group_views_by_grid(data: MapTrainingData) -> list[tuple[int | None, list[int]]]:
+    """Views that can share a batch: same patch grid (and same fold with held-out lifting)."""
     groups: dict[tuple, list[int]] = {}
     for i, v in enumerate(data.views):
-        groups.setdefault(v.patches.grid_hw, []).append(i)
-    return list(groups.values())
+        f = None if data.view_fold is None else int(data.view_fold[i])
+        groups.setdefault((v.patches.grid_hw, f), []).append(i)
+    return [(k[1], ids) for k, ids in groups.items()]
 
 
 def train_scorer(net: RayImageScorer, datasets: Sequence[MapTrainingData], cfg: TrainConfig, rays_cfg: RayConfig,
@@ -312,14 +321,14 @@ def train_scorer(net: RayImageScorer, datasets: Sequence[MapTrainingData], cfg: 
                 g["lr"] = lr
             di = int(rng.integers(len(datasets)))
             data = datasets[di]
-            grp = groups[di][int(rng.integers(len(groups[di])))]
+            fold, grp = groups[di][int(rng.integers(len(groups[di])))]
             vids = rng.choice(grp, size=min(cfg.images_per_step, len(grp)), replace=False)
             rays = None
             if cfg.resample_every > 1 and step % cfg.resample_every != 0 and di in rays_cache:
                 rays = rays_cache[di]
             batch = make_batch(data, vids, rng, cfg, rays_cfg, rays=rays)
             rays_cache[di] = batch.rays
-            loss, info = batch_loss(net, batch, data, cfg)
+            loss, info = batch_loss(net, batch, data, cfg, fold)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -381,7 +390,22 @@ def build_training_data(source: RaySource, frames: Iterable[tuple[np.ndarray, np
     data = MapTrainingData(source, views, centre, scale, name)
     lift_from = views if cfg.lift_crops else [v for v in views if "/crop" not in v.name]
     data.gaussian_features = lift_token_features(source, lift_from)
+    if cfg.holdout_lifting:
+        add_holdout_features(data, cfg)
     return data, pca
+
+
+def add_holdout_features(data: MapTrainingData, cfg: TrainConfig) -> None:
+    """Two folds of keyframes (a keyframe and its crops share a fold): each view is trained against the
+    token features lifted from the *other* fold, as a goal image is matched against features lifted
+    from views that never included it."""
+    views = data.views
+    kf_index: dict[str, int] = {}
+    fold = np.array([kf_index.setdefault(v.name.split("/crop")[0], len(kf_index)) % 2 for v in views])
+    data.view_fold = fold
+    data.fold_features = [lift_token_features(data.source, [v for v, f in zip(views, fold) if f != k
+                                                            and (cfg.lift_crops or "/crop" not in v.name)])
+                          for k in (0, 1)]
 
 
 def zoom_crop(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, T: np.ndarray, name: str,

@@ -696,13 +696,10 @@ class Scene:
 
 # -------------------------------------------------------------------------------------- helpers
 def _write(path: Path, data: bytes) -> None:
-    """Crash-safe write (``shared.fsutil``), then the usual 0644 mode (the temp file starts 0600)."""
-    import os
-
+    """Crash-safe write (``shared.fsutil``)."""
     from shared.fsutil import atomic_write_bytes
 
     atomic_write_bytes(path, data)
-    os.chmod(path, 0o644)
 
 
 def _rotate(d: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -74,12 +74,16 @@ def test_ablation_switches_select_different_paths(ctx, oracle, backbone, goal_vi
     assert len(g.candidates) == 2 and all(c.geometric_score is not None for c in g.candidates)
     assert abs(sum(c.geometric_score for c in g.candidates) - 1.0) < 1e-6
     assert g.region_id in {c.region_id for c in g.candidates}
-    assert {"semantic_scores", "global_scoring", "patches", "sparse_rays", "dense_rays"} <= set(g.timings_ms)
+    assert {"patches", "sparse_rays", "dense_rays"} <= set(g.timings_ms)
+    # the category's regions are computed once per map and category, then cached
+    assert {"semantic_scores", "global_scoring"} <= set(g.timings_ms) or "global_cached" in g.timings_ms
+    assert "global_cached" in out["gt_region"].timings_ms
     assert "pnp" in g.timings_ms or "triangulate" in g.timings_ms
     # without global scoring: no regions, rays over the whole map, the target is where the image looks
     ng = out["no_global"]
     assert ng.region_id is None and ng.candidates == [] and "sparse_rays" not in ng.timings_ms
-    assert "semantic_scores" not in ng.timings_ms and ng.details["target_rule"] == "gaze_point"
+    assert "semantic_scores" not in ng.timings_ms and "global_cached" not in ng.timings_ms
+    assert ng.details["target_rule"] == "gaze_point"
     # without local scoring: no network at all; the best semantic region, seen from the robot's side
     nl = out["no_local"]
     assert "patches" not in nl.timings_ms and "dense_rays" not in nl.timings_ms
