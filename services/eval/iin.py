@@ -29,6 +29,7 @@ from services.eval.pipeline import Deployment, PipelineError
 from services.eval.report import EpisodeResult, write_report
 
 METHODS = ["gauscoremap", "gaussnav", "retrieval", "no_global", "no_local", "no_finetune", "gt_region", "gt_global"]
+TRAINED_METHODS = {"gauscoremap", "no_global", "no_finetune", "gt_region"}  # they read the map's trained scorer
 LABELS = {
     "gauscoremap": "GauScoreMap", "gaussnav": "GaussNav-style", "no_global": "w.o. Global Semantic Scoring",
     "no_local": "w.o. Local Geometric Scoring", "no_finetune": "w.o. Finetuning", "gt_region": "w. GT Match",
@@ -137,7 +138,7 @@ def run(out: Path, cfg: EvalConfig) -> dict:
             ex = dep.explore(cfg.explore_steps)
             stage["explore_s"] = time.perf_counter() - t
             t = time.perf_counter()
-            info = dep.finalize_and_wait()
+            info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS))
             stage["map_lift_train_s"] = time.perf_counter() - t
             for ep in eps.episodes:
                 rgb = eps.image_goal_of(ep).render(scene).rgb

@@ -144,7 +144,9 @@ class Deployment:
         self.http.post(url, json={"robot_id": "robot0", "action": "stop"})
         raise PipelineError(f"exploration did not finish within {timeout_s:.0f} s")
 
-    def finalize_and_wait(self, progress: Callable[[dict], None] | None = None, timeout_s: float = 1800.0) -> dict:
+    def finalize_and_wait(self, progress: Callable[[dict], None] | None = None, timeout_s: float = 1800.0,
+                          need_training: bool = True) -> dict:
+        """Finalize the map, then wait for mapping and lifting (and the scorer's training, if needed)."""
         self._check(self.http.post(f"/v1/maps/{self.map_id}/finalize"), "finalize map")
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
@@ -152,9 +154,10 @@ class Deployment:
             if progress:
                 progress(info)
             st = info["status"]
-            if "failed" in (st["mapping"], st["lifting"], st["training"]):
+            stages = ("mapping", "lifting", "training") if need_training else ("mapping", "lifting")
+            if any(st[k] == "failed" for k in stages):
                 raise PipelineError(f"map {self.map_id} failed: {st}")
-            if st["mapping"] == st["lifting"] == st["training"] == "ready":
+            if all(st[k] == "ready" for k in stages):
                 return info
             if self._dead():
                 raise PipelineError(f"services exited while the map was prepared: {', '.join(self._dead())}")

@@ -472,7 +472,9 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         md.write_artifact_json(TRAINING_ARTIFACT, rep.to_dict())
         from services.localization.peers import write_retrieval_artifact
 
-        write_retrieval_artifact(md, [k.id for k in kfs], [v.patches.descriptor() for v in data.views],
+        by_name = {v.name: v for v in data.views}  # the views also hold crops of the keyframes ("kfN/cropM")
+        own = [(k.id, by_name[f"kf{k.id}"]) for k in kfs if f"kf{k.id}" in by_name]
+        write_retrieval_artifact(md, [i for i, _ in own], [v.patches.descriptor() for _, v in own],
                                  backbone.identity, version)
         cur = MapDir.open(p)
         if cur.version != version:

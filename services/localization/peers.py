@@ -299,7 +299,8 @@ class RetrievalLocalizer(Localizer):
             if md.has_artifact(RETRIEVAL_ARTIFACT):
                 a = md.read_artifact_npz(RETRIEVAL_ARTIFACT)
                 if str(a.get("backbone", "")) == _ident_str(self.backbone.identity) and \
-                        int(a.get("map_version", -1)) == self.ctx.version:
+                        int(a.get("map_version", -1)) == self.ctx.version and \
+                        len(a["keyframe_ids"]) == len(a["descriptors"]):
                     return a["keyframe_ids"].astype(np.int64), a["descriptors"].astype(np.float32)
             ids, D = [], []
             for info in self.ctx.keyframe_infos:

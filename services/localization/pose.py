@@ -224,16 +224,20 @@ def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed):
 def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cell_px: float,
                        threshold_cells: float | tuple[float, ...] = (1.0, 1.5, 2.5), min_inliers: int = 8,
                        top_m: int = 4, iterations: int = 1000, seed: int = 0, must_see: np.ndarray | None = None,
-                       image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, dict]:
+                       image_size: tuple[int, int] | None = None, min_conf_quantile: float = 0.2
+                       ) -> tuple[np.ndarray, dict]:
     """Goal camera (world_from_camera) by PnP-RANSAC on the patch -> attended-origin correspondences.
 
     Each patch's 3-D point is the attention-weighted origin of its ``top_m`` most attended rays
     (:func:`patch_points`); ``pixels[P, 2]`` are the patch centres in the goal image with intrinsics
-    ``K``. One hypothesis per RANSAC threshold in ``threshold_cells`` (patch cells of ``cell_px``
+    ``K``; the least confident ``min_conf_quantile`` of the patches (attention mass on their top rays)
+    are left out. One hypothesis per RANSAC threshold in ``threshold_cells`` (patch cells of ``cell_px``
     pixels): EPnP inside RANSAC, Levenberg-Marquardt on the inliers, inliers re-selected at half the
     threshold and polished again. With ``must_see`` (a world point, e.g. the winning region's centroid)
-    and ``image_size`` (w, h), a hypothesis whose camera does not see that point is dropped. The
-    hypothesis with the most inliers wins; :class:`DegenerateRaysError` when none has ``min_inliers``.
+    and ``image_size`` (w, h), a hypothesis whose camera does not see that point is dropped. Hypotheses
+    are compared by their support at one common scale (correspondences within the *smallest*
+    threshold: a larger threshold always collects more inliers); :class:`DegenerateRaysError` when none
+    has ``min_inliers``.
 
     Why (beyond the 6DGS rule of intersecting the top rays): a ray's score mixes *which* surface point
     a patch sees -- appearance, which holds across viewpoints -- with *which direction* the camera lies
@@ -248,9 +252,13 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     Kd = np.asarray(K, np.float64)
     if X.shape[0] != px.shape[0]:
         raise InvalidInputError(f"{X.shape[0]} patch points for {px.shape[0]} pixels")
+    if min_conf_quantile > 0:
+        keep = conf >= np.quantile(conf, min_conf_quantile)
+        X, px, conf = X[keep], px[keep], conf[keep]
     if X.shape[0] < max(4, min_inliers):
         raise DegenerateRaysError(f"only {X.shape[0]} patches")
     thrs = (threshold_cells,) if np.isscalar(threshold_cells) else tuple(threshold_cells)
+    common = min(thrs) * cell_px
     best, why = None, []
     for k, t in enumerate(thrs):
         h = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k)
@@ -264,13 +272,16 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
             if not inside[0]:
                 why.append(f"{t:g} cells: the pose does not see the region")
                 continue
-        if best is None or len(inl) > len(best[1]):
-            best = (T, inl, t)
+        uv, z, _ = project_to_camera(X, T, Kd, 1 << 30, 1 << 30)
+        support = int(np.count_nonzero((z > 0) & (np.linalg.norm(uv - px, axis=1) < common)))
+        if best is None or support > best[3]:
+            best = (T, inl, t, support)
     if best is None:
         raise DegenerateRaysError("PnP on the attention found no pose: " + "; ".join(why))
-    T, inl, t = best
+    T, inl, t, support = best
     return T, {"inliers": int(len(inl)), "inlier_ratio": len(inl) / float(X.shape[0]), "patches": int(X.shape[0]),
-               "threshold_cells": float(t), "mean_confidence": float(np.mean(conf[inl])), "rejected": why}
+               "threshold_cells": float(t), "support": support, "mean_confidence": float(np.mean(conf[inl])),
+               "rejected": why}
 
 
 def region_scores(net: RayImageScorer, q: Queries, source, regions: list[np.ndarray], rays_per_region: int,

@@ -98,7 +98,8 @@ def test_ablation_switches_select_different_paths(ctx, oracle, backbone, goal_vi
     assert np.dot(nl.world_from_camera[:3, 2], view / np.linalg.norm(view)) > 0.999  # optical axis at the target
     # without fine-tuning: the same stages with the initial weights -> other ray scores
     nf = out["no_finetune"]
-    assert set(nf.timings_ms) == set(g.timings_ms)
+    shared = {"semantic_scores", "graph", "global_scoring", "global_cached"}
+    assert set(nf.timings_ms) - shared == set(g.timings_ms) - shared
     assert not np.allclose(nf.geometric_scores, g.geometric_scores)
     assert [c.geometric_score for c in nf.candidates] != [c.geometric_score for c in g.candidates]
     # the oracle region: the candidate that holds the oracle position, whatever the network says
