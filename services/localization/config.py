@@ -70,6 +70,8 @@ class RayConfig(_Section):
                                                                "hypothesis each; the one with most inliers that sees "
                                                                "the winning region wins")
     pnp_min_inliers: int = Field(8, ge=4)
+    pnp_min_conf_quantile: float = Field(0.2, ge=0, lt=1, description="leave out this share of the least confident "
+                                                                      "patches")
     pnp_top_m: int = Field(4, ge=1, description="attended rays averaged into each patch's 3-D point")
     sparse_rays_per_region: int = Field(1536, ge=16, description="rays per candidate region in the selection pass")
     dense_rays: int = Field(24576, ge=64, description="rays inside the winning region for the pose")
@@ -133,11 +135,11 @@ class TrainConfig(_Section):
     frustum_fraction: float = Field(0.75, ge=0, le=1, description="share of a step's rays cast from Gaussians the "
                                                                   "step's cameras see (the rest from anywhere)")
     resample_every: int = Field(1, ge=1, description="draw a new ray set every this many steps (6DGS: 10)")
-    mse_weight: float = Field(1.0, ge=0, description="weight of the 6DGS MSE(score, target) term")
-    patch_loss_weight: float = Field(0.5, ge=0, description="auxiliary per-patch attention target (each patch "
+    mse_weight: float = Field(0.1, ge=0, description="weight of the 6DGS MSE(score, target) term")
+    patch_loss_weight: float = Field(1.0, ge=0, description="auxiliary per-patch attention target (each patch "
                                                              "attends to the rays whose origin it sees)")
     patch_target: Literal["sixdgs", "origin"] = Field(
-        "sixdgs", description="per-patch target: rays from the patch's cell weighted by their 6DGS target, or by "
+        "origin", description="per-patch target: rays from the patch's cell weighted by their 6DGS target, or by "
                               "visibility of the origin alone (direction free)")
     up_loss_weight: float = Field(0.2, ge=0)
     novel_views: int = Field(0, ge=0, description="extra training views rendered from the map at poses away from "

@@ -121,3 +121,33 @@ def test_score_pictures_and_plys(svc, goal_views, tmp_path):
     hi = e.semantic_scores > np.percentile(e.semantic_scores, 95)
     assert np.abs(sem.colors()[hi].mean(0) - sem.colors()[~hi].mean(0)).sum() > 0.3
     assert (tmp_path / "scores" / "scores.png").is_file()
+
+
+def test_a_training_left_running_by_a_dead_process_is_retried(room_map, tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from services.localization.mapstate import readiness
+
+    shutil.copytree(room_map.path, tmp_path / "m", ignore=shutil.ignore_patterns("keyframes"))
+    md = MapDir.open(tmp_path / "m")
+    md.set_status("training", "absent")
+    assert readiness(md.path).should_train
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:  # another live process on this host is training it: leave it alone
+        md.set_status("training", "running", map_version=md.version, pid=p.pid, host=socket.gethostname())
+        r = readiness(md.path)
+        assert r.training_elsewhere and not r.should_train
+    finally:
+        p.kill()
+        p.wait()
+    r = readiness(md.path)  # that process died mid-training: the map is due again
+    assert not r.training_elsewhere and r.should_train
+    md.set_status("training", "failed", map_version=md.version, reason="boom")
+    assert not readiness(md.path).should_train  # a failure is not retried automatically for the same version
+    md.set_status("training", "done", map_version=md.version)
+    assert readiness(md.path).trained and not readiness(md.path).should_train
+    md.save_gaussians(md.load_gaussians())  # a new map version: stale until lifted and trained again
+    r = readiness(md.path)
+    assert not r.trained and not r.lifted and not r.should_train
