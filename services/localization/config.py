@@ -29,8 +29,13 @@ class GlobalScoringConfig(_Section):
     score: Literal["cosine", "relevancy"] = Field(
         "cosine", description="cosine of the feature with the query (paper eq. S_g) or relevancy against "
                               "the encoder's negatives (LERF-style readout)")
-    threshold: Literal["otsu", "fixed"] = Field("otsu", description="how the seed threshold tau is chosen")
+    threshold: Literal["otsu", "fixed", "quantile", "otsu+quantile"] = Field(
+        "otsu+quantile", description="how the seed threshold tau is chosen: Otsu's, a fixed value, a quantile of "
+                                     "the scores, or the larger of Otsu's and the quantile (default: an instance is a "
+                                     "small part of a home, and on a weak feature field Otsu alone splits the home "
+                                     "in halves; a probe on a lifted 354k-Gaussian home seeded 45 % of it)")
     fixed_threshold: float = Field(0.5, description="tau when threshold='fixed'")
+    seed_quantile: float = Field(0.97, gt=0, lt=1, description="tau when threshold='quantile' (the top 3 %)")
     min_score: float | None = Field(None, description="never threshold below this score (None: no floor)")
     diffusion: bool = Field(True, description="LUDVIG-style diffusion of the thresholded seeds")
     knn: int = Field(16, ge=2, le=256, description="neighbours per Gaussian in the graph (LUDVIG: 100-200; "
@@ -49,7 +54,10 @@ class GlobalScoringConfig(_Section):
     link_factor: float = Field(3.0, gt=0, description="selected neighbours closer than factor x median "
                                                       "nearest-neighbour distance are one region")
     min_region_gaussians: int = Field(20, ge=1)
-    max_regions: int = Field(8, ge=0, description="keep the best regions by mean score (0: all)")
+    max_regions: int = Field(8, ge=0, description="keep the best regions (0: all)")
+    rank_regions_by: Literal["mass", "mean"] = Field("mass", description="order of the candidates: summed score "
+                                                                        "(size x mean; big coherent regions first) "
+                                                                        "or mean score")
 
 
 class RayConfig(_Section):
@@ -74,6 +82,11 @@ class RayConfig(_Section):
                                                                       "patches")
     pnp_top_m: int = Field(4, ge=1, description="attended rays averaged into each patch's 3-D point")
     sparse_rays_per_region: int = Field(1536, ge=16, description="rays per candidate region in the selection pass")
+    region_centre_sigma: float | None = Field(0.25, gt=0, description="region selection weighs each patch's attention "
+                                                                      "by exp(-|bearing|^2 / 2 sigma^2): image goals "
+                                                                      "are taken of their object, which sits near the "
+                                                                      "image centre (pose.centre_weights); None = plain "
+                                                                      "sum over patches (the paper)")
     dense_rays: int = Field(24576, ge=64, description="rays inside the winning region for the pose")
     dense_margin: float = Field(0.75, ge=0, description="the dense pass also casts from Gaussians this close (m) "
                                                         "to the winning region's box (its surroundings in the goal image)")
@@ -99,10 +112,15 @@ class ScorerConfig(_Section):
     hidden: int = Field(128, ge=8, description="ray MLP width (6DGS: 512)")
     dim: int = Field(128, ge=8, description="attention dimension (6DGS: 384)")
     feature_dim: int = Field(64, ge=4, description="PCA dimension of the backbone's patch tokens")
-    ray_origin: bool = Field(True, description="the ray encoder reads the origin (6DGS)")
-    ray_direction: bool = Field(True, description="the ray encoder reads the direction (6DGS)")
-    query_bearing: bool = Field(True, description="the patch queries read the 2-D positional encoding of their "
-                                                  "bearing (6DGS)")
+    # The 6DGS inputs (origin, direction, patch bearing) let the learned term memorise "at this bearing of
+    # this keyframe I see that place": on a generated home (24 IIN goal views no keyframe took, 300 steps)
+    # fine-tuning with them moved the PnP pose from 0.25 m (untrained prior) to 0.87 m median, without
+    # them to 0.31 m (and fewer gross failures). They stay available (the reference architecture, and
+    # the "rays" pose solver needs direction-aware scores) but are off by default.
+    ray_origin: bool = Field(False, description="the ray encoder reads the origin's positional encoding (6DGS)")
+    ray_direction: bool = Field(False, description="the ray encoder reads the direction's positional encoding (6DGS)")
+    query_bearing: bool = Field(False, description="the patch queries read the 2-D positional encoding of their "
+                                                   "bearing (6DGS)")
     ray_features: bool = Field(True, description="rays carry their Gaussian's lifted token feature and the logits "
                                                  "get a token-cosine prior (beyond the reference)")
     prior_init: float = Field(8.0, gt=0, description="initial weight of the token-cosine prior in the logits")
@@ -163,8 +181,8 @@ class RefineConfig(_Section):
     enabled: bool = False
     features: Literal["orb", "sift"] = "sift"
     ratio: float = Field(0.8, gt=0, lt=1)
-    ransac_px: float = Field(4.0, gt=0)
-    min_inliers: int = Field(12, ge=4)
+    ransac_px: float = Field(5.0, gt=0)
+    min_inliers: int = Field(8, ge=4)
     render_long_side: int = Field(320, ge=32)
     iterations: int = Field(2, ge=1)
     max_correction_m: float = Field(1.0, gt=0, description="corrections larger than this are rejected")

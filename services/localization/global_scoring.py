@@ -137,7 +137,7 @@ def build_knn_graph(centres: np.ndarray, appearance: np.ndarray | None, cfg: Glo
     if n < 2:
         raise InvalidInputError("a graph needs at least 2 Gaussians")
     k = int(min(cfg.knn, n - 1))
-    dist, idx = cKDTree(X).query(X, k=k + 1)
+    dist, idx = cKDTree(X).query(X, k=k + 1, workers=-1)
     dist, idx = dist[:, 1:], idx[:, 1:]
     median = float(np.median(dist[:, 0])) if n > 1 else 1.0
     median = max(median, 1e-4)
@@ -148,8 +148,11 @@ def build_knn_graph(centres: np.ndarray, appearance: np.ndarray | None, cfg: Glo
         if E.shape[0] != n:
             raise InvalidInputError(f"appearance has {E.shape[0]} rows for {n} centres")
         de = np.empty(dist.shape, dtype=np.float64)
-        for a in range(0, n, 32768):
-            de[a:a + 32768] = np.sum((E[a:a + 32768, None, :] - E[idx[a:a + 32768]]) ** 2, axis=2)
+        sq = np.einsum("nc,nc->n", E, E)
+        for a in range(0, n, 65536):
+            b = min(n, a + 65536)
+            dot = np.einsum("nc,nkc->nk", E[a:b], E[idx[a:b]])
+            de[a:b] = np.maximum(sq[a:b, None] + sq[idx[a:b]] - 2.0 * dot, 0.0)
         med_e = float(np.median(de)) + 1e-12
         w = w * np.exp(-de / (cfg.bandwidth * med_e))
     rows = np.repeat(np.arange(n), k)
@@ -235,7 +238,8 @@ def region_from_ids(rid: int, ids: np.ndarray, centres: np.ndarray, scores: np.n
 
 def connected_regions(graph: KnnGraph, selected: np.ndarray, scores: np.ndarray, cfg: GlobalScoringConfig) -> list[Region]:
     """Connected components of the selected Gaussians (edges shorter than ``graph.link_length``),
-    at least ``cfg.min_region_gaussians`` each, sorted by mean score, at most ``cfg.max_regions``."""
+    at least ``cfg.min_region_gaussians`` each, sorted by summed (or mean) score, at most
+    ``cfg.max_regions``."""
     sel = np.flatnonzero(np.asarray(selected, dtype=bool))
     if sel.size == 0:
         return []
@@ -248,7 +252,10 @@ def connected_regions(graph: KnnGraph, selected: np.ndarray, scores: np.ndarray,
         ids = sel[labels == c]
         if len(ids) >= cfg.min_region_gaussians:
             regions.append(region_from_ids(-1, ids, graph.centres, scores))
-    regions.sort(key=lambda r: (-r.mean_score, -r.size))
+    if cfg.rank_regions_by == "mass":
+        regions.sort(key=lambda r: (-r.mean_score * r.size, -r.mean_score))
+    else:
+        regions.sort(key=lambda r: (-r.mean_score, -r.size))
     regions = regions[: cfg.max_regions] if cfg.max_regions > 0 else regions
     for i, r in enumerate(regions):
         r.id = i
@@ -272,6 +279,10 @@ def global_scoring(scores: np.ndarray, graph: KnnGraph, cfg: GlobalScoringConfig
         raise InvalidInputError(f"{s.shape[0]} scores for a graph of {len(graph)} Gaussians")
     if cfg.threshold == "otsu":
         thr = otsu_threshold(s)
+    elif cfg.threshold == "quantile":
+        thr = float(np.quantile(s, cfg.seed_quantile))
+    elif cfg.threshold == "otsu+quantile":
+        thr = max(otsu_threshold(s), float(np.quantile(s, cfg.seed_quantile)))
     else:
         thr = float(cfg.fixed_threshold)
     if cfg.min_score is not None:

@@ -15,7 +15,8 @@
                    centre, rotation from the patches' attended points (or 6DGS's mean direction) plus the
                    predicted up vector. PnP falls back to the rays solver when too few patches agree.
 ``no_global``      the same ray stages over the whole map (no semantic prefilter, no regions)
-``no_local``       the best semantic region's centre; pose = a camera looking at it from the robot's side
+``no_local``       the best semantic region's centre (global scoring's first candidate, ranked by
+                   ``GlobalScoringConfig.rank_regions_by``); pose = a camera looking at it from the robot's side
 ``no_finetune``    ``gauscoremap`` with the scorer's weights before the per-map fine-tuning
 ``gt_region``      ``gauscoremap`` with the region chosen by an oracle position (evaluation only)
 ``gaussnav``       the GaussNav-style peer (:mod:`services.localization.peers`)

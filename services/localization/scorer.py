@@ -1,24 +1,28 @@
 """The ray / image cross-attention scorer (6DGS architecture, paper §3.4), in torch.
 
-* Ray encoder: positional encoding (the raw value, then sin/cos at ``2^k pi``) of the origin
-  (normalised by the map's centre and scale), the direction and the colour, then an MLP with a skip
-  connection (the input is concatenated again half way) -> ``dim``-D keys.
-* Image side: patch tokens of a frozen backbone (the encoder interface's ``patch_features``),
-  projected by a fixed PCA to ``feature_dim`` and L2-normalised, then a linear map to ``dim`` plus an
-  MLP of a 2-D positional encoding of the patch's *bearing* ``((u - cx) / fx, (v - cy) / fy)`` (so
-  goal images of another field of view line up) and of the patch's mean colour -> queries.
+* Ray encoder: positional encoding (the raw value, then sin/cos at ``2^k pi``) of the ray's colour and --
+  with ``cfg.ray_origin`` / ``cfg.ray_direction`` (6DGS; off by default, see below) -- of its origin
+  (normalised by the map's centre and scale) and direction, plus (``cfg.ray_features``) its Gaussian's
+  lifted token feature, then an MLP with a skip connection (the input is concatenated again half way)
+  -> ``dim``-D keys.
+* Image side: patch tokens of a frozen backbone (the encoder interface's ``patch_features``; for
+  EfficientNet-Lite its mid-level blocks, :mod:`.backbone`), projected by a fixed PCA to
+  ``feature_dim`` and L2-normalised, then a linear map to ``dim`` plus an encoding of the patch's mean
+  colour and -- with ``cfg.query_bearing`` (6DGS) -- an MLP of a 2-D positional encoding of its
+  *bearing* ``((u - cx) / fx, (v - cy) / fy)`` -> queries.
 * Single-head attention, softmax over the rays of ``q k^T / sqrt(dim)``: each patch distributes one
   unit of attention over the rays; a ray's score is the sum over patches (so scores sum to the number
   of patches, the scale of the 6DGS target).
-* Beyond the reference (``cfg.ray_features``): each ray also carries its Gaussian's *token feature*,
-  the average PCA'd patch token of the keyframe pixels it projects to (lifted once per map, see
-  :func:`services.localization.train.lift_token_features`). It enters the ray MLP, and a learnable
-  multiple of the cosine between a patch's and a ray's token features is added to the attention
-  logits: a matching prior that holds from the first step and across viewpoints, which the 6DGS
-  inputs (position, direction, colour) alone have to learn per map.
+* Beyond the reference (``cfg.ray_features``): a learnable multiple of the cosine between a patch's
+  and a ray's token features is added to the attention logits -- a matching prior that holds from
+  the first step and across viewpoints, which the 6DGS inputs alone have to learn per map. The learned
+  term starts near zero, so an untrained scorer is (almost) that prior.
 * Up head: from the mean of the queries, the world's up direction in the camera frame (unit
-  3-vector; an upright camera sees ``(0, -1, 0)``): image-predictable and the same in every map, so it
-  pre-trains across homes; with the view direction it fixes the camera roll.
+  3-vector; an upright camera sees ``(0, -1, 0)``): image-predictable and the same in every map.
+
+Why the 6DGS positional inputs are off by default: with them the learned term can memorise "at this
+bearing of this keyframe I see that place", i.e. regress the keyframes' poses, which fails on goal
+viewpoints no keyframe took (measured: see ``ScorerConfig.ray_origin``).
 """
 
 from __future__ import annotations
@@ -126,9 +130,10 @@ class RayImageScorer(nn.Module):
         self.key = nn.Linear(cfg.dim, cfg.dim)
         self.query = nn.Linear(cfg.dim, cfg.dim)
         if cfg.ray_features:
-            # the learned term starts at zero: an untrained scorer is exactly the token-similarity prior,
-            # and training can only add to it (random keys would add noise to a good prior)
-            nn.init.zeros_(self.key.weight)
+            # the learned term starts near zero: an untrained scorer is (almost) the token-similarity prior
+            # -- random keys of the usual scale add noise to a good prior -- yet every layer gets a gradient
+            # from the first step (exact zeros would leave the ray MLP without one)
+            nn.init.normal_(self.key.weight, std=1e-2)
             nn.init.zeros_(self.key.bias)
         self.up_head = nn.Sequential(nn.Linear(cfg.dim, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, 3))
         # softplus(prior_logit) multiplies the token-feature cosine in the logits

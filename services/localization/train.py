@@ -1,20 +1,27 @@
 """Training of the ray / image scorer with the 6DGS target (paper §3.4; method digest §1).
 
-Per step: a few training views (keyframes of the map, with their poses, intrinsics and depth) share
-one freshly sampled ray set (most rays from Gaussians those cameras see, the rest from anywhere in the
-map, as at inference where rays come from candidate regions only some of which the goal shows). The
-per-ray target of each view is :func:`~services.localization.rays.sixdgs_target` (field-of-view and
-depth limited, scale ``cfg.target_scale``), rescaled to sum to the number of patches.
+Per step: a few training views (keyframes of the map and random zoomed crops of them, with their poses,
+intrinsics and depth) share one freshly sampled ray set (most rays from Gaussians those cameras see, the
+rest from anywhere in the map, as at inference where rays come from candidate regions only some of
+which the goal shows). The per-ray target of each view is
+:func:`~services.localization.rays.sixdgs_target` (field-of-view and depth limited, scale
+``cfg.target_scale``), rescaled to sum to the number of patches used.
 
-Loss = MSE(score, target) (6DGS), scaled by R / P so that it does not vanish with many rays
+Loss = ``mse_weight`` x MSE(score, target) (6DGS), scaled by R / P so that it does not vanish with many
+  rays
 + ``patch_loss_weight`` x the cross-entropy of each patch's attention against the rays whose origin it
-  sees (beyond the reference: it teaches every patch *which* rays are its own, which the pose's
-  orientation step reads back as 2D-3D correspondences; the 6DGS sum-over-patches target alone leaves
-  that free)
+  sees (beyond the reference; ``patch_target="origin"``: visibility alone, ``"sixdgs"``: weighted by the
+  6DGS target). It teaches every patch *which* rays are its own, which the pose step reads back as 2D-3D
+  correspondences (PnP); the sum-over-patches target alone leaves that free
 + ``up_loss_weight`` x (1 - cos) of the predicted world-up direction in the camera frame.
 
-Fine-tuning runs once per map on its own keyframes with a time budget and a progress bar; pre-training
-runs the same loop over many generated homes (:mod:`services.localization.pretrain`).
+Generalisation to goal viewpoints no keyframe took is what matters, so two things guard against
+memorising the keyframes: zoomed crops (goal images are taken closer to objects than the survey), and
+held-out lifting (``holdout_lifting``: a view is matched against token features lifted from the other
+half of the keyframes, as a goal image is matched against features lifted without it).
+
+Fine-tuning runs once per map on its own keyframes with a time budget and a progress bar; the same loop
+runs over several maps for pre-training.
 """
 
 from __future__ import annotations
@@ -97,6 +104,8 @@ def lift_token_features(source: RaySource, views: Sequence[TrainView]) -> np.nda
     every view at the pixel the Gaussian's centre projects to, over the views that see it (depth
     tested); L2-normalised; zeros for Gaussians no view sees."""
     n = len(source)
+    if not views:
+        return np.zeros((n, 0), np.float32)
     Fdim = views[0].feats.shape[1]
     acc = np.zeros((n, Fdim), np.float64)
     cnt = np.zeros(n, np.int64)
@@ -377,7 +386,14 @@ def build_training_data(source: RaySource, frames: Iterable[tuple[np.ndarray, np
         from tqdm import tqdm
 
         it = tqdm(jobs, desc="encode keyframes", unit="img", leave=False)
-    raw = [(patch_fn(rgb, K), rgb, depth, K, T, nm) for rgb, depth, K, T, nm in it]
+    # one torch thread while encoding: per-image tensors are small, and a second intra-op thread
+    # spin-waits on shared cores (measured here: ~0.5 s instead of ~0.05 s per keyframe under load)
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        raw = [(patch_fn(rgb, K), rgb, depth, K, T, nm) for rgb, depth, K, T, nm in it]
+    finally:
+        torch.set_num_threads(prev_threads)
     if pca is None:
         pca = fit_token_pca([p.tokens for p, *_ in raw], feature_dim, seed=cfg.seed)
     views = []
@@ -403,9 +419,12 @@ def add_holdout_features(data: MapTrainingData, cfg: TrainConfig) -> None:
     kf_index: dict[str, int] = {}
     fold = np.array([kf_index.setdefault(v.name.split("/crop")[0], len(kf_index)) % 2 for v in views])
     data.view_fold = fold
-    data.fold_features = [lift_token_features(data.source, [v for v, f in zip(views, fold) if f != k
-                                                            and (cfg.lift_crops or "/crop" not in v.name)])
-                          for k in (0, 1)]
+    folds = [lift_token_features(data.source, [v for v, f in zip(views, fold) if f != k
+                                               and (cfg.lift_crops or "/crop" not in v.name)]) for k in (0, 1)]
+    if any(f.shape[1] == 0 for f in folds):  # a single keyframe: nothing to hold out
+        data.view_fold, data.fold_features = None, None
+        return
+    data.fold_features = folds
 
 
 def zoom_crop(rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray, T: np.ndarray, name: str,

@@ -26,13 +26,23 @@ LABEL_TO_CLASS = np.array([CLASSES.index("wall"), CLASSES.index("chair"), CLASSE
 W, H, HFOV = 160, 120, 75.0
 
 
-def lifted_field_from_labels(md, labels: np.ndarray, encoder, noise: float = 0.05, seed: int = 0):
+def lifted_field_from_labels(md, room, encoder, noise: float = 0.05, seed: int = 0, blur: float = 0.8):
+    """One-hot class features of the room's labels, blurred toward "wall" away from each object's top
+    centre (as a lifted field blends an object's edges with its surroundings), plus noise."""
     from services.lifting.field import FeatureField, Projection, save_field
 
+    labels = room.labels
+    P = room.gmap.means.astype(np.float64)
     rng = np.random.default_rng(seed)
     C = encoder.feature_dim
     F = np.zeros((len(labels), C), np.float32)
     F[np.arange(len(labels)), LABEL_TO_CLASS[labels]] = 1.0
+    for lab, (lo, hi) in room.objects.items():
+        m = labels == lab
+        core = (np.asarray(lo, float) + np.asarray(hi, float)) / 2
+        core[2] = hi[2]
+        d = np.linalg.norm(P[m] - core, axis=1)
+        F[m, CLASSES.index("wall")] += blur * d / max(d.max(), 1e-9)
     F += rng.uniform(0, noise, F.shape).astype(np.float32)
     f = FeatureField(encoder.identity, Projection.identity(C), F.astype(np.float16), np.ones(len(labels), np.float32),
                      np.full(len(labels), -1, np.int64), np.arange(3), 0.05, md.version)
@@ -54,7 +64,7 @@ def build_room_map(path, n_keyframes: int = 20, lifted: bool = True, encoder=Non
         md.add_keyframe(rgb, depth, K, T, stamp_ns=1000 + i, kf_id=i)
     md.set_status("mapping", "done", version=md.version)
     if lifted:
-        lifted_field_from_labels(md, room.labels, encoder)
+        lifted_field_from_labels(md, room, encoder)
     return MapDir.open(path), room
 
 

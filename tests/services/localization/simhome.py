@@ -77,10 +77,18 @@ def goal_images(home: SimHome, object_id: int, n: int, seed: int = 0, size: int 
     return out
 
 
-def same_class_pair(home: SimHome, category: str = "chair") -> list[int]:
-    ids = [o.id for o in home.scene.objects if o.category == category]
-    seen = [i for i in ids if np.count_nonzero(home.instance == i) >= 50]
-    return seen
+def same_class_pair(home: SimHome, category: str = "chair", min_gaussians: int = 150) -> list[int]:
+    """Two instances of ``category`` that the survey observed well (>= ``min_gaussians`` each): the best
+    observed one and the best observed one of a *different* model (shape / material), else of the
+    same model; [] when the home has no such pair."""
+    objs = [o for o in home.scene.objects if o.category == category]
+    seen = sorted(((int(np.count_nonzero(home.instance == o.id)), o) for o in objs), key=lambda t: -t[0])
+    seen = [(n, o) for n, o in seen if n >= min_gaussians]
+    if len(seen) < 2:
+        return []
+    first = seen[0][1]
+    other = [o for _, o in seen[1:] if o.description != first.description] or [o for _, o in seen[1:]]
+    return [first.id, other[0].id]
 
 
 __all__ = ["SimHome", "build_sim_home", "goal_images", "same_class_pair", "math"]

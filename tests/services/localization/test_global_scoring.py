@@ -82,8 +82,22 @@ def test_diffusion_joins_a_split_object_and_keeps_two_separate_ones_apart():
 
 def test_otsu_global_scoring_finds_all_instances():
     P, col, score, lab, _ = _scene(1)
-    cfg = GlobalScoringConfig()
+    cfg = GlobalScoringConfig(threshold="otsu")
     graph = build_knn_graph(P, appearance_vectors(None, col), cfg)
     res = global_scoring(score, graph, cfg)
     assert {int(lab[r.gaussian_ids[0]]) for r in res.regions} == {1, 2, 3}
     assert len(res.regions) == 3
+
+
+def test_default_threshold_seeds_only_the_top_of_a_weak_field():
+    """A weak field (objects barely above a broad background): Otsu alone seeds half the map, the
+    default (the larger of Otsu's and the 97 % quantile) only the best-scored few per cent."""
+    rng = np.random.default_rng(4)
+    s = np.concatenate([rng.normal(0.10, 0.04, 9700), rng.normal(0.22, 0.02, 300)])
+    P = rng.uniform(0, 10, size=(len(s), 3))
+    cfg = GlobalScoringConfig(diffusion=False)
+    graph = build_knn_graph(P, None, cfg)
+    assert global_scoring(s, graph, cfg.model_copy(update={"threshold": "otsu"})).seeds.mean() > 0.2
+    res = global_scoring(s, graph, cfg)
+    assert res.seeds.mean() <= 0.031
+    assert res.seeds[-300:].mean() > 0.8

@@ -87,8 +87,8 @@ def test_ablation_switches_select_different_paths(ctx, oracle, backbone, goal_vi
     # without local scoring: no network at all; the best semantic region, seen from the robot's side
     nl = out["no_local"]
     assert "patches" not in nl.timings_ms and "dense_rays" not in nl.timings_ms
-    best = max(g.candidates, key=lambda c: c.semantic_score)
-    assert nl.region_id == best.region_id
+    # the best semantic region: global scoring's first candidate (ranked by GlobalScoringConfig.rank_regions_by)
+    assert nl.region_id == g.candidates[0].region_id
     eye = nl.world_from_camera[:3, 3]
     assert eye[2] == pytest.approx(NO_LOCAL_HEIGHT_M)
     assert np.linalg.norm(eye[:2] - nl.target_position[:2]) == pytest.approx(NO_LOCAL_DISTANCE_M)

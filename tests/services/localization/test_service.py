@@ -59,7 +59,7 @@ def test_readiness_gates_each_method(room_map, oracle, backbone, goal_views, tmp
         s.localize("fresh", rgb, "chair", hfov_deg=HFOV, method="gaussnav")
     e = s.localize("fresh", rgb, "chair", hfov_deg=HFOV, method="retrieval")  # needs neither
     assert e.details["target_rule"] == "keyframe_centre_depth"
-    lifted_field_from_labels(md, room.labels, oracle)
+    lifted_field_from_labels(md, room, oracle)
     with pytest.raises(NotTrainedError) as ei:
         s.localize("fresh", rgb, "chair", hfov_deg=HFOV)
     assert error_code(ei.value) == "not_ready"

@@ -1,0 +1,54 @@
+"""Pose refinement by render-and-match: a perturbed pose comes back to the true one."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from services.localization.config import RefineConfig  # noqa: E402
+from services.localization.refine import frustum_subset, refine_pose  # noqa: E402
+from shared.geometry import look_at, make_se3, rotation_angle_deg  # noqa: E402
+
+
+def _rot_z(deg):
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+
+def test_refinement_corrects_a_perturbed_pose():
+    import synthroom as sr
+
+    room = sr.make_room(seed=0, step=0.05)
+    T = look_at([3.0, 1.2, 1.3], [1.45, 1.25, 0.5])  # looking at the striped box
+    goal, _, K = sr.render_view(room.gmap, T, 320, 240, 70.0)
+    T0 = make_se3(_rot_z(3.0) @ T[:3, :3], T[:3, 3] + np.array([0.12, -0.08, 0.05]))
+    Tr, info = refine_pose(room.gmap, goal, K, T0, RefineConfig(render_long_side=320, iterations=3))
+    e0 = np.linalg.norm(T0[:3, 3] - T[:3, 3])
+    e1 = np.linalg.norm(Tr[:3, 3] - T[:3, 3])
+    assert info["accepted"] >= 1, info
+    assert e1 < 0.3 * e0 and e1 < 0.05, (e0, e1, info)
+    assert rotation_angle_deg(Tr[:3, :3], T[:3, :3]) < 1.0
+
+
+def test_refinement_keeps_the_pose_when_nothing_matches():
+    import synthroom as sr
+
+    room = sr.make_room(seed=0, step=0.1)
+    T = look_at([3.0, 2.0, 1.3], [1.0, 2.0, 1.0])
+    blank = np.full((120, 160, 3), 127, np.uint8)  # a featureless "goal image"
+    K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
+    Tr, info = refine_pose(room.gmap, blank, K, T, RefineConfig(render_long_side=160))
+    assert np.array_equal(Tr, T) and info["accepted"] == 0
+
+
+def test_frustum_subset_keeps_what_the_camera_can_see():
+    import synthroom as sr
+
+    room = sr.make_room(seed=0, step=0.1)
+    K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
+    T = look_at([3.0, 2.0, 1.3], [0.0, 2.0, 1.0])  # toward the x = 0 wall
+    ids = frustum_subset(room.gmap, T, K, 160, 120)
+    assert 0 < len(ids) < len(room.gmap)
+    assert np.all(room.gmap.means[ids, 0] < 3.0 + 1e-6)  # nothing behind the camera
