@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export OMP_WAIT_POLICY ?= PASSIVE
 export HF_HUB_OFFLINE := 1
 
-.PHONY: setup demo demo-quick test bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize schemas
+.PHONY: setup demo demo-quick test bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize bench-load bench-eval schemas
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -41,5 +41,12 @@ bench-plan: setup
 bench-localize: setup
 	$(GSM) localize bench
 
+bench-load: setup
+	$(GSM) gateway bench --work out/bench-load
+
+# The full-scale Instance ImageNav evaluation (10 homes x 10 episodes x every method; resumable).
+bench-eval: setup
+	$(GSM) eval iin --preset fast --homes 10 --episodes 10 --out out/eval-iin
+
 # Every benchmark, in pipeline order (each prints its numbers; none asserts).
-bench: bench-bus bench-sim bench-map bench-lift bench-plan bench-localize
+bench: bench-bus bench-sim bench-map bench-lift bench-plan bench-localize bench-load

@@ -20,7 +20,8 @@ class GatewaySettings(BaseSettings):
     max_image_bytes: int = Field(10 * 1024 * 1024, gt=0)
     max_image_pixels: int = Field(4096 * 4096, gt=0)
     localize_timeout_s: float = Field(20.0, gt=0, description="a slower localization answers 503")
-    plan_timeout_s: float = Field(5.0, gt=0)
+    plan_timeout_s: float = Field(30.0, gt=0, description="the first plan on a new map version builds its occupancy "
+                                                          "grid: 4.6-5+ s measured on loaded 2-core machines")
     query_timeout_s: float = Field(5.0, gt=0, description="map info, lists, images")
     ply_timeout_s: float = Field(30.0, gt=0)
     required_services: Annotated[list[str], NoDecode] = Field(

@@ -2,6 +2,7 @@
 
 * subscribes ``map.updated`` (:class:`~shared.messages.MapUpdated`, any map): lifts that map
   incrementally; updates that arrive meanwhile are coalesced;
+* at start, lifts the maps whose field is missing or stale (updates sent while it was down are gone);
 * publishes :class:`~shared.messages.Progress` on ``map.progress`` while lifting;
 * answers ``map.score`` (:class:`~shared.messages.ScoreRequest` -> :class:`~shared.messages.ScoreReply`):
   the relevancy of every Gaussian (or of the given stable ids) for a category, with the map's
@@ -51,13 +52,16 @@ class LiftingNode:
                          message=message[:500], stamp_ns=now_ns()))
 
     def _on_updated(self, msg: MapUpdated) -> None:
+        self._lift(msg.map_id)
+
+    def _lift(self, map_id: str) -> None:
         try:
-            self.worker.map_updated(msg.map_id)
+            self.worker.map_updated(map_id)
             self.service.counters.inc("lifts")
         except (LiftingError, EncoderError) as exc:
             self.service.counters.inc("lift_errors")
-            log.warning("lifting failed", extra={"map_id": msg.map_id, "reason": str(exc)})
-            self._progress(msg.map_id, 0.0, f"lifting failed: {exc}")
+            log.warning("lifting failed", extra={"map_id": map_id, "reason": str(exc)})
+            self._progress(map_id, 0.0, f"lifting failed: {exc}")
 
     def _on_score(self, req: ScoreRequest, ctx) -> ScoreReply:
         try:
@@ -76,7 +80,14 @@ class LiftingNode:
         svc.queryable(keys.key("map.score", map_id="*"), ScoreRequest, self._on_score, workers=1, name="score")
         svc.add_health_detail(lambda: {"lifts": self.worker.lifts, "maps_dir": str(self.worker.maps_dir)})
         svc.ready()
+        threading.Thread(target=self._catch_up, name="lifting-catch-up", daemon=True).start()
         return self
+
+    def _catch_up(self) -> None:
+        """Lift the maps left unlifted or stale while this service was down (restart, crash)."""
+        for map_id in self.worker.maps_needing_lift():
+            log.info("catching up", extra={"map_id": map_id})
+            self._lift(map_id)
 
 
 def main() -> int:

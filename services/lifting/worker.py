@@ -64,6 +64,24 @@ class LiftingWorker:
             return self._locks.setdefault(map_id, threading.Lock())
 
     # ------------------------------------------------------------------ lifting
+    def maps_needing_lift(self) -> list[str]:
+        """Ids of the maps in ``maps_dir`` that have Gaussians and keyframes but no up-to-date field
+        (lifting ``absent``, ``stale``, ``failed`` or left ``running`` by a process that died): the
+        catch-up at start, since ``map.updated`` events sent while this service was down are gone."""
+        from shared.mapdir import MapDir, MapDirError
+
+        out = []
+        if not self.maps_dir.is_dir():
+            return out
+        for d in sorted(p for p in self.maps_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            try:
+                md = MapDir.open(d)
+            except (MapDirError, OSError, ValueError):
+                continue  # not a map directory (or one being created): nothing to lift
+            if md.has_gaussians() and md.keyframe_ids() and md.status("lifting") != "done":
+                out.append(d.name)
+        return out
+
     def map_updated(self, map_id: str) -> LiftReport | None:
         """Lift ``map_id`` (incrementally). Returns the last report, or None if another thread was
         already lifting it (that thread then runs one more pass)."""

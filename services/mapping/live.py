@@ -170,13 +170,18 @@ class LiveMapper:
         return False
 
     def stop(self, drain_s: float = 0.0) -> None:
-        """Stop fusing (after ``drain_s`` of draining at most) and write a final snapshot;
-        keyframes still queued are on disk and are fused after the next start."""
+        """Stop fusing (after ``drain_s`` of draining at most) and write a snapshot, unless the map is
+        finalized and its final snapshot is on disk (nothing changed since); keyframes still queued are
+        on disk and are fused after the next start."""
         if drain_s > 0:
             self.wait_idle(drain_s)
         self._stop.set()
         self._thread.join()
-        self.snapshot(status="done" if self.final_done else "running")
+        if self.final_done:
+            # frozen and already on disk: another snapshot would bump the version and mark the
+            # lifting and training of this very map stale after every restart
+            return
+        self.snapshot(status="running")
 
     # ---- queries ------------------------------------------------------------------------------
     @property

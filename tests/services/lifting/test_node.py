@@ -82,3 +82,32 @@ def test_node_answers_score_and_lifts_on_update(tmp_path, oracle, map_kit, port)
             assert ei.value.reply.code == ErrorCode.bad_request
     finally:
         node.service.shutdown()
+
+
+def test_node_catches_up_on_maps_left_unlifted_or_stale_while_it_was_down(tmp_path, oracle, map_kit, port):
+    pytest.importorskip("zenoh")
+    from services.lifting.node import LiftingNode
+    from shared.mapdir import MapDir
+    from shared.settings import CommonSettings
+
+    md, g, _ = map_kit.make_map(tmp_path / "maps" / "never", n_keyframes=2)
+    md2, g2, _ = map_kit.make_map(tmp_path / "maps" / "stale", n_keyframes=2)
+    (tmp_path / "maps" / "not-a-map").mkdir()
+    w = LiftingWorker(tmp_path / "maps", encoder=oracle, settings=CFG)
+    w.map_updated("stale")
+    assert w.maps_needing_lift() == ["never"]
+    md2.save_gaussians(g2)  # the map changed after its lift: the field is stale
+    assert MapDir.open(md2.path).status("lifting") == "stale"
+    assert w.maps_needing_lift() == ["never", "stale"]
+
+    node = LiftingNode(LiftingSettings(render_long_side=32, min_weight=0.02, maps_dir=tmp_path / "maps"),
+                       CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{port}"]), encoder=oracle)
+    node.start()
+    try:
+        deadline = time.monotonic() + 60
+        while node.worker.maps_needing_lift() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert node.worker.maps_needing_lift() == []
+        assert {MapDir.open(tmp_path / "maps" / m).status("lifting") for m in ("never", "stale")} == {"done"}
+    finally:
+        node.service.shutdown()

@@ -136,8 +136,17 @@ def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
             for f in small_frames[:4]:
                 pub.put(_msg(f))
             q = lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
-            # fused and drained: the status message counts the queued keyframes
-            assert _wait(lambda: (lambda i: i.n_keyframes >= 2 and " 0 keyframes queued" in i.status.message)(q()), 90)
+            # all four received, fused and drained (the status message counts the queued keyframes; a
+            # keyframe being fused is no longer queued, so also wait for the count to stay put)
+            seen = []
+
+            def settled():
+                i = q()
+                seen.append(i.n_gaussians)
+                return (i.frames_received >= 4 and i.n_keyframes >= 2 and " 0 keyframes queued" in i.status.message
+                        and len(seen) >= 4 and len(set(seen[-4:])) == 1)
+
+            assert _wait(settled, 90)
             gs = cli.query(keys.key("map.gaussians", map_id="home"), MapRequest(map_id="home"), GaussianSet, timeout=20)
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=30) == 0
@@ -205,8 +214,11 @@ def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, po
         node.service.shutdown()
     from services.mapping.live import LiveMapper
 
-    live = LiveMapper(tmp_path / "maps" / "home", "home", cfg)
-    try:
-        assert live.finalized
-    finally:
-        live.stop()
+    version = MapDir.open(tmp_path / "maps" / "home").version
+    for _ in range(2):  # restarts of a finalized map leave it as it is (lifting and training stay valid)
+        live = LiveMapper(tmp_path / "maps" / "home", "home", cfg)
+        try:
+            assert live.finalized
+        finally:
+            live.stop()
+        assert MapDir.open(tmp_path / "maps" / "home").version == version
