@@ -93,6 +93,13 @@ def key(name: str, **fields: str) -> str:
     return f"{PREFIX}/{spec.template.format(**vals)}"
 
 
+def replica_key(key_expr: str, instance: str) -> str:
+    """One instance's own copy of a queryable's key: ``<key_expr>/@<instance>``. A chunk that starts
+    with ``@`` is verbatim in Zenoh (no wildcard matches it), so only a caller naming the replica
+    reaches it, and subscribers or queries on ``.../**`` never see it."""
+    return f"{key_expr}/@{check_chunk(instance, 'instance')}"
+
+
 def wildcard(name: str) -> str:
     """Key expression of ``name`` with every field a wildcard (``*``)."""
     return key(name, **{f: "*" for f in _FIELDS})

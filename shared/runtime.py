@@ -10,7 +10,9 @@ What a node gets from :class:`Service`:
   message or raises :class:`ServiceError`; malformed, oversized or wrongly-encoded requests get a typed
   :class:`~shared.messages.ErrorReply`, unexpected exceptions an ``internal`` one; the service keeps serving;
 * :meth:`Service.publisher` and :meth:`Service.query` (client side: typed reply or :class:`RemoteError` /
-  :class:`ServiceTimeout`);
+  :class:`ServiceTimeout`); every queryable is also served at its replica key
+  (:func:`shared.keys.replica_key`), so a caller that tracks the live instances (:meth:`Service.live_set`)
+  can spread queries over replicas instead of Zenoh's one best match;
 * a liveliness token ``gsm/v1/alive/<service>/<instance>`` and a health queryable with counters;
 * :meth:`Service.run`: blocks until SIGTERM / SIGINT, then stops taking work, lets in-flight work finish
   (``shutdown_grace_s``), runs the ``on_stop`` hooks (flush state), closes the session; exit code 0.
@@ -432,6 +434,8 @@ class Service:
             t.start()
             self._threads.append(t)
         self._declared.append(self.session.declare_queryable(key_expr, on_query, complete=True))
+        self._declared.append(self.session.declare_queryable(keys.replica_key(key_expr, self.instance), on_query,
+                                                             complete=True))
 
     def _handle_query(self, query, request_type, handler, name, limit, reply_error) -> None:
         payload = query.payload
@@ -474,13 +478,60 @@ class Service:
             query.drop()
 
     # ------------------------------------------------------------------------------------- client
-    def query(self, key_expr: str, request: Message, reply_type: type[R], timeout: float | None = None) -> R:
+    def query(self, key_expr: str, request: Message, reply_type: type[R], timeout: float | None = None,
+              instance: str | None = None) -> R:
+        """Query whoever serves ``key_expr`` (Zenoh's best match), or the named ``instance`` only."""
         assert self.session is not None, "open() first"
+        if instance is not None:
+            key_expr = keys.replica_key(key_expr, instance)
         return query(self.session, key_expr, request, reply_type, timeout or self.settings.query_timeout_s)
+
+    def live_set(self, service: str) -> "LiveSet":
+        """The live instances of ``service``, kept current by a liveliness subscriber."""
+        assert self.session is not None, "open() first"
+        ls = LiveSet(service)
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            keys.key("service.alive", service=service, instance="*"), ls.on_sample, history=True))
+        return ls
 
     def alive(self, service: str = "*") -> list[tuple[str, str]]:
         assert self.session is not None, "open() first"
         return alive(self.session, service)
+
+
+class LiveSet:
+    """Instances of one service whose liveliness tokens are up (fed by :meth:`Service.live_set`), and a
+    round-robin pick over them for callers that spread load across replicas."""
+
+    def __init__(self, service: str):
+        self.service = service
+        self._live: set[str] = set()
+        self._lock = threading.Lock()
+        self._turn = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            f = keys.fields_of("service.alive", str(sample.key_expr))
+        except ValueError:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._live.discard(f["instance"])
+            else:
+                self._live.add(f["instance"])
+
+    def instances(self) -> list[str]:
+        with self._lock:
+            return sorted(self._live)
+
+    def next(self) -> str | None:
+        """The next live instance in turn, or None when none is known."""
+        with self._lock:
+            if not self._live:
+                return None
+            live = sorted(self._live)
+            self._turn = (self._turn + 1) % len(live)
+            return live[self._turn]
 
 
 def query(session: zenoh.Session, key_expr: str, request: Message, reply_type: type[R], timeout: float = 10.0) -> R:

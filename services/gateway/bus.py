@@ -7,11 +7,12 @@ named ``gateway``). Errors arrive as :class:`shared.runtime.RemoteError` / :clas
 from __future__ import annotations
 
 import threading
+import time
 from typing import Protocol, TypeVar
 
 from shared import keys
 from shared.messages import Message, RobotState
-from shared.runtime import Service
+from shared.runtime import LiveSet, Service, ServiceTimeout
 
 R = TypeVar("R", bound=Message)
 
@@ -24,14 +25,21 @@ class Bus(Protocol):
     def robot_state(self, robot_id: str) -> RobotState | None: ...
 
 
+# Queries that take seconds of compute go round-robin to the live replicas of their service (their
+# replica keys); Zenoh's own routing would send every one to the same best-matching replica.
+SPREAD = {"map.localize": "localization"}
+
+
 class ZenohBus:
-    """The gateway's presence on the bus: queries, liveliness, and the last state of every robot."""
+    """The gateway's presence on the bus: queries (spread over replicas where :data:`SPREAD` says so),
+    liveliness, and the last state of every robot."""
 
     def __init__(self, service: Service):
         self.service = service
         self._states: dict[str, RobotState] = {}
         self._lock = threading.Lock()
         service.subscribe(keys.wildcard("robot.state"), RobotState, self._on_state, queue_size=64)
+        self._live = {svc: service.live_set(svc) for svc in sorted(set(SPREAD.values()))}
 
     def _on_state(self, s: RobotState) -> None:
         with self._lock:
@@ -39,8 +47,34 @@ class ZenohBus:
             if old is None or s.stamp_ns >= old.stamp_ns:
                 self._states[s.robot_id] = s
 
+    def _spread_over(self, key_expr: str) -> LiveSet | None:
+        for name, svc in SPREAD.items():
+            try:
+                keys.fields_of(name, key_expr)
+            except ValueError:
+                continue
+            return self._live[svc]
+        return None
+
     def query(self, key_expr: str, request: Message, reply_type: type[R], timeout: float) -> R:
-        return self.service.query(key_expr, request, reply_type, timeout=timeout)
+        live = self._spread_over(key_expr)
+        instance = live.next() if live is not None else None
+        if instance is None:
+            return self.service.query(key_expr, request, reply_type, timeout=timeout)
+        t0 = time.monotonic()
+        try:
+            return self.service.query(key_expr, request, reply_type, timeout=timeout, instance=instance)
+        except ServiceTimeout:
+            # that replica is gone (its token not yet dropped): any live one, within the same deadline
+            left = timeout - (time.monotonic() - t0)
+            if left < 0.1:
+                raise
+            return self.service.query(key_expr, request, reply_type, timeout=left)
+
+    def replicas(self, service: str) -> list[str]:
+        """Live instances of a spread service (empty for others)."""
+        live = self._live.get(service)
+        return live.instances() if live is not None else []
 
     def alive(self) -> list[tuple[str, str]]:
         return self.service.alive()

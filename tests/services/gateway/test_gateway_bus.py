@@ -48,3 +48,46 @@ def test_robot_state_arrives_over_the_bus(ports, tmp_path):
             time.sleep(0.05)
         c = TestClient(create_app(GatewaySettings(api_keys=["k"]), bus, tmp_path), headers={"X-API-Key": "k"})
         assert c.get("/v1/robots/r7/state").json()["world_from_base"]["position"] == [1.0, 2.0, 0.0]
+
+
+def test_localize_queries_are_spread_over_the_live_replicas(ports):
+    from shared.messages import Empty
+
+    a, b, c = ports(3)
+    served = {"r1": 0, "r2": 0}
+
+    def serve(name):
+        def handler(req, ctx):
+            time.sleep(0.05)
+            served[name] += 1
+            return Empty()
+        return handler
+
+    gw = Service("gateway", CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{a}"])).open()
+    reps = {}
+    for name, p in (("r1", b), ("r2", c)):
+        s = Service("localization", CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{p}"],
+                                                   zenoh_connect=[f"tcp/127.0.0.1:{a}"]), instance=name).open()
+        s.queryable(keys.key("map.localize", map_id="*"), Empty, serve(name))
+        reps[name] = s
+    try:
+        bus = ZenohBus(gw)
+        end = time.monotonic() + 10
+        while bus.replicas("localization") != ["r1", "r2"] and time.monotonic() < end:
+            time.sleep(0.05)
+        assert bus.replicas("localization") == ["r1", "r2"]
+        key = keys.key("map.localize", map_id="home")
+        for _ in range(10):
+            bus.query(key, Empty(), Empty, timeout=5)
+        assert served == {"r1": 5, "r2": 5}  # round-robin, not Zenoh's one best match
+        reps.pop("r1").shutdown()
+        end = time.monotonic() + 10
+        while bus.replicas("localization") != ["r2"] and time.monotonic() < end:
+            time.sleep(0.05)
+        for _ in range(4):  # the one left answers everything
+            bus.query(key, Empty(), Empty, timeout=5)
+        assert served == {"r1": 5, "r2": 9}
+    finally:
+        for s in reps.values():
+            s.shutdown()
+        gw.shutdown()
