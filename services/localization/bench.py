@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -97,6 +98,12 @@ def _correct_instance(scene, ep, target) -> float:
     return float(np.all(t[:2] >= lo[:2]) and np.all(t[:2] <= hi[:2]))
 
 
+def _refine_summary(info) -> dict | None:
+    if not info:
+        return None
+    return {"accepted": int(info.get("accepted", 0)), "results": [it.get("result") for it in info.get("iterations", [])]}
+
+
 def _median(v):
     v = [x for x in v if x is not None and math.isfinite(x)]
     return float(np.median(v)) if v else math.nan
@@ -163,7 +170,8 @@ def run(args: argparse.Namespace) -> dict:
                 "position_error_m": float(np.linalg.norm(est.world_from_camera[:3, 3] - T_true[:3, 3])),
                 "rotation_error_deg": float(rotation_angle_deg(est.world_from_camera[:3, :3], T_true[:3, :3])),
                 "latency_ms": wall, "cpu_s": cpu, "compute": est.compute, "candidates": len(est.candidates),
-                "cold_ms": cold_ms,
+                "cold_ms": cold_ms, "timings_ms": est.timings_ms,
+                "refine": _refine_summary(est.details.get("refine")),
             })
         _log(f"{m}: {len(rows[m])} goals")
     summary = {}
@@ -179,10 +187,14 @@ def run(args: argparse.Namespace) -> dict:
             "cold_first_ms": ok[0]["cold_ms"] if ok else math.nan,
             "compute_median": {k: _median([r["compute"].get(k) for r in ok]) for k in
                                sorted({k for r in ok for k in r["compute"]})},
+            "stage_ms_median": {k: _median([r["timings_ms"].get(k) for r in ok]) for k in
+                                sorted({k for r in ok for k in r["timings_ms"]})},
         }
     times["total_s"] = time.perf_counter() - t_all
     return {"machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}",
-            "home": {"seed": args.seed, "rooms": args.rooms, "area_m2": args.area, "objects": len(scene.objects)},
+            "home": {"seed": int(scene.meta.get("seed", args.seed)), "rooms": int(scene.meta.get("n_rooms", args.rooms)),
+                     "area_m2": round(float(scene.meta.get("area_m2", args.area)), 1), "objects": len(scene.objects),
+                     "name": str(scene.meta.get("name", ""))},
             "map": {"gaussians": int(md.meta.get("num_gaussians", 0)), "keyframes": int(md.meta.get("num_keyframes", 0))},
             "work": str(work), "times_s": times, "summary": summary, "rows": rows}
 
@@ -206,8 +218,199 @@ def print_summary(res: dict) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    if getattr(args, "real", None):
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        results = []
+        for rec in args.real:
+            work = Path(args.work) / Path(rec).name if args.work else Path(tempfile.mkdtemp(prefix="gsm-locbench-real-"))
+            res = run_real_bench(Path(rec), work, methods, holdout_every=args.holdout_every,
+                                 train_budget_s=float(args.train_budget), progress=True, max_frames=args.max_frames)
+            print_real(res)
+            results.append(res)
+        if args.json:
+            Path(args.json).write_text(json.dumps(results if len(results) > 1 else results[0], indent=2, default=float) + "\n")
+        return 0
     res = run(args)
     print_summary(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, default=float) + "\n")
     return 0
+
+
+# ------------------------------------------------------------------------------------------ real data
+#: the real sets of ``../shared/data`` (folder name -> reader format, frame subfolder): 7-Scenes and
+#: SUN3D share one file layout and differ in their world's up axis, so the format is named here
+REAL_SETS = {"7scenes": ("7scenes", "rgbd-frames"), "sun3d": ("sun3d", "seq-01"), "replica": ("replica", "office0"),
+             "nyu": ("nyu", "")}
+
+
+def resolve_recording(recording: Path, fmt: str = "auto") -> tuple[str, Path]:
+    """(reader format, folder to open) of a recording folder: ``fmt`` when given, else from the folder's
+    name for the shelf's real sets (:data:`REAL_SETS`), else ``shared.datasets.detect_format``."""
+    from shared.datasets import DatasetError, detect_format
+
+    p = Path(recording)
+    if not p.is_dir():
+        raise DatasetError(f"{p} is not a folder")
+    if fmt != "auto":
+        return fmt, p
+    for key, (f, sub) in REAL_SETS.items():
+        if p.name.lower().startswith(key):
+            return f, (p / sub if sub and (p / sub).is_dir() else p)
+    return detect_format(p), p
+
+
+def heldout_indices(n: int, holdout_every: int) -> list[int]:
+    """The frames ``services.mapping.build.build_map`` leaves out (its rule: the middle one of every
+    ``holdout_every``); checked against the build report."""
+    return [i for i in range(n) if holdout_every > 0 and i % holdout_every == holdout_every // 2]
+
+
+def hfov_of(K: np.ndarray, width: int) -> float:
+    """Horizontal field of view (deg) of intrinsics ``K`` at ``width`` pixels (the localizers take a
+    goal image's hfov; a principal point off the centre is an approximation there)."""
+    return float(np.degrees(2.0 * np.arctan(width / (2.0 * float(K[0, 0])))))
+
+
+def run_real_bench(recording: Path, work: Path, methods: Sequence[str], *, holdout_every: int = 10, train_budget_s: float = 120.0,
+                   progress: bool = True, fmt: str = "auto", max_frames: int | None = None,
+                   settings=None, mapping_config=None, encoder=None) -> dict:
+    """Localization on a real RGB-D recording: the map is built from it (``build_map``) with every
+    ``holdout_every``-th frame held out, lifted, its scorer fine-tuned (``train_budget_s``), and every
+    held-out frame is localized as a goal image by each of ``methods`` (no category given: the
+    encoder classifies the goal image, as for a user's photo). Stages are reused from ``work`` when
+    there (a map built with another holdout is rebuilt).
+
+    Returns ``{"dataset", "frames", "held_out", "methods": {m: {"position_error_m_median",
+    "rotation_error_deg_median", "localize_ms_median", "cpu_s_median", "n", "errors",
+    "within_0.5m_30deg"}}, "map", "times_s", "rows"}``. Real recordings have no instance labels, so
+    there is no correct-instance rate; ``within_0.5m_30deg`` is the share of goals whose camera is
+    found within 0.5 m and 30 deg. Errors are against the recording's own pose of the frame."""
+    import shutil
+
+    import torch
+
+    from services.localization.config import LocalizationSettings
+    from services.localization.localizer import methods_needing
+    from services.localization.mapstate import readiness
+    from services.localization.service import LocalizationService
+    from shared.datasets import open_dataset
+    from shared.geometry import rotation_angle_deg
+    from shared.mapdir import MapDir
+
+    methods = [m for m in methods]
+    for m in methods:
+        methods_needing(m)  # unknown method -> typed error before any work
+    if holdout_every < 2:
+        raise ValueError(f"holdout_every must be >= 2 (goal frames are held out of the map), got {holdout_every}")
+    torch.set_num_threads(2)
+    t_all = time.perf_counter()
+    recording = Path(recording)
+    fmt_, root = resolve_recording(recording, fmt)
+    ds = open_dataset(root, fmt_)
+    n = len(ds) if max_frames is None else min(len(ds), int(max_frames))
+    held = heldout_indices(n, holdout_every)
+    if not held:
+        raise ValueError(f"{recording}: {n} frames hold out none at holdout_every={holdout_every}")
+    name = recording.name
+    work = Path(work)
+    mdir = work / "map"
+    times: dict[str, float] = {}
+    stamp = {"recording": str(recording.resolve()), "format": fmt_, "frames": n, "holdout_every": holdout_every}
+    stamp_path = work / "bench_real.json"
+    same = stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp
+    t = time.perf_counter()
+    if not (same and (mdir / "meta.json").is_file() and MapDir.open(mdir).status("mapping") == "done"):
+        from services.mapping.build import build_map
+        from services.mapping.config import MappingConfig
+
+        if mdir.exists():
+            shutil.rmtree(mdir)
+        work.mkdir(parents=True, exist_ok=True)
+        if progress:
+            _log(f"building the map of {name} ({n} frames, every {holdout_every}th held out)")
+        rep = build_map(ds, mdir, mapping_config or MappingConfig(), holdout_every=holdout_every, max_frames=n,
+                        map_id="".join(c if c.isalnum() or c in "-_" else "_" for c in name)[:64] or "real",
+                        progress=progress, source=f"{fmt_}:{root}")
+        if rep.heldout_frames and list(rep.heldout_frames) != held[: len(rep.heldout_frames)]:
+            raise RuntimeError(f"the map build held out {rep.heldout_frames}, this bench expected {held}")
+        stamp_path.write_text(json.dumps(stamp))
+    times["map_build_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if not readiness(mdir).lifted:
+        from services.lifting.pipeline import lift_map
+        from shared.encoders import load_encoder
+
+        if progress:
+            _log("lifting")
+        lift_map(mdir, encoder or load_encoder())
+    times["lift_s"] = time.perf_counter() - t
+    settings = settings or LocalizationSettings()
+    settings.train.time_budget_s = float(train_budget_s)
+    svc, mid = LocalizationService.for_map_dir(mdir, settings, auto_train=False, text_encoder=encoder)
+    t = time.perf_counter()
+    if any("trained" in methods_needing(m) for m in methods) and not readiness(mdir).trained:
+        if progress:
+            _log(f"fine-tuning the scorer ({train_budget_s:.0f} s budget)")
+        rep = svc.train(mid, progress_bar=progress)
+        times["train_steps"] = rep.steps
+    times["train_s"] = time.perf_counter() - t
+    goals = []
+    for i in held:
+        fr = ds[i]
+        goals.append((i, fr.rgb, hfov_of(fr.K, fr.width), np.asarray(fr.world_from_camera, np.float64)))
+    rows: dict[str, list[dict]] = {m: [] for m in methods}
+    for m in methods:
+        i0, rgb0, hf0, _ = goals[0]
+        try:  # one untimed goal fills the method's per-map caches
+            svc.localize(mid, rgb0, None, None, hf0, m)
+        except Exception as exc:  # noqa: BLE001 - reported per goal below
+            if progress:
+                _log(f"{m}: warm-up failed: {type(exc).__name__}: {exc}")
+        for i, rgb, hf, T_true in goals:
+            c0, w0 = time.process_time(), time.perf_counter()
+            try:
+                est = svc.localize(mid, rgb, None, None, hf, m)
+            except Exception as exc:  # noqa: BLE001
+                rows[m].append({"frame": i, "error": f"{type(exc).__name__}: {exc}"})
+                continue
+            wall = (time.perf_counter() - w0) * 1e3
+            cpu = time.process_time() - c0
+            pe = float(np.linalg.norm(est.world_from_camera[:3, 3] - T_true[:3, 3]))
+            re = float(rotation_angle_deg(est.world_from_camera[:3, :3], T_true[:3, :3]))
+            rows[m].append({"frame": i, "category": est.category, "category_source": est.details.get("category_source"),
+                            "position_error_m": pe, "rotation_error_deg": re, "latency_ms": wall, "cpu_s": cpu,
+                            "compute": est.compute})
+        if progress:
+            _log(f"{m}: {len(rows[m])} goals")
+    out_methods = {}
+    for m, rs in rows.items():
+        ok = [r for r in rs if "error" not in r]
+        out_methods[m] = {
+            "position_error_m_median": _median([r["position_error_m"] for r in ok]),
+            "rotation_error_deg_median": _median([r["rotation_error_deg"] for r in ok]),
+            "localize_ms_median": _median([r["latency_ms"] for r in ok]),
+            "cpu_s_median": _median([r["cpu_s"] for r in ok]),
+            "n": len(ok), "errors": len(rs) - len(ok),
+            "within_0.5m_30deg": float(np.mean([r["position_error_m"] < 0.5 and r["rotation_error_deg"] < 30 for r in ok]))
+            if ok else math.nan,
+        }
+    md = MapDir.open(mdir)
+    times["total_s"] = time.perf_counter() - t_all
+    return {"dataset": name, "format": fmt_, "frames": n, "held_out": held, "methods": out_methods,
+            "category": "the encoder's classification of each goal image (real recordings name no category)",
+            "map": {"gaussians": int(md.meta.get("num_gaussians", 0)), "keyframes": int(md.meta.get("num_keyframes", 0))},
+            "machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}",
+            "times_s": times, "rows": rows}
+
+
+def print_real(res: dict) -> None:
+    print(f"localization bench (real): {res['dataset']} ({res['format']}, {res['frames']} frames, {len(res['held_out'])} "
+          f"held out as goals), map {res['map']['gaussians']} Gaussians / {res['map']['keyframes']} keyframes, "
+          f"{res['machine']}; category: encoder's guess")
+    print("  prep: " + ", ".join(f"{k} {v:.1f}" for k, v in res["times_s"].items()))
+    print(f"  {'method':<20} {'n':>3} {'pos err m':>10} {'rot err deg':>12} {'<0.5m&30deg':>12} {'latency ms':>11} {'cpu s':>7}")
+    for m, s in res["methods"].items():
+        print(f"  {m:<20} {s['n']:>3} {s['position_error_m_median']:>10.2f} {s['rotation_error_deg_median']:>12.1f} "
+              f"{s['within_0.5m_30deg']:>12.2f} {s['localize_ms_median']:>11.0f} {s['cpu_s_median']:>7.2f}"
+              + (f"  ({s['errors']} errors)" if s["errors"] else ""))

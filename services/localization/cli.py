@@ -113,7 +113,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from services.localization.localizer import METHODS
+    from services.localization.localizer import METHODS, REFINE_SUFFIX
 
     msub = map_subparsers(subparsers)
     p = msub.add_parser("train", help="fine-tune the map's ray/image scorer on its keyframes (once per map version)")
@@ -131,7 +131,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lp.add_argument("--map", type=Path, default=None, help="map directory (lifted and trained)")
     lp.add_argument("--goal", type=Path, default=None, help="goal image (PNG / JPEG)")
     lp.add_argument("--category", default=None, help="goal category (default: the encoder classifies the image)")
-    lp.add_argument("--method", choices=METHODS, default="gauscoremap")
+    lp.add_argument("--method", choices=list(METHODS) + [m + REFINE_SUFFIX for m in METHODS], default="gauscoremap",
+                    help=f"one of {', '.join(METHODS)}; '<method>{REFINE_SUFFIX}' adds the render-and-match refinement")
     lp.add_argument("--hfov", type=float, default=None, help="goal image horizontal field of view (deg; default 90)")
     lp.add_argument("--robot-pose", default=None, help="x,y[,yaw] of the robot (the no_local camera faces it)")
     lp.add_argument("--oracle-position", default=None, help="x,y,z of the goal object (gt_region only)")
@@ -154,5 +155,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--width", type=int, default=320)
     b.add_argument("--height", type=int, default=240)
     b.add_argument("--iters-per-keyframe", type=int, default=None, help="mapping optimisation steps per keyframe")
+    b.add_argument("--real", type=Path, action="append", default=[], metavar="DIR",
+                   help="a real RGB-D recording (e.g. ../shared/data/7scenes-redkitchen-50; repeatable) instead of a "
+                        "generated home: map it with held-out frames, localize those (--work: one folder per recording)")
+    b.add_argument("--holdout-every", type=int, default=10, help="--real: every N-th frame is a goal, not mapped")
     b.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     b.set_defaults(func=_bench)

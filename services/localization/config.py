@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -54,7 +54,11 @@ class GlobalScoringConfig(_Section):
     link_factor: float = Field(3.0, gt=0, description="selected neighbours closer than factor x median "
                                                       "nearest-neighbour distance are one region")
     min_region_gaussians: int = Field(20, ge=1)
-    max_regions: int = Field(8, ge=0, description="keep the best regions (0: all)")
+    max_regions: int = Field(16, ge=0, description="keep the best regions (0: all). With a weak lifted field a small "
+                                                   "goal object ranks low by mass (a potted plant: 12th of 15 regions "
+                                                   "on a generated home); 16 instead of 8 candidates (1024 sparse rays "
+                                                   "each instead of 1536) took the right-instance rate from 0.67 to "
+                                                   "0.92 and 0.17 to 0.42 on two homes (12 goals each)")
     rank_regions_by: Literal["mass", "mean"] = Field("mass", description="order of the candidates: summed score "
                                                                         "(size x mean; big coherent regions first) "
                                                                         "or mean score")
@@ -78,10 +82,16 @@ class RayConfig(_Section):
                                                                "hypothesis each; the one with most inliers that sees "
                                                                "the winning region wins")
     pnp_min_inliers: int = Field(8, ge=4)
+
+    @field_validator("pnp_threshold_cells", mode="before")
+    @classmethod
+    def _thresholds_tuple(cls, v):
+        # one number (e.g. GSM_LOCALIZATION_RAYS__PNP_THRESHOLD_CELLS=1.5) is a one-hypothesis tuple
+        return (v,) if isinstance(v, (int, float, str)) and not isinstance(v, bool) else v
     pnp_min_conf_quantile: float = Field(0.2, ge=0, lt=1, description="leave out this share of the least confident "
                                                                       "patches")
     pnp_top_m: int = Field(4, ge=1, description="attended rays averaged into each patch's 3-D point")
-    sparse_rays_per_region: int = Field(1536, ge=16, description="rays per candidate region in the selection pass")
+    sparse_rays_per_region: int = Field(1024, ge=16, description="rays per candidate region in the selection pass")
     region_centre_sigma: float | None = Field(0.25, gt=0, description="region selection weighs each patch's attention "
                                                                       "by exp(-|bearing|^2 / 2 sigma^2): image goals "
                                                                       "are taken of their object, which sits near the "
@@ -186,6 +196,11 @@ class RefineConfig(_Section):
     render_long_side: int = Field(320, ge=32)
     iterations: int = Field(2, ge=1)
     max_correction_m: float = Field(1.0, gt=0, description="corrections larger than this are rejected")
+    min_improvement: float = Field(0.7, gt=0, le=1, description="a correction must bring the inliers' median "
+                                                                "reprojection error below this fraction of the "
+                                                                "current pose's (else the pose already agrees with "
+                                                                "the image: on 7-Scenes frames located to 3 cm, "
+                                                                "unguarded corrections moved them 0.25 m)")
 
 
 class GaussNavConfig(_Section):

@@ -21,6 +21,8 @@
 ``gt_region``      ``gauscoremap`` with the region chosen by an oracle position (evaluation only)
 ``gaussnav``       the GaussNav-style peer (:mod:`services.localization.peers`)
 ``retrieval``      the retrieval floor (:mod:`services.localization.peers`)
+``<m>+refine``     method ``m`` followed by the render-and-match refinement of its pose
+                   (:class:`RefinedLocalizer`; also ``RefineConfig.enabled`` for the scorer methods)
 =================  ======================================================================================
 
 Target position (the object the goal image shows) from the winning region: the opacity-weighted
@@ -156,7 +158,10 @@ class Timer:
 # -------------------------------------------------------------------------------------------- helpers
 def goal_intrinsics(rgb: np.ndarray, hfov_deg: float | None) -> np.ndarray:
     h, w = rgb.shape[:2]
-    hf = DEFAULT_HFOV_DEG if hfov_deg is None else float(hfov_deg)
+    try:
+        hf = DEFAULT_HFOV_DEG if hfov_deg is None else float(np.asarray(hfov_deg, np.float64).reshape(()))
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"hfov_deg must be one number (degrees), got {hfov_deg!r}") from None
     if not (0.0 < hf < 180.0):
         raise InvalidInputError(f"hfov_deg must be in (0, 180), got {hfov_deg}")
     return intrinsics_from_hfov(w, h, hf)
@@ -167,7 +172,12 @@ def robot_xy(robot_pose) -> np.ndarray | None:
     (x, y[, yaw]) / (x, y, z)."""
     if robot_pose is None:
         return None
-    a = np.asarray(robot_pose, dtype=np.float64)
+    if hasattr(robot_pose, "matrix") and callable(robot_pose.matrix):  # a shared.messages.Pose
+        robot_pose = robot_pose.matrix()
+    try:
+        a = np.asarray(robot_pose, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"robot_pose must be a 4x4 matrix or (x, y[, yaw]), got {type(robot_pose).__name__}") from None
     if a.shape == (4, 4):
         xy = a[:2, 3]
     elif a.ndim == 1 and a.size in (2, 3):
@@ -361,6 +371,7 @@ class GauScoreMapLocalizer(Localizer):
                     T, info = pnp_from_attention(sr, patches.pixels, patches.K, cell_px=cell,
                                                  threshold_cells=rc.pnp_threshold_cells, min_inliers=rc.pnp_min_inliers,
                                                  top_m=rc.pnp_top_m, seed=self.settings.localizer.seed,
+                                                 min_conf_quantile=rc.pnp_min_conf_quantile,
                                                  must_see=must_see, image_size=image_size)
                     return T, sr, {"pose_solver": "pnp", "pnp_inliers": info["inliers"],
                                    "pnp_threshold_cells": info["threshold_cells"]}
@@ -440,7 +451,7 @@ class GauScoreMapLocalizer(Localizer):
         with timer.stage("category"):
             cat, cat_src = goal_category(self.encoder, rgb, category)
         compute: dict[str, float] = {}
-        details: dict[str, Any] = {"category_source": cat_src, "hfov_deg": DEFAULT_HFOV_DEG if hfov_deg is None else hfov_deg}
+        details: dict[str, Any] = {"category_source": cat_src, "hfov_deg": float(np.degrees(2 * np.arctan(W / (2 * K[0, 0]))))}
         sem = None
         regions = []
         if self.method != "no_global":
@@ -480,7 +491,7 @@ class GauScoreMapLocalizer(Localizer):
                 winner = region_by_oracle(regions, self.ctx.means, oracle_position)
                 pool = self._dense_pool(winner)
             else:
-                winner, geo, share, sparse_sr = self._select(timer, net, q, regions, src, rng, compute)
+                winner, geo, share, sparse_sr = self._select(timer, net, q, patches, regions, src, rng, compute)
                 pool = self._dense_pool(winner)
         T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute,
                                         None if winner is None else winner.centroid, (W, H))
@@ -511,16 +522,17 @@ class GauScoreMapLocalizer(Localizer):
         pool = np.flatnonzero(inside)
         return np.union1d(pool, region.gaussian_ids)
 
-    def _select(self, timer: Timer, net, q, regions, src, rng, compute):
+    def _select(self, timer: Timer, net, q, patches, regions, src, rng, compute):
         """Sparse rays of every region, scored together (``pose.region_scores``: one softmax over all
         rays); region score = sum of its rays' scores, shown as each region's share."""
-        from services.localization.pose import region_scores
+        from services.localization.pose import centre_weights, region_scores
 
         rc = self.settings.rays
         with timer.stage("sparse_rays"):
+            w = centre_weights(patches.bearings, rc.region_centre_sigma)
             _, shares = region_scores(net, q, src, [r.gaussian_ids for r in regions], rc.sparse_rays_per_region, rng,
                                       self.ctx.trained.gaussian_features, rays_per_gaussian=self._infer_rpg(),
-                                      max_offset=rc.max_offset)
+                                      max_offset=rc.max_offset, patch_weights=w)
         compute["rays_scored"] = compute.get("rays_scored", 0) + rc.sparse_rays_per_region * len(regions)
         geo = {r.id: float(sh) for r, sh in zip(regions, shares)}
         best = max(regions, key=lambda r: geo[r.id])
@@ -545,9 +557,66 @@ class GauScoreMapLocalizer(Localizer):
         return look_at(eye, t)
 
 
+class RefinedLocalizer(Localizer):
+    """Any localizer followed by the render-and-match refinement (:func:`services.localization.refine.refine_pose`):
+    the map is rendered at the estimated goal camera, the goal image matched to the render with local
+    features, and PnP on the rendered depth corrects the pose (``RefineConfig``: a correction needs
+    ``min_inliers``, moves the camera less than ``max_correction_m`` and must lower the inliers' median
+    reprojection error below ``min_improvement`` x the current pose's, else the estimate stands).
+    The target position is the base method's. ``details["refine"]`` says what happened, the timings
+    get a ``refine`` stage."""
+
+    def __init__(self, base: Localizer, ctx, settings: LocalizationSettings | None = None, method: str | None = None):
+        self.base = base
+        self.ctx = ctx
+        self.settings = settings or ctx.settings
+        self.method = method or f"{base.method}{REFINE_SUFFIX}"
+
+    def localize(self, goal_rgb, category=None, robot_pose=None, hfov_deg=None, *, oracle_position=None) -> Estimate:
+        from services.localization.refine import refine_pose
+
+        est = self.base.localize(goal_rgb, category, robot_pose, hfov_deg, oracle_position=oracle_position)
+        rgb = check_goal_rgb(goal_rgb)
+        K = goal_intrinsics(rgb, hfov_deg)
+        t = time.perf_counter()
+        T, info = refine_pose(self.ctx.gmap, rgb, K, est.world_from_camera, self.settings.refine)
+        ms = (time.perf_counter() - t) * 1e3
+        est.timings_ms["refine"] = ms
+        est.timings_ms["total"] = est.timings_ms.get("total", 0.0) + ms
+        est.details["refine"] = info
+        est.details["unrefined_world_from_camera"] = np.asarray(est.world_from_camera, float).copy()
+        est.compute["refine_accepted"] = int(info.get("accepted", 0))
+        est.world_from_camera = T
+        est.method = self.method
+        return est
+
+
+#: ``<method>+refine``: that method's estimate refined by render-and-match (:class:`RefinedLocalizer`)
+REFINE_SUFFIX = "+refine"
+
+
+def split_method(method: str) -> tuple[str, bool]:
+    """(base method, refine?) of a method name such as ``gauscoremap+refine``."""
+    m = str(method)
+    if m.endswith(REFINE_SUFFIX):
+        return m[: -len(REFINE_SUFFIX)], True
+    return m, False
+
+
 def make_localizer(method: str, ctx, text_encoder, backbone, settings: LocalizationSettings | None = None) -> Localizer:
-    """The localizer of ``method`` (one of :data:`METHODS`) on the map ``ctx``
-    (:class:`~services.localization.mapstate.MapContext`); :class:`UnknownMethodError` otherwise."""
+    """The localizer of ``method`` on the map ``ctx`` (:class:`~services.localization.mapstate.MapContext`):
+    one of :data:`METHODS`, optionally with the suffix ``+refine`` (render-and-match refinement of its
+    pose); with ``RefineConfig.enabled`` the scorer methods are refined without the suffix too.
+    :class:`UnknownMethodError` otherwise."""
+    base, refine = split_method(method)
+    settings = settings or ctx.settings
+    loc = _make_base(base, ctx, text_encoder, backbone, settings)
+    if refine or (settings.refine.enabled and base in SCORER_METHODS):
+        return RefinedLocalizer(loc, ctx, settings, method if refine else base)
+    return loc
+
+
+def _make_base(method: str, ctx, text_encoder, backbone, settings) -> Localizer:
     if method in SCORER_METHODS or method == "no_local":
         return GauScoreMapLocalizer(ctx, text_encoder, backbone, settings, method)
     if method == "gaussnav":
@@ -563,6 +632,7 @@ def make_localizer(method: str, ctx, text_encoder, backbone, settings: Localizat
 
 def methods_needing(method: str) -> set[str]:
     """What a method needs of a map: ``lifted`` and/or ``trained``."""
+    method, refine = split_method(method)
     if method in SCORER_METHODS:
         return {"lifted", "trained"}
     if method in ("no_local", "gaussnav"):
@@ -572,6 +642,6 @@ def methods_needing(method: str) -> set[str]:
     raise UnknownMethodError(f"unknown localization method {method!r}; known: {', '.join(METHODS)}")
 
 
-__all__ = ["Localizer", "GauScoreMapLocalizer", "Estimate", "CandidateScore", "UnknownMethodError", "METHODS",
+__all__ = ["Localizer", "GauScoreMapLocalizer", "RefinedLocalizer", "REFINE_SUFFIX", "split_method", "Estimate", "CandidateScore", "UnknownMethodError", "METHODS",
            "SCORER_METHODS", "make_localizer", "methods_needing", "goal_intrinsics", "goal_category",
            "category_scores", "global_regions", "region_by_oracle", "DEFAULT_HFOV_DEG", "Timer"]

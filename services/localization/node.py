@@ -100,11 +100,8 @@ class LocalizationNode:
 
     def _on_localize(self, req: GoalQuery, ctx) -> TargetEstimate:
         self._check_key(req.map_id, ctx)
-        robot = None if req.robot_pose is None else req.robot_pose.matrix()
-        oracle = req.oracle_position if req.method == "gt_region" else None  # evaluation only
         try:
-            est = self.core.localize(req.map_id, req.image, req.category, robot, req.hfov_deg, req.method,
-                                     oracle_position=oracle)
+            est = self.core.localize_query(req)  # oracle_position is read by gt_region only (evaluation)
         except LocalizationError as exc:
             self.service.counters.inc(f"localize.{exc.code}")
             raise ServiceError(ErrorCode(error_code(exc)), str(exc)) from None

@@ -4,8 +4,9 @@ depth, and solve PnP-RANSAC for a corrected pose; repeat a few times.
 
 Only the Gaussians inside the estimate's (widened) frustum are rendered, so one iteration costs one
 small render plus two feature extractions. A correction is accepted only with enough inliers and when
-it moves the camera less than ``max_correction_m``; otherwise the previous pose stands (the info says
-why).
+it moves the camera less than ``max_correction_m`` and when it explains the goal image's keypoints
+clearly better than the current pose (median reprojection error of the inliers below
+``min_improvement`` x the current pose's); otherwise the previous pose stands (the info says why).
 """
 
 from __future__ import annotations
@@ -119,6 +120,18 @@ def refine_pose(gmap, goal_rgb: np.ndarray, K: np.ndarray, T0: np.ndarray, cfg: 
         step["turned_deg"] = round(rotation_angle_deg(T1[:3, :3], T[:3, :3]), 3)
         if not np.all(np.isfinite(T1)) or dt > cfg.max_correction_m:
             step["result"] = "correction rejected (too large)"
+            info["iterations"].append(step)
+            break
+        # the current pose reprojects the inliers' 3-D points onto the render's keypoints: its error
+        # is the match displacement. A correction must explain the goal's keypoints clearly better,
+        # else the pose already agrees with the image and the move only fits noise and bias (the
+        # render's blur, colour / depth misregistration of real sensors)
+        e_old = float(np.median(np.linalg.norm(pr[ok][inl] - pg[ok][inl], axis=1)))
+        uv1, _ = cv2.projectPoints(Xw[inl], rvec, tvec, Ks, None)
+        e_new = float(np.median(np.linalg.norm(uv1.reshape(-1, 2) - pg[ok][inl], axis=1)))
+        step["reproj_px_before"], step["reproj_px_after"] = round(e_old, 3), round(e_new, 3)
+        if e_old > 0 and e_new > cfg.min_improvement * e_old:
+            step["result"] = "correction rejected (no clear improvement)"
             info["iterations"].append(step)
             break
         T = T1

@@ -34,7 +34,7 @@ from services.localization.errors import (
     DegenerateRaysError, InvalidInputError, LocalizationError, NoCandidatesError, NoMapError, NotLiftedError,
     NotTrainedError, UnknownCategoryError, UnreadableImageError,
 )
-from services.localization.localizer import Estimate, UnknownMethodError, make_localizer, methods_needing
+from services.localization.localizer import Estimate, UnknownMethodError, make_localizer, methods_needing, split_method
 from services.localization.mapstate import (
     Backbone, MapContext, Readiness, TrainReport, load_backbone, load_text_encoder, readiness, train_map,
 )
@@ -197,13 +197,22 @@ class LocalizationService:
         self._check_ready(map_id, method)
         _inference_threads()
         ctx = self.context(map_id)
-        loc = make_localizer(method, ctx, self.text_encoder, self.backbone if method != "no_local" else None,
-                             self.settings)
+        needs_backbone = split_method(method)[0] != "no_local"
+        loc = make_localizer(method, ctx, self.text_encoder, self.backbone if needs_backbone else None, self.settings)
         est = loc.localize(image, category, robot_pose, hfov_deg, oracle_position=oracle_position)
         with self._guard:
             self._last[map_id] = est
             self.localizations += 1
         return est
+
+    def localize_query(self, req) -> Estimate:
+        """Localize a :class:`~shared.messages.GoalQuery` as it arrives over the bus: its robot pose (a
+        ``Pose``) becomes a world_from_base matrix, its ``hfov_deg`` the goal's field of view, and its
+        ``oracle_position`` is read by ``gt_region`` only (evaluation ground truth)."""
+        robot = None if req.robot_pose is None else req.robot_pose.matrix()
+        oracle = req.oracle_position if req.method == "gt_region" else None
+        return self.localize(req.map_id, req.image, req.category, robot, req.hfov_deg, req.method,
+                             oracle_position=oracle)
 
     def last_estimate(self, map_id: str) -> Estimate | None:
         return self._last.get(map_id)

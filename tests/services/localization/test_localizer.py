@@ -157,3 +157,36 @@ def test_estimate_serialises_with_xyzw_quaternion(ctx, oracle, backbone, goal_vi
     import json
 
     json.dumps(d)
+
+
+def test_refinement_is_a_method_suffix_and_a_setting(ctx, oracle, backbone, goal_views, room_map):
+    """``<method>+refine`` wraps the method's estimate in the render-and-match refinement (its info in
+    the details, a ``refine`` timing, the unrefined pose kept); ``RefineConfig.enabled`` refines the
+    scorer methods without the suffix; the refined pose of a goal is no worse than the unrefined one."""
+    from services.localization.localizer import RefinedLocalizer, split_method
+    from shared.geometry import rotation_angle_deg
+
+    assert split_method("gauscoremap+refine") == ("gauscoremap", True) and split_method("gaussnav") == ("gaussnav", False)
+    assert methods_needing("gauscoremap+refine") == methods_needing("gauscoremap")
+    with pytest.raises(UnknownMethodError):
+        make_localizer("magic+refine", ctx, oracle, backbone)
+    rgb, T = goal_views[1][0]
+    base = make_localizer("gauscoremap", ctx, oracle, backbone).localize(rgb, "chair", hfov_deg=HFOV)
+    loc = make_localizer("gauscoremap+refine", ctx, oracle, backbone)
+    assert isinstance(loc, RefinedLocalizer)
+    e = loc.localize(rgb, "chair", hfov_deg=HFOV)
+    assert e.method == "gauscoremap+refine" and "refine" in e.timings_ms and "iterations" in e.details["refine"]
+    assert np.allclose(e.details["unrefined_world_from_camera"], base.world_from_camera)
+    assert np.allclose(e.target_position, base.target_position)
+    err = lambda M: np.linalg.norm(M[:3, 3] - T[:3, 3])  # noqa: E731
+    if e.details["refine"]["accepted"]:
+        assert err(e.world_from_camera) < err(base.world_from_camera) + 0.05
+    else:
+        assert np.array_equal(e.world_from_camera, base.world_from_camera)
+    assert rotation_angle_deg(e.world_from_camera[:3, :3], T[:3, :3]) < 180
+    s = room_map.settings.model_copy(deep=True)
+    s.refine.enabled = True
+    on = make_localizer("gauscoremap", ctx, oracle, backbone, s)
+    assert isinstance(on, RefinedLocalizer) and on.method == "gauscoremap"
+    assert not isinstance(make_localizer("retrieval", ctx, oracle, backbone, s), RefinedLocalizer)
+    assert make_localizer("retrieval+refine", ctx, oracle, backbone, s).method == "retrieval+refine"

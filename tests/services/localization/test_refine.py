@@ -52,3 +52,15 @@ def test_frustum_subset_keeps_what_the_camera_can_see():
     ids = frustum_subset(room.gmap, T, K, 160, 120)
     assert 0 < len(ids) < len(room.gmap)
     assert np.all(room.gmap.means[ids, 0] < 3.0 + 1e-6)  # nothing behind the camera
+
+
+def test_refinement_leaves_a_right_pose_where_it_is():
+    import synthroom as sr
+
+    room = sr.make_room(seed=0, step=0.05)
+    T = look_at([3.0, 1.2, 1.3], [1.45, 1.25, 0.5])
+    goal, _, K = sr.render_view(room.gmap, T, 320, 240, 70.0)
+    Tr, info = refine_pose(room.gmap, goal, K, T, RefineConfig(render_long_side=320, iterations=3))
+    assert np.linalg.norm(Tr[:3, 3] - T[:3, 3]) < 0.01 and rotation_angle_deg(Tr[:3, :3], T[:3, :3]) < 0.3, info
+    steps = info["iterations"]
+    assert steps and all("reproj_px_before" in s or s["result"] != "accepted" for s in steps)

@@ -151,3 +151,37 @@ def test_a_training_left_running_by_a_dead_process_is_retried(room_map, tmp_path
     md.save_gaussians(md.load_gaussians())  # a new map version: stale until lifted and trained again
     r = readiness(md.path)
     assert not r.trained and not r.lifted and not r.should_train
+
+
+def test_a_goal_query_from_the_bus_with_robot_pose_and_hfov_localizes(svc, goal_views, room_map):
+    """The query ``gsm eval iin`` sends (services/eval/iin.py run_episode): robot pose as a Pose with a
+    yaw quaternion, the goal's hfov, through the wire codec; every method answers it (it once failed
+    with "TypeError: can't multiply sequence by non-int of type 'float'": the PnP threshold tuple
+    multiplied by the patch size), and so does a one-number PnP threshold from the environment."""
+    from shared import codec
+    from shared.geometry import quat_xyzw_from_yaw
+    from shared.messages import GoalQuery, Pose
+
+    rgb, T_true = goal_views[1][0]
+    lo, hi = (np.asarray(v) for v in room_map.room.objects[1])
+    for method in ("gauscoremap", "no_local", "gaussnav", "retrieval", "gt_region", "no_finetune"):
+        q = GoalQuery(request_id="q1", map_id="room", image=rgb, method=method, category="chair",
+                      robot_pose=Pose(position=[3.0, 2.0, 0.0], orientation=quat_xyzw_from_yaw(2.5).tolist()),
+                      hfov_deg=float(np.float32(HFOV)), oracle_position=((lo + hi) / 2).tolist())
+        req = codec.decode(codec.encode(q), GoalQuery)
+        e = svc.localize_query(req)
+        assert e.method == method and np.all(np.isfinite(e.world_from_camera)), method
+        assert abs(e.details.get("hfov_deg", HFOV) - HFOV) < 1e-3
+    # the robot pose as a Pose object (not a matrix) and numpy scalars are accepted too
+    e = svc.localize("room", rgb, "chair", Pose(position=[3.0, 2.0, 0.0]), np.float64(HFOV), "no_local")
+    assert np.linalg.norm(e.world_from_camera[:2, 3] - e.target_position[:2]) > 0.5
+    with pytest.raises(InvalidInputError):
+        svc.localize("room", rgb, "chair", hfov_deg=[75.0, 80.0])
+    from services.localization.config import LocalizationSettings
+
+    s = svc.settings.model_copy(deep=True)
+    s.rays = s.rays.model_validate({**s.rays.model_dump(), "pnp_threshold_cells": 1.5})
+    assert s.rays.pnp_threshold_cells == (1.5,) and isinstance(LocalizationSettings().rays.pnp_threshold_cells, tuple)
+    one = LocalizationService(svc.maps_dir, s, text_encoder=svc.text_encoder, backbone=svc.backbone, auto_train=False)
+    e = one.localize_query(req.model_copy(update={"method": "gauscoremap"}))
+    assert np.all(np.isfinite(e.world_from_camera))

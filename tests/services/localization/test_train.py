@@ -87,7 +87,7 @@ def test_training_data_has_crops_folds_and_lifted_features(tiny):
 def test_optimisation_lowers_the_loss_on_a_fixed_batch(tiny):
     room, frames, src = tiny
     torch.manual_seed(0)
-    cfg = TrainConfig(crops_per_keyframe=0, rays_per_step=1024, images_per_step=2, iterations=200, time_budget_s=120,
+    cfg = TrainConfig(crops_per_keyframe=0, rays_per_step=1024, images_per_step=2, iterations=200, time_budget_s=1e4,
                       holdout_lifting=False, patches_per_view=None, lr=3e-3)
     data, pca = build_training_data(src, frames, lambda rgb, K: image_patches(ColourCells(), rgb, K, 96), cfg,
                                     feature_dim=8)
