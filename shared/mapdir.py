@@ -54,6 +54,7 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_npz",
     "atomic_output",
+    "rigid_pose_problem",
     "FORMAT_NAME",
     "FORMAT_VERSION",
 ]
@@ -133,14 +134,25 @@ class KeyframeInfo:
 _ARTIFACT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*(/[A-Za-z0-9_][A-Za-z0-9_.\-]*)*$")
 
 
-def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
+def rigid_pose_problem(T: np.ndarray, atol: float = 1e-3) -> str | None:
+    """Why a 4x4 ``T`` is not a finite rigid transform (None if it is): shape, non-finite entries,
+    last row, |R R^T - I| above ``atol``, or a reflection. The one pose check of the map and the
+    mapper's input validation."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise MapDirError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
+        return f"must be a finite 4x4 matrix, got shape {T.shape}"
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0.99 or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise MapDirError(f"{what} is not a rigid transform")
-    return T
+    err = float(np.abs(R @ R.T - np.eye(3)).max())
+    if not np.allclose(T[3], [0, 0, 0, 1]) or err > atol or np.linalg.det(R) < 0:
+        return f"is not a rigid transform (|R R^T - I| = {err:.2e}, det {np.linalg.det(R):.3f}, last row {T[3].tolist()})"
+    return None
+
+
+def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
+    problem = rigid_pose_problem(T)
+    if problem is not None:
+        raise MapDirError(f"{what} {problem}")
+    return np.asarray(T, dtype=np.float64)
 
 
 class MapDir:

@@ -182,14 +182,20 @@ def main(args) -> int:
         print(f"optimisation budget: {cfg.optim.iters_new_submap} steps on a submap's first keyframe, "
               f"{cfg.optim.iters_per_keyframe} per later keyframe, {cfg.optim.final_iters_per_keyframe} per keyframe "
               f"when a submap closes, at most {cfg.optim.time_budget_per_keyframe_s} s per keyframe, "
-              f"keyframes optimised at <= {cfg.optim.max_opt_width} px wide")
-        hdr = f"{'input':48s} {'PSNR dB':>8s} {'depthL1 cm':>10s} {'#Gauss':>8s} {'kf':>4s} {'build s':>8s} {'fps':>6s} {'RSS MB':>7s}"
+              f"keyframes optimised at <= {cfg.optim.max_opt_width} px wide; each step on the newest keyframe with "
+              f"p = {cfg.optim.current_keyframe_prob}, else on a submap keyframe drawn "
+              f"{'by its latest loss' if cfg.optim.loss_weighted else 'uniformly'}")
+        hdr = (f"{'input':48s} {'PSNR dB':>8s} {'depthL1 cm':>10s} {'#Gauss':>8s} {'kf':>4s} {'build s':>8s} "
+               f"{'CPU s':>7s} {'fps':>6s} {'RSS MB':>7s}  load")
         print(hdr)
         for r in rows:
             ps = f"{r['heldout_psnr_db']:.2f}" if r["heldout_psnr_db"] is not None else "-"
             dl = f"{100 * r['heldout_depth_l1_m']:.2f}" if r["heldout_depth_l1_m"] is not None else "-"
             print(f"{r['name'][:48]:48s} {ps:>8s} {dl:>10s} {r['gaussians']:>8d} {r['keyframes']:>4d} "
-                  f"{r['build_s']:>8.1f} {r['frames_per_s']:>6.2f} {r['peak_rss_mb']:>7.0f}")
+                  f"{r['build_s']:>8.1f} {r['cpu_s']:>7.1f} {r['frames_per_s']:>6.2f} {r['peak_rss_mb']:>7.0f}  "
+                  f"{r['load_avg'][0]}->{r['load_avg'][1]}")
+        for r in rows:
+            print(f"time of {r['name'][:40]}: " + ", ".join(f"{k} {v:.1f} s" for k, v in r["phase_s"].items()))
         print(f"maps written under {work}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, default=str))

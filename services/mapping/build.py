@@ -9,6 +9,7 @@ depth L1 of the finished map. The result lands in the map directory: ``gaussians
 from __future__ import annotations
 
 import json
+import os
 import resource
 import sys
 import time
@@ -45,6 +46,9 @@ class BuildReport:
     heldout_frames: list[int] = field(default_factory=list)
     optim_steps: int = 0
     budget: dict = field(default_factory=dict)
+    phase_s: dict = field(default_factory=dict)
+    cpu_s: float = 0.0  # CPU seconds of this process during the build (all threads)
+    load_avg: list = field(default_factory=list)  # 1-minute load average at the start and the end
 
     def lines(self) -> list[str]:
         out = [f"map: {self.map_dir}",
@@ -52,11 +56,21 @@ class BuildReport:
                f"{self.rejected.get('total', 0)} rejected {self.rejected.get('by_reason', {})}",
                f"keyframes {self.keyframes}, submaps {self.submaps}, Gaussians {self.gaussians}, "
                f"optimisation steps {self.optim_steps}",
-               f"build {self.build_s:.1f} s ({self.frames_per_s:.2f} frames/s), peak RSS {self.peak_rss_mb:.0f} MB"]
+               f"build {self.build_s:.1f} s wall, {self.cpu_s:.1f} s CPU ({self.frames_per_s:.2f} frames/s), "
+               f"peak RSS {self.peak_rss_mb:.0f} MB, load average {self.load_avg}"]
+        if self.phase_s:
+            out.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.phase_s.items()))
         if self.heldout_psnr_db is not None:
             out.append(f"held-out PSNR {self.heldout_psnr_db:.2f} dB, depth L1 {100 * self.heldout_depth_l1_m:.2f} cm "
                        f"over {len(self.heldout_frames)} frames")
         return out
+
+
+def _load1() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
 
 
 def peak_rss_mb() -> float:
@@ -110,11 +124,16 @@ def preview_png(shown, path: Path, max_rows: int = 4) -> None:
 
 def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = None, *, holdout_every: int = 0,
               frame_step: int = 1, max_frames: int | None = None, map_id: str | None = None, resume: bool = False,
-              progress: bool = True, source: str = "") -> BuildReport:
-    """Fuse ``dataset`` (random-access frames) into the map directory ``out``."""
+              progress: bool = True, source: str = "", snapshot_min_interval_s: float = 60.0) -> BuildReport:
+    """Fuse ``dataset`` (random-access frames) into the map directory ``out``. Snapshots (for
+    ``resume``) follow ``cfg.snapshot_every_keyframes`` but at most one per
+    ``snapshot_min_interval_s``: each rewrites the whole map, and keyframes after the last one are
+    on disk and re-fused on resume anyway."""
     cfg = cfg or MappingConfig()
     out = Path(out)
     t0 = time.perf_counter()
+    c0 = time.process_time()
+    load0 = _load1()
     if resume and (out / MapDir.META).exists():
         md = MapDir.open(out)
         mapper = Mapper.restore(md, cfg)
@@ -134,21 +153,26 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
 
         bar = tqdm(total=len(idx), desc="map build", unit="frame", file=sys.stderr)
     fused = 0
+    t_snap = time.perf_counter()
     try:
         for i in idx:
             if i in held_set:
                 if bar:
                     bar.update(1)
                 continue
+            t_read = time.perf_counter()
             fr = dataset[i]
+            mapper.phase_s["read"] += time.perf_counter() - t_read
             if mapper.last_stamp_ns is not None and fr.stamp_ns <= mapper.last_stamp_ns and resume:
                 if bar:
                     bar.update(1)
                 continue  # already fused before the restart
             r = mapper.add_frame(to_map_frame(fr))
             fused += int(r.accepted)
-            if r.keyframe and mapper._kf_since_snapshot >= cfg.snapshot_every_keyframes:
+            if r.keyframe and mapper._kf_since_snapshot >= cfg.snapshot_every_keyframes \
+                    and time.perf_counter() - t_snap >= snapshot_min_interval_s:
                 mapper.snapshot()
+                t_snap = time.perf_counter()
             if bar:
                 bar.update(1)
                 bar.set_postfix(kf=mapper.num_keyframes, g=mapper.num_gaussians(), rej=mapper.rejections.total)
@@ -161,10 +185,16 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
         if bar:
             bar.close()
     build_s = time.perf_counter() - t0
+    cpu_s = time.process_time() - c0
+    load1 = _load1()
+    t_eval = time.perf_counter()
     psnr_db, dl1, shown = evaluate(g, [dataset[i] for i in held[:40]])
     if shown:
         preview_png(shown, md.artifact_path("mapping/preview.png"))
     st = mapper.stats()
+    phases = dict(st["phase_s"])
+    phases["other"] = round(build_s - sum(phases.values()), 3)
+    phases["evaluation (not in build)"] = round(time.perf_counter() - t_eval, 3)
     rep = BuildReport(
         map_dir=str(out), frames_total=len(idx), frames_fused=fused, frames_held_out=len(held), keyframes=st["keyframes"],
         submaps=st["submaps"], gaussians=len(g), rejected=st["rejected"], build_s=build_s,
@@ -174,6 +204,7 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
                 "final_iters_per_keyframe": cfg.optim.final_iters_per_keyframe,
                 "time_budget_per_keyframe_s": cfg.optim.time_budget_per_keyframe_s,
                 "max_opt_width": cfg.optim.max_opt_width},
+        phase_s=phases, cpu_s=round(cpu_s, 1), load_avg=[load0, load1],
     )
     md.write_artifact_json("mapping/report.json", asdict(rep))
     md.update_meta(lambda m: m.setdefault("extra", {}).update({"mapping_report": "mapping/report.json"}))

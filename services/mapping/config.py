@@ -1,6 +1,12 @@
 """Typed configuration of the mapping service (environment prefix ``GSM_MAPPING_``, ``__`` between
 nested names, e.g. ``GSM_MAPPING_OPTIM__ITERS_PER_KEYFRAME=20``).
 
+Our seeding differs from the references in two places that measured better on generated homes:
+splat sizes come from the pixel footprint of the seed spacing (elongated along oblique surfaces)
+instead of nearest-neighbour distances, which made isolated seeds at edges 10 cm smears, and
+grid seeds off colour edges take their block's mean colour. Free-space carving removes
+Gaussians a keyframe sees through.
+
 Reference values: Gaussian-SLAM / MAGiC-SLAM (``../shared/notes/method-digest.md`` §5): a new
 submap every ~50 frames or on > 0.5 m / 50 deg of motion; seeding by back-projection, densified
 where the map renders alpha < 0.6 or much deeper than the sensor; initial scale from the
@@ -13,6 +19,7 @@ edge-aware seeding carries most of the quality.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -63,12 +70,24 @@ class SeedingConfig(_Section):
     densify_alpha: float = Field(0.6, ge=0, le=1, description="densify where the submap's alpha is below")
     densify_depth_rel: float = Field(0.1, ge=0, description="... or its depth exceeds the sensor's by this fraction")
     densify_depth_abs_m: float = Field(0.05, ge=0, description="... plus this many metres")
+    own_render_max_width: int = Field(1280, ge=8, description="the closed submaps are rendered at most this wide "
+                                                              "to find what they explain (upsampled per pixel); "
+                                                              "160 on 320x240 frames: -40% CPU in that phase, "
+                                                              "-0.1 dB on the first 200 home frames")
     takeover_color_error: float = Field(0.0, ge=0, description="a new submap also seeds where the closed submaps "
                                                                 "render the view with a mean colour error above "
                                                                 "this (0: off)")
+    color_blur: float = Field(1.0, ge=0, description="grid seeds take the Gaussian-weighted mean colour of "
+                                                     "their pixels (sigma = this x stride / 2 px; 0: the pixel)")
     init_opacity: float = Field(0.7, gt=0, lt=1, description="digest: 0.5; denser seeding with smaller splats covers better at 0.7")
-    knn: int = Field(3, ge=1, le=16, description="neighbours for the initial scale")
-    scale_factor: float = Field(0.8, gt=0, description="initial scale = factor x mean NN distance")
+    scale_from: Literal["footprint", "knn"] = Field("footprint", description="initial size from the pixel "
+                                                    "footprint of the seed spacing (oriented along the slope) "
+                                                    "or from the nearest seeds")
+    footprint_factor: float = Field(0.9, gt=0, description="footprint: scale = factor x seed spacing on the "
+                                                          "surface")
+    max_stretch: float = Field(4.0, ge=1, description="footprint: at most this elongation on oblique surfaces")
+    knn: int = Field(3, ge=1, le=16, description="knn: neighbours for the initial scale")
+    scale_factor: float = Field(0.8, gt=0, description="knn: initial scale = factor x mean NN distance")
     min_scale_m: float = Field(0.002, gt=0)
     max_scale_m: float = Field(0.1, gt=0)
     flatten: float = Field(0.2, gt=0, le=1, description="scale along the surface normal relative to the "
@@ -84,6 +103,8 @@ class OptimConfig(_Section):
     time_budget_per_keyframe_s: float = Field(1.5, gt=0, description="stop a keyframe's steps after this")
     max_opt_width: int = Field(320, ge=16, description="keyframes are downscaled to at most this width")
     current_keyframe_prob: float = Field(0.4, ge=0, le=1, description="chance a step uses the newest keyframe")
+    loss_weighted: bool = Field(True, description="other steps draw a keyframe in proportion to its latest "
+                                                  "loss (False: uniformly)")
     lambda_color: float = 1.0
     lambda_ssim: float = Field(0.2, ge=0, le=1, description="colour loss = (1-l) L1 + l (1 - SSIM)")
     ssim_full_res_max_width: int = Field(200, ge=0, description="wider targets compute SSIM at half resolution")
@@ -102,6 +123,17 @@ class OptimConfig(_Section):
     seed: int = 0
 
 
+class CarveConfig(_Section):
+    """Free-space carving: a Gaussian whose centre a keyframe sees through (its pixel's depth,
+    the nearest within ``window`` pixels, lies clearly behind it) is a floater and is removed."""
+
+    enabled: bool = True
+    margin_abs_m: float = Field(0.1, ge=0, description="behind by more than this ...")
+    margin_rel: float = Field(0.05, ge=0, description="... plus this fraction of the sensor depth")
+    window: int = Field(5, ge=1, description="odd pixel window of the nearest sensor depth (edges, thin parts); "
+                                             "an invalid pixel in it protects the Gaussian")
+
+
 class MergeConfig(_Section):
     voxel_m: float = Field(0.02, gt=0, description="a closed submap's Gaussian is dropped as a seam duplicate "
                                                    "when its voxel is already occupied by the global map")
@@ -118,6 +150,7 @@ class MappingConfig(BaseSettings):
     seeding: SeedingConfig = Field(default_factory=SeedingConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
     merge: MergeConfig = Field(default_factory=MergeConfig)
+    carve: CarveConfig = Field(default_factory=CarveConfig)
     maps_dir: Path | None = Field(None, description="node: where maps live (default: <GSM_DATA_DIR>/maps); "
                                                     "the node's map is <maps_dir>/<GSM_MAP_ID>")
     queue_size: int = Field(16, ge=1, description="node: incoming frames buffered (oldest dropped and counted)")

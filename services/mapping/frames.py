@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared.geometry import orthonormalize
+from shared.mapdir import rigid_pose_problem
 
 from .config import InputConfig
 
@@ -92,15 +93,12 @@ def validate_frame(f: MapFrame, cfg: InputConfig, last_stamp_ns: int | None = No
     if not (-0.5 <= K[0, 2] <= w - 0.5 and -0.5 <= K[1, 2] <= h - 0.5):
         raise FrameRejected("bad_intrinsics", f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is outside the {w}x{h} image")
     T = np.asarray(f.world_from_camera, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise FrameRejected("bad_pose", f"world_from_camera must be a finite 4x4 matrix, got shape {T.shape}")
-    R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1]) or np.abs(R @ R.T - np.eye(3)).max() > cfg.rotation_atol \
-            or np.linalg.det(R) < 0:
-        raise FrameRejected("non_rigid_pose", "world_from_camera is not a rigid transform "
-                                              f"(|R R^T - I| = {np.abs(R @ R.T - np.eye(3)).max():.2e})")
+    problem = rigid_pose_problem(T, cfg.rotation_atol)
+    if problem is not None:
+        bad_shape = T.shape != (4, 4) or not np.all(np.isfinite(T))
+        raise FrameRejected("bad_pose" if bad_shape else "non_rigid_pose", f"world_from_camera {problem}")
     T = T.copy()
-    T[:3, :3] = orthonormalize(R)
+    T[:3, :3] = orthonormalize(T[:3, :3])
     stamp = int(f.stamp_ns)
     if stamp < 0:
         raise FrameRejected("bad_stamp", f"negative stamp {stamp}")

@@ -1,8 +1,10 @@
 """The mapper: frames in, a Gaussian map out (paper §3.2.1, method digest §5).
 
 Per accepted frame: keyframe selection (motion / overlap with the last keyframe). Per keyframe:
-start a new submap when the current one is too long / far / rotated; otherwise densify it where
-it renders empty or too deep; then a budgeted optimisation of the submap against its keyframes.
+free-space carving (Gaussians, closed or open, whose centre the keyframe's depth sees through are
+floaters and are removed); start a new submap when the current one is too long / far / rotated;
+otherwise densify it where it renders empty or too deep; then a budgeted optimisation of the
+submap against its keyframes (steps drawn toward the keyframes with the highest latest loss).
 A closed submap is pruned and merged into the global map; its Gaussians that fall into voxels the
 global map already occupies (seams, revisits) are dropped.
 
@@ -16,9 +18,11 @@ Keyframes stored after the last snapshot are re-fused on restore: nothing acknow
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +35,7 @@ from shared.geometry import rotation_angle_deg
 from shared.mapdir import MapDir
 from shared.render import render_numpy
 
-from .config import MappingConfig
+from .config import CarveConfig, MappingConfig
 from .frames import FrameRejected, MapFrame, RejectionStats, validate_frame
 from .optimize import SubmapModel, Target, downscale_factor, prepare_target
 from .seeding import densify_mask, seed_gaussians
@@ -125,6 +129,43 @@ def _overlap(frame: MapFrame, kf_depth: np.ndarray, kf_K: np.ndarray, kf_pose: n
     return float(cons.mean())
 
 
+def free_space(points: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray,
+               cfg: CarveConfig) -> np.ndarray:
+    """(N,) bool: the points (world, N x 3) that a keyframe sees through. A point is in free space
+    when it projects into the image in front of the camera and the nearest valid sensor depth in a
+    ``window`` x ``window`` patch around its pixel lies more than ``margin_abs_m + margin_rel * d``
+    behind it; a patch with an invalid pixel (no return: too near or too far) protects it."""
+    return _free_space_cam(_to_camera(points, world_from_camera), depth, K, cfg)
+
+
+def _to_camera(points: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+    T = np.asarray(world_from_camera, np.float64)
+    return (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
+
+
+def _free_space_cam(pc: np.ndarray, depth: np.ndarray, K: np.ndarray, cfg: CarveConfig) -> np.ndarray:
+    n = len(pc)
+    if n == 0:
+        return np.zeros(0, bool)
+    z = pc[:, 2]
+    h, w = depth.shape
+    front = z > 1e-2
+    zs = np.where(front, z, 1.0)
+    ui = np.rint(K[0, 0] * pc[:, 0] / zs + K[0, 2])
+    vi = np.rint(K[1, 1] * pc[:, 1] / zs + K[1, 2])
+    inside = front & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    if not inside.any():
+        return np.zeros(n, bool)
+    k = int(cfg.window) | 1
+    d = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    dmin = cv2.erode(d, np.ones((k, k), np.uint8)) if k > 1 else d
+    idx = np.nonzero(inside)[0]
+    dm = dmin[vi[idx].astype(np.int64), ui[idx].astype(np.int64)].astype(np.float64)
+    out = np.zeros(n, bool)
+    out[idx] = (dm > 0) & (z[idx] < dm - cfg.margin_abs_m - cfg.margin_rel * dm)
+    return out
+
+
 class Mapper:
     """Incremental mapper (see the module docstring). Not thread-safe: call from one thread."""
 
@@ -150,11 +191,22 @@ class Mapper:
         self.next_submap_id = 0
         self.dropped_at_seams = 0
         self.pruned = 0
+        self.carved = 0
+        self._keys_stale = False
         self.total_steps = 0
         self.snapshots = 0
         self.t_fusion = 0.0
         self.fused_kf_max = -1
         self._kf_since_snapshot = 0
+        self.phase_s: dict[str, float] = defaultdict(float)  # wall seconds per phase (profiling)
+
+    @contextlib.contextmanager
+    def _timed(self, phase: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.phase_s[phase] += time.perf_counter() - t0
 
     # ---- stats --------------------------------------------------------------------------------
     def num_gaussians(self) -> int:
@@ -170,8 +222,10 @@ class Mapper:
             "gaussians": self.num_gaussians(),
             "dropped_at_seams": self.dropped_at_seams,
             "pruned": self.pruned,
+            "carved": self.carved,
             "optim_steps": self.total_steps,
             "fusion_s": round(self.t_fusion, 3),
+            "phase_s": {k: round(v, 3) for k, v in sorted(self.phase_s.items())},
             "last_stamp_ns": self.last_stamp_ns,
         }
 
@@ -179,10 +233,12 @@ class Mapper:
     def add_frame(self, frame: MapFrame, force_keyframe: bool = False) -> FrameResult:
         """Validate and fuse one frame. Bad frames are counted and returned as not accepted
         (``reason``); the map is untouched by them."""
-        res, f = self.select(frame, force_keyframe)
+        with self._timed("select"):
+            res, f = self.select(frame, force_keyframe)
         if f is None:
             return res
-        kf_id = self.store_keyframe(f)
+        with self._timed("keyframe_io"):
+            kf_id = self.store_keyframe(f)
         return self.fuse_keyframe(f, kf_id)
 
     def select(self, frame: MapFrame, force_keyframe: bool = False) -> tuple[FrameResult, MapFrame | None]:
@@ -270,40 +326,60 @@ class Mapper:
         # seeding density follows the optimisation resolution (a 640-wide frame seeds like 320)
         ds = downscale_factor(f.width, self.cfg.optim.max_opt_width)
         # what the closed submaps already explain is left to them: no seeds there, no loss there
-        own, own_seed = self._own_pixels(f)
-        if new_submap or len(self.model) == 0:
-            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=own_seed, stride=sc.stride * ds,
-                                   rng=self.rng, first_id=self.next_gaussian_id, source=self.submap.id)
-        else:
-            _, rdepth, ralpha = render_numpy(self.model.to_gaussian_map(), f.world_from_camera, f.K, f.width, f.height,
-                                             min_alpha=1e-3, backend="numba")
-            mask = densify_mask(depth, ralpha, rdepth, sc)
-            if own_seed is not None:
-                mask &= own_seed
-            seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=mask, stride=sc.densify_stride * ds,
-                                   rng=self.rng, first_id=self.next_gaussian_id, source=self.submap.id)
-        self.next_gaussian_id += len(seeds)
-        self.model.add(seeds)
-        target = prepare_target(kf_id, f.rgb, depth, f.K, f.world_from_camera, self.cfg.optim.max_opt_width,
-                                self.cfg.optim.device, own=own)
+        with self._timed("own_render"):
+            own, own_seed = self._own_pixels(f, carve=self.cfg.carve.enabled)
+        with self._timed("seed"):
+            if self.cfg.carve.enabled and len(self.model):
+                gone = free_space(self.model.params["means"].detach().cpu().numpy(), depth, f.K,
+                                  f.world_from_camera, self.cfg.carve)
+                if gone.any():
+                    self.carved += self.model.keep(~gone)
+            if new_submap or len(self.model) == 0:
+                seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=own_seed,
+                                       stride=sc.stride * ds, rng=self.rng, first_id=self.next_gaussian_id,
+                                       source=self.submap.id)
+            else:
+                _, rdepth, ralpha = render_numpy(self.model.to_gaussian_map(), f.world_from_camera, f.K, f.width,
+                                                 f.height, min_alpha=1e-3, backend="numba")
+                mask = densify_mask(depth, ralpha, rdepth, sc)
+                if own_seed is not None:
+                    mask &= own_seed
+                seeds = seed_gaussians(f.rgb, depth, f.K, f.world_from_camera, sc, mask=mask,
+                                       stride=sc.densify_stride * ds, rng=self.rng, first_id=self.next_gaussian_id,
+                                       source=self.submap.id)
+            self.next_gaussian_id += len(seeds)
+            self.model.add(seeds)
+            target = prepare_target(kf_id, f.rgb, depth, f.K, f.world_from_camera, self.cfg.optim.max_opt_width,
+                                    self.cfg.optim.device, own=own)
         self.model.targets.append(target)
         o = self.cfg.optim
         iters = o.iters_new_submap if new_submap else o.iters_per_keyframe
-        steps = self.model.optimise(iters, newest=target, time_budget_s=o.time_budget_per_keyframe_s)
+        with self._timed("optimise"):
+            steps = self.model.optimise(iters, newest=target, time_budget_s=o.time_budget_per_keyframe_s)
         self.total_steps += steps
         self._kf_since_snapshot += 1
         return FrameResult(True, keyframe=True, new_submap=new_submap, kf_id=kf_id, added=len(seeds), steps=steps)
 
-    def _own_pixels(self, f: MapFrame) -> tuple[np.ndarray | None, np.ndarray | None]:
+    def _own_pixels(self, f: MapFrame, carve: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(loss mask, seeding mask) of the pixels the closed submaps do not explain yet: rendered
         alpha below ``densify_alpha`` or rendered depth behind the sensor's; None if there are no
-        closed submaps."""
+        closed submaps. ``carve``: first remove the closed submaps' Gaussians this frame sees
+        through (:func:`free_space`)."""
         if len(self.frozen) == 0:
             return None, None
+        T = f.world_from_camera
+        pc = _to_camera(self.frozen.means, T)
+        if carve:
+            gone = _free_space_cam(pc, f.depth, f.K, self.cfg.carve)
+            if gone.any():
+                self.frozen = self.frozen.subset(~gone)
+                pc = pc[~gone]
+                self.carved += int(gone.sum())
+                self._keys_stale = True
+            if len(self.frozen) == 0:
+                return None, None
         sc = self.cfg.seeding
         g = self.frozen
-        T = f.world_from_camera
-        pc = (g.means.astype(np.float64) - T[:3, 3]) @ T[:3, :3]
         z = pc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = f.K[0, 0] * pc[:, 0] / z + f.K[0, 2]
@@ -313,8 +389,22 @@ class Mapper:
             & (v < f.height + m)
         if not near.any():
             return np.ones(f.depth.shape, bool), None
-        rrgb, rdepth, ralpha = render_numpy(g.subset(near), T, f.K, f.width, f.height, min_alpha=1e-3,
-                                            backend="numba")
+        # the closed submaps only decide where to seed: rendered at most own_render_max_width wide
+        # and read back per pixel (their raster cost grows with the map: a third of a home's build
+        # at full size)
+        r = downscale_factor(f.width, sc.own_render_max_width)
+        if r > 1:
+            w2, h2 = max(1, f.width // r), max(1, f.height // r)
+            K2 = np.asarray(f.K, np.float64).copy()
+            K2[0, 0] *= w2 / f.width
+            K2[1, 1] *= h2 / f.height
+            K2[0, 2] = (K2[0, 2] + 0.5) * w2 / f.width - 0.5
+            K2[1, 2] = (K2[1, 2] + 0.5) * h2 / f.height - 0.5
+            small = render_numpy(g.subset(near), T, K2, w2, h2, min_alpha=1e-3, backend="numba")
+            rrgb, rdepth, ralpha = (cv2.resize(x, (f.width, f.height), interpolation=cv2.INTER_NEAREST) for x in small)
+        else:
+            rrgb, rdepth, ralpha = render_numpy(g.subset(near), T, f.K, f.width, f.height, min_alpha=1e-3,
+                                                backend="numba")
         seed = densify_mask(f.depth, ralpha, rdepth, sc)
         if sc.takeover_color_error > 0:
             # where the closed submaps render this view badly (seen from afar, too coarse), the
@@ -330,14 +420,25 @@ class Mapper:
         o = self.cfg.optim
         n_final = o.final_iters_per_keyframe * len(self.model.targets)
         if n_final:
-            self.total_steps += self.model.optimise(n_final, newest=None)
-        self.pruned += self.model.prune()
-        g = self.model.to_gaussian_map()
-        self.frozen, self.frozen_keys, dropped = merge_into(self.frozen, self.frozen_keys, g, self.cfg.merge.voxel_m)
+            with self._timed("close_optimise"):
+                self.total_steps += self.model.optimise(n_final, newest=None)
+        with self._timed("merge"):
+            self.pruned += self.model.prune()
+            g = self.model.to_gaussian_map()
+            self.frozen, self.frozen_keys, dropped = merge_into(self.frozen, self._frozen_keys(), g,
+                                                                self.cfg.merge.voxel_m)
         self.dropped_at_seams += dropped
         self.closed_submaps += 1
         self.submap = None
         self.model = None
+
+    def _frozen_keys(self) -> np.ndarray:
+        """The closed submaps' voxel keys (recomputed after carving removed Gaussians)."""
+        if self._keys_stale:
+            self.frozen_keys = (np.unique(voxel_keys(self.frozen.means, self.cfg.merge.voxel_m))
+                                if len(self.frozen) else np.zeros(0, np.int64))
+            self._keys_stale = False
+        return self.frozen_keys
 
     # ---- outputs ------------------------------------------------------------------------------
     def global_map(self) -> GaussianMap:
@@ -347,7 +448,7 @@ class Mapper:
         cur = self.model.to_gaussian_map()
         op = cur.opacities()
         cur = cur.subset(op >= self.cfg.optim.prune_opacity)
-        merged, _, _ = merge_into(self.frozen, self.frozen_keys, cur, self.cfg.merge.voxel_m)
+        merged, _, _ = merge_into(self.frozen, self._frozen_keys(), cur, self.cfg.merge.voxel_m)
         return merged
 
     def finish(self) -> GaussianMap:
@@ -358,6 +459,10 @@ class Mapper:
     # ---- persistence --------------------------------------------------------------------------
     def snapshot(self, mapdir: MapDir | None = None, status: str = "running") -> int:
         """Persist the state (see module docstring); returns the map version."""
+        with self._timed("snapshot"):
+            return self._snapshot(mapdir, status)
+
+    def _snapshot(self, mapdir: MapDir | None, status: str) -> int:
         md = mapdir or self.mapdir
         if md is None:
             raise ValueError("no map directory to snapshot into")
@@ -390,6 +495,7 @@ class Mapper:
             "next_submap_id": self.next_submap_id,
             "dropped_at_seams": self.dropped_at_seams,
             "pruned": self.pruned,
+            "carved": self.carved,
             "total_steps": self.total_steps,
             "submap": None if self.submap is None else {
                 "id": self.submap.id, "first_pose": self.submap.first_pose.tolist(),
@@ -438,6 +544,7 @@ class Mapper:
         m.next_submap_id = int(st["next_submap_id"])
         m.dropped_at_seams = int(st["dropped_at_seams"])
         m.pruned = int(st["pruned"])
+        m.carved = int(st.get("carved", 0))
         m.total_steps = int(st["total_steps"])
         m.rng.bit_generator.state = st["rng"]
         if st["last_kf"] is not None:

@@ -42,6 +42,7 @@ class Target:
     own: torch.Tensor | None = None  # (h, w) bool: pixels this submap must explain (None: all)
     rgb_half: torch.Tensor | None = None  # cached half-resolution copies for SSIM
     own_half: torch.Tensor | None = None
+    last_loss: float | None = None  # the loss of this keyframe's latest step (None: not yet stepped)
 
 
 def downscale_factor(width: int, max_width: int) -> int:
@@ -252,15 +253,30 @@ class SubmapModel:
             return {}
         self.opt.zero_grad(set_to_none=False)
         total, info = self.loss(t)
+        t.last_loss = info["loss"]
         total.backward()
         self.opt.step()
         self.steps += 1
         self.last_loss = info
         return info
 
+    def pick(self, newest: Target | None) -> Target:
+        """The keyframe of the next step: the newest with probability ``current_keyframe_prob``,
+        else one of the submap's keyframes drawn in proportion to its latest loss (keyframes not
+        stepped yet count as the worst), so the steps go where the submap renders worst."""
+        if newest is not None and self.rng.random() < self.cfg.current_keyframe_prob:
+            return newest
+        n = len(self.targets)
+        if not self.cfg.loss_weighted or n == 1:
+            return self.targets[int(self.rng.integers(0, n))]
+        seen = [t.last_loss for t in self.targets if t.last_loss is not None]
+        worst = max(seen) if seen else 1.0
+        w = np.array([worst if t.last_loss is None else t.last_loss for t in self.targets], np.float64)
+        w = np.maximum(w, 1e-6)
+        return self.targets[int(self.rng.choice(n, p=w / w.sum()))]
+
     def optimise(self, iters: int, newest: Target | None = None, time_budget_s: float | None = None) -> int:
-        """Up to ``iters`` steps, each on the newest keyframe with probability
-        ``current_keyframe_prob`` else on a random keyframe of the submap; returns steps done."""
+        """Up to ``iters`` steps on keyframes chosen by :meth:`pick`; returns steps done."""
         if not self.targets or len(self) == 0:
             return 0
         t0 = time.perf_counter()
@@ -268,10 +284,6 @@ class SubmapModel:
         for _ in range(iters):
             if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
                 break
-            if newest is not None and self.rng.random() < self.cfg.current_keyframe_prob:
-                t = newest
-            else:
-                t = self.targets[int(self.rng.integers(0, len(self.targets)))]
-            self.step(t)
+            self.step(self.pick(newest))
             done += 1
         return done

@@ -2,9 +2,14 @@
 
 A uniform pixel grid (``stride``) plus the pixels of a twice denser grid at strong colour edges
 (above the ``edge_quantile`` of the frame's gradient magnitude), restricted to an optional mask (where the
-current map renders empty or too deep). Each seed gets the pixel's colour, an initial scale from
-the mean distance to its ``knn`` nearest seeds, and a flattened ellipsoid oriented along the
-surface normal estimated from the depth image.
+current map renders empty or too deep). Each seed gets the pixel's colour and a flat ellipsoid on
+the surface estimated from the depth image. Its size comes from the pixel footprint
+(``scale_from="footprint"``): a seed placed every ``s`` pixels at depth ``z`` covers ``s z / f``
+metres across the view ray and ``s z / (f cos theta)`` along the surface's slope away from the
+camera (theta: angle between the ray and the normal), so seeds on an oblique floor are elongated
+the way the pixel grid is; the size does not depend on which other pixels the mask let through
+(isolated seeds at edges stay pixel-sized). ``scale_from="knn"`` uses the mean distance to the
+``knn`` nearest seeds instead.
 """
 
 from __future__ import annotations
@@ -70,6 +75,44 @@ def quats_z_to(normals: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+def quats_frame(normals: np.ndarray, tangents: np.ndarray) -> np.ndarray:
+    """w x y z quaternions (N, 4) of the rotations whose z axis is ``normals`` and x axis is
+    ``tangents`` (N, 3 unit vectors, tangents orthogonal to normals)."""
+    q = quats_z_to(normals)
+    R = _rotmat_wxyz(q)
+    e1, e2 = R[:, :, 0], R[:, :, 1]
+    phi = np.arctan2((e2 * tangents).sum(1), (e1 * tangents).sum(1))
+    c, s = np.cos(0.5 * phi), np.sin(0.5 * phi)
+    w, x, y, z = q.T
+    out = np.stack([w * c - z * s, x * c + y * s, y * c - x * s, w * s + z * c], axis=1)
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def _rotmat_wxyz(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q.T
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1).reshape(-1, 3, 3)
+
+
+def footprint_frame(points_cam: np.ndarray, normals_cam: np.ndarray, spacing_px: np.ndarray, focal: float,
+                    max_stretch: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per seed (camera frame): the in-surface direction of the slope away from the camera (N, 3),
+    the seed spacing on the surface across it (N,) and along it (N,) in metres, from the pixel
+    footprint ``spacing_px * z / focal`` stretched by 1 / cos(theta) (at most ``max_stretch``)."""
+    r = points_cam / np.linalg.norm(points_cam, axis=1, keepdims=True)
+    n = normals_cam
+    cos = np.abs((r * n).sum(1))
+    t = r - (r * n).sum(1, keepdims=True) * n
+    tn = np.linalg.norm(t, axis=1, keepdims=True)
+    # facing the camera: any in-plane direction (the footprint is round)
+    alt = np.cross(n, np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+    t = np.where(tn > 1e-6, t / np.maximum(tn, 1e-12), alt / np.linalg.norm(alt, axis=1, keepdims=True))
+    across = spacing_px * points_cam[:, 2] / focal
+    along = across / np.maximum(cos, 1.0 / max_stretch)
+    return t, across, along
+
+
 def knn_scale(points: np.ndarray, k: int, lo: float, hi: float) -> np.ndarray:
     """Mean distance to the k nearest other points, clipped to [lo, hi] (N,)."""
     n = len(points)
@@ -80,6 +123,20 @@ def knn_scale(points: np.ndarray, k: int, lo: float, hi: float) -> np.ndarray:
     kk = min(k + 1, n)
     d, _ = cKDTree(points).query(points, k=kk)
     return np.clip(d[:, 1:].mean(axis=1), lo, hi)
+
+
+def seed_colors(rgb: np.ndarray, vs: np.ndarray, us: np.ndarray, on_grid: np.ndarray, stride: int,
+                blur: float) -> np.ndarray:
+    """Seed colours (N, 3) in [0, 1]: a grid seed off the colour edges (``on_grid``) stands for
+    ``stride`` x ``stride`` pixels and takes their Gaussian-weighted mean (sigma
+    ``blur * stride / 2`` px; 0: the pixel itself), a seed on an edge its own pixel (the edge stays
+    sharp)."""
+    col = rgb[vs, us].astype(np.float64) / 255.0
+    if blur > 0 and stride > 1 and on_grid.any():
+        sig = blur * stride / 2.0
+        b = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), sigmaX=sig, sigmaY=sig, borderType=cv2.BORDER_REFLECT)
+        col[on_grid] = b[vs[on_grid], us[on_grid]].astype(np.float64) / 255.0
+    return col
 
 
 def seed_gaussians(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray,
@@ -103,7 +160,8 @@ def seed_gaussians(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from
     es = max(1, stride // 2)
     egrid = np.zeros((h, w), bool)
     egrid[ov % es::es, ou % es::es] = True
-    sel = valid & (grid | (egrid & edge_mask(rgb, valid, cfg.edge_quantile)))
+    edges = edge_mask(rgb, valid, cfg.edge_quantile)
+    sel = valid & (grid | (egrid & edges))
     pts = backproject_depth(depth, K)
     normals_c = depth_normals(pts)
     vs, us = np.nonzero(sel)
@@ -119,17 +177,29 @@ def seed_gaussians(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from
     R = world_from_camera[:3, :3]
     pw = pc @ R.T + world_from_camera[:3, 3]
     nw = nc @ R.T
-    s = knn_scale(pw, cfg.knn, cfg.min_scale_m, cfg.max_scale_m) * cfg.scale_factor
-    # never below half a pixel's footprint at that depth
-    s = np.maximum(s, 0.5 * pc[:, 2] / max(K[0, 0], K[1, 1]))
-    scales = np.stack([s, s, s * cfg.flatten], axis=1)
+    focal = float(0.5 * (K[0, 0] + K[1, 1]))
+    if cfg.scale_from == "footprint":
+        # grid seeds cover `stride` pixels, seeds only on the denser edge grid `es`
+        spacing = np.where(grid[vs, us], float(stride), float(es))
+        tc, across, along = footprint_frame(pc, nc, spacing, focal, cfg.max_stretch)
+        lo, hi = cfg.min_scale_m, cfg.max_scale_m
+        s_across = np.clip(cfg.footprint_factor * across, lo, hi)
+        s_along = np.clip(cfg.footprint_factor * along, lo, hi)
+        scales = np.stack([s_along, s_across, s_across * cfg.flatten], axis=1)
+        quats = quats_frame(nw, tc @ R.T)
+    else:
+        s = knn_scale(pw, cfg.knn, cfg.min_scale_m, cfg.max_scale_m) * cfg.scale_factor
+        # never below half a pixel's footprint at that depth
+        s = np.maximum(s, 0.5 * pc[:, 2] / max(K[0, 0], K[1, 1]))
+        scales = np.stack([s, s, s * cfg.flatten], axis=1)
+        quats = quats_z_to(nw)
     n = len(pw)
     return GaussianMap(
         means=pw.astype(np.float32),
-        quats_wxyz=quats_z_to(nw).astype(np.float32),
+        quats_wxyz=quats.astype(np.float32),
         log_scales=np.log(scales).astype(np.float32),
         opacity_logits=np.full(n, logit(cfg.init_opacity), np.float32),
-        sh_dc=rgb_to_sh_dc(rgb[vs, us].astype(np.float64) / 255.0),
+        sh_dc=rgb_to_sh_dc(seed_colors(rgb, vs, us, grid[vs, us] & ~edges[vs, us], stride, cfg.color_blur)),
         ids=np.arange(first_id, first_id + n, dtype=np.int64),
         extra={"source": np.full(n, source, np.int32)},
     )

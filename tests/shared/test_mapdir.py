@@ -106,3 +106,20 @@ def test_atomic_output_leaves_old_file_on_error(tmp_path):
     # meta stays valid json
     md = MapDir.create(tmp_path / "m")
     json.loads((md.path / "meta.json").read_text())
+
+
+def test_rigid_pose_problem_is_the_one_pose_check():
+    from shared.mapdir import rigid_pose_problem
+
+    assert rigid_pose_problem(np.eye(4)) is None
+    refl = np.diag([1.0, 1.0, -1.0, 1.0])
+    shear = np.eye(4)
+    shear[0, 1] = 0.1
+    last = np.eye(4)
+    last[3, 0] = 1.0
+    for bad in (refl, shear, last, np.full((4, 4), np.nan), np.eye(3)):
+        assert rigid_pose_problem(bad) is not None
+    # the tolerance is the caller's (the mapper's input validation passes its own)
+    tiny = np.eye(4)
+    tiny[0, 1] = 5e-4
+    assert rigid_pose_problem(tiny, atol=1e-3) is None and rigid_pose_problem(tiny, atol=1e-4) is not None

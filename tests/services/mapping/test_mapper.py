@@ -70,3 +70,70 @@ def test_keyframes_after_the_snapshot_are_refused_on_restore(tmp_path, small_fra
     m2 = Mapper.restore(MapDir.open(md.path), fast_cfg)
     assert m2.num_keyframes == n_all
     assert m2.last_stamp_ns == md.keyframe_info(md.keyframe_ids()[-1]).stamp_ns
+
+
+def test_free_space_carves_what_the_sensor_sees_through():
+    from services.mapping.config import CarveConfig
+    from services.mapping.mapper import free_space
+    from shared.geometry import intrinsics_from_hfov
+
+    K = intrinsics_from_hfov(64, 48, 70)
+    T = np.eye(4)  # camera at the origin looking down +z (optical)
+    depth = np.full((48, 64), 2.0, np.float32)
+    depth[:, :8] = 0.0  # no return on the left
+    cfg = CarveConfig()
+    pts = np.array([
+        [0.0, 0.0, 1.0],    # 1 m in front of a surface at 2 m: floater
+        [0.0, 0.0, 1.97],   # on the surface (within the margin)
+        [0.0, 0.0, 3.0],    # behind it (occluded, unknown)
+        [-1.3, 0.0, 1.0],   # in front, but over the pixels without depth
+        [0.0, 0.0, -1.0],   # behind the camera
+        [5.0, 0.0, 1.0],    # outside the image
+    ])
+    np.testing.assert_array_equal(free_space(pts, depth, K, T, cfg), [True, False, False, False, False, False])
+    # a thin near object: the nearest depth in the window protects its edge
+    d2 = depth.copy()
+    d2[:, 30:33] = 1.0
+    u_next = K[0, 2] + 2  # a point 2 px right of the pole's edge, at the pole's depth
+    p = np.array([[(u_next - K[0, 2]) / K[0, 0] * 1.0 + 0.0, 0.0, 1.0]])
+    assert not free_space(p, d2, K, T, cfg)[0]
+    assert free_space(p, d2, K, T, cfg.model_copy(update={"window": 1}))[0]
+
+
+def test_mapper_carves_a_floater_of_a_closed_submap(small_frames, fast_cfg):
+    m = Mapper(fast_cfg)
+    for f in small_frames[:7]:  # more than one submap: frames 0-5 closed
+        m.add_frame(f)
+    assert m.closed_submaps >= 1
+    f = small_frames[8]
+    T = f.world_from_camera
+    # a floater 0.5 m in front of the camera, in the middle of the view of a later frame
+    floater = GaussianMap.from_activated((T[:3, :3] @ [0, 0, 0.5] + T[:3, 3])[None], np.array([[1.0, 0, 0]]), 0.02,
+                                         ids=np.array([10 ** 9]), extra={"source": np.zeros(1, np.int32)})
+    m.frozen = GaussianMap.concat([m.frozen, floater])
+    n0 = m.carved
+    m.add_frame(f, force_keyframe=True)
+    assert 10 ** 9 not in set(m.global_map().ids.tolist())
+    assert m.carved > n0
+    # with carving off it stays
+    m2 = Mapper(fast_cfg.model_copy(update={"carve": fast_cfg.carve.model_copy(update={"enabled": False})}))
+    for fr in small_frames[:7]:
+        m2.add_frame(fr)
+    m2.frozen = GaussianMap.concat([m2.frozen, floater])
+    m2.add_frame(f, force_keyframe=True)
+    assert 10 ** 9 in set(m2.global_map().ids.tolist())
+
+
+def test_own_pixels_at_a_lower_render_resolution(small_frames, fast_cfg):
+    """The closed submaps rendered smaller for the seeding decision: the same answer away from
+    the coverage's borders."""
+    m = Mapper(fast_cfg)
+    for f in small_frames[:7]:
+        m.add_frame(f)
+    f = small_frames[9]
+    own_full, seed_full = m._own_pixels(f)
+    m.cfg.seeding.own_render_max_width = 32
+    own_half, seed_half = m._own_pixels(f)
+    assert own_full.shape == own_half.shape == f.depth.shape
+    assert (own_full == own_half).mean() > 0.9
+    assert own_full.any() and own_half.any()  # frame 9 sees beyond the closed submaps

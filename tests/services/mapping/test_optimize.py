@@ -60,3 +60,28 @@ def test_empty_submap_is_harmless(small_frames):
     m.targets.append(prepare_target(0, f.rgb, f.depth, f.K, f.world_from_camera, 320))
     assert m.prune() == 0 and m.optimise(3) == 0 and len(m.to_gaussian_map()) == 0
     assert m.keep(np.zeros(0, bool)) == 0
+
+
+def test_steps_go_to_the_keyframes_that_render_worst(small_frames):
+    """pick(): keyframes not stepped yet first count as the worst, then the draw follows the
+    latest loss (a keyframe with 20x the loss gets ~20x the steps); uniform when switched off."""
+    f = small_frames[0]
+    m = SubmapModel(OptimConfig(current_keyframe_prob=0.0), SeedingConfig())
+    ts = [prepare_target(i, f.rgb, f.depth, f.K, f.world_from_camera, 320) for i in range(3)]
+    m.targets.extend(ts)
+    ts[0].last_loss, ts[1].last_loss = 0.01, 0.2
+    counts = np.zeros(3)
+    for _ in range(2000):
+        counts[m.pick(None).kf_id] += 1
+    # unseen keyframe 2 counts as the worst seen (0.2)
+    assert counts[1] > 10 * counts[0] and counts[2] > 10 * counts[0]
+    assert 0.7 < counts[1] / counts[2] < 1.4
+    m.cfg = OptimConfig(current_keyframe_prob=0.0, loss_weighted=False)
+    counts[:] = 0
+    for _ in range(3000):
+        counts[m.pick(None).kf_id] += 1
+    assert counts.min() > 850
+    # the newest one with probability current_keyframe_prob
+    m.cfg = OptimConfig(current_keyframe_prob=0.5)
+    hits = sum(m.pick(ts[0]) is ts[0] for _ in range(2000))
+    assert 0.45 * 2000 < hits < 0.6 * 2000  # 0.5 + 0.5 x (0.01 / 0.41)
