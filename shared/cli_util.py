@@ -29,3 +29,28 @@ def parse_floats(text: str, n: int | tuple[int, ...], what: str) -> list[float]:
     if len(vals) not in counts:
         raise argparse.ArgumentTypeError(f"{what} needs {' or '.join(map(str, counts))} numbers, got {len(vals)}")
     return vals
+
+
+def add_encoder_args(p: argparse.ArgumentParser, oracle_help: str = "permit the ground-truth oracle encoder") -> None:
+    """``--encoder`` (overrides ``GSM_ENCODER_NAME``) and ``--allow-oracle``."""
+    from typing import get_args
+
+    from shared.encoders.config import EncoderName
+
+    p.add_argument("--encoder", choices=get_args(EncoderName), default=None, help="override GSM_ENCODER_NAME")
+    p.add_argument("--allow-oracle", action="store_true", help=oracle_help)
+
+
+def encoder_settings(args: argparse.Namespace):
+    """:class:`~shared.encoders.EncoderSettings` from the environment and the :func:`add_encoder_args`
+    flags."""
+    from shared.encoders import EncoderSettings
+
+    kw = {}
+    if getattr(args, "encoder", None):
+        kw["name"] = args.encoder
+    if getattr(args, "allow_oracle", False):
+        kw["oracle_allowed"] = True
+    if kw.get("name") == "oracle":
+        kw["patch_encoder"] = "efficientnet-lite0"  # the oracle has no patch tokens of an RGB image
+    return EncoderSettings(**kw)

@@ -13,21 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from shared.cli_util import map_subparsers
-
-_ENCODERS = ("efficientnet-lite0", "clip", "siglip", "dinov2", "oracle")
-
-
-def _encoder_settings(args):
-    from shared.encoders import EncoderSettings
-
-    kw = {}
-    if getattr(args, "encoder", None):
-        kw["name"] = args.encoder
-    if getattr(args, "allow_oracle", False):
-        kw["oracle_allowed"] = True
-    return EncoderSettings(**kw)
-
+from shared.cli_util import add_encoder_args, encoder_settings, map_subparsers
 
 def _lift(args: argparse.Namespace) -> int:
     from tqdm import tqdm
@@ -54,7 +40,7 @@ def _lift(args: argparse.Namespace) -> int:
         bar.set_postfix_str(msg[-40:], refresh=True)
 
     try:
-        enc = load_encoder(_encoder_settings(args))
+        enc = load_encoder(encoder_settings(args))
         report = lift_map(args.map, enc, cfg, rebuild=args.rebuild, progress=progress)
     except (LiftingError, EncoderError, MapDirError) as exc:
         print(f"gsm map lift: {exc}", file=sys.stderr)
@@ -79,7 +65,7 @@ def _score(args: argparse.Namespace) -> int:
     try:
         md = MapDir.open(args.map)
         field = load_field(md)
-        enc = load_encoder(_encoder_settings(args))
+        enc = load_encoder(encoder_settings(args))
         q = enc.text_query(args.query)
         s = score_gaussians(field, q, args.method)
     except (LiftingError, EncoderError, MapDirError) as exc:
@@ -104,7 +90,7 @@ def _relevancy(args: argparse.Namespace) -> int:
     from shared.encoders import EncoderError, load_encoder
 
     try:
-        enc = load_encoder(_encoder_settings(args))
+        enc = load_encoder(encoder_settings(args))
         peaks = save_relevancy_images(enc, args.image, args.category, args.out, out_scale=args.scale)
     except (EncoderError, FileNotFoundError) as exc:
         print(f"gsm lift relevancy: {exc}", file=sys.stderr)
@@ -126,8 +112,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = msub.add_parser("lift", help="lift keyframe features onto the map's Gaussians (incremental)")
     p.add_argument("--map", required=True, type=Path, help="map directory")
     p.add_argument("--rebuild", action="store_true", help="re-lift every keyframe from scratch (e.g. new encoder)")
-    p.add_argument("--encoder", choices=_ENCODERS, default=None, help="override GSM_ENCODER_NAME")
-    p.add_argument("--allow-oracle", action="store_true", help="permit the ground-truth oracle encoder")
+    add_encoder_args(p, "permit the ground-truth oracle encoder")
     p.add_argument("--projection-dim", type=int, default=None, help="PCA dimension (0 = none)")
     p.add_argument("--render-long-side", type=int, default=None, help="contribution render size")
     p.add_argument("--json", type=Path, default=None, help="write the report here")
@@ -140,8 +125,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--query", required=True, help="category, e.g. couch")
     p.add_argument("--method", choices=("relevancy", "cosine"), default="relevancy")
     p.add_argument("--top", type=int, default=5)
-    p.add_argument("--encoder", choices=_ENCODERS, default=None)
-    p.add_argument("--allow-oracle", action="store_true")
+    add_encoder_args(p)
     p.add_argument("--out", type=Path, default=None, help="save all scores (.npy)")
     p.set_defaults(func=_score)
 
@@ -150,7 +134,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--category", action="append", required=True, help="a category (repeat)")
     p.add_argument("--out", type=Path, default=Path("out/relevancy"))
     p.add_argument("--scale", type=float, default=0.25, help="relevancy computed at this fraction of the size")
-    p.add_argument("--encoder", choices=_ENCODERS, default=None)
+    add_encoder_args(p)
     p.set_defaults(func=_relevancy)
 
     p = lsub.add_parser("bench", help="encoder ms/keyframe, lifting time, field memory, per-category AUROC")
@@ -159,8 +143,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--encoder-frames", type=int, default=5, help="real frames timed through the encoder")
     p.add_argument("--scene", default=None, help="simulator scene seed/name for the AUROC (default: a generated home)")
     p.add_argument("--auroc-keyframes", type=int, default=12, help="keyframes rendered in the home for AUROC")
-    p.add_argument("--encoder", choices=_ENCODERS, default=None)
-    p.add_argument("--allow-oracle", action="store_true", help="permit the oracle (ground-truth AUROC check)")
+    add_encoder_args(p, "permit the oracle (ground-truth AUROC check)")
     p.add_argument("--skip-auroc", action="store_true")
     p.add_argument("--json", type=Path, default=None)
     p.set_defaults(func=_bench)

@@ -13,23 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from shared.cli_util import map_subparsers, parse_floats
-
-_ENCODERS = ("efficientnet-lite0", "clip", "siglip", "dinov2", "oracle")
-
-
-def _encoder_settings(args):
-    from shared.encoders import EncoderSettings
-
-    kw = {}
-    if getattr(args, "encoder", None):
-        kw["name"] = args.encoder
-    if getattr(args, "allow_oracle", False):
-        kw["oracle_allowed"] = True
-    if kw.get("name") == "oracle":
-        kw["patch_encoder"] = "efficientnet-lite0"  # the oracle has no patch tokens of an RGB image
-    return EncoderSettings(**kw)
-
+from shared.cli_util import add_encoder_args, encoder_settings, map_subparsers, parse_floats
 
 def _settings(args):
     from services.localization.config import LocalizationSettings
@@ -50,7 +34,7 @@ def _train(args: argparse.Namespace) -> int:
     from shared.encoders import EncoderError
     from shared.mapdir import MapDirError
 
-    svc, mid = LocalizationService.for_map_dir(args.map, _settings(args), encoder_settings=_encoder_settings(args),
+    svc, mid = LocalizationService.for_map_dir(args.map, _settings(args), encoder_settings=encoder_settings(args),
                                                auto_train=False)
     try:
         if not (Path(args.map) / "meta.json").is_file():
@@ -77,7 +61,7 @@ def _localize(args: argparse.Namespace) -> int:
     if args.map is None or args.goal is None:
         print("gsm localize: --map and --goal are required (or: gsm localize bench)", file=sys.stderr)
         return 2
-    svc, mid = LocalizationService.for_map_dir(args.map, _settings(args), encoder_settings=_encoder_settings(args),
+    svc, mid = LocalizationService.for_map_dir(args.map, _settings(args), encoder_settings=encoder_settings(args),
                                                auto_train=False)
     try:
         rgb = read_image(args.goal)
@@ -121,8 +105,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--time-budget", type=float, default=None, help="seconds (default GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S)")
     p.add_argument("--iterations", type=int, default=None)
     p.add_argument("--pretrained", default=None, help="'builtin', a checkpoint path, or 'none' (random init)")
-    p.add_argument("--encoder", choices=_ENCODERS, default=None, help="override GSM_ENCODER_NAME")
-    p.add_argument("--allow-oracle", action="store_true")
+    add_encoder_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", type=Path, default=None, help="write the training report here")
     p.set_defaults(func=_train)
@@ -137,8 +120,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lp.add_argument("--robot-pose", default=None, help="x,y[,yaw] of the robot (the no_local camera faces it)")
     lp.add_argument("--oracle-position", default=None, help="x,y,z of the goal object (gt_region only)")
     lp.add_argument("--scores-out", type=Path, default=None, help="write score PLYs and the top-down PNG here")
-    lp.add_argument("--encoder", choices=_ENCODERS, default=None)
-    lp.add_argument("--allow-oracle", action="store_true")
+    add_encoder_args(lp)
     lp.add_argument("--json", action="store_true", help="print the estimate as JSON")
     lp.set_defaults(func=_localize)
     lsub = lp.add_subparsers(dest="localize_command", required=False, metavar="COMMAND")
