@@ -32,10 +32,25 @@ class DemoConfig:
     sim_size: tuple[int, int] = (320, 240)
     nav_max_steps: int = 500
     train_budget_s: float = 150.0  # per-map fine-tuning of the scorer (the localization service's budget)
+    # keyframe selection of the mapping service (None: its defaults, 0.15 m / 12 deg: nearly every step of
+    # the simulated robot, 0.35 m / up to 60 deg, makes one); fewer keyframes make mapping, lifting and
+    # fine-tuning cheaper, at some map quality
+    keyframe_translation_m: float | None = None
+    keyframe_rotation_deg: float | None = None
 
     @classmethod
     def quick(cls, seed: int = 7) -> "DemoConfig":
-        return cls(seed=seed, rooms=2, area_m2=32.0, explore_steps=300, sim_size=(160, 120), train_budget_s=40.0)
+        """A smaller home, images and budgets: the whole chain in about 3 minutes on 2 cores."""
+        return cls(seed=seed, rooms=2, area_m2=32.0, explore_steps=300, sim_size=(160, 120), train_budget_s=30.0,
+                   keyframe_translation_m=0.4, keyframe_rotation_deg=30.0)
+
+    def service_env(self) -> dict[str, str]:
+        env = {"GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S": str(self.train_budget_s)}
+        if self.keyframe_translation_m is not None:
+            env["GSM_MAPPING_KEYFRAMES__MIN_TRANSLATION_M"] = str(self.keyframe_translation_m)
+        if self.keyframe_rotation_deg is not None:
+            env["GSM_MAPPING_KEYFRAMES__MIN_ROTATION_DEG"] = str(self.keyframe_rotation_deg)
+        return env
 
 
 class Stages:
@@ -132,7 +147,7 @@ def run(out: Path, cfg: DemoConfig) -> dict:
     start = (float(ep.start_position[0]), float(ep.start_position[1]), float(ep.start_yaw))
     result: dict = {"seed": cfg.seed, "episode_id": ep.episode_id, "category": ep.object_category}
     dep = st.run("start services", Deployment, out, out / "scene", "demo", start, sim_size=cfg.sim_size,
-                 extra_env={"GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S": str(cfg.train_budget_s)})
+                 extra_env=cfg.service_env())
     try:
         st.run("wait for services", dep.wait_ready)
         ex = st.run("explore", dep.explore, cfg.explore_steps,
@@ -142,15 +157,15 @@ def run(out: Path, cfg: DemoConfig) -> dict:
                       _ticker("map", lambda d: f"{d['n_gaussians']} Gaussians, {d['n_keyframes']} keyframes, "
                                                f"{d['status']}"))
         result["map"] = {k: info[k] for k in ("n_gaussians", "n_keyframes", "status")}
-        st.run("reset robot to the episode start", dep.reset_robot, *start)
-        time.sleep(1.0)
+        st0 = st.run("reset robot to the episode start", dep.reset_robot, *start)
+        time.sleep(0.3)
         goal = st.run("localize goal image (gateway)", dep.localize, goal_png, "gauscoremap", None, start)
         est = goal["estimate"]
         result["estimate"] = est
         result["localization"] = localization_errors(est, ig)
         region = next((c for c in est["candidates"] if c["region_id"] == est.get("region_id")), None)
-        last = dep.trajectory.last
-        dep.trajectory.start((last.world_from_base.position[0], last.world_from_base.position[1]), last.step)
+        p0 = st0.world_from_base.position
+        dep.trajectory.start((float(p0[0]), float(p0[1])), st0.step)
         nav = st.run("drive to the target", dep.navigate, est["target_position"],
                      region["extent"] if region else None, cfg.nav_max_steps)
         positions = dep.trajectory.stop()

@@ -9,11 +9,30 @@ score the trajectory with Habitat's metrics on the simulator's ground truth.
 
 ``gt_global`` skips localization and drives to the true object (the paper's "GT global localization");
 ``gt_region`` passes the true object position to the localizer (its "GT match").
+
+**Resumable**: every finished home appends its episodes and stage times to ``<out>/progress/``
+(``episodes.jsonl``, ``homes.jsonl``, fsync'ed); a rerun with the same ``--out`` skips the homes
+listed there (``run.json`` holds the configuration: a different one is refused, more homes extend
+the run) and redoes an interrupted home from its exploration, so that all methods of a home share one
+map. A home whose services fail is reported and retried by the next rerun; the others go on.
+Progress (per episode, per home, with an estimate of the time left) goes to stderr.
+
+**Cost** (``report.md`` "Cost", ``report.json["cost"]``): per home, exploration + map / lift /
+fine-tuning are paid once, then every (episode, method) costs a localization query and a drive.
+The ``full`` preset (3-5 rooms, 1200 exploration steps, 320x240, the service's 180 s fine-tuning)
+does not fit ~100 minutes for 10 homes x 10 episodes x 8 methods on a shared 2-core machine; the
+``fast`` preset (:meth:`EvalConfig.fast`: 2-3 rooms, 600 steps, 160x120, 60 s fine-tuning, keyframes
+every 0.4 m / 30 deg) keeps
+>= 10 homes, 100 episodes and every method on every episode, trading smaller homes (shorter
+episodes), coarser maps (fewer Gaussians from smaller images) and a shorter per-map fine-tuning
+(a weaker scorer: ``gauscoremap`` vs ``no_finetune`` narrows) for time. The numbers measured are in
+the README.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -47,11 +66,34 @@ class EvalConfig:
     sim_size: tuple[int, int] = (320, 240)
     nav_max_steps: int = 500
     methods: tuple[str, ...] = tuple(METHODS)
+    train_budget_s: float | None = None  # per-map scorer fine-tuning; None: the localization service's default
+    keyframe_translation_m: float | None = None  # mapping's keyframe selection; None: its defaults
+    keyframe_rotation_deg: float | None = None
 
     @classmethod
     def quick(cls) -> "EvalConfig":
         return cls(homes=1, episodes_per_home=2, rooms=(2, 2), explore_steps=300, sim_size=(160, 120),
-                   nav_max_steps=300, methods=("gauscoremap", "gaussnav", "gt_global"))
+                   nav_max_steps=300, methods=("gauscoremap", "gaussnav", "gt_global"), train_budget_s=40.0)
+
+    @classmethod
+    def fast(cls, homes: int = 10, episodes_per_home: int = 10) -> "EvalConfig":
+        """The full scale (>= 10 homes, >= 100 episodes, every method on every episode) at a fraction
+        of the ``full`` preset's cost: smaller homes and images, fewer keyframes, a shorter
+        fine-tuning (see the module docstring for the trade-off)."""
+        return cls(homes=homes, episodes_per_home=episodes_per_home, rooms=(2, 3), explore_steps=600,
+                   sim_size=(160, 120), nav_max_steps=400, train_budget_s=60.0, keyframe_translation_m=0.4,
+                   keyframe_rotation_deg=30.0)
+
+    def service_env(self) -> dict[str, str]:
+        """Settings of the services for this configuration (environment of their processes)."""
+        env = {}
+        if self.train_budget_s is not None:
+            env["GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S"] = str(self.train_budget_s)
+        if self.keyframe_translation_m is not None:
+            env["GSM_MAPPING_KEYFRAMES__MIN_TRANSLATION_M"] = str(self.keyframe_translation_m)
+        if self.keyframe_rotation_deg is not None:
+            env["GSM_MAPPING_KEYFRAMES__MIN_ROTATION_DEG"] = str(self.keyframe_rotation_deg)
+        return env
 
 
 def _correct_instance(scene, ep, target) -> float:
@@ -71,8 +113,8 @@ def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarr
     goal = eps.goal_of(ep)
     ig = eps.image_goal_of(ep)
     start = (float(ep.start_position[0]), float(ep.start_position[1]), float(ep.start_yaw))
-    dep.reset_robot(*start)
-    time.sleep(0.5)
+    st0 = dep.reset_robot(*start)
+    time.sleep(0.3)  # the planner hears the new state too
     loc: dict = {}
     t0 = time.perf_counter()
     if method == "gt_global":
@@ -92,8 +134,8 @@ def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarr
         extent = region.extent if region is not None else None
         loc = localization_errors(est.model_dump(mode="json"), ig)
         correct = _correct_instance(scene, ep, target)
-    last = dep.trajectory.last
-    dep.trajectory.start((last.world_from_base.position[0], last.world_from_base.position[1]), last.step)
+    p0 = st0.world_from_base.position
+    dep.trajectory.start((float(p0[0]), float(p0[1])), st0.step)
     nav = dep.navigate(target, extent, cfg.nav_max_steps)
     positions = dep.trajectory.stop()
     m = episode_metrics(scene, eps, ep, positions, stopped=nav["state"] == "arrived")
@@ -107,74 +149,297 @@ def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarr
     )
 
 
-def run(out: Path, cfg: EvalConfig) -> dict:
+class ResumeError(ValueError):
+    """``--out`` holds a run with another configuration (the message names the differences)."""
+
+
+RUN_FILE = "run.json"  # the configuration of the run in this folder
+DONE_HOMES = "progress/homes.jsonl"  # one line per finished home (its stage times)
+DONE_EPISODES = "progress/episodes.jsonl"  # one line per (episode, method) of the finished homes
+
+
+def _append_lines(path: Path, rows: list[dict]) -> None:
+    """Append JSON lines and make them durable (a crash later keeps them)."""
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", encoding="utf-8") as f:
+        for r in rows:
+            f.write(json.dumps(r, default=float) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _read_lines(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut by a crash mid-write
+                continue
+    return rows
+
+
+def _repair(path: Path) -> None:
+    """Drop a last line cut by a crash mid-write, so that the next append starts on a line of its own."""
+    if not path.is_file():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
+
+
+def _config_json(cfg: EvalConfig) -> dict:
+    d = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    d.pop("homes")  # more homes later extend the same run
+    return d
+
+
+def _check_resume(out: Path, cfg: EvalConfig) -> None:
+    from shared.fsutil import atomic_write_json
+
+    path = out / RUN_FILE
+    want = _config_json(cfg)
+    if path.is_file():
+        have = json.loads(path.read_text())
+        diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        if diff:
+            raise ResumeError(f"{out} holds a run with another configuration ({', '.join(diff)}: "
+                              f"{ {k: have.get(k) for k in diff} } there, { {k: want.get(k) for k in diff} } now); "
+                              f"use another --out")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, want)
+
+
+def _failed(ep, method: str) -> EpisodeResult:
+    return EpisodeResult(method=method, episode_id=ep.episode_id, scene_id=ep.scene_id,
+                         category=ep.object_category or "?", success=0.0, spl=0.0, soft_spl=0.0,
+                         distance_to_goal_m=math.nan, num_steps=0, path_length_m=0.0, geodesic_m=ep.geodesic_distance)
+
+
+def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tuple[list[EpisodeResult], dict]:
+    """One home: generate it, explore and build its map once, then every episode x method on it."""
     import cv2
 
     from services.sim import HomeConfig, generate_home, sample_episodes
 
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    home_dir = out / f"home{seed}"
+    if home_dir.exists():  # an interrupted earlier try: its map and logs are not reused
+        import shutil
+
+        shutil.rmtree(home_dir)
+    home_dir.mkdir(parents=True)
+    t_home = time.perf_counter()
+    scene = generate_home(seed, HomeConfig(rooms=rooms))
+    scene.save(home_dir / "scene")
+    eps = sample_episodes(scene, count=cfg.episodes_per_home, seed=seed)
+    eps.save(home_dir / "episodes.json")
+    first = eps.episodes[0]
+    log(f"[eval] home {seed}: {rooms} rooms, {len(eps.episodes)} episodes")
+    env = cfg.service_env()
+    dep = Deployment(home_dir, home_dir / "scene", f"home{seed}",
+                     (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw)),
+                     sim_size=cfg.sim_size, extra_env=env)
+    stage: dict[str, float] = {}
     results: list[EpisodeResult] = []
-    homes = []
+    ex = info = None
+    partial = home_dir / "episodes.partial.jsonl"  # progress of this home, episode by episode
+    try:
+        t = time.perf_counter()
+        dep.wait_ready()
+        ex = dep.explore(cfg.explore_steps)
+        stage["explore_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS))
+        stage["map_lift_train_s"] = time.perf_counter() - t
+        log(f"[eval]   map ready: {info['n_gaussians']} Gaussians, explore {stage['explore_s']:.0f} s, "
+            f"map/lift/train {stage['map_lift_train_s']:.0f} s")
+        t = time.perf_counter()
+        for ep in eps.episodes:
+            rgb = eps.image_goal_of(ep).render(scene).rgb
+            cv2.imwrite(str(home_dir / f"goal_{ep.episode_id}.png"), rgb[:, :, ::-1])
+            for method in cfg.methods:
+                t_ep = time.perf_counter()
+                try:
+                    r = run_episode(dep, scene, eps, ep, method, rgb, cfg)
+                except PipelineError:
+                    raise  # the deployment is broken: this home cannot go on
+                except Exception as exc:  # noqa: BLE001 - a failed episode counts as a failure, with why
+                    log(f"[eval]   {ep.episode_id} {method}: failed ({type(exc).__name__}: {exc})")
+                    r = _failed(ep, method)
+                r.timings_ms["episode"] = (time.perf_counter() - t_ep) * 1e3
+                results.append(r)
+                _append_lines(partial, [dataclasses.asdict(r)])
+                log(f"[eval]   {ep.episode_id} {method:<12} success {r.success:.0f} SPL {r.spl:.2f} "
+                    f"DTG {r.distance_to_goal_m:.2f} m, loc err {r.loc_position_error_m:.2f} m, "
+                    f"{r.num_steps} steps, {r.timings_ms['episode'] / 1e3:.0f} s")
+        stage["episodes_s"] = time.perf_counter() - t
+    finally:
+        dep.close()
+    home = {"seed": seed, "scene_id": first.scene_id, "rooms": rooms, "exploration": ex, "n_gaussians": info["n_gaussians"] if info else None,
+            **stage, "total_s": time.perf_counter() - t_home, "episodes": len(eps.episodes),
+            "method_episodes": len(results)}
+    if results:
+        home["per_method_episode_s"] = stage.get("episodes_s", math.nan) / len(results)
+    return results, home
+
+
+def run(out: Path, cfg: EvalConfig, log=None) -> dict:
+    """All homes of ``cfg`` into ``out``, resumable: each finished home's episodes and stage times are
+    appended to ``progress/episodes.jsonl`` / ``progress/homes.jsonl`` at once; a rerun with the same ``out`` (and the
+    same configuration, ``run.json``; more homes are fine) skips the homes already there. A home that
+    was interrupted is redone from its exploration, so that all methods of a home share one map."""
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    out.mkdir(parents=True, exist_ok=True)
+    _check_resume(out, cfg)
+    for f in (DONE_EPISODES, DONE_HOMES):
+        _repair(out / f)
+    done_homes = {int(h["seed"]): h for h in _read_lines(out / DONE_HOMES)}
     rng = np.random.default_rng(cfg.first_seed)
-    for h in range(cfg.homes):
-        seed = cfg.first_seed + h
-        rooms = int(rng.integers(cfg.rooms[0], cfg.rooms[1] + 1))
-        home_dir = out / f"home{seed}"
-        home_dir.mkdir(parents=True, exist_ok=True)
-        t_home = time.perf_counter()
-        scene = generate_home(seed, HomeConfig(rooms=rooms))
-        scene.save(home_dir / "scene")
-        eps = sample_episodes(scene, count=cfg.episodes_per_home, seed=seed)
-        eps.save(home_dir / "episodes.json")
-        first = eps.episodes[0]
-        print(f"[eval] home {seed}: {rooms} rooms, {len(eps.episodes)} episodes", file=sys.stderr, flush=True)
-        dep = Deployment(home_dir, home_dir / "scene", f"home{seed}",
-                         (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw)),
-                         sim_size=cfg.sim_size)
-        stage: dict[str, float] = {}
-        ex = info = None
+    plan = []
+    for h in range(cfg.homes):  # the rooms are drawn for every home, so a resumed run draws the same ones
+        plan.append((cfg.first_seed + h, int(rng.integers(cfg.rooms[0], cfg.rooms[1] + 1))))
+    todo = [(s, r) for s, r in plan if s not in done_homes]
+    if len(todo) < len(plan):
+        log(f"[eval] resuming in {out}: {len(plan) - len(todo)} of {len(plan)} homes done, {len(todo)} to go")
+    t0 = time.perf_counter()
+    failed: list[dict] = []
+    for k, (seed, rooms) in enumerate(todo):
         try:
-            t = time.perf_counter()
-            dep.wait_ready()
-            ex = dep.explore(cfg.explore_steps)
-            stage["explore_s"] = time.perf_counter() - t
-            t = time.perf_counter()
-            info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS))
-            stage["map_lift_train_s"] = time.perf_counter() - t
-            for ep in eps.episodes:
-                rgb = eps.image_goal_of(ep).render(scene).rgb
-                cv2.imwrite(str(home_dir / f"goal_{ep.episode_id}.png"), rgb[:, :, ::-1])
-                for method in cfg.methods:
-                    try:
-                        r = run_episode(dep, scene, eps, ep, method, rgb, cfg)
-                    except Exception as exc:  # noqa: BLE001 - a failed episode counts as a failure, with why
-                        print(f"[eval]   {ep.episode_id} {method}: failed ({exc})", file=sys.stderr)
-                        r = EpisodeResult(method=method, episode_id=ep.episode_id, scene_id=ep.scene_id,
-                                          category=ep.object_category or "?", success=0.0, spl=0.0, soft_spl=0.0,
-                                          distance_to_goal_m=math.nan, num_steps=0, path_length_m=0.0,
-                                          geodesic_m=ep.geodesic_distance)
-                    results.append(r)
-                    print(f"[eval]   {ep.episode_id} {method:<12} success {r.success:.0f} SPL {r.spl:.2f} "
-                          f"loc err {r.loc_position_error_m:.2f} m", file=sys.stderr, flush=True)
-        finally:
-            dep.close()
-        homes.append({"seed": seed, "rooms": rooms, "exploration": ex,
-                      "n_gaussians": info["n_gaussians"] if info else None, **stage,
-                      "total_s": time.perf_counter() - t_home})
-    order = [m for m in METHODS if m in cfg.methods]
-    report = write_report(results, out, order=order, title="Instance ImageNav on generated homes",
-                          extra={"homes": homes, "config": cfg.__dict__, "labels": LABELS})
+            results, home = run_home(out, cfg, seed, rooms, log)
+        except PipelineError as exc:  # its services failed: the next homes go on, a rerun retries this one
+            log(f"[eval] home {seed} failed: {exc}")
+            failed.append({"seed": seed, "error": str(exc)})
+            continue
+        # the home's results first, then the home: a crash in between redoes the home, and the
+        # report keeps only episodes of homes listed as done
+        _append_lines(out / DONE_EPISODES, [dataclasses.asdict(r) for r in results])
+        _append_lines(out / DONE_HOMES, [home])
+        done_homes[seed] = home
+        el = time.perf_counter() - t0
+        left = len(todo) - k - 1
+        log(f"[eval] home {seed} done in {home['total_s']:.0f} s; {len(plan) - left}/{len(plan)} homes, "
+            f"{el / 60:.1f} min this run, about {el / (k + 1) * left / 60:.0f} min to go")
+    report = write_final_report(out, cfg, [s for s, _ in plan], failed_homes=failed)
     return report
 
 
+def write_final_report(out: Path, cfg: EvalConfig, seeds: list[int] | None = None, real: list[dict] | None = None,
+                       failed_homes: list[dict] | None = None) -> dict:
+    """The report of the finished homes in ``out`` (all of them, or those of ``seeds``)."""
+    homes = [h for h in _read_lines(out / DONE_HOMES) if seeds is None or int(h["seed"]) in seeds]
+    keep = {h["scene_id"] for h in homes}
+    rows = _read_lines(out / DONE_EPISODES)
+    fields = {f.name for f in dataclasses.fields(EpisodeResult)}
+    seen: dict[tuple[str, str, str], EpisodeResult] = {}
+    for d in rows:  # the last line of an (episode, method) wins
+        if d.get("scene_id") in keep and d.get("method") in cfg.methods:
+            seen[(d["scene_id"], d["episode_id"], d["method"])] = EpisodeResult(**{k: v for k, v in d.items()
+                                                                                   if k in fields})
+    results = list(seen.values())
+    order = [m for m in METHODS if m in cfg.methods]
+    cost = _cost_summary(homes)
+    if real is None and (out / "report.json").is_file():  # keep the real-data table of an earlier run
+        try:
+            real = json.loads((out / "report.json").read_text()).get("real")
+        except (OSError, ValueError):
+            real = None
+    report = write_report(results, out, order=order, title="Instance ImageNav on generated homes",
+                          extra={"homes": homes, "config": dataclasses.asdict(cfg), "labels": LABELS, "cost": cost,
+                                 "failed_homes": failed_homes or []}, real=real)
+    return report
+
+
+def _cost_summary(homes: list[dict]) -> dict:
+    """Median cost per home and per (episode, method), from the homes' stage times (seconds)."""
+    def med(k: str) -> float:
+        v = [float(h[k]) for h in homes if isinstance(h.get(k), (int, float)) and math.isfinite(h[k])]
+        return float(np.median(v)) if v else math.nan
+
+    return {"homes": len(homes), "explore_s": med("explore_s"), "map_lift_train_s": med("map_lift_train_s"),
+            "episodes_s": med("episodes_s"), "per_method_episode_s": med("per_method_episode_s"),
+            "total_s": med("total_s"), "sum_total_s": float(sum(float(h.get("total_s", 0.0)) for h in homes))}
+
+
+REAL_EXCLUDED = {"gt_global", "gt_region"}  # they need the true object, which a real recording does not have
+
+
+def real_methods(methods) -> list[str]:
+    """The localization methods of ``methods`` that run on a real recording."""
+    from services.localization.localizer import METHODS as LOC_METHODS
+
+    return [m for m in methods if m in LOC_METHODS and m not in REAL_EXCLUDED]
+
+
+def run_real(recordings, out: Path, methods, train_budget_s: float = 120.0, holdout_every: int = 10,
+             log=None) -> list[dict]:
+    """Goal-image localization on real RGB-D recordings (``services.localization.bench.run_real_bench``
+    per recording, its work under ``out/real/<name>``): one result dict per recording, or
+    ``{"dataset", "error"}`` when a recording cannot be evaluated (the others go on)."""
+    from services.localization.bench import run_real_bench
+
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    ms = real_methods(methods)
+    out_rows = []
+    for rec in recordings:
+        rec = Path(rec)
+        log(f"[eval] real recording {rec}: {', '.join(ms)}")
+        t = time.perf_counter()
+        try:
+            r = run_real_bench(rec, out / "real" / rec.name, ms, holdout_every=holdout_every,
+                               train_budget_s=train_budget_s, progress=True)
+        except Exception as exc:  # noqa: BLE001 - one unreadable recording does not end the evaluation
+            log(f"[eval]   {rec}: failed ({type(exc).__name__}: {exc})")
+            out_rows.append({"dataset": rec.name, "path": str(rec), "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        keep = {k: r[k] for k in ("dataset", "frames", "held_out", "methods", "map", "times_s") if k in r}
+        keep["path"] = str(rec)
+        keep["wall_s"] = time.perf_counter() - t
+        for m, v in keep.get("methods", {}).items():
+            log(f"[eval]   {m:<14} position {v.get('position_error_m_median', math.nan):.2f} m, rotation "
+                f"{v.get('rotation_error_deg_median', math.nan):.1f} deg, {v.get('localize_ms_median', math.nan):.0f} ms")
+        out_rows.append(keep)
+    return out_rows
+
+
 def main(args: argparse.Namespace) -> int:
-    cfg = EvalConfig.quick() if args.quick else EvalConfig(homes=args.homes, episodes_per_home=args.episodes)
+    preset = "quick" if args.quick else getattr(args, "preset", "full")
+    if preset == "quick":
+        cfg = EvalConfig.quick()
+    elif preset == "fast":
+        cfg = EvalConfig.fast(homes=args.homes, episodes_per_home=args.episodes)
+    else:
+        cfg = EvalConfig(homes=args.homes, episodes_per_home=args.episodes)
     if args.methods:
-        cfg = EvalConfig(**{**cfg.__dict__, "methods": tuple(args.methods.split(","))})
+        methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+        bad = [m for m in methods if m not in METHODS]
+        if bad:
+            print(f"eval failed: unknown method(s) {', '.join(bad)} (known: {', '.join(METHODS)})", file=sys.stderr)
+            return 2
+        cfg = dataclasses.replace(cfg, methods=methods)
+    if getattr(args, "explore_steps", None):
+        cfg = dataclasses.replace(cfg, explore_steps=int(args.explore_steps))
+    if getattr(args, "size", None):
+        w, h = (int(v) for v in args.size.lower().split("x"))
+        cfg = dataclasses.replace(cfg, sim_size=(w, h))
+    out = Path(args.out)
+    real_dirs = list(getattr(args, "real", None) or [])
     try:
-        report = run(Path(args.out), cfg)
-    except PipelineError as exc:
+        report = run(out, cfg) if cfg.homes > 0 else write_final_report(out, cfg, [])
+    except (PipelineError, ResumeError) as exc:
         print(f"eval failed: {exc}", file=sys.stderr)
         return 1
-    print((Path(args.out) / "report.md").read_text())
+    failed = report.get("failed_homes", [])
+    if real_dirs:
+        real = run_real(real_dirs, out, cfg.methods, train_budget_s=args.real_train_budget)
+        report = write_final_report(out, cfg, [cfg.first_seed + h for h in range(cfg.homes)], real=real)
+        failed = failed + [r for r in real if "error" in r]
+    print((out / "report.md").read_text())
     print(json.dumps({m: v["overall"]["success"]["value"] for m, v in report["summary"].items()}))
-    return 0
+    return 1 if failed else 0

@@ -164,9 +164,22 @@ class Deployment:
             time.sleep(1.0)
         raise PipelineError(f"map not ready within {timeout_s:.0f} s")
 
-    def reset_robot(self, x: float, y: float, yaw: float) -> RobotState:
+    def reset_robot(self, x: float, y: float, yaw: float, wait_s: float = 10.0) -> RobotState:
+        """Put the simulated robot at ``(x, y, yaw)``; returns once its new state is on the bus (the
+        planner drives from the state it hears, the trajectory is recorded from it), so that no
+        state from before the reset is taken for the episode's first one (the sim counts steps
+        from 0 again after a reset)."""
         pose = Pose(position=[x, y, 0.0], orientation=geometry.quat_xyzw_from_yaw(yaw).tolist())
-        return self.bus.query(keys.key("sim.reset", robot_id="robot0"), pose, RobotState, timeout=30)
+        st = self.bus.query(keys.key("sim.reset", robot_id="robot0"), pose, RobotState, timeout=30)
+        end = time.monotonic() + wait_s
+        while time.monotonic() < end:
+            last = self.trajectory.last
+            if (last is not None and last.step == st.step and
+                    abs(last.world_from_base.position[0] - st.world_from_base.position[0]) < 1e-3 and
+                    abs(last.world_from_base.position[1] - st.world_from_base.position[1]) < 1e-3):
+                return st
+            time.sleep(0.05)
+        raise PipelineError(f"the robot's state after the reset to ({x:.2f}, {y:.2f}) did not arrive within {wait_s} s")
 
     def localize(self, image_png: bytes, method: str = "gauscoremap", category: str | None = None,
                  robot_xyyaw: tuple[float, float, float] | None = None) -> dict:

@@ -125,17 +125,92 @@ def markdown(summary: dict, order: Sequence[str] | None = None, title: str = "")
     return "\n".join(lines).strip() + "\n"
 
 
+REAL_COLUMNS = ("position_error_m_median", "rotation_error_deg_median", "localize_ms_median", "n")
+
+
+def _num(v, digits: int) -> str:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return "-"
+    return f"{f:.{digits}f}" if math.isfinite(f) else "-"
+
+
+def real_markdown(real: Sequence[dict], order: Sequence[str] | None = None) -> str:
+    """The localization table on real recordings, one row per (recording, method): what
+    ``services.localization.bench.run_real_bench`` returns for each recording (``{"dataset",
+    "frames", "methods": {m: {"position_error_m_median", "rotation_error_deg_median",
+    "localize_ms_median", "n", ...}}}``), or ``{"dataset", "error"}`` for one that failed."""
+    if not real:
+        return ""
+    lines = ["### Goal-image localization on real RGB-D recordings", "",
+             "Every held-out frame of a recording is a goal image; the map is built from the other frames. "
+             "Errors are medians against the recording's own camera pose.", "",
+             "| Recording | frames | Method | position err (m) | rotation err (deg) | localize (ms) | n |",
+             "|---|---|---|---|---|---|---|"]
+    notes = []
+    for r in real:
+        name = str(r.get("dataset", "?"))
+        if "error" in r:
+            notes.append(f"- {name}: not evaluated ({r['error']})")
+            continue
+        ms = r.get("methods", {})
+        names = [m for m in (order or ms) if m in ms] + [m for m in ms if order and m not in order]
+        for m in names:
+            v = ms[m]
+            lines.append(f"| {name} | {r.get('frames', '-')} | {m} | {_num(v.get('position_error_m_median'), 2)} | "
+                         f"{_num(v.get('rotation_error_deg_median'), 1)} | {_num(v.get('localize_ms_median'), 0)} | "
+                         f"{v.get('n', '-')} |")
+    if notes:
+        lines += [""] + notes
+    return "\n".join(lines) + "\n"
+
+
+def cost_markdown(cost: dict | None) -> str:
+    """The run's cost: median seconds per home (by stage) and per (episode, method)."""
+    if not cost or not cost.get("homes"):
+        return ""
+    return ("### Cost\n\n| homes | explore (s) | map + lift + train (s) | episodes (s) | per method-episode (s) | "
+            "home total (s) | run total (min) |\n|---|---|---|---|---|---|---|\n"
+            f"| {cost['homes']} | {_num(cost.get('explore_s'), 0)} | {_num(cost.get('map_lift_train_s'), 0)} | "
+            f"{_num(cost.get('episodes_s'), 0)} | {_num(cost.get('per_method_episode_s'), 1)} | "
+            f"{_num(cost.get('total_s'), 0)} | {_num(cost.get('sum_total_s', math.nan) / 60.0, 1)} |\n\n"
+            "Medians over the homes (the map is built once per home; every method runs on it).\n")
+
+
 def write_report(results: list[EpisodeResult], out_dir: Path, order: Sequence[str] | None = None,
-                 title: str = "Instance ImageNav on generated homes", extra: dict | None = None) -> dict:
-    """Write ``report.json``, ``report.md``, ``episodes.jsonl`` and plots into ``out_dir``."""
+                 title: str = "Instance ImageNav on generated homes", extra: dict | None = None,
+                 real: Sequence[dict] | None = None) -> dict:
+    """Write ``report.json``, ``report.md``, ``episodes.jsonl`` and plots into ``out_dir``; ``real``
+    adds the localization results on real recordings (see :func:`real_markdown`) beside them."""
+    from shared.fsutil import atomic_write_bytes
+
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(results)
-    (out_dir / "episodes.jsonl").write_text("".join(json.dumps(dataclasses.asdict(r)) + "\n" for r in results))
+    atomic_write_bytes(out_dir / "episodes.jsonl",
+                       "".join(json.dumps(dataclasses.asdict(r)) + "\n" for r in results).encode())
     report = {"title": title, "summary": summary, **(extra or {})}
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True))
-    (out_dir / "report.md").write_text(markdown(summary, order, title))
-    plot(summary, results, out_dir, order)
+    if real is not None:
+        report["real"] = list(real)
+    md = markdown(summary, order, title) if results else f"### {title}\n\nNo episodes.\n"
+    for part in (cost_markdown(report.get("cost")), real_markdown(real or [], order)):
+        if part:
+            md += "\n" + part
+    atomic_write_bytes(out_dir / "report.json", json.dumps(report, indent=2, allow_nan=True, default=_json_default).encode())
+    atomic_write_bytes(out_dir / "report.md", md.encode())
+    if results:
+        plot(summary, results, out_dir, order)
     return report
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
 
 
 def plot(summary: dict, results: list[EpisodeResult], out_dir: Path, order: Sequence[str] | None = None) -> None:
@@ -170,7 +245,8 @@ def plot(summary: dict, results: list[EpisodeResult], out_dir: Path, order: Sequ
                 ax.hist(v, bins=20, histtype="step", label=m)
         ax.set_xlabel(f"{metric} ({unit})")
         ax.set_ylabel("episodes")
-    axes[1].legend(fontsize=7)
+    if axes[1].get_legend_handles_labels()[0]:
+        axes[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out_dir / "errors.png", dpi=120)
     plt.close(fig)

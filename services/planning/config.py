@@ -54,6 +54,10 @@ class OccupancyConfig(_Section):
     gaussian_extent_sigmas: float = Field(3.0, gt=0, description="footprint of a Gaussian in sigmas")
     height_bin: float = Field(0.05, gt=0, description="height resolution of the per-cell hit histogram (m)")
     pad: float = Field(1.0, ge=0, description="margin added around the data when the grid grows (m)")
+    path_max_gap: float = Field(0.75, gt=0, description="driven corridor: consecutive robot positions at most "
+                                                        "this far apart are joined (m)")
+    path_radius: float = Field(0.075, ge=0, description="driven corridor: cells this close to the robot's path "
+                                                        "are traversable unless occupied (m)")
 
     @property
     def inflation_radius(self) -> float:
@@ -76,6 +80,13 @@ class PlannerConfig(_Section):
     object_radius: float = Field(0.5, gt=0, description="without a known extent, the target object is taken "
                                                          "as a ball of this radius around the target (m)")
     step_cells: float = Field(0.5, gt=0, le=0.5, description="gradient-descent step (cells)")
+    goal_from_extent: bool = Field(True, description="object goals with a known extent: stop within the success "
+                                                     "radius of the object's footprint box, not of its centre")
+    fallback_radius: float = Field(0.0, ge=0, description="object goals without a reachable cell within the success "
+                                                          "radius: stop at the nearest reachable cells within this "
+                                                          "(m); 0: no fallback (the navigation loop sets it)")
+    max_goal_half_extent: float = Field(1.5, ge=0, description="the footprint box's half sizes are capped at "
+                                                               "this (m): a huge region is not an object")
 
 
 class ControllerConfig(_Section):
@@ -100,6 +111,14 @@ class NavigationConfig(_Section):
     max_deviation: float = Field(0.4, gt=0, description="replan when the robot is this far from the path (m)")
     max_steps: int = Field(1000, ge=1, description="give up after this many steps")
     max_failed_replans: int = Field(5, ge=1, description="consecutive unreachable answers before giving up")
+    optimistic_fallback: bool = Field(True, description="when observed free space does not connect the robot "
+                                                        "to the goal, plan through unknown cells as well")
+    fallback_radius: float = Field(2.0, ge=0, description="object goals that cannot be reached within the success "
+                                                          "radius, even through unknown cells: drive to the nearest "
+                                                          "reachable cells within this of the target (m); 0: give up")
+    bump_radius: float = Field(0.08, ge=0, description="a collision marks an obstacle of this radius just ahead of "
+                                                       "the robot for this drive's plans (m); 0: off")
+    max_bumps: int = Field(200, ge=0, description="collisions remembered per drive")
 
 
 class ExplorationConfig(_Section):

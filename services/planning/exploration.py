@@ -15,8 +15,8 @@ obstacles): while driving they were in view from farther away before the robot g
 start they are unknown, and the first frontier (around that blind disc) takes the robot a little
 away and turns it back to look at them. The robot's footprint becomes free wherever it stands.
 
-The cluster with the highest utility wins; goals near places where the robot got stuck are
-blacklisted. :class:`Explorer` turns this into a driving loop: it integrates every depth frame into
+The cluster with the highest utility wins; goal cells near places where the robot got stuck, or
+arrived without uncovering the frontier, are blacklisted (the cluster keeps its other goal cells). :class:`Explorer` turns this into a driving loop: it integrates every depth frame into
 the :class:`~services.planning.occupancy.OccupancyMap` (depth back-projection, see that module: this
 is how occupancy exists before any Gaussian map), marks the robot's footprint free, looks around once
 at the start, holds the camera at ``camera_pitch`` (so that the floor near the robot is in view),
@@ -113,6 +113,10 @@ def find_frontiers(
     near_lab = lab[ir, ic]
     # goal candidates: reachable cells within reach_radius of a frontier
     cand = np.isfinite(field_) & (dist_m <= cfg.reach_radius)
+    # goals near a blacklisted place are skipped, not the whole cluster: a large frontier seen through
+    # a doorway keeps its other goals (farther through the door) once the one at the door was reached
+    for b in blacklist or []:
+        cand &= ~grid.disk_mask(np.asarray(b, dtype=np.float64)[:2], cfg.blacklist_radius)
     # gain: unknown cells within gain_radius of a cluster
     gain_cells = np.bincount(near_lab[layers.unknown & (dist_m <= cfg.gain_radius)], minlength=n + 1)
     out: list[Frontier] = []
@@ -130,8 +134,6 @@ def find_frontiers(
                 continue
             g_rc = (int(cr[k]), int(cc[k]))
             g_xy = grid.cell_to_world(*g_rc)
-            if blacklist and any(np.linalg.norm(g_xy - b) < cfg.blacklist_radius for b in blacklist):
-                continue
             cells = np.argwhere(lab == L)
             centroid = grid.cell_to_world(cells[:, 0], cells[:, 1]).mean(axis=0)
             gain = float(gain_cells[L]) * cs * cs

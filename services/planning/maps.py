@@ -25,6 +25,7 @@ __all__ = ["load_occupancy", "OCCUPANCY_ARTIFACT", "read_depth"]
 
 OCCUPANCY_ARTIFACT = "planning/occupancy.npz"
 OCCUPANCY_META = "planning/occupancy.json"
+CACHE_FORMAT = 2  # 2: the keyframes' path (driven corridor) is part of the state
 
 
 def read_depth(info: Any) -> np.ndarray:
@@ -83,7 +84,7 @@ def load_occupancy(
                 om = OccupancyMap.from_state_dict(md.read_artifact_npz(OCCUPANCY_ARTIFACT), cfg)
                 done_ids = {int(i) for i in meta.get("keyframe_ids", [])}
                 cached_version = int(meta.get("map_version", -1))
-                if not done_ids.issubset(ids):  # keyframes were removed: rebuild
+                if not done_ids.issubset(ids) or meta.get("format") != CACHE_FORMAT:  # removed / old: rebuild
                     om, done_ids, cached_version = None, set(), None
         except (OSError, ValueError, KeyError):
             om, done_ids, cached_version = None, set(), None
@@ -102,10 +103,14 @@ def load_occupancy(
     for info in it:
         om.integrate_depth(read_depth(info), info.K, info.world_from_camera)
         changed = True
+    if todo:  # the keyframes' camera centres are where the robot drove (the driven corridor)
+        todo_sorted = sorted(todo, key=lambda i: int(i.id))
+        om.add_robot_path([i.world_from_camera[:2, 3] for i in todo_sorted], continues=True)
     if om.grid is None:
         raise OccupancyError(f"map {md.path} has neither Gaussians nor keyframes to build an occupancy map from")
     if write_cache and (changed or not md.has_artifact(OCCUPANCY_ARTIFACT)):
         md.write_artifact_npz(OCCUPANCY_ARTIFACT, **om.state_dict())
         md.write_artifact_json(OCCUPANCY_META, {"map_version": md.version, "keyframe_ids": sorted(ids),
-                                                "config": cfg_json, "written_ns": time.time_ns()})
+                                                "config": cfg_json, "format": CACHE_FORMAT,
+                                                "written_ns": time.time_ns()})
     return om

@@ -9,7 +9,14 @@ occupancy layers and returns the step's :class:`~services.planning.controller.Co
 * at least every ``replan_every`` steps,
 
 and gives up with a reason after ``max_failed_replans`` consecutive planning failures or
-``max_steps`` steps. At the end of the path it turns to face the target (object goals) and answers
+``max_steps`` steps. When the observed free space does not connect the robot to the goal (the
+episode starts in a corner the exploration never saw, or the target lies in unseen space), it plans
+once more through the unknown cells too (``optimistic_fallback``, as frontier planners do: what has
+not been seen may be free) and drives that path, replanning as usual; an object goal that cannot be
+reached within the success radius even so is driven to the reachable cells nearest to it (within
+``fallback_radius``). A collision (the map missed something, or drew a passage a few centimetres
+too wide) marks a small obstacle just ahead of the robot for the rest of the drive, so the next
+plan goes around it instead of pushing into it until the step budget is spent. At the end of the path it turns to face the target (object goals) and answers
 ``stop``. The Zenoh node runs this loop against ``robot/<id>/state`` and ``robot/<id>/cmd_vel``;
 the same loop drives the simulator in tests.
 """
@@ -77,6 +84,10 @@ class Navigator:
         #: optional 3-D line-of-sight test for object goals (``OccupancyMap.visibility``), set by the caller
         self.visibility: Any = None
         self.target_extent: Any = None
+        self._covered: tuple[Any, OccupancyLayers] | None = None
+        self._bumped: tuple[Any, OccupancyLayers] | None = None
+        self._bumps: list[tuple[float, float]] = []
+        self._last_linear = 0.0
 
     def set_goal(self, goal_xyz: Any, goal_is_object: bool = True, success_radius: float | None = None,
                  visibility: Any = None, target_extent: Any = None) -> None:
@@ -98,6 +109,9 @@ class Navigator:
         self.steps = 0
         self.travelled_m = 0.0
         self._last_xy = None
+        self._bumps = []
+        self._bumped = self._covered = None
+        self._last_linear = 0.0
 
     def cancel(self, reason: str = "cancelled") -> None:
         if self.status == NavStatus.driving:
@@ -109,11 +123,84 @@ class Navigator:
     def goal(self) -> np.ndarray | None:
         return None if self._goal is None else self._goal.copy()
 
+    _FALLBACK_CODES = ("unreachable", "no_viewpoint", "goal_unknown", "start_outside_map", "goal_outside_map")
+
     def _replan(self, x: float, y: float, layers: OccupancyLayers) -> Plan:
+        """Plan on the observed free space; failing that, through unknown cells too (optimistic);
+        failing that (object goals), to the nearest reachable cells within ``fallback_radius``."""
+        cfg = self.config
+        tries: list[tuple[bool, float]] = [(self.planner_config.unknown_is_traversable, 0.0)]
+        if cfg.optimistic_fallback:
+            tries.append((True, 0.0))
+        if self._is_object and cfg.fallback_radius > self.planner_config.success_radius:
+            tries += [(self.planner_config.unknown_is_traversable, cfg.fallback_radius)]
+            if cfg.optimistic_fallback:
+                tries.append((True, cfg.fallback_radius))
+        first: PlanningFailure | None = None
+        for k, (unknown_ok, fallback) in enumerate(tries):
+            try:
+                p = self._plan_on(x, y, layers, unknown_ok, fallback)
+            except PlanningFailure as exc:
+                if first is None:
+                    first = exc
+                if exc.code not in self._FALLBACK_CODES:
+                    break
+                continue
+            if unknown_ok and not tries[0][0]:
+                p.info["optimistic"] = True
+            if fallback:
+                p.info["relaxed"] = True
+            return p
+        assert first is not None
+        raise first  # the first reason is the informative one
+
+    def note_collision(self, x: float, y: float, yaw: float) -> None:
+        """The robot bumped into something the map does not show: remember an obstacle just ahead of
+        it (behind it when it was reversing) for this drive's plans."""
+        cfg, oc = self.config, self.occupancy_config
+        if cfg.bump_radius <= 0 or len(self._bumps) >= cfg.max_bumps:
+            return
+        sign = -1.0 if self._last_linear < 0 else 1.0
+        d = oc.robot_radius + 0.5 * oc.cell_size
+        self._bumps.append((x + sign * d * np.cos(yaw), y + sign * d * np.sin(yaw)))
+
+    def _with_bumps(self, layers: OccupancyLayers) -> OccupancyLayers:
+        if not self._bumps:
+            return layers
+        key = (id(layers), layers.version, len(self._bumps))
+        if self._bumped is not None and self._bumped[0] == key:
+            return self._bumped[1]
+        from services.planning.occupancy import OCCUPIED
+        from shared.grid import dilate_disk
+
+        g = layers.grid
+        pts = np.asarray(self._bumps)
+        r, c = g.world_to_cell(pts)
+        inside = g.contains(r, c)
+        seed = np.zeros(g.shape, dtype=bool)
+        seed[r[inside], c[inside]] = True
+        bump = dilate_disk(seed, self.config.bump_radius, g.cell_size)
+        occ = layers.occupied | bump
+        state = layers.state.copy()
+        state[bump] = OCCUPIED
+        out = OccupancyLayers(g, layers.floor_z, state, occ, layers.free & ~bump,
+                              layers.inflated | dilate_disk(bump, self.occupancy_config.inflation_radius, g.cell_size),
+                              layers.version, layers.driven)
+        self._bumped = (key, out)
+        return out
+
+    def _plan_on(self, x: float, y: float, layers: OccupancyLayers, unknown_ok: bool, fallback: float = 0.0) -> Plan:
         oc = self.occupancy_config
-        trav = layers.traversable(self.planner_config.unknown_is_traversable)
+        if unknown_ok:  # the start or the goal may lie beyond the map: grow it with unknown cells
+            key = (id(layers), layers.version, round(x, 1), round(y, 1))
+            if self._covered is None or self._covered[0] != key:
+                self._covered = (key, layers.covering([(x, y), self._goal[:2]], margin=1.0))
+            layers = self._covered[1]
+        layers = self._with_bumps(layers)
+        trav = layers.traversable(unknown_ok)
+        pc = self.planner_config if not fallback else self.planner_config.model_copy(update={"fallback_radius": fallback})
         return plan(layers.grid, layers.occupied, trav, (x, y), self._goal, goal_is_object=self._is_object,
-                    config=self.planner_config, inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius,
+                    config=pc, inflation_radius=oc.inflation_radius, robot_radius=oc.robot_radius,
                     success_radius=self._radius, unknown=layers.unknown,
                     speed=layers.speed(self.planner_config, oc.inflation_radius) if self.planner_config.travel_time
                     else None, visibility=self.visibility if self._is_object else None,
@@ -133,6 +220,8 @@ class Navigator:
             self.status, self.reason = NavStatus.failed, f"step budget of {cfg.max_steps} exhausted"
             return NavStep(Command(stop=True), self.status, self.reason)
         replanned = False
+        if collided:
+            self.note_collision(x, y, yaw)
         need = (
             self.plan is None
             or layers.version != self._planned_version
@@ -157,6 +246,7 @@ class Navigator:
             self._since_plan = 0
         self._since_plan += 1
         cmd = self.follower.command(x, y, yaw)
+        self._last_linear = float(cmd.linear)
         if cmd.done:
             self.status = NavStatus.arrived
             self.reason = None

@@ -133,6 +133,25 @@ class PlanningNode:
             e.dirty = False
             return e.occupancy
 
+    def _check_map(self, map_id: str) -> None:
+        """Typed ``not_found`` / ``not_ready`` for a map that cannot be planned on, without building its
+        occupancy (that can take many seconds on a large map: the driving loop builds it, so the
+        ``go`` answer comes at once)."""
+        from shared.mapdir import MapDir, MapDirError
+
+        e = self._entry(map_id)
+        if e.occupancy is not None and not e.dirty:
+            return
+        path = self.maps_dir / map_id
+        if not (path / "meta.json").is_file():
+            raise ServiceError(ErrorCode.not_found, f"no map {map_id!r} in {self.maps_dir}")
+        try:
+            md = MapDir.open(path)
+        except MapDirError as exc:
+            raise ServiceError(ErrorCode.not_found, str(exc)) from None
+        if not md.has_gaussians() and not md.keyframe_ids():
+            raise ServiceError(ErrorCode.not_ready, f"map {map_id!r} has neither Gaussians nor keyframes yet")
+
     def _on_updated(self, msg: MapUpdated) -> None:
         with self._maps_lock:
             if msg.map_id in self._maps:
@@ -319,7 +338,7 @@ class PlanningNode:
         if cmd.robot_id != self.robot_id:
             raise ServiceError(ErrorCode.bad_request, f"this planner drives {self.robot_id}, not {cmd.robot_id}")
         if cmd.action == "go":
-            self.occupancy(cmd.map_id)  # typed not_found / not_ready before the robot moves
+            self._check_map(cmd.map_id)  # typed not_found / not_ready before the robot moves
             if self._loop is not None and self._loop.is_alive() and self._loop_kind == "explore":
                 raise ServiceError(ErrorCode.unavailable, "the robot is exploring: stop exploration first")
             self.start_navigation(cmd.map_id, list(cmd.goal), cmd.goal_is_object, cmd.success_radius_m,

@@ -41,7 +41,16 @@ integrated once; Gaussians can be replaced (:meth:`set_gaussians`, a re-optimise
 (:meth:`add_gaussians`, a growing one). Derived layers are cached until the evidence changes.
 
 **Inflation**: occupied cells grown by ``robot_radius + inflation_margin``; the planner only drives
-on free, non-inflated cells (:meth:`OccupancyMap.traversable`).
+on free, non-inflated cells (:meth:`OccupancyMap.traversable`), and on the *driven corridor*.
+
+**Driven corridor** (:meth:`OccupancyMap.add_robot_path`): where the robot's centre has already been
+(the camera centres of a map's keyframes, in order) is proof that the robot fits there, whatever the
+map says: Gaussian footprints are a few centimetres wider than the surfaces they come from, so a
+doorway the robot drove through can come out narrower than the robot plus its margin and the
+inflation closes it (the rooms behind it become unreachable). Consecutive positions at most
+``path_max_gap`` apart are joined by straight segments unless a segment crosses an occupied cell;
+the cells within ``path_radius`` of the segments are traversable unless occupied, and the robot's
+footprint along them (as for :meth:`OccupancyMap.mark_robot`) is free.
 
 The world is REP-103 (z up), so the floor is a horizontal plane ``z = floor_z``.
 """
@@ -327,6 +336,7 @@ class OccupancyLayers:
     free: np.ndarray  # bool, observed free and not occupied
     inflated: np.ndarray  # bool, within robot radius + margin of an occupied cell
     version: int
+    driven: np.ndarray | None = None  # bool, the driven corridor (traversable unless occupied)
     _speed: Any = None
 
     @property
@@ -335,7 +345,39 @@ class OccupancyLayers:
 
     def traversable(self, unknown_is_traversable: bool = False) -> np.ndarray:
         base = self.free | (self.unknown if unknown_is_traversable else False)
-        return base & ~self.inflated
+        trav = base & ~self.inflated
+        if self.driven is not None:
+            trav |= self.driven & ~self.occupied
+        return trav
+
+    def covering(self, xy: Any, margin: float = 1.0) -> "OccupancyLayers":
+        """These layers on a grid grown (cell-aligned) to contain the world points ``xy [N, 2]`` with
+        ``margin`` metres around them; the new cells are unknown. ``self`` when they already lie
+        inside. (An episode can start, or a target lie, where the exploration never looked.)"""
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        g = self.grid
+        x0, x1, y0, y1 = g.extent()
+        if len(p) == 0 or (np.all(p[:, 0] >= x0 + 2 * g.cell_size) and np.all(p[:, 0] < x1 - 2 * g.cell_size)
+                           and np.all(p[:, 1] >= y0 + 2 * g.cell_size) and np.all(p[:, 1] < y1 - 2 * g.cell_size)):
+            return self
+        cs = g.cell_size
+        dc = max(0, int(math.ceil((x0 - (p[:, 0].min() - margin)) / cs)))
+        dr = max(0, int(math.ceil((y0 - (p[:, 1].min() - margin)) / cs)))
+        ec = max(0, int(math.ceil((p[:, 0].max() + margin - x1) / cs)))
+        er = max(0, int(math.ceil((p[:, 1].max() + margin - y1) / cs)))
+        H, W = g.shape
+        grid = Grid2D((g.origin[0] - dc * cs, g.origin[1] - dr * cs), cs, (H + dr + er, W + dc + ec))
+
+        def pad(a: np.ndarray | None, fill: Any) -> np.ndarray | None:
+            if a is None:
+                return None
+            out = np.full(grid.shape, fill, dtype=a.dtype)
+            out[dr : dr + H, dc : dc + W] = a
+            return out
+
+        return OccupancyLayers(grid, self.floor_z, pad(self.state, UNKNOWN), pad(self.occupied, False),
+                               pad(self.free, False), pad(self.inflated, False), self.version,
+                               pad(self.driven, False))
 
     def speed(self, planner: Any, inflation_radius: float) -> np.ndarray:
         """The planner's speed field for these layers (cached per planner settings)."""
@@ -381,6 +423,9 @@ class OccupancyMap:
         self._g_alpha = np.zeros((0,))
         self._g_cov3 = np.zeros((0, 6))  # xx xy xz yy yz zz (line-of-sight tests)
         self._kdtree: Any = None
+        # the driven corridor: robot centre positions in order, and whether each joins the previous one
+        self._path_xy = np.zeros((0, 2))
+        self._path_link = np.zeros((0,), dtype=bool)
         self.num_frames = 0
         self.version = 0
         self._cache: OccupancyLayers | None = None
@@ -513,6 +558,48 @@ class OccupancyMap:
             return
         self._visited |= m
         self._touch()
+
+    def add_robot_path(self, xy: Any, continues: bool = True) -> None:
+        """The robot's centre was at these world positions ``[N, 2]``, in this order (e.g. a map's
+        keyframe camera centres): see *Driven corridor* in the module docstring. ``continues``: the
+        first position follows the last one added before (the same drive)."""
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if not np.all(np.isfinite(p)):
+            raise OccupancyError("robot path positions must be finite")
+        if len(p) == 0:
+            return
+        r = self.config.robot_radius
+        self.ensure_bounds(float(p[:, 0].min()) - r, float(p[:, 1].min()) - r, float(p[:, 0].max()) + r,
+                           float(p[:, 1].max()) + r)
+        link = np.ones(len(p), dtype=bool)
+        link[0] = bool(continues) and len(self._path_xy) > 0
+        self._path_xy = np.concatenate([self._path_xy, p])
+        self._path_link = np.concatenate([self._path_link, link])
+        self._touch()
+
+    def _path_cells(self, occupied: np.ndarray) -> np.ndarray:
+        """bool ``[rows, cols]``: the cells of the robot path's positions and of its segments (joined
+        when at most ``path_max_gap`` apart and crossing no ``occupied`` cell)."""
+        g = self.grid
+        H, W = g.shape
+        out = np.zeros((H, W), dtype=bool)
+        p = self._path_xy
+        r, c = g.world_to_cell(p)
+        inside = (r >= 0) & (r < H) & (c >= 0) & (c < W)
+        out[r[inside], c[inside]] = True
+        if len(p) < 2:
+            return out
+        d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        step = 0.25 * g.cell_size
+        for k in np.nonzero(self._path_link[1:] & (d <= self.config.path_max_gap) & (d > 0))[0]:
+            n = int(math.ceil(d[k] / step)) + 1
+            t = np.linspace(0.0, 1.0, n)[:, None]
+            rr, cc = g.world_to_cell(p[k] + t * (p[k + 1] - p[k]))
+            ok = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
+            if not ok.all() or occupied[rr, cc].any():
+                continue
+            out[rr, cc] = True
+        return out
 
     # ---------------------------------------------------------------------------- Gaussians
     def set_gaussians(
@@ -658,6 +745,13 @@ class OccupancyMap:
         if self.num_gaussians:
             alpha = 1.0 - np.exp(self._logT.astype(np.float64))
             occupied |= alpha >= cfg.gaussian_alpha_threshold
+        driven = None
+        if len(self._path_xy):
+            path = self._path_cells(occupied)
+            foot = dilate_disk(path, max(cfg.robot_radius - cfg.cell_size, 0.5 * cfg.cell_size), cfg.cell_size)
+            observed |= foot
+            occupied &= ~foot
+            driven = dilate_disk(path, cfg.path_radius, cfg.cell_size)
         occupied &= ~self._visited
         free = observed & ~occupied
         state = np.zeros((H, W), dtype=np.uint8)
@@ -665,7 +759,7 @@ class OccupancyMap:
         state[occupied] = OCCUPIED
         inflated = dilate_disk(occupied, cfg.inflation_radius, cfg.cell_size)
         self._cache = OccupancyLayers(self.grid, float(f) if f is not None else float("nan"), state, occupied, free,
-                                      inflated, self.version)
+                                      inflated, self.version, driven)
         return self._cache
 
     def column_opacity(self) -> np.ndarray:
@@ -793,6 +887,8 @@ class OccupancyMap:
             "g_sz": self._g_sz,
             "g_alpha": self._g_alpha,
             "g_cov3": self._g_cov3,
+            "path_xy": self._path_xy,
+            "path_link": self._path_link,
         }
 
     @classmethod
@@ -812,6 +908,9 @@ class OccupancyMap:
         om._zhist = d["zhist"].astype(np.float64).copy()
         om._min_cam_z = min_cam_z
         om.num_frames = int(nframes)
+        if "path_xy" in d:
+            om._path_xy = np.asarray(d["path_xy"], dtype=np.float64).reshape(-1, 2).copy()
+            om._path_link = np.asarray(d["path_link"], dtype=bool).reshape(-1).copy()
         om._update_depth_floor()
         if len(d["g_means"]):
             om._g_means, om._g_cov, om._g_sz, om._g_alpha, om._g_cov3 = (

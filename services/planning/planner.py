@@ -15,13 +15,16 @@ How it works:
    * a *point* goal: its own cell, or the nearest traversable reachable cell within
      ``goal_snap_radius`` when it lies in an inflated zone;
    * an *object* goal (the target lies in or on an object): among the traversable reachable cells
-     within ``success_radius`` of the target (horizontal distance), those with a line of sight to it
+     within ``success_radius`` of the target (horizontal distance; of the object's footprint box when
+     its ``target_extent`` is known, ``goal_from_extent``), those with a line of sight to it
      (a 2-D ray from the cell to the target meets no occupied cell before it reaches the object's own
      cells, i.e. occupied cells within ``object_extent`` of the target connected to it); the one
      reached first from the start wins, and the robot faces the target at the end (``final_yaw``).
      An optional 3-D ``visibility`` test (the occupancy map's heights / Gaussians) must pass too: in
      2-D, an object against a thin wall merges with the wall and would seem visible from behind it.
      With no cell in sight, the nearest cell within the radius is used and ``sees_target`` is False.
+     With no reachable cell within the radius at all, the reachable cells nearest to the target
+     within ``fallback_radius`` are the candidates (the robot stops as near as it gets).
 3. Gradient descent down the start's field from the goal cell (``shared.grid.extract_path``),
    reversed: every segment lies in traversable cells.
 
@@ -337,13 +340,26 @@ def plan(
             else:
                 raise PlanningFailure("unreachable", f"{where} is not connected to the start through free space")
     else:
-        disk = grid.disk_mask(goal[:2], radius)
+        disk, of_what = _goal_region(grid, goal[:2], radius, target_extent if cfg.goal_from_extent else None,
+                                     cfg.max_goal_half_extent)
         cand = disk & reach
+        if not cand.any() and cfg.fallback_radius > radius:
+            # no reachable cell within the success radius (the target sits deep in a large object, or a
+            # little off it): stop as near as the robot gets, within fallback_radius
+            big, _ = _goal_region(grid, goal[:2], cfg.fallback_radius,
+                                  target_extent if cfg.goal_from_extent else None, cfg.max_goal_half_extent)
+            big &= reach
+            if big.any():
+                d = _distance_to_region(grid, goal[:2], target_extent if cfg.goal_from_extent else None,
+                                        cfg.max_goal_half_extent)
+                dmin = float(d[big].min())
+                cand = big & (d <= dmin + 0.3)
+                info["relaxed_to_m"] = dmin
         if not cand.any():
             if (disk & trav).any():
-                raise PlanningFailure("unreachable", f"free cells within {radius:.2f} m of the target "
+                raise PlanningFailure("unreachable", f"free cells within {radius:.2f} m of {of_what} "
                                                      f"({goal[0]:.2f}, {goal[1]:.2f}) are not connected to the start")
-            raise PlanningFailure("no_viewpoint", f"no free cell within {radius:.2f} m of the target "
+            raise PlanningFailure("no_viewpoint", f"no free cell within {radius:.2f} m of {of_what} "
                                                   f"({goal[0]:.2f}, {goal[1]:.2f})")
         obj = _object_cells(occupied, grid, goal[:2], cfg.object_extent, target_extent, cfg.object_radius)
         cells = np.argwhere(cand)
@@ -385,6 +401,31 @@ def plan(
         planning_ms=ms,
         info=info,
     )
+
+
+def _goal_region(grid: Grid2D, target_xy: np.ndarray, radius: float, target_extent: Any,
+                 max_half: float) -> tuple[np.ndarray, str]:
+    """Where the robot may stop for an object goal: the cells within ``radius`` of the target point,
+    or, with the object's size known, of its footprint box (half sizes capped at ``max_half``): a
+    couch's centre can lie more than 1 m from any free cell, its front never does (the benchmark's
+    success counts from the object's view points, which lie around its surface)."""
+    if target_extent is None:
+        return grid.disk_mask(target_xy, radius), "the target"
+    return _distance_to_region(grid, target_xy, target_extent, max_half) <= radius, "the target object's box"
+
+
+def _distance_to_region(grid: Grid2D, target_xy: np.ndarray, target_extent: Any, max_half: float) -> np.ndarray:
+    """Horizontal distance (m) of every cell centre to the target point, or to its footprint box."""
+    X, Y = grid.cell_centres()
+    if target_extent is None:
+        return np.hypot(X - target_xy[0], Y - target_xy[1])
+    e = np.abs(np.asarray(target_extent, dtype=np.float64).reshape(-1))
+    if e.size < 2 or not np.all(np.isfinite(e[:2])):
+        raise PlanningFailure("bad_request", f"target extent must hold finite x, y sizes, got {target_extent!r}")
+    half = np.minimum(0.5 * e[:2], max_half)
+    dx = np.maximum(np.abs(X - target_xy[0]) - half[0], 0.0)
+    dy = np.maximum(np.abs(Y - target_xy[1]) - half[1], 0.0)
+    return np.hypot(dx, dy)
 
 
 def _shortcut_ends(free: np.ndarray, grid: Grid2D, xy: np.ndarray) -> np.ndarray:

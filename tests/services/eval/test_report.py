@@ -47,3 +47,39 @@ def test_report_files(tmp_path):
     for png in ("sr_spl.png", "errors.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 18
+
+
+def test_real_recordings_table_beside_the_simulator_results(tmp_path):
+    """What ``run_real_bench`` returns per recording, rendered next to the episode tables."""
+    rs = [ep("gauscoremap", i, 1.0, 0.7) for i in range(3)]
+    real = [
+        {"dataset": "7scenes-redkitchen", "frames": 500, "held_out": 50,
+         "methods": {"gauscoremap": {"position_error_m_median": 0.412, "rotation_error_deg_median": 12.34,
+                                     "localize_ms_median": 950.0, "n": 50},
+                     "retrieval": {"position_error_m_median": 1.5, "rotation_error_deg_median": float("nan"),
+                                   "localize_ms_median": 20.0, "n": 50}}},
+        {"dataset": "broken", "error": "DatasetError: no frames"},
+    ]
+    rep = write_report(rs, tmp_path, order=["gauscoremap", "retrieval"], real=real)
+    md = (tmp_path / "report.md").read_text()
+    sim_at = md.index("| gauscoremap | 1.000")
+    real_at = md.index("### Goal-image localization on real RGB-D recordings")
+    assert sim_at < real_at
+    rows = md[real_at:].splitlines()
+    assert "| 7scenes-redkitchen | 500 | gauscoremap | 0.41 | 12.3 | 950 | 50 |" in rows
+    assert "| 7scenes-redkitchen | 500 | retrieval | 1.50 | - | 20 | 50 |" in rows  # NaN shows as '-'
+    assert any(r.startswith("- broken: not evaluated (DatasetError") for r in rows)
+    back = json.loads((tmp_path / "report.json").read_text())
+    assert back["real"][0]["methods"]["gauscoremap"]["n"] == 50 and back["real"][1]["error"].startswith("Dataset")
+    assert rep["real"][1] == back["real"][1]
+
+
+def test_cost_table_and_an_empty_run(tmp_path):
+    from services.eval.report import cost_markdown
+
+    md = cost_markdown({"homes": 2, "explore_s": 60.0, "map_lift_train_s": 200.0, "episodes_s": 300.0,
+                        "per_method_episode_s": 7.5, "total_s": 580.0, "sum_total_s": 1160.0})
+    assert "| 2 | 60 | 200 | 300 | 7.5 | 580 | 19.3 |" in md
+    assert cost_markdown({"homes": 0}) == ""
+    write_report([], tmp_path)
+    assert "No episodes" in (tmp_path / "report.md").read_text()

@@ -97,3 +97,28 @@ def test_exploration_of_a_small_generated_home_reaches_coverage_target(tmp_path)
     assert res["coverage"] >= 0.9, res
     assert res["steps"] <= 1500 and res["done_reason"] in ("explored", "budget")
     assert (tmp_path / "explore.png").stat().st_size > 1000
+
+
+def test_a_blacklisted_goal_at_a_doorway_keeps_the_frontier_beyond_it():
+    """Regression (home 101 of the evaluation: exploration ended "explored" after 30 steps at 22 %
+    coverage): the robot reached the goal cell at a doorway of a frontier seen through the door and
+    blacklisted it; the whole frontier cluster was dropped with it, though its other goal cells lie
+    farther through the door. Only the goals near the blacklisted place may go."""
+    grid = Grid2D((0.0, 0.0), 0.05, (80, 160))  # 4 m x 8 m
+    state = np.full(grid.shape, UNKNOWN, np.uint8)
+    state[5:75, 5:75] = FREE  # the room the robot is in (x 0.25..3.75)
+    state[4, 5:75] = state[75, 5:75] = state[4:76, 4] = OCCUPIED
+    state[4:76, 75] = OCCUPIED
+    state[30:50, 75] = FREE  # a 1 m doorway east at x = 3.75..3.8
+    state[20:60, 76:120] = FREE  # what was seen through it: a wedge of the next room, its edges unknown
+    L = _layers(state, grid)
+    cfg = ExplorationConfig(blind_radius=0.0)
+    fr, _, _ = find_frontiers(L, (1.0, 2.0), cfg, OccupancyConfig())
+    beyond = [f for f in fr if f.centroid_xy[0] > 3.8]
+    assert beyond
+    door_goal = beyond[0].goal_xy.copy()
+    fr2, _, _ = find_frontiers(L, (1.0, 2.0), cfg, OccupancyConfig(), blacklist=[door_goal])
+    beyond2 = [f for f in fr2 if f.centroid_xy[0] > 3.8]
+    assert beyond2, "the frontier beyond the door was dropped with its blacklisted goal"
+    assert beyond2[0].size == beyond[0].size  # the same cluster, another goal cell
+    assert np.linalg.norm(beyond2[0].goal_xy - door_goal) >= cfg.blacklist_radius

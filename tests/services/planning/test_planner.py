@@ -143,7 +143,8 @@ def test_object_goal_needs_line_of_sight():
     p = plan(grid, occ, trav, (1.0, 1.5), target, goal_is_object=True, target_extent=(0.3, 0.4, 0.8))
     end = p.waypoints[-1]
     assert p.sees_target and end[0] > 3.0  # on the object's side of the wall
-    assert np.linalg.norm(end - target[:2]) <= 1.0 + 1e-9
+    gap = np.maximum(np.abs(end - target[:2]) - np.array([0.15, 0.2]), 0.0)
+    assert np.linalg.norm(gap) <= 1.0 + 1e-9  # within the success radius of the object's box
     assert _free_in_world(trav, grid, p.waypoints)
     # line_of_sight itself: from behind the wall no, from the open side yes
     obj = np.zeros_like(occ)
@@ -204,3 +205,26 @@ def test_property_paths_never_enter_inflated_cells(case):
     assert trav[r[first_out:], c[first_out:]].all()
     if obj:
         assert np.linalg.norm(p.waypoints[-1] - b[:2]) <= 1.0 + 1e-9
+
+
+def test_large_object_goal_counts_from_its_box_not_its_centre():
+    """A couch 2.4 m x 1.6 m in a corner with a table in front: no free cell lies within 1 m of its
+    centre, but its side is reachable; with its extent known the robot goes there."""
+    grid, occ = _room(6.0, 5.0)
+    couch = (slice(int(0.05 / CS), int(1.65 / CS)), slice(int(0.05 / CS), int(2.45 / CS)))  # y 0..1.6, x 0..2.4
+    occ[couch] = True
+    occ[int(1.65 / CS) : int(2.3 / CS), int(0.5 / CS) : int(2.0 / CS)] = True  # the table in front
+    occ, trav = _layers(occ, grid)
+    target = np.array([1.25, 0.85, 0.4])
+    with pytest.raises(PlanningFailure) as e:
+        plan(grid, occ, trav, (4.5, 3.5), target, goal_is_object=True)
+    assert e.value.code == "no_viewpoint"
+    p = plan(grid, occ, trav, (4.5, 3.5), target, goal_is_object=True, target_extent=(2.4, 1.6, 0.8))
+    end = p.waypoints[-1]
+    gap = np.maximum(np.abs(end - target[:2]) - np.array([1.2, 0.8]), 0.0)
+    assert np.linalg.norm(gap) <= 1.0 + 1e-9 and np.linalg.norm(end - target[:2]) > 1.0
+    assert _free_in_world(trav, grid, p.waypoints)
+    # without goal_from_extent the centre rule holds again
+    with pytest.raises(PlanningFailure):
+        plan(grid, occ, trav, (4.5, 3.5), target, goal_is_object=True, target_extent=(2.4, 1.6, 0.8),
+             config=PlannerConfig(goal_from_extent=False))
