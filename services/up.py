@@ -63,6 +63,16 @@ class Topology:
         return codes
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the launcher dies, even by SIGKILL (Linux), so that
+    no service outlives a killed ``gsm up``, demo or test."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 def launch(
     services: list[str],
     base_port: int = 7460,
@@ -87,6 +97,7 @@ def launch(
         topo.procs[name] = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "node", name], env=env, stdout=out, stderr=out,
             start_new_session=True,  # Ctrl-C reaches the launcher only; it forwards SIGTERM
+            preexec_fn=_die_with_parent,
         )
         topo.ports[name] = ports[i + 1]
     return topo

@@ -38,3 +38,32 @@ def test_up_refuses_unknown_service(spawn):
               stderr=subprocess.PIPE, text=True)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 2 and "no node for teleporter" in err
+
+
+def test_services_die_with_a_killed_launcher(spawn, ports, tmp_path):
+    import os
+
+    base, http = ports(2)
+    p = spawn("-m", "services.cli", "up", "--services", "gateway", "--base-port", str(base),
+              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+              env={"GSM_DATA_DIR": str(tmp_path), "GSM_GATEWAY_PORT": str(http), "GSM_LOG_FORMAT": "text"})
+    line = p.stdout.readline()
+    assert "started gateway (pid" in line, line
+    child = int(line.split("(pid ")[1].split(")")[0])
+    p.kill()  # no chance to forward SIGTERM
+    p.wait()
+    def running(pid: int) -> bool:  # a zombie (no reaper in some containers) has exited too
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    end = time.monotonic() + 20
+    while time.monotonic() < end:
+        if not running(child):
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(child, signal.SIGKILL)
+        raise AssertionError("the gateway outlived its killed launcher")
