@@ -178,6 +178,48 @@ def cost_markdown(cost: dict | None) -> str:
             "Medians over the homes (the map is built once per home; every method runs on it).\n")
 
 
+# The issue's targets for the full scale: (name, what it checks)
+ABLATIONS = ("no_global", "no_local", "no_finetune")
+
+
+def targets(summary: dict, ours: str = "gauscoremap", peer: str = "gaussnav") -> list[dict]:
+    """The benchmark's targets, each ``{"target", "measured", "met", "short_by"}``, for the methods that
+    ran: SR >= 0.80 and SPL >= 0.60 for ours; ours beats the peer on SR at a lower localization time;
+    each ablation (a removed part) has a lower SR than ours."""
+    def val(m: str, k: str) -> float:
+        return float(summary[m]["overall"][k]["value"])
+
+    rows: list[dict] = []
+    if ours not in summary:
+        return rows
+    sr, spl = val(ours, "success"), val(ours, "spl")
+    rows.append({"target": f"{ours} SR >= 0.80", "measured": f"{sr:.3f}", "met": sr >= 0.80,
+                 "short_by": f"{max(0.0, 0.80 - sr):.3f}"})
+    rows.append({"target": f"{ours} SPL >= 0.60", "measured": f"{spl:.3f}", "met": spl >= 0.60,
+                 "short_by": f"{max(0.0, 0.60 - spl):.3f}"})
+    if peer in summary:
+        psr, ms, pms = val(peer, "success"), val(ours, "localize_ms"), val(peer, "localize_ms")
+        rows.append({"target": f"{ours} SR > {peer} SR", "measured": f"{sr:.3f} vs {psr:.3f}", "met": sr > psr,
+                     "short_by": f"{max(0.0, psr - sr):.3f}"})
+        rows.append({"target": f"{ours} localizes faster than {peer} (median ms)", "measured": f"{ms:.0f} vs {pms:.0f}",
+                     "met": ms < pms, "short_by": f"{max(0.0, ms - pms):.0f} ms"})
+    for ab in ABLATIONS:
+        if ab in summary:
+            asr = val(ab, "success")
+            rows.append({"target": f"{ab} SR < {ours} SR (the removed part costs success)",
+                         "measured": f"{asr:.3f} vs {sr:.3f}", "met": asr < sr, "short_by": f"{max(0.0, asr - sr):.3f}"})
+    return rows
+
+
+def targets_markdown(rows: Sequence[dict]) -> str:
+    if not rows:
+        return ""
+    lines = ["### Targets", "", "| target | measured | met | short by |", "|---|---|---|---|"]
+    lines += [f"| {r['target']} | {r['measured']} | {'yes' if r['met'] else '**no**'} | "
+              f"{'-' if r['met'] else r['short_by']} |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
 def write_report(results: list[EpisodeResult], out_dir: Path, order: Sequence[str] | None = None,
                  title: str = "Instance ImageNav on generated homes", extra: dict | None = None,
                  real: Sequence[dict] | None = None) -> dict:
@@ -189,11 +231,12 @@ def write_report(results: list[EpisodeResult], out_dir: Path, order: Sequence[st
     summary = summarize(results)
     atomic_write_bytes(out_dir / "episodes.jsonl",
                        "".join(json.dumps(dataclasses.asdict(r)) + "\n" for r in results).encode())
-    report = {"title": title, "summary": summary, **(extra or {})}
+    report = {"title": title, "summary": summary, "targets": targets(summary), **(extra or {})}
     if real is not None:
         report["real"] = list(real)
     md = markdown(summary, order, title) if results else f"### {title}\n\nNo episodes.\n"
-    for part in (cost_markdown(report.get("cost")), real_markdown(real or [], order)):
+    for part in (targets_markdown(report["targets"]), cost_markdown(report.get("cost")),
+                 real_markdown(real or [], order)):
         if part:
             md += "\n" + part
     atomic_write_bytes(out_dir / "report.json", json.dumps(report, indent=2, allow_nan=True, default=_json_default).encode())

@@ -83,3 +83,23 @@ def test_cost_table_and_an_empty_run(tmp_path):
     assert cost_markdown({"homes": 0}) == ""
     write_report([], tmp_path)
     assert "No episodes" in (tmp_path / "report.md").read_text()
+
+
+def test_targets_say_which_are_met_and_by_how_much(tmp_path):
+    from services.eval.report import targets
+
+    rs = ([ep("gauscoremap", i, float(i < 7), 0.5 if i < 7 else 0.0) for i in range(10)]
+          + [ep("gaussnav", i, float(i < 8), 0.6 if i < 8 else 0.0) for i in range(10)]
+          + [ep("no_local", i, float(i < 3), 0.3 if i < 3 else 0.0) for i in range(10)])
+    rows = {r["target"]: r for r in targets(summarize(rs))}
+    sr = rows["gauscoremap SR >= 0.80"]
+    assert not sr["met"] and sr["short_by"] == "0.100" and sr["measured"] == "0.700"
+    assert not rows["gauscoremap SPL >= 0.60"]["met"]
+    assert not rows["gauscoremap SR > gaussnav SR"]["met"]
+    assert rows["no_local SR < gauscoremap SR (the removed part costs success)"]["met"]
+    assert not any("no_global" in t for t in rows)  # only the methods that ran
+    md = (tmp_path / "report.md")
+    write_report(rs, tmp_path)
+    text = md.read_text()
+    assert "### Targets" in text and "| gauscoremap SR >= 0.80 | 0.700 | **no** | 0.100 |" in text
+    assert json.loads((tmp_path / "report.json").read_text())["targets"][0]["met"] is False
