@@ -30,6 +30,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="also localize the held-out frames of this real RGB-D recording (repeatable); "
                         "the table goes beside the simulator's in report.md / report.json")
     p.add_argument("--real-train-budget", type=float, default=120.0, help="scorer fine-tuning per recording (s)")
+    p.add_argument("--real-holdout-every", type=int, default=10,
+                   help="every N-th frame of a recording is a goal image, not mapped (2 for 5-frame recordings)")
     p.add_argument("--out", type=Path, default=Path("out/eval-iin"),
                    help="results folder; a rerun with the same folder skips the homes already finished")
     p.set_defaults(func=lambda a: __import__("services.eval.iin", fromlist=["main"]).main(a))

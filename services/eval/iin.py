@@ -437,7 +437,8 @@ def main(args: argparse.Namespace) -> int:
         return 1
     failed = report.get("failed_homes", [])
     if real_dirs:
-        real = run_real(real_dirs, out, cfg.methods, train_budget_s=args.real_train_budget)
+        real = run_real(real_dirs, out, cfg.methods, train_budget_s=args.real_train_budget,
+                        holdout_every=getattr(args, "real_holdout_every", 10))
         report = write_final_report(out, cfg, [cfg.first_seed + h for h in range(cfg.homes)], real=real)
         failed = failed + [r for r in real if "error" in r]
     print((out / "report.md").read_text())
