@@ -13,7 +13,9 @@ OPEN (not collected: the name does not match ``test_*.py``; run it with
 the 1 m bound to hold every run. Four runs on the 2-core VM under load average 10-15 (the map differs
 run to run: keyframe selection follows the timing of the processes): goal camera 0.97 m off (target
 0.66 m), passed; map not ready within the 420 s then allowed (now 900 s); 1.68 m off (target 1.31 m),
-failed; 0.30 m off (target 0.56 m), passed in 414 s. Rename it to ``test_e2e.py`` when it holds.
+failed; 0.30 m off (target 0.56 m), passed in 414 s. After the localization changes of 2026-12-13
+(centre-weighted region selection, 16 regions) at load ~4: 1.06 m off (target 0.68 m), failed in 200 s.
+Rename it to ``test_e2e.py`` when it holds.
 """
 
 import json
