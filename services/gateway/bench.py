@@ -44,7 +44,10 @@ MAP_ID = "bench"
 # ------------------------------------------------------------------------------------------ the home
 @dataclass(frozen=True)
 class HomeSpec:
-    """The small home the bench (and the end-to-end test) maps. Defaults: ``gsm demo --quick``'s."""
+    """The small home the bench (and the end-to-end test) maps: ``gsm demo --quick``'s home (seed, rooms,
+    area, camera), with its own budgets pinned here rather than read from ``DemoConfig.quick()`` -- the
+    cached map (keyed by these fields) and the README's load numbers stay comparable when the demo's
+    budgets change (they did: 30 s training and sparser keyframes there since)."""
 
     seed: int = 7
     rooms: int = 2
