@@ -14,10 +14,15 @@ from typing import Any, Iterator
 import numpy as np
 
 
-def _umask() -> int:
+def _read_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+# Read once at import: os.umask can only be read by setting it, and setting it to 0 for a moment on
+# every write would give files that other threads create meanwhile mode 0666.
+_UMASK = _read_umask()
 
 
 def _fsync_dir(path: Path) -> None:
@@ -49,7 +54,7 @@ def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterato
             raise FileNotFoundError(f"nothing was written to the temporary file for {path}")
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
         _fsync_dir(path.parent)
     finally:

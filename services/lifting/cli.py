@@ -15,6 +15,7 @@ from pathlib import Path
 
 from shared.cli_util import add_encoder_args, encoder_settings, map_subparsers
 
+
 def _lift(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
