@@ -7,12 +7,11 @@ named ``gateway``). Errors arrive as :class:`shared.runtime.RemoteError` / :clas
 from __future__ import annotations
 
 import threading
-import time
 from typing import Protocol, TypeVar
 
 from shared import keys
 from shared.messages import Message, RobotState
-from shared.runtime import LiveSet, Service, ServiceTimeout
+from shared.runtime import LiveSet, Service
 
 R = TypeVar("R", bound=Message)
 
@@ -57,19 +56,12 @@ class ZenohBus:
         return None
 
     def query(self, key_expr: str, request: Message, reply_type: type[R], timeout: float) -> R:
+        """One query; a spread one goes to the next live replica. A replica that vanished answers
+        nothing (:class:`ServiceTimeout`): the gateway's retry of idempotent queries then reaches the
+        next one in turn."""
         live = self._spread_over(key_expr)
         instance = live.next() if live is not None else None
-        if instance is None:
-            return self.service.query(key_expr, request, reply_type, timeout=timeout)
-        t0 = time.monotonic()
-        try:
-            return self.service.query(key_expr, request, reply_type, timeout=timeout, instance=instance)
-        except ServiceTimeout:
-            # that replica is gone (its token not yet dropped): any live one, within the same deadline
-            left = timeout - (time.monotonic() - t0)
-            if left < 0.1:
-                raise
-            return self.service.query(key_expr, request, reply_type, timeout=left)
+        return self.service.query(key_expr, request, reply_type, timeout=timeout, instance=instance)
 
     def replicas(self, service: str) -> list[str]:
         """Live instances of a spread service (empty for others)."""
