@@ -129,12 +129,14 @@ class Navigator:
         """Plan on the observed free space; failing that, through unknown cells too (optimistic);
         failing that (object goals), to the nearest reachable cells within ``fallback_radius``."""
         cfg = self.config
-        tries: list[tuple[bool, float]] = [(self.planner_config.unknown_is_traversable, 0.0)]
-        if cfg.optimistic_fallback:
+        base = self.planner_config.unknown_is_traversable
+        optimistic = cfg.optimistic_fallback and not base  # already optimistic: the same plan again is no fallback
+        tries: list[tuple[bool, float]] = [(base, 0.0)]
+        if optimistic:
             tries.append((True, 0.0))
         if self._is_object and cfg.fallback_radius > self.planner_config.success_radius:
-            tries += [(self.planner_config.unknown_is_traversable, cfg.fallback_radius)]
-            if cfg.optimistic_fallback:
+            tries.append((base, cfg.fallback_radius))
+            if optimistic:
                 tries.append((True, cfg.fallback_radius))
         first: PlanningFailure | None = None
         for k, (unknown_ok, fallback) in enumerate(tries):

@@ -585,7 +585,7 @@ class OccupancyMap:
         out = np.zeros((H, W), dtype=bool)
         p = self._path_xy
         r, c = g.world_to_cell(p)
-        inside = (r >= 0) & (r < H) & (c >= 0) & (c < W)
+        inside = g.contains(r, c)
         out[r[inside], c[inside]] = True
         if len(p) < 2:
             return out
@@ -595,8 +595,7 @@ class OccupancyMap:
             n = int(math.ceil(d[k] / step)) + 1
             t = np.linspace(0.0, 1.0, n)[:, None]
             rr, cc = g.world_to_cell(p[k] + t * (p[k + 1] - p[k]))
-            ok = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
-            if not ok.all() or occupied[rr, cc].any():
+            if not g.contains(rr, cc).all() or occupied[rr, cc].any():
                 continue
             out[rr, cc] = True
         return out
