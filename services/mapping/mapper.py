@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from shared.gaussians import GaussianMap
-from shared.geometry import rotation_angle_deg
+from shared.geometry import rotation_angle_deg, se3_inverse, transform_points
 from shared.mapdir import MapDir
 from shared.render import render_numpy
 
@@ -135,12 +135,7 @@ def free_space(points: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_
     when it projects into the image in front of the camera and the nearest valid sensor depth in a
     ``window`` x ``window`` patch around its pixel lies more than ``margin_abs_m + margin_rel * d``
     behind it; a patch with an invalid pixel (no return: too near or too far) protects it."""
-    return _free_space_cam(_to_camera(points, world_from_camera), depth, K, cfg)
-
-
-def _to_camera(points: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
-    T = np.asarray(world_from_camera, np.float64)
-    return (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
+    return _free_space_cam(transform_points(se3_inverse(world_from_camera), points), depth, K, cfg)
 
 
 def _free_space_cam(pc: np.ndarray, depth: np.ndarray, K: np.ndarray, cfg: CarveConfig) -> np.ndarray:
@@ -368,7 +363,7 @@ class Mapper:
         if len(self.frozen) == 0:
             return None, None
         T = f.world_from_camera
-        pc = _to_camera(self.frozen.means, T)
+        pc = transform_points(se3_inverse(T), self.frozen.means)
         if carve:
             gone = _free_space_cam(pc, f.depth, f.K, self.cfg.carve)
             if gone.any():

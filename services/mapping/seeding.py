@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shared.gaussians import GaussianMap, logit, rgb_to_sh_dc
+from shared.gaussians import GaussianMap, logit, quat_wxyz_to_rotmat, rgb_to_sh_dc
 from shared.geometry import backproject_depth
 
 from .config import SeedingConfig
@@ -79,20 +79,13 @@ def quats_frame(normals: np.ndarray, tangents: np.ndarray) -> np.ndarray:
     """w x y z quaternions (N, 4) of the rotations whose z axis is ``normals`` and x axis is
     ``tangents`` (N, 3 unit vectors, tangents orthogonal to normals)."""
     q = quats_z_to(normals)
-    R = _rotmat_wxyz(q)
+    R = quat_wxyz_to_rotmat(q)
     e1, e2 = R[:, :, 0], R[:, :, 1]
     phi = np.arctan2((e2 * tangents).sum(1), (e1 * tangents).sum(1))
     c, s = np.cos(0.5 * phi), np.sin(0.5 * phi)
     w, x, y, z = q.T
     out = np.stack([w * c - z * s, x * c + y * s, y * c - x * s, w * s + z * c], axis=1)
     return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
-def _rotmat_wxyz(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q.T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1).reshape(-1, 3, 3)
 
 
 def footprint_frame(points_cam: np.ndarray, normals_cam: np.ndarray, spacing_px: np.ndarray, focal: float,
