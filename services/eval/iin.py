@@ -96,16 +96,9 @@ class EvalConfig:
         return env
 
 
-def _correct_instance(scene, ep, target) -> float:
-    """1 if the estimated target lies on the goal object (its box grown by 0.25 m), else 0."""
-    obj = next(o for o in scene.objects if str(o.id) == str(ep.goal_object_id))
-    lo, hi = np.asarray(obj.bbox_min) - 0.25, np.asarray(obj.bbox_max) + 0.25
-    t = np.asarray(target, np.float64)
-    return float(np.all(t[:2] >= lo[:2]) and np.all(t[:2] <= hi[:2]))
-
-
 def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarray, cfg: EvalConfig) -> EpisodeResult:
     from services.eval.demo import episode_metrics
+    from services.sim.metrics import target_on_goal_object
     from shared import keys
     from shared.messages import GoalQuery, Pose, TargetEstimate
     from shared.geometry import quat_xyzw_from_yaw
@@ -133,7 +126,7 @@ def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarr
         region = next((c for c in est.candidates if c.region_id == est.region_id), None)
         extent = region.extent if region is not None else None
         loc = localization_errors(est.model_dump(mode="json"), ig)
-        correct = _correct_instance(scene, ep, target)
+        correct = target_on_goal_object(scene, ep, target)
     p0 = st0.world_from_base.position
     dep.trajectory.start((float(p0[0]), float(p0[1])), st0.step)
     nav = dep.navigate(target, extent, cfg.nav_max_steps)

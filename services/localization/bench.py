@@ -91,13 +91,6 @@ def prepare_home(work: Path, seed: int, rooms: int, area: float, width: int, hei
     return scene, mdir, times
 
 
-def _correct_instance(scene, ep, target) -> float:
-    obj = next(o for o in scene.objects if str(o.id) == str(ep.goal_object_id))
-    lo, hi = np.asarray(obj.bbox_min) - 0.25, np.asarray(obj.bbox_max) + 0.25
-    t = np.asarray(target, np.float64)
-    return float(np.all(t[:2] >= lo[:2]) and np.all(t[:2] <= hi[:2]))
-
-
 def _refine_summary(info) -> dict | None:
     if not info:
         return None
@@ -114,6 +107,7 @@ def run(args: argparse.Namespace) -> dict:
 
     from services.localization.config import LocalizationSettings
     from services.localization.service import LocalizationService
+    from services.sim.metrics import target_on_goal_object
     from services.sim import EpisodeConfig, sample_episodes
     from shared.geometry import rotation_angle_deg
 
@@ -166,7 +160,7 @@ def run(args: argparse.Namespace) -> dict:
             cpu = time.process_time() - c0
             rows[m].append({
                 "episode": ep.episode_id, "category": ep.object_category,
-                "correct_instance": _correct_instance(scene, ep, est.target_position),
+                "correct_instance": target_on_goal_object(scene, ep, est.target_position),
                 "position_error_m": float(np.linalg.norm(est.world_from_camera[:3, 3] - T_true[:3, 3])),
                 "rotation_error_deg": float(rotation_angle_deg(est.world_from_camera[:3, :3], T_true[:3, :3])),
                 "latency_ms": wall, "cpu_s": cpu, "compute": est.compute, "candidates": len(est.candidates),

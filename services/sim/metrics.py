@@ -233,3 +233,12 @@ def evaluate_trajectory(distance_fn: Callable[[np.ndarray], float], positions: n
 
 __all__ = ["Measure", "Measurements", "EpisodeContext", "AgentStep", "DistanceToGoal", "Success", "SPL", "SoftSPL",
            "NumSteps", "REGISTRY", "DEFAULT_METRICS", "MetricError", "evaluate_trajectory"]
+
+
+def target_on_goal_object(scene, episode, target, margin: float = 0.25) -> float:
+    """1.0 if the estimated ``target`` (world x, y[, z], m) lies on the episode's goal object -- inside
+    its box grown by ``margin`` m, seen from above -- else 0.0 (the "correct instance" rate)."""
+    obj = next(o for o in scene.objects if str(o.id) == str(episode.goal_object_id))
+    lo, hi = np.asarray(obj.bbox_min) - margin, np.asarray(obj.bbox_max) + margin
+    t = np.asarray(target, np.float64)
+    return float(np.all(t[:2] >= lo[:2]) and np.all(t[:2] <= hi[:2]))

@@ -93,3 +93,17 @@ def test_success_distance_is_a_parameter():
     traj = np.array([[0, 0], [8.5, 0], [8.5, 0]])
     assert evaluate_trajectory(euclid, traj, stopped=True)["success"] == 0.0
     assert evaluate_trajectory(euclid, traj, stopped=True, success_distance=1.5)["success"] == 1.0
+
+
+def test_target_on_goal_object_uses_the_grown_box_from_above():
+    from types import SimpleNamespace
+
+    from services.sim.metrics import target_on_goal_object
+
+    obj = SimpleNamespace(id=3, bbox_min=[1.0, 1.0, 0.0], bbox_max=[2.0, 1.5, 0.8])
+    scene = SimpleNamespace(objects=[SimpleNamespace(id=1, bbox_min=[0, 0, 0], bbox_max=[0.1, 0.1, 0.1]), obj])
+    ep = SimpleNamespace(goal_object_id="3")
+    assert target_on_goal_object(scene, ep, [1.5, 1.2, 5.0]) == 1.0  # height does not matter
+    assert target_on_goal_object(scene, ep, [2.2, 1.7]) == 1.0  # within the 0.25 m margin
+    assert target_on_goal_object(scene, ep, [2.3, 1.2]) == 0.0
+    assert target_on_goal_object(scene, ep, [2.2, 1.2], margin=0.1) == 0.0
