@@ -63,4 +63,7 @@ def test_refinement_leaves_a_right_pose_where_it_is():
     Tr, info = refine_pose(room.gmap, goal, K, T, RefineConfig(render_long_side=320, iterations=3))
     assert np.linalg.norm(Tr[:3, 3] - T[:3, 3]) < 0.01 and rotation_angle_deg(Tr[:3, :3], T[:3, :3]) < 0.3, info
     steps = info["iterations"]
-    assert steps and all("reproj_px_before" in s or s["result"] != "accepted" for s in steps)
+    # every step got as far as comparing reprojection errors (the render matches the goal image), and
+    # none that was kept made the error worse
+    assert steps and all("reproj_px_before" in s for s in steps), steps
+    assert all(s["reproj_px_after"] <= s["reproj_px_before"] for s in steps if s["result"] == "accepted"), steps

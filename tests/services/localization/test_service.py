@@ -171,7 +171,8 @@ def test_a_goal_query_from_the_bus_with_robot_pose_and_hfov_localizes(svc, goal_
         req = codec.decode(codec.encode(q), GoalQuery)
         e = svc.localize_query(req)
         assert e.method == method and np.all(np.isfinite(e.world_from_camera)), method
-        assert abs(e.details.get("hfov_deg", HFOV) - HFOV) < 1e-3
+        if method not in ("gaussnav", "retrieval"):  # the scorer's methods report the goal camera's hfov
+            assert abs(e.details["hfov_deg"] - HFOV) < 1e-3, (method, e.details)
     # the robot pose as a Pose object (not a matrix) and numpy scalars are accepted too
     e = svc.localize("room", rgb, "chair", Pose(position=[3.0, 2.0, 0.0]), np.float64(HFOV), "no_local")
     assert np.linalg.norm(e.world_from_camera[:2, 3] - e.target_position[:2]) > 0.5
