@@ -411,10 +411,8 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
                   started_ns=time.time_ns())
     t0 = time.perf_counter()
     try:
-        # one thread while encoding: per-image tensors are small and a second intra-op thread spin-waits
-        # on shared cores (0.03 s vs ~1 s per keyframe measured on the 2-core VM under load);
-        # train_scorer sets cfg.train.torch_threads for the optimisation itself
-        torch.set_num_threads(1)
+        # (encoding runs on one torch thread inside build_training_data; train_scorer sets
+        # cfg.train.torch_threads for the optimisation itself)
         if callback:
             callback(0.0, "loading keyframes")
         gmap = md.load_gaussians()
