@@ -426,11 +426,10 @@ class GauScoreMapLocalizer(Localizer):
     def _gaze_point(self, sr, patches, T: np.ndarray) -> np.ndarray:
         """Where the goal image's central patches look: attention-weighted points of the patches,
         weighted by a Gaussian of their distance to the image centre."""
-        from services.localization.pose import patch_points
+        from services.localization.pose import centre_weights, patch_points
 
         X, conf = patch_points(sr)
-        b = patches.bearings.astype(np.float64)
-        w = conf * np.exp(-0.5 * np.sum((b / 0.25) ** 2, axis=1))
+        w = conf * centre_weights(patches.bearings, 0.25)
         front = ((X - T[:3, 3]) @ T[:3, 2]) > 0.1
         if np.any(front):
             X, w = X[front], w[front]
@@ -480,7 +479,7 @@ class GauScoreMapLocalizer(Localizer):
         compute["patches"] = int(patches.num_patches)
 
         # ---- region selection
-        winner, geo, share, sparse_sr = None, None, 1.0, None
+        winner, geo, share = None, None, 1.0
         if self.method == "no_global":
             pool = np.flatnonzero(src.valid)
         else:
@@ -491,7 +490,7 @@ class GauScoreMapLocalizer(Localizer):
                 winner = region_by_oracle(regions, self.ctx.means, oracle_position)
                 pool = self._dense_pool(winner)
             else:
-                winner, geo, share, sparse_sr = self._select(timer, net, q, patches, regions, src, rng, compute)
+                winner, geo, share = self._select(timer, net, q, patches, regions, src, rng, compute)
                 pool = self._dense_pool(winner)
         T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute,
                                         None if winner is None else winner.centroid, (W, H))
@@ -505,7 +504,7 @@ class GauScoreMapLocalizer(Localizer):
         sem_factor = 1.0 if winner is None else float(np.clip(winner.mean_score, 0.0, 1.0))
         conf = float(np.clip(share * sem_factor, 0.0, 1.0)) if winner is not None else float(
             np.clip(self._gaze_confidence(dense_sr), 0.0, 1.0))
-        geo_g = self._geometric_per_gaussian(len(self.ctx.means), sparse_sr, dense_sr)
+        geo_g = self._geometric_per_gaussian(len(self.ctx.means), dense_sr)
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, None if winner is None else int(winner.id),
                         candidate_list(regions, geo), timer.total(), compute, details, sem, geo_g)
 
@@ -536,7 +535,7 @@ class GauScoreMapLocalizer(Localizer):
         compute["rays_scored"] = compute.get("rays_scored", 0) + rc.sparse_rays_per_region * len(regions)
         geo = {r.id: float(sh) for r, sh in zip(regions, shares)}
         best = max(regions, key=lambda r: geo[r.id])
-        return best, geo, geo[best.id], None
+        return best, geo, geo[best.id]
 
     def _look_from_side(self, target: np.ndarray, rxy: np.ndarray | None) -> np.ndarray:
         """A camera ``NO_LOCAL_DISTANCE_M`` from ``target`` toward the robot (else toward the nearest
