@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.eval.pipeline import Deployment, PipelineError
+from services.eval.pipeline import Deployment, PipelineError, service_env
 
 
 @dataclass(frozen=True)
@@ -45,12 +45,7 @@ class DemoConfig:
                    keyframe_translation_m=0.4, keyframe_rotation_deg=30.0)
 
     def service_env(self) -> dict[str, str]:
-        env = {"GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S": str(self.train_budget_s)}
-        if self.keyframe_translation_m is not None:
-            env["GSM_MAPPING_KEYFRAMES__MIN_TRANSLATION_M"] = str(self.keyframe_translation_m)
-        if self.keyframe_rotation_deg is not None:
-            env["GSM_MAPPING_KEYFRAMES__MIN_ROTATION_DEG"] = str(self.keyframe_rotation_deg)
-        return env
+        return service_env(self.train_budget_s, self.keyframe_translation_m, self.keyframe_rotation_deg)
 
 
 class Stages:

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from services.eval.demo import localization_errors
-from services.eval.pipeline import Deployment, PipelineError
+from services.eval.pipeline import Deployment, PipelineError, service_env
 from services.eval.report import EpisodeResult, write_report
 
 METHODS = ["gauscoremap", "gaussnav", "retrieval", "no_global", "no_local", "no_finetune", "gt_region", "gt_global"]
@@ -86,14 +86,7 @@ class EvalConfig:
 
     def service_env(self) -> dict[str, str]:
         """Settings of the services for this configuration (environment of their processes)."""
-        env = {}
-        if self.train_budget_s is not None:
-            env["GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S"] = str(self.train_budget_s)
-        if self.keyframe_translation_m is not None:
-            env["GSM_MAPPING_KEYFRAMES__MIN_TRANSLATION_M"] = str(self.keyframe_translation_m)
-        if self.keyframe_rotation_deg is not None:
-            env["GSM_MAPPING_KEYFRAMES__MIN_ROTATION_DEG"] = str(self.keyframe_rotation_deg)
-        return env
+        return service_env(self.train_budget_s, self.keyframe_translation_m, self.keyframe_rotation_deg)
 
 
 def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarray, cfg: EvalConfig) -> EpisodeResult:

@@ -29,6 +29,20 @@ log = logging.getLogger("gsm.eval")
 SERVICES = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
 
 
+def service_env(train_budget_s: float | None = None, keyframe_translation_m: float | None = None,
+                keyframe_rotation_deg: float | None = None) -> dict[str, str]:
+    """Environment of the service processes for a run's budgets: the scorer's per-map fine-tuning (s)
+    and the mapping service's keyframe spacing (m, deg); None leaves a service's own default."""
+    env = {}
+    if train_budget_s is not None:
+        env["GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S"] = str(train_budget_s)
+    if keyframe_translation_m is not None:
+        env["GSM_MAPPING_KEYFRAMES__MIN_TRANSLATION_M"] = str(keyframe_translation_m)
+    if keyframe_rotation_deg is not None:
+        env["GSM_MAPPING_KEYFRAMES__MIN_ROTATION_DEG"] = str(keyframe_rotation_deg)
+    return env
+
+
 class PipelineError(RuntimeError):
     """A stage of the pipeline failed or timed out (the message says which and why)."""
 

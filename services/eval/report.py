@@ -178,7 +178,7 @@ def cost_markdown(cost: dict | None) -> str:
             "Medians over the homes (the map is built once per home; every method runs on it).\n")
 
 
-# The targets for the full scale: (name, what it checks)
+# The paper's ablations: each removes one part of GauScoreMap, so each should score a lower SR
 ABLATIONS = ("no_global", "no_local", "no_finetune")
 
 

@@ -62,7 +62,9 @@ class HomeSpec:
         return hashlib.sha1(blob).hexdigest()[:10]
 
     def env(self) -> dict[str, str]:
-        return {"GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S": str(self.train_budget_s)}
+        from services.eval.pipeline import service_env
+
+        return service_env(self.train_budget_s)
 
 
 @dataclass
