@@ -264,6 +264,20 @@ def intrinsics_from_hfov(width: int, height: int, hfov_deg: float) -> np.ndarray
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
+def scaled_K(K: ArrayLike, width: int, height: int, w: int, h: int) -> np.ndarray:
+    """Intrinsics ``K`` of a ``width x height`` camera for the same camera at ``w x h`` (pixel centres
+    at integer coordinates, OpenCV)."""
+    K = np.asarray(K, dtype=np.float64)
+    sx, sy = w / width, h / height
+    out = K.copy()
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
 def backproject_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame (optical) points ``[H, W, 3]`` of a z-depth image ``[H, W]`` in metres.
 

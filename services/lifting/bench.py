@@ -93,9 +93,9 @@ def lifting_timing(n_gaussians: int = 100_000, n_keyframes: int = 100, dim: int 
                    render_long_side: int = 160, encoder=None) -> dict:
     from services.lifting.field import Projection
     from services.lifting.lift import LiftAccumulator, PixelContributions, pixel_cell_weights
-    from services.lifting.pipeline import default_contributions_fn, render_size, scaled_K
+    from services.lifting.pipeline import default_contributions_fn, render_size
     from shared.encoders.base import DenseFeatures, EncoderIdentity
-    from shared.geometry import camera_pose_from_base, intrinsics_from_hfov
+    from shared.geometry import camera_pose_from_base, intrinsics_from_hfov, scaled_K
 
     rng = np.random.default_rng(0)
     g = _box_room(n_gaussians, rng)

@@ -28,8 +28,9 @@ from services.lifting.field import FIELD_ARTIFACT, FeatureField, Projection, sav
 from services.lifting.lift import LiftAccumulator, PixelContributions, pixel_cell_weights
 from shared.encoders.base import DenseFeatures, ImageEncoder
 from shared.encoders.errors import EncoderMismatchError
+from shared.geometry import scaled_K
 
-__all__ = ["STATE_ARTIFACT", "LiftReport", "lift_map", "render_size", "scaled_K", "default_contributions_fn"]
+__all__ = ["STATE_ARTIFACT", "LiftReport", "lift_map", "render_size", "default_contributions_fn"]
 
 log = logging.getLogger(__name__)
 
@@ -77,19 +78,6 @@ def render_size(width: int, height: int, long_side: int) -> tuple[int, int]:
     """(w, h) of a render whose longer side is at most ``long_side`` (never upscaled)."""
     s = min(1.0, float(long_side) / max(width, height))
     return max(1, int(round(width * s))), max(1, int(round(height * s)))
-
-
-def scaled_K(K: np.ndarray, width: int, height: int, w: int, h: int) -> np.ndarray:
-    """Intrinsics of the same camera at ``w x h`` (pixel centres at integer coordinates)."""
-    K = np.asarray(K, dtype=np.float64)
-    sx, sy = w / width, h / height
-    out = K.copy()
-    out[0, 0] *= sx
-    out[0, 1] *= sx
-    out[1, 1] *= sy
-    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return out
 
 
 def default_contributions_fn(max_per_pixel: int = 0) -> ContributionsFn:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from shared.gaussians import GaussianMap
-from shared.geometry import rotation_angle_deg, se3_inverse, transform_points
+from shared.geometry import rotation_angle_deg, scaled_K, se3_inverse, transform_points
 from shared.mapdir import MapDir
 from shared.render import render_numpy
 
@@ -388,18 +388,12 @@ class Mapper:
         # and read back per pixel (their raster cost grows with the map: a third of a home's build
         # at full size)
         r = downscale_factor(f.width, sc.own_render_max_width)
+        w2, h2 = (max(1, f.width // r), max(1, f.height // r)) if r > 1 else (f.width, f.height)
+        K2 = scaled_K(f.K, f.width, f.height, w2, h2) if r > 1 else f.K
+        rrgb, rdepth, ralpha = render_numpy(g.subset(near), T, K2, w2, h2, min_alpha=1e-3, backend="numba")
         if r > 1:
-            w2, h2 = max(1, f.width // r), max(1, f.height // r)
-            K2 = np.asarray(f.K, np.float64).copy()
-            K2[0, 0] *= w2 / f.width
-            K2[1, 1] *= h2 / f.height
-            K2[0, 2] = (K2[0, 2] + 0.5) * w2 / f.width - 0.5
-            K2[1, 2] = (K2[1, 2] + 0.5) * h2 / f.height - 0.5
-            small = render_numpy(g.subset(near), T, K2, w2, h2, min_alpha=1e-3, backend="numba")
-            rrgb, rdepth, ralpha = (cv2.resize(x, (f.width, f.height), interpolation=cv2.INTER_NEAREST) for x in small)
-        else:
-            rrgb, rdepth, ralpha = render_numpy(g.subset(near), T, f.K, f.width, f.height, min_alpha=1e-3,
-                                                backend="numba")
+            rrgb, rdepth, ralpha = (cv2.resize(x, (f.width, f.height), interpolation=cv2.INTER_NEAREST)
+                                    for x in (rrgb, rdepth, ralpha))
         seed = densify_mask(f.depth, ralpha, rdepth, sc)
         if sc.takeover_color_error > 0:
             # where the closed submaps render this view badly (seen from afar, too coarse), the
