@@ -80,7 +80,8 @@ class LiftingNode:
         svc.queryable(keys.key("map.score", map_id="*"), ScoreRequest, self._on_score, workers=1, name="score")
         svc.add_health_detail(lambda: {"lifts": self.worker.lifts, "maps_dir": str(self.worker.maps_dir)})
         svc.ready()
-        threading.Thread(target=self._catch_up, name="lifting-catch-up", daemon=True).start()
+        self.catch_up = threading.Thread(target=self._catch_up, name="lifting-catch-up", daemon=True)
+        self.catch_up.start()
         return self
 
     def _catch_up(self) -> None:

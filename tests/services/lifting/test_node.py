@@ -43,11 +43,12 @@ def test_node_answers_score_and_lifts_on_update(tmp_path, oracle, map_kit, port)
     from shared.runtime import RemoteError, Service
     from shared.settings import CommonSettings
 
-    md, g, _ = map_kit.make_map(tmp_path / "maps" / "home2", n_keyframes=2)
     ep = f"tcp/127.0.0.1:{port}"
     node = LiftingNode(LiftingSettings(render_long_side=32, min_weight=0.02, maps_dir=tmp_path / "maps"),
                        CommonSettings(zenoh_listen=[ep]), encoder=oracle)
     node.start()
+    node.catch_up.join(30)  # a map made after the start-up catch-up waits for its map.updated event
+    md, g, _ = map_kit.make_map(tmp_path / "maps" / "home2", n_keyframes=2)
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
             deadline = time.monotonic() + 10
