@@ -97,6 +97,8 @@ class PlanningNode:
         self._loop_stop = threading.Event()
         self._loop_kind: str | None = None
         self.explorer: Explorer | None = None
+        # the explore loop mutates the explorer's map; status and picture queries read it from other threads
+        self._explore_lock = threading.Lock()
         self.navigator: Navigator | None = None
         self._explore_status = ExploreStatus(robot_id=self.robot_id, running=False, steps=0)
         self._pub_cmd = None
@@ -194,9 +196,12 @@ class PlanningNode:
                                                       "come from the localization service")
         robot = self._robot_pose()
         ex = self.explorer
-        if ex is not None and req.map_id == self.common.map_id and ex.map.grid is not None:
-            img = ex.image(robot)
-        else:
+        img = None
+        if ex is not None and req.map_id == self.common.map_id:
+            with self._explore_lock:
+                if ex.map.grid is not None:
+                    img = ex.image(robot)
+        if img is None:
             om = self.occupancy(req.map_id)
             L = om.layers()
             e = self._entry(req.map_id)
@@ -278,11 +283,13 @@ class PlanningNode:
         if ex is None:
             return ExploreStatus(robot_id=self.robot_id, running=False, steps=0)
         running = self._loop is not None and self._loop.is_alive() and self._loop_kind == "explore" and ex.running
-        seen = 0.0
-        if ex.map.grid is not None:
-            seen = float(ex.map.layers().free.sum() * ex.map.config.cell_size**2)
-        return ExploreStatus(robot_id=self.robot_id, running=running, steps=ex.steps, coverage_m2=seen,
-                             frontiers=ex.num_frontiers, done_reason=None if running else (ex.done_reason or None))
+        with self._explore_lock:
+            seen = 0.0
+            if ex.map.grid is not None:
+                seen = float(ex.map.layers().free.sum() * ex.map.config.cell_size**2)
+            return ExploreStatus(robot_id=self.robot_id, running=running, steps=ex.steps, coverage_m2=seen,
+                                 frontiers=ex.num_frontiers,
+                                 done_reason=None if running else (ex.done_reason or None))
 
     def _explore_loop(self) -> None:
         ex = self.explorer
@@ -300,11 +307,12 @@ class PlanningNode:
             waited = 0
             s, f = obs
             x, y, yaw = self._xyyaw(s)
-            if f is not None:
-                res = ex.step(x, y, yaw, s.camera_pitch_rad, f.depth_m(), f.intrinsics.K_matrix(),
-                              f.world_from_camera.matrix())
-            else:
-                res = ex.step(x, y, yaw, s.camera_pitch_rad)
+            with self._explore_lock:
+                if f is not None:
+                    res = ex.step(x, y, yaw, s.camera_pitch_rad, f.depth_m(), f.intrinsics.K_matrix(),
+                                  f.world_from_camera.matrix())
+                else:
+                    res = ex.step(x, y, yaw, s.camera_pitch_rad)
             last_step, last_stamp = s.step, s.stamp_ns
             if not res.running:
                 break

@@ -457,13 +457,13 @@ class OccupancyMap:
 
     # ---------------------------------------------------------------------------- grid
     def _allocate(self, grid: Grid2D) -> None:
-        self.grid = grid
         H, W = grid.shape
         self._min_cross = np.full((H, W), np.inf, dtype=np.float32)
         self._visited = np.zeros((H, W), dtype=bool)
         self._logT = np.zeros((H, W), dtype=np.float32)
         if self._nbins:
             self._hist = np.zeros((H, W, self._nbins), dtype=np.uint16)
+        self.grid = grid
 
     def _init_hist(self, lo: float, hi: float) -> None:
         """Allocate the per-cell height histogram over absolute heights ``[lo, hi]`` (fixed for the

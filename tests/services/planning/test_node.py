@@ -102,12 +102,17 @@ def test_node_explores_the_simulated_robot_over_zenoh(tmp_path, ports):
             key = keys.key("robot.explore", robot_id="robot0")
             st = cli.query(key, ExploreCommand(action="start", budget_steps=1500), ExploreStatus, timeout=30)
             assert st.robot_id == "robot0"
+            # poll fast, pictures too: these read the map while the explore loop writes it (a status
+            # query that landed while the grid was being allocated used to fail with AttributeError)
             deadline = time.monotonic() + 120
+            img_key = keys.key("map.image", map_id="default", kind="topdown")
             while time.monotonic() < deadline:
                 st = cli.query(key, ExploreCommand(action="status"), ExploreStatus, timeout=30)
                 if st.steps >= 25 or not st.running:
                     break
-                time.sleep(0.5)
+                if st.steps >= 5 and st.coverage_m2 > 0 and st.steps % 2:
+                    cli.query(img_key, ImageRequest(map_id="default"), ImageReply, timeout=30)
+                time.sleep(0.02)
             assert st.steps >= 25 or st.done_reason == "explored", st
             assert sim.robot.path_length > 0.5  # the simulated robot obeyed the commands
             assert st.coverage_m2 > 3.0
