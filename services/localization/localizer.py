@@ -372,7 +372,7 @@ class GauScoreMapLocalizer(Localizer):
                                                  threshold_cells=rc.pnp_threshold_cells, min_inliers=rc.pnp_min_inliers,
                                                  top_m=rc.pnp_top_m, seed=self.settings.localizer.seed,
                                                  min_conf_quantile=rc.pnp_min_conf_quantile,
-                                                 must_see=must_see, image_size=image_size)
+                                                 must_see=must_see, image_size=image_size, upright=self._upright_rule())
                     return T, sr, {"pose_solver": "pnp", "pnp_inliers": info["inliers"],
                                    "pnp_threshold_cells": info["threshold_cells"]}
                 except DegenerateRaysError as exc:
@@ -414,6 +414,12 @@ class GauScoreMapLocalizer(Localizer):
         if rc.pose_solver == "pnp":
             info["pnp_fallback"] = fallback_reason
         return pose_matrix(R, centre), sr, info
+
+    def _upright_rule(self):
+        from services.localization.upright import UprightRule
+
+        rc = self.settings.rays
+        return UprightRule(rc.upright_min_support, rc.upright_max_free_roll_deg) if rc.pnp_upright else None
 
     @staticmethod
     def _geometric_per_gaussian(n: int, *srs) -> np.ndarray:

@@ -21,6 +21,7 @@ import torch
 from services.localization.errors import DegenerateRaysError, InvalidInputError
 from services.localization.rays import RaySet, project_to_camera, triangulate_robust
 from services.localization.scorer import Keys, Queries, RayImageScorer
+from services.localization.upright import UprightRule, choose_pose, upright_refine
 from shared.geometry import look_at, make_se3
 
 
@@ -194,7 +195,7 @@ def target_from_region(means: np.ndarray, weights: np.ndarray | None, region_ids
     return np.average(P, axis=0, weights=w + 1e-12), "region"
 
 
-def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed):
+def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None):
     import cv2
 
     cv2.setRNGSeed(int(seed))
@@ -218,14 +219,21 @@ def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed):
     T = make_se3(Rcw.T, -Rcw.T @ tvec.ravel())
     if not np.all(np.isfinite(T)):
         return None
+    if upright is not None:
+        Tu, inl_u = upright_refine(T, X, px, K, scale_px=0.5 * thr_px)
+        pick = choose_pose(T, len(inl), inl_u.size, min_inliers, upright) if np.all(np.isfinite(Tu)) else "free"
+        if pick == "neither":
+            return None
+        if pick == "upright":
+            T, inl = Tu, inl_u
     return T, inl
 
 
 def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cell_px: float,
                        threshold_cells: float | tuple[float, ...] = (1.0, 1.5, 2.5), min_inliers: int = 8,
                        top_m: int = 4, iterations: int = 1000, seed: int = 0, must_see: np.ndarray | None = None,
-                       image_size: tuple[int, int] | None = None, min_conf_quantile: float = 0.2
-                       ) -> tuple[np.ndarray, dict]:
+                       image_size: tuple[int, int] | None = None, min_conf_quantile: float = 0.2,
+                       upright: UprightRule | None = None) -> tuple[np.ndarray, dict]:
     """Goal camera (world_from_camera) by PnP-RANSAC on the patch -> attended-origin correspondences.
 
     Each patch's 3-D point is the attention-weighted origin of its ``top_m`` most attended rays
@@ -237,7 +245,8 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     and ``image_size`` (w, h), a hypothesis whose camera does not see that point is dropped. Hypotheses
     are compared by their support at one common scale (correspondences within the *smallest*
     threshold: a larger threshold always collects more inliers); :class:`DegenerateRaysError` when none
-    has ``min_inliers``.
+    has ``min_inliers``. ``upright``: each hypothesis is also re-solved with zero roll and the level
+    pose replaces it where the rule says so (:mod:`services.localization.upright`).
 
     Why (beyond the 6DGS rule of intersecting the top rays): a ray's score mixes *which* surface point
     a patch sees -- appearance, which holds across viewpoints -- with *which direction* the camera lies
@@ -261,7 +270,7 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     common = min(thrs) * cell_px
     best, why = None, []
     for k, t in enumerate(thrs):
-        h = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k)
+        h = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k, upright)
         if h is None:
             why.append(f"{t:g} cells: < {min_inliers} inliers")
             continue
