@@ -71,7 +71,9 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes | bytearray | memory
     return path
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for files: numpy arrays and scalars as lists and numbers, anything
+    else (paths, enums) as its string. (The wire codec is strict instead: shared/codec.py.)"""
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.integer):
@@ -82,7 +84,7 @@ def _json_default(o: Any) -> Any:
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
-    return atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n").encode())
+    return atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n").encode())
 
 
 def atomic_write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:

@@ -225,7 +225,7 @@ def write_report(results: list[EpisodeResult], out_dir: Path, order: Sequence[st
                  real: Sequence[dict] | None = None) -> dict:
     """Write ``report.json``, ``report.md``, ``episodes.jsonl`` and plots into ``out_dir``; ``real``
     adds the localization results on real recordings (see :func:`real_markdown`) beside them."""
-    from shared.fsutil import atomic_write_bytes
+    from shared.fsutil import atomic_write_bytes, json_default
 
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(results)
@@ -239,21 +239,11 @@ def write_report(results: list[EpisodeResult], out_dir: Path, order: Sequence[st
                  real_markdown(real or [], order)):
         if part:
             md += "\n" + part
-    atomic_write_bytes(out_dir / "report.json", json.dumps(report, indent=2, allow_nan=True, default=_json_default).encode())
+    atomic_write_bytes(out_dir / "report.json", json.dumps(report, indent=2, allow_nan=True, default=json_default).encode())
     atomic_write_bytes(out_dir / "report.md", md.encode())
     if results:
         plot(summary, results, out_dir, order)
     return report
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
 
 
 def plot(summary: dict, results: list[EpisodeResult], out_dir: Path, order: Sequence[str] | None = None) -> None:
