@@ -233,7 +233,9 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         map_id: MapIdPath,
         image: Annotated[UploadFile, File(description="goal image, JPEG or PNG")],
         category: Annotated[str | None, Form(max_length=64, description="overrides the detected category")] = None,
-        method: Annotated[str, Form(pattern=r"^[a-z0-9_]{1,32}$")] = "gauscoremap",
+        method: Annotated[str, Form(pattern=r"^[a-z0-9_]{1,32}(\+refine)?$",
+                                    description="gauscoremap (default), gaussnav, retrieval or an ablation; "
+                                                "'+refine' adds the render-and-match refinement")] = "gauscoremap",
         robot_id: Annotated[str, Form(pattern=MAP_ID)] = "robot0",
         robot_x: Annotated[float | None, Form(ge=-1e4, le=1e4, description="robot base x (world, m)")] = None,
         robot_y: Annotated[float | None, Form(ge=-1e4, le=1e4, description="robot base y (world, m)")] = None,

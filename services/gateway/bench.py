@@ -270,7 +270,10 @@ def run_level(base_url: str, api_key: str, map_id: str, goals: list[GoalImage], 
 
     samples: list[Sample] = []
     lock = threading.Lock()
-    barrier = threading.Barrier(clients + 1)
+    started: list[float] = []
+    # the clock starts in the barrier's action, before any thread is released: a main thread that read
+    # it after the wait could be scheduled after the first requests had already started
+    barrier = threading.Barrier(clients + 1, action=lambda: started.append(time.perf_counter()))
 
     def client(cid: int) -> None:
         with httpx.Client(base_url=base_url, timeout=timeout_s, headers={"X-API-Key": api_key}) as http:
@@ -293,10 +296,9 @@ def run_level(base_url: str, api_key: str, map_id: str, goals: list[GoalImage], 
     for t in threads:
         t.start()
     barrier.wait()
-    t0 = time.perf_counter()
     for t in threads:
         t.join()
-    return samples, time.perf_counter() - t0
+    return samples, time.perf_counter() - started[0]
 
 
 def summarize(samples: list[Sample], wall_s: float) -> dict:

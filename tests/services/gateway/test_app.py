@@ -117,3 +117,13 @@ def test_openapi_is_committed_with_stable_operation_ids():
     ids = sorted(o["operationId"] for p in committed["paths"].values() for o in p.values())
     assert ids == sorted(["healthz", "readyz", "list_maps", "get_map", "download_ply", "post_goal", "map_image",
                           "robot_state", "explore", "navigate", "finalize_map"])
+
+
+def test_goal_method_reaches_localization_and_bad_names_are_refused(client, bus):
+    r = goal(client, data={"method": "gauscoremap+refine"})
+    assert r.status_code == 200, r.text
+    assert r.json()["estimate"]["method"] == "gauscoremap+refine"
+    assert bus.calls[-2][1].method == "gauscoremap+refine"  # the localize query (the plan query follows)
+    for bad in ("GausScoreMap", "gauscoremap+", "gauscoremap+refine+refine", "a b"):
+        r = goal(client, data={"method": bad})
+        assert r.status_code == 422, (bad, r.text)
