@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.localization.errors import InvalidInputError
+from services.localization.rays import project_to_camera
 
 
 @dataclass(frozen=True)
@@ -68,21 +69,14 @@ def roll_deg(R: np.ndarray) -> float:
     return math.degrees(math.atan2(-R[2, 0], -R[2, 1]))
 
 
+_ANY = 1 << 30  # image size for projections that need no in-image test
+
+
 def _pose(p: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = upright_rotation(p[3], p[4])
     T[:3, 3] = p[:3]
     return T
-
-
-def reprojection_px(T: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels ``[N, 2]`` and depths ``[N]`` of world points ``X [N, 3]`` in camera ``T`` (world_from_camera)."""
-    R, t = T[:3, :3], T[:3, 3]
-    pc = (X - t) @ R  # camera_from_world applied to each row
-    z = pc[:, 2]
-    zs = np.where(np.abs(z) < 1e-6, 1e-6, z)
-    uv = np.stack([K[0, 0] * pc[:, 0] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]], axis=1)
-    return uv, z
 
 
 def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray, *, scale_px: float,
@@ -103,14 +97,14 @@ def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray,
     s = float(scale_px)
 
     def residuals(p: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        uv, z = reprojection_px(_pose(p), X[idx], K)
+        uv, z, _ = project_to_camera(X[idx], _pose(p), K, _ANY, _ANY)
         r = (uv - px[idx]).ravel()
         r = np.where(np.repeat(z, 2) > 0.05, r, 10.0 * s)  # behind the camera: a constant large cost
         # Cauchy-robust terms: their squares sum to s^2 log(1 + (r/s)^2)
         return np.sign(r) * s * np.sqrt(np.log1p((r / s) ** 2))
 
     def inliers(p: np.ndarray) -> np.ndarray:
-        uv, z = reprojection_px(_pose(p), X, K)
+        uv, z, _ = project_to_camera(X, _pose(p), K, _ANY, _ANY)
         return np.flatnonzero((z > 0.05) & (np.linalg.norm(uv - px, axis=1) < s))
 
     yaw, pitch = yaw_pitch_of(np.asarray(T0)[:3, :3])

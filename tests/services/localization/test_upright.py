@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from services.localization.errors import InvalidInputError
+from services.localization.rays import project_to_camera
 from services.localization.upright import (
-    UprightRule, choose_pose, reprojection_px, roll_deg, upright_refine, upright_rotation, yaw_pitch_of,
+    UprightRule, choose_pose, roll_deg, upright_refine, upright_rotation, yaw_pitch_of,
 )
 from shared.geometry import rotation_angle_deg
 
@@ -36,7 +37,7 @@ def test_upright_refine_recovers_a_level_camera_from_a_rolled_start_despite_outl
     T[:3, 3] = [1.0, -0.5, 1.2]
     pc = np.stack([rng.uniform(-1.5, 1.5, 80), rng.uniform(-1, 1, 80), rng.uniform(1.5, 4.0, 80)], axis=1)
     X = pc @ T[:3, :3].T + T[:3, 3]
-    px, _ = reprojection_px(T, X, K)
+    px, _, _ = project_to_camera(X, T, K, 160, 120)
     px += rng.normal(scale=0.7, size=px.shape)
     px[:12] = rng.uniform([0, 0], [160, 120], size=(12, 2))  # wrong correspondences
     T0 = T.copy()
