@@ -10,7 +10,7 @@ camera's HFOV and the robot's start pose.
 
 History of the 1 m bound (2-core VM, loaded by other work): before level goal cameras
 (services/localization/upright.py) four runs gave 0.97, 1.68, 0.30 and 1.06 m (two failures, so the
-test was kept out of the suite); with them 0.31, 0.75, 0.64 and 0.36 m (182-198 s at load 4-5).
+test was kept out of the suite); with them 0.31, 0.75, 0.64, 0.36 and 0.46 m (182-222 s at load 2-7).
 """
 
 import json
