@@ -181,7 +181,8 @@ def main(args) -> int:
         res["builds"] = rows
         print(f"optimisation budget: {cfg.optim.iters_new_submap} steps on a submap's first keyframe, "
               f"{cfg.optim.iters_per_keyframe} per later keyframe, {cfg.optim.final_iters_per_keyframe} per keyframe "
-              f"when a submap closes, at most {cfg.optim.time_budget_per_keyframe_s} s per keyframe, "
+              f"when a submap closes (a safety cap of {cfg.optim.cpu_budget_per_keyframe_s} CPU s per keyframe), "
+              f"scales clamped to {cfg.optim.max_scale_m} m, "
               f"keyframes optimised at <= {cfg.optim.max_opt_width} px wide; each step on the newest keyframe with "
               f"p = {cfg.optim.current_keyframe_prob}, else on a submap keyframe drawn "
               f"{'by its latest loss' if cfg.optim.loss_weighted else 'uniformly'}")

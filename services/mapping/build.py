@@ -8,6 +8,7 @@ depth L1 of the finished map. The result lands in the map directory: ``gaussians
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import resource
@@ -46,7 +47,8 @@ class BuildReport:
     heldout_frames: list[int] = field(default_factory=list)
     optim_steps: int = 0
     budget: dict = field(default_factory=dict)
-    phase_s: dict = field(default_factory=dict)
+    phase_s: dict = field(default_factory=dict)  # wall seconds per phase
+    phase_cpu_s: dict = field(default_factory=dict)  # process CPU seconds per phase (all threads)
     cpu_s: float = 0.0  # CPU seconds of this process during the build (all threads)
     load_avg: list = field(default_factory=list)  # 1-minute load average at the start and the end
 
@@ -55,11 +57,14 @@ class BuildReport:
                f"frames: {self.frames_fused} fused, {self.frames_held_out} held out, "
                f"{self.rejected.get('total', 0)} rejected {self.rejected.get('by_reason', {})}",
                f"keyframes {self.keyframes}, submaps {self.submaps}, Gaussians {self.gaussians}, "
-               f"optimisation steps {self.optim_steps}",
+               f"optimisation steps {self.optim_steps} (keyframes cut by a cap: "
+               f"{self.budget.get('capped_keyframes', {})})",
                f"build {self.build_s:.1f} s wall, {self.cpu_s:.1f} s CPU ({self.frames_per_s:.2f} frames/s), "
                f"peak RSS {self.peak_rss_mb:.0f} MB, load average {self.load_avg}"]
         if self.phase_s:
             out.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.phase_s.items()))
+        if self.phase_cpu_s:
+            out.append("CPU: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.phase_cpu_s.items()))
         if self.heldout_psnr_db is not None:
             out.append(f"held-out PSNR {self.heldout_psnr_db:.2f} dB, depth L1 {100 * self.heldout_depth_l1_m:.2f} cm "
                        f"over {len(self.heldout_frames)} frames")
@@ -140,6 +145,7 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
     else:
         md = MapDir.create(out, map_id=map_id, settings={"mapping": json.loads(cfg.model_dump_json()), "source": source})
         mapper = Mapper(cfg, md)
+    mapper.set_async_io(True)
     md.set_status("mapping", "running")
     n = len(dataset)
     idx = list(range(0, n, max(1, frame_step)))
@@ -179,9 +185,13 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
         g = mapper.finish()
         mapper.snapshot(status="done")
     except BaseException:
+        with contextlib.suppress(Exception):
+            mapper.flush_io()  # the keyframes fused so far are on disk for a --resume
         md.set_status("mapping", "failed", stats=mapper.stats())
         raise
     finally:
+        with contextlib.suppress(Exception):
+            mapper.set_async_io(False)
         if bar:
             bar.close()
     build_s = time.perf_counter() - t0
@@ -202,9 +212,10 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
         heldout_depth_l1_m=dl1, heldout_frames=held[:40], optim_steps=st["optim_steps"],
         budget={"iters_new_submap": cfg.optim.iters_new_submap, "iters_per_keyframe": cfg.optim.iters_per_keyframe,
                 "final_iters_per_keyframe": cfg.optim.final_iters_per_keyframe,
-                "time_budget_per_keyframe_s": cfg.optim.time_budget_per_keyframe_s,
+                "cpu_budget_per_keyframe_s": cfg.optim.cpu_budget_per_keyframe_s,
+                "capped_keyframes": st["optim_capped"],
                 "max_opt_width": cfg.optim.max_opt_width},
-        phase_s=phases, cpu_s=round(cpu_s, 1), load_avg=[load0, load1],
+        phase_s=phases, phase_cpu_s=dict(st["phase_cpu_s"]), cpu_s=round(cpu_s, 1), load_avg=[load0, load1],
     )
     md.write_artifact_json("mapping/report.json", asdict(rep))
     md.update_meta(lambda m: m.setdefault("extra", {}).update({"mapping_report": "mapping/report.json"}))

@@ -14,6 +14,10 @@ nearest-neighbour distance, opacity 0.5; loss 0.8 L1 + 0.2 (1 - SSIM) colour + L
 regulariser; low-opacity pruning; merge with ~2 cm voxels at the seams. The references run ~100
 iterations per mapped frame on a GPU; on 2 CPU cores the budget below is far smaller, and dense,
 edge-aware seeding carries most of the quality.
+
+The optimisation budget is a number of steps (``OptimConfig.iters_*``), so a map does not depend
+on how busy the machine is; ``cpu_budget_per_keyframe_s`` is a safety cap on process CPU time
+(not wall clock), and only the live node adds a wall-clock cap, while fusion lags the stream.
 """
 
 from __future__ import annotations
@@ -70,10 +74,11 @@ class SeedingConfig(_Section):
     densify_alpha: float = Field(0.6, ge=0, le=1, description="densify where the submap's alpha is below")
     densify_depth_rel: float = Field(0.1, ge=0, description="... or its depth exceeds the sensor's by this fraction")
     densify_depth_abs_m: float = Field(0.05, ge=0, description="... plus this many metres")
-    own_render_max_width: int = Field(1280, ge=8, description="the closed submaps are rendered at most this wide "
-                                                              "to find what they explain (upsampled per pixel); "
-                                                              "160 on 320x240 frames: -40% CPU in that phase, "
-                                                              "-0.1 dB on the first 200 home frames")
+    own_render_max_width: int = Field(160, ge=8, description="the closed submaps are rendered at most this wide "
+                                                             "to find what they explain (upsampled per pixel); "
+                                                             "160 on 320x240 frames: -40% CPU in that phase, "
+                                                             "-0.1 dB on the first 200 home frames (1280: full "
+                                                             "size)")
     takeover_color_error: float = Field(0.0, ge=0, description="a new submap also seeds where the closed submaps "
                                                                 "render the view with a mean colour error above "
                                                                 "this (0: off)")
@@ -97,10 +102,22 @@ class SeedingConfig(_Section):
 class OptimConfig(_Section):
     """Optimisation budget and loss (per submap, against its own keyframes)."""
 
-    iters_per_keyframe: int = Field(5, ge=0, description="Adam steps after each new keyframe")
+    iters_per_keyframe: int = Field(8, ge=0, description="Adam steps after each new keyframe (5 -> 8: +0.26 dB "
+                                                          "on 200 frames of a generated home for +30 % CPU)")
     iters_new_submap: int = Field(10, ge=0, description="Adam steps after a submap's first keyframe")
     final_iters_per_keyframe: int = Field(2, ge=0, description="extra steps per keyframe when a submap closes")
-    time_budget_per_keyframe_s: float = Field(1.5, gt=0, description="stop a keyframe's steps after this")
+    cpu_budget_per_keyframe_s: float | None = Field(4.0, gt=0, description="safety cap: stop a keyframe's steps "
+                                                     "after this many CPU seconds of the process (all threads; "
+                                                     "not wall clock, so a busy machine does not cut steps; "
+                                                     "None: off). The step counts are the budget: this cap is "
+                                                     "~10x what 10 steps cost on a generated home (~0.35 s) "
+                                                     "and only binds on unusual input")
+    live_wall_budget_per_keyframe_s: float = Field(1.5, gt=0, description="live node only: when fusion lags "
+                                                   "(live_backlog_keyframes or more keyframes waiting), a "
+                                                   "keyframe's steps also stop after this many wall seconds "
+                                                   "(at least one step), so fusion catches up with the stream")
+    live_backlog_keyframes: int = Field(2, ge=1, description="live node: keyframes waiting for fusion from which "
+                                                             "the wall-clock cap applies")
     max_opt_width: int = Field(320, ge=16, description="keyframes are downscaled to at most this width")
     current_keyframe_prob: float = Field(0.4, ge=0, le=1, description="chance a step uses the newest keyframe")
     loss_weighted: bool = Field(True, description="other steps draw a keyframe in proportion to its latest "
@@ -115,6 +132,8 @@ class OptimConfig(_Section):
     lr_log_scales: float = 5e-3
     lr_opacity: float = 5e-2
     lr_colors: float = 5e-3
+    max_scale_m: float | None = Field(0.15, gt=0, description="hard cap on a Gaussian's scale after every step "
+                                                              "(None: off; seeds start at <= seeding.max_scale_m)")
     prune_opacity: float = Field(0.05, ge=0, lt=1, description="prune Gaussians less opaque than this")
     prune_scale_m: float = Field(0.5, gt=0, description="prune Gaussians larger than this")
     torch_threads: int = Field(1, ge=1, description="torch threads beside numba's (2-core machines: 1)")

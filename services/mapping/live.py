@@ -3,6 +3,9 @@
 ``submit`` does the fast half on the caller's thread (validation, keyframe selection, storing the
 keyframe in the map directory, ~ms) and queues keyframes for the fusion worker, so a 10 Hz stream
 never waits for the optimiser. When the fusion queue is full a frame is dropped *and counted*.
+While fusion keeps up, a keyframe gets its configured optimisation steps (as offline); once
+``optim.live_backlog_keyframes`` keyframes wait, each keyframe's steps also stop after
+``optim.live_wall_budget_per_keyframe_s`` wall seconds so that fusion catches up.
 Keyframes are on disk before they are fused, and the mapper re-fuses the unfused ones after a
 restart (``Mapper.restore``): a stop or a crash loses nothing that was accepted. Snapshots are
 written every ``snapshot_every_keyframes`` fused keyframes and at ``stop``.
@@ -104,6 +107,7 @@ class LiveMapper:
             try:
                 self._fusing = True
                 with self._map_lock:
+                    self.mapper.wall_budget_s = self.wall_budget(self._q.qsize())
                     self.mapper.fuse_keyframe(f, kf_id, idx)
                     self._view = self.mapper.global_map()
                     self._new_kf.append(kf_id)
@@ -116,6 +120,13 @@ class LiveMapper:
             finally:
                 self._fusing = False
                 self._q.task_done()
+
+    def wall_budget(self, backlog: int) -> float | None:
+        """The wall-clock cap on a keyframe's optimisation steps while ``backlog`` keyframes wait
+        behind it: none while fusion keeps up (the step counts and the CPU cap decide, as
+        offline), ``live_wall_budget_per_keyframe_s`` once ``live_backlog_keyframes`` wait."""
+        o = self.cfg.optim
+        return o.live_wall_budget_per_keyframe_s if backlog >= o.live_backlog_keyframes else None
 
     def _emit(self, ev: LiveEvent) -> None:
         if self.on_event is not None:

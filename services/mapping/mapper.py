@@ -4,13 +4,17 @@ Per accepted frame: keyframe selection (motion / overlap with the last keyframe)
 free-space carving (Gaussians, closed or open, whose centre the keyframe's depth sees through are
 floaters and are removed); start a new submap when the current one is too long / far / rotated;
 otherwise densify it where it renders empty or too deep; then a budgeted optimisation of the
-submap against its keyframes (steps drawn toward the keyframes with the highest latest loss).
+submap against its keyframes (steps drawn toward the keyframes with the highest latest loss). The
+budget is a step count per keyframe (``OptimConfig``), the same on a busy and an idle machine, with
+a CPU-time safety cap; only the live node adds a wall-clock cap, and only while fusion lags.
 A closed submap is pruned and merged into the global map; its Gaussians that fall into voxels the
 global map already occupies (seams, revisits) are dropped.
 
 Persistence (``snapshot`` / ``Mapper.restore``) writes into a :class:`~shared.mapdir.MapDir`:
-keyframes as they come (``keyframes/``), and on each snapshot ``gaussians.ply`` (the global view)
-plus ``artifacts/mapping/state.json`` pointing at one immutable snapshot folder
+keyframes as they come (``keyframes/``; offline builds write them on a background thread,
+:meth:`Mapper.set_async_io`, and every snapshot waits for those writes first), and on each
+snapshot ``gaussians.ply`` (the global view) plus ``artifacts/mapping/state.json`` pointing at one
+immutable snapshot folder
 ``artifacts/mapping/snap-<n>/`` (``frozen.npz`` closed submaps, ``current.npz`` the open one).
 state.json is written last, so a crash mid-snapshot leaves the previous snapshot valid.
 Keyframes stored after the last snapshot are re-fused on restore: nothing acknowledged is lost.
@@ -22,7 +26,8 @@ import contextlib
 import json
 import shutil
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -194,14 +199,23 @@ class Mapper:
         self.fused_kf_max = -1
         self._kf_since_snapshot = 0
         self.phase_s: dict[str, float] = defaultdict(float)  # wall seconds per phase (profiling)
+        self.phase_cpu_s: dict[str, float] = defaultdict(float)  # process CPU seconds per phase
+        # the live node's wall-clock cap on the next keyframe's steps (None: the step counts and the
+        # CPU cap alone, as offline); keyframes whose steps a cap cut, by cap
+        self.wall_budget_s: float | None = None
+        self.capped: dict[str, int] = {"cpu": 0, "wall": 0}
+        self._io: ThreadPoolExecutor | None = None  # keyframe writes off the fusion path (set_async_io)
+        self._io_pending: deque[Future] = deque()
 
     @contextlib.contextmanager
     def _timed(self, phase: str):
         t0 = time.perf_counter()
+        c0 = time.process_time()
         try:
             yield
         finally:
             self.phase_s[phase] += time.perf_counter() - t0
+            self.phase_cpu_s[phase] += time.process_time() - c0
 
     # ---- stats --------------------------------------------------------------------------------
     def num_gaussians(self) -> int:
@@ -219,8 +233,10 @@ class Mapper:
             "pruned": self.pruned,
             "carved": self.carved,
             "optim_steps": self.total_steps,
+            "optim_capped": dict(self.capped),
             "fusion_s": round(self.t_fusion, 3),
             "phase_s": {k: round(v, 3) for k, v in sorted(self.phase_s.items())},
+            "phase_cpu_s": {k: round(v, 3) for k, v in sorted(self.phase_cpu_s.items())},
             "last_stamp_ns": self.last_stamp_ns,
         }
 
@@ -258,12 +274,39 @@ class Mapper:
         self._selected_frame_index = self.frames_accepted
         return FrameResult(True, keyframe=True), f
 
+    def set_async_io(self, on: bool = True) -> None:
+        """Write keyframes on one background thread (PNG encoding and fsync overlap the fusion;
+        offline builds). Snapshots and :meth:`finish` wait for the pending writes first, so a
+        snapshot never references a keyframe that is not on disk; a failed write raises there."""
+        if on and self._io is None:
+            self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mapping-kf-io")
+        elif not on and self._io is not None:
+            self.flush_io()
+            self._io.shutdown(wait=True)
+            self._io = None
+
+    def flush_io(self) -> None:
+        """Wait for all pending keyframe writes; re-raises the first failure."""
+        err = None
+        with self._timed("keyframe_io_wait"):
+            while self._io_pending:
+                e = self._io_pending.popleft().exception()
+                err = err or e
+        if err is not None:
+            raise err
+
     def store_keyframe(self, f: MapFrame) -> int:
         """Persist a selected keyframe in the map directory (if any); returns its id."""
         kf_id = self.next_kf_id
         if self.mapdir is not None:
-            kf_id = self.mapdir.add_keyframe(f.rgb, f.depth, f.K, f.world_from_camera, f.stamp_ns, kf_id=kf_id,
-                                             extra={"seq": int(f.seq), "frame_index": int(self.frames_accepted)})
+            args = (f.rgb, f.depth, f.K, f.world_from_camera, f.stamp_ns)
+            kw = {"kf_id": kf_id, "extra": {"seq": int(f.seq), "frame_index": int(self.frames_accepted)}}
+            if self._io is not None:
+                while len(self._io_pending) >= 8:  # bounded: at most 8 keyframes' images in flight
+                    self._io_pending.popleft().result()
+                self._io_pending.append(self._io.submit(self.mapdir.add_keyframe, *args, **kw))
+            else:
+                kf_id = self.mapdir.add_keyframe(*args, **kw)
         self.next_kf_id = kf_id + 1
         if self.last_kf is not None:
             self.last_kf["id"] = kf_id
@@ -350,7 +393,10 @@ class Mapper:
         o = self.cfg.optim
         iters = o.iters_new_submap if new_submap else o.iters_per_keyframe
         with self._timed("optimise"):
-            steps = self.model.optimise(iters, newest=target, time_budget_s=o.time_budget_per_keyframe_s)
+            steps = self.model.optimise(iters, newest=target, cpu_budget_s=o.cpu_budget_per_keyframe_s,
+                                        wall_budget_s=self.wall_budget_s)
+        if self.model.last_capped:
+            self.capped[self.model.last_capped] += 1
         self.total_steps += steps
         self._kf_since_snapshot += 1
         return FrameResult(True, keyframe=True, new_submap=new_submap, kf_id=kf_id, added=len(seeds), steps=steps)
@@ -442,12 +488,14 @@ class Mapper:
 
     def finish(self) -> GaussianMap:
         """Close the open submap (final refinement, pruning, merge) and return the global map."""
+        self.flush_io()
         self._close_submap()
         return self.frozen.copy()
 
     # ---- persistence --------------------------------------------------------------------------
     def snapshot(self, mapdir: MapDir | None = None, status: str = "running") -> int:
         """Persist the state (see module docstring); returns the map version."""
+        self.flush_io()
         with self._timed("snapshot"):
             return self._snapshot(mapdir, status)
 

@@ -4,7 +4,9 @@ Loss per step on one keyframe (downscaled to at most ``max_opt_width``):
   lambda_color * ((1 - lambda_ssim) * L1(rgb) + lambda_ssim * (1 - SSIM(rgb)))
   + lambda_depth * L1(accumulated depth, sensor depth) over pixels with valid sensor depth
   + lambda_scale * mean(relu(scale - max_scale))
-Adam with one learning rate per parameter group; Gaussians can be appended (densification) and
+Adam with one learning rate per parameter group; after each step scales are clamped to
+``OptimConfig.max_scale_m`` (the mean penalty above is too weak per Gaussian to stop a few splats
+from growing into 0.4 m floaters over a long submap); Gaussians can be appended (densification) and
 removed (pruning) between steps with their Adam moments kept.
 """
 
@@ -143,6 +145,7 @@ class SubmapModel:
         self.rng = np.random.default_rng(cfg.seed)
         self.steps = 0
         self.last_loss: dict[str, float] = {}
+        self.last_capped: str | None = None
 
     def __len__(self) -> int:
         return int(self.params["means"].shape[0])
@@ -256,6 +259,9 @@ class SubmapModel:
         t.last_loss = info["loss"]
         total.backward()
         self.opt.step()
+        if self.cfg.max_scale_m is not None:
+            with torch.no_grad():
+                self.params["log_scales"].clamp_(max=math.log(self.cfg.max_scale_m))
         self.steps += 1
         self.last_loss = info
         return info
@@ -275,15 +281,37 @@ class SubmapModel:
         w = np.maximum(w, 1e-6)
         return self.targets[int(self.rng.choice(n, p=w / w.sum()))]
 
-    def optimise(self, iters: int, newest: Target | None = None, time_budget_s: float | None = None) -> int:
-        """Up to ``iters`` steps on keyframes chosen by :meth:`pick`; returns steps done."""
+    def optimise(self, iters: int, newest: Target | None = None, cpu_budget_s: float | None = None,
+                 wall_budget_s: float | None = None) -> int:
+        """``iters`` steps on keyframes chosen by :meth:`pick`; returns the steps done.
+
+        The step count is the budget: the same input gives the same steps and the same map on a
+        busy or an idle machine. Two optional safety caps stop early (after at least one step):
+        ``cpu_budget_s`` on the CPU seconds of this process spent in these steps
+        (:func:`time.process_time`: every thread, so numba's rasteriser workers and torch's count;
+        time this process waits for a busy machine's cores does not; in the live node the other
+        threads' work, e.g. render queries, counts too, which errs toward fewer steps), and ``wall_budget_s`` on
+        wall-clock seconds (the live node's catch-up limit). ``last_capped`` says which cap
+        ended the last call ("cpu", "wall" or None)."""
+        self.last_capped = None
         if not self.targets or len(self) == 0:
             return 0
-        t0 = time.perf_counter()
+        w0 = time.perf_counter()
+        c0 = cpu_seconds()
         done = 0
         for _ in range(iters):
-            if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
-                break
+            if done:
+                if cpu_budget_s is not None and cpu_seconds() - c0 > cpu_budget_s:
+                    self.last_capped = "cpu"
+                    break
+                if wall_budget_s is not None and time.perf_counter() - w0 > wall_budget_s:
+                    self.last_capped = "wall"
+                    break
             self.step(self.pick(newest))
             done += 1
         return done
+
+
+def cpu_seconds() -> float:
+    """CPU seconds of this process, all threads (user + system)."""
+    return time.process_time()

@@ -145,6 +145,16 @@ def resolve_backend(backend: Backend, device: torch.device) -> str:
     return "numba"
 
 
+def _project_fn(backend: str, device: torch.device):
+    """The projection the numba rasteriser uses: the numba kernels on CPU tensors (unless
+    ``GSM_RENDER_PROJECTION=torch``), else the torch one (also the reference backend's)."""
+    if backend == "numba" and device.type == "cpu" and os.environ.get("GSM_RENDER_PROJECTION", "numba") != "torch":
+        from ._numba_project import project_numba
+
+        return project_numba
+    return project
+
+
 def rasterize(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -219,8 +229,9 @@ def rasterize(
         c, d, a, nvis = rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height,
                                          near_plane, far_plane, eps2d, bg, with_depth, tile_size)
         return Render(c, d, a, "gsplat", None, {"num_visible": nvis})
-    pr = project(means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane, eps2d,
-                 depth_mode=depth_mode if with_depth else "center")
+    proj = _project_fn(be, dev)
+    pr = proj(means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane, eps2d,
+              depth_mode=depth_mode if with_depth else "center")
     op = opacities.index_select(0, pr.index)
     ft = colors.index_select(0, pr.index)
     if with_depth:
@@ -392,7 +403,8 @@ def contributions(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: int
         viewmat = torch.as_tensor(np.linalg.inv(T), dtype=torch.float32)
         Kt = torch.as_tensor(np.asarray(K, dtype=np.float64), dtype=torch.float32)
         _check(means, quats, scales, opac, means, viewmat, Kt, width, height)
-        pr = project(means, quats, scales, opac, viewmat, Kt, width, height, near_plane, far_plane, eps2d)
+        pr = _project_fn("numba", means.device)(means, quats, scales, opac, viewmat, Kt, width, height, near_plane,
+                                                far_plane, eps2d)
         if pr.index.numel() == 0:
             return empty
         m2 = np.ascontiguousarray(pr.means2d.numpy(), np.float32)

@@ -85,3 +85,17 @@ def test_steps_go_to_the_keyframes_that_render_worst(small_frames):
     m.cfg = OptimConfig(current_keyframe_prob=0.5)
     hits = sum(m.pick(ts[0]) is ts[0] for _ in range(2000))
     assert 0.45 * 2000 < hits < 0.6 * 2000  # 0.5 + 0.5 x (0.01 / 0.41)
+
+
+def test_scales_are_capped_after_every_step(small_frames):
+    f = small_frames[0]
+    g = seed_gaussians(f.rgb, f.depth, f.K, f.world_from_camera, SeedingConfig())
+    g.log_scales[:10] = np.log(0.5)  # grown into floaters
+    t = prepare_target(0, f.rgb, f.depth, f.K, f.world_from_camera, 320)
+    for cap, expect_max in ((0.15, 0.15), (None, 0.45)):
+        m = SubmapModel(OptimConfig(max_scale_m=cap), SeedingConfig())
+        m.add(g)
+        m.targets.append(t)
+        m.optimise(2, newest=t)
+        smax = float(torch.exp(m.params["log_scales"]).max())
+        assert (smax <= expect_max * (1 + 1e-5)) if cap else (smax > expect_max), (cap, smax)
