@@ -341,6 +341,10 @@ class Candidate(Message):
     n_gaussians: int = Field(ge=0)
     semantic_score: float
     geometric_score: float | None = None
+    category: str | None = Field(None, max_length=64, description="the category whose global scoring found the "
+                                                                  "region (None: the estimate's, or a class-agnostic region)")
+    kind: Literal["semantic", "peak"] = Field("semantic", description="semantic: a global-scoring region; peak: a "
+                                                                      "class-agnostic region around an attention peak")
 
 
 class TargetEstimate(Message):

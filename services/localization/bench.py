@@ -11,7 +11,11 @@ Per method: correct instance rate (the estimated target lies on the goal object:
 0.25 m in x, y, the rule of ``gsm eval iin``), goal-camera position / rotation error medians, latency
 median (wall, warm: one untimed goal first fills each method's per-map caches) and compute per goal
 (process CPU seconds, and the method's own work counters: rays scored, views matched, descriptor
-comparisons). The goal's category is given (the episode's), as a detector would name it.
+comparisons). The goal's category is given (the episode's), as a detector would name it; with
+``--no-category`` it is not (as in Instance ImageNav): the localizer decides
+(``OpenCategoryConfig``; ``GSM_LOCALIZATION_OPEN_CATEGORY__ENABLED=false`` for the paper's path on
+the classifier's top-1), and ``category`` is the share of goals whose estimated category is the
+episode's.
 """
 
 from __future__ import annotations
@@ -113,6 +117,7 @@ def run(args: argparse.Namespace) -> dict:
 
     torch.set_num_threads(2)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    no_cat = bool(getattr(args, "no_category", False))
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="gsm-locbench-"))
     t_all = time.perf_counter()
     scene, mdir, times = prepare_home(work, args.seed, args.rooms, args.area, args.width, args.height, args.max_frames,
@@ -142,7 +147,7 @@ def run(args: argparse.Namespace) -> dict:
         ep, goal, ig, rgb = goals[0]
         t0 = time.perf_counter()
         try:
-            svc.localize(mid, rgb, ep.object_category, np.array(ep.start_position[:2]), ig.hfov, m,
+            svc.localize(mid, rgb, None if no_cat else ep.object_category, np.array(ep.start_position[:2]), ig.hfov, m,
                          oracle_position=goal.position)
         except Exception as exc:  # noqa: BLE001 - reported per goal below
             _log(f"{m}: warm-up failed: {type(exc).__name__}: {exc}")
@@ -151,8 +156,8 @@ def run(args: argparse.Namespace) -> dict:
             T_true = ig.world_from_camera()
             c0, w0 = time.process_time(), time.perf_counter()
             try:
-                est = svc.localize(mid, rgb, ep.object_category, np.array(ep.start_position[:2]), ig.hfov, m,
-                                   oracle_position=goal.position)
+                est = svc.localize(mid, rgb, None if no_cat else ep.object_category, np.array(ep.start_position[:2]),
+                                   ig.hfov, m, oracle_position=goal.position)
             except Exception as exc:  # noqa: BLE001
                 rows[m].append({"episode": ep.episode_id, "error": f"{type(exc).__name__}: {exc}"})
                 continue
@@ -163,6 +168,8 @@ def run(args: argparse.Namespace) -> dict:
                 "correct_instance": target_on_goal_object(scene, ep, est.target_position),
                 "position_error_m": float(np.linalg.norm(est.world_from_camera[:3, 3] - T_true[:3, 3])),
                 "rotation_error_deg": float(rotation_angle_deg(est.world_from_camera[:3, :3], T_true[:3, :3])),
+                "estimated_category": est.category, "category_source": est.details.get("category_source"),
+                "category_correct": float(est.category == ep.object_category),
                 "latency_ms": wall, "cpu_s": cpu, "compute": est.compute, "candidates": len(est.candidates),
                 "cold_ms": cold_ms, "timings_ms": est.timings_ms,
                 "refine": _refine_summary(est.details.get("refine")),
@@ -174,6 +181,7 @@ def run(args: argparse.Namespace) -> dict:
         summary[m] = {
             "goals": len(rs), "errors": len(rs) - len(ok),
             "correct_instance": float(np.mean([r["correct_instance"] for r in ok])) if ok else math.nan,
+            "category_correct": float(np.mean([r["category_correct"] for r in ok])) if ok else math.nan,
             "position_error_median_m": _median([r["position_error_m"] for r in ok]),
             "rotation_error_median_deg": _median([r["rotation_error_deg"] for r in ok]),
             "latency_median_ms": _median([r["latency_ms"] for r in ok]),
@@ -186,6 +194,8 @@ def run(args: argparse.Namespace) -> dict:
         }
     times["total_s"] = time.perf_counter() - t_all
     return {"machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}",
+            "category": "none given (the localizer decides)" if no_cat else "the episode's (given)",
+            "open_category": settings.open_category.model_dump(mode="json"),
             "home": {"seed": int(scene.meta.get("seed", args.seed)), "rooms": int(scene.meta.get("n_rooms", args.rooms)),
                      "area_m2": round(float(scene.meta.get("area_m2", args.area)), 1), "objects": len(scene.objects),
                      "name": str(scene.meta.get("name", ""))},
@@ -197,13 +207,17 @@ def print_summary(res: dict) -> None:
     print(f"localization bench: home seed {res['home']['seed']} ({res['home']['rooms']} rooms, {res['home']['area_m2']} m2, "
           f"{res['home']['objects']} objects), map {res['map']['gaussians']} Gaussians / {res['map']['keyframes']} "
           f"keyframes, {res['machine']}")
+    oc = res.get("open_category") or {}
+    print(f"  goal category: {res.get('category', 'given')}" + (
+        f"; open-category selection {'on' if oc.get('enabled') else 'off'}" if res.get("category", "").startswith("none") else ""))
     t = res["times_s"]
     print("  prep: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
-    print(f"  {'method':<12} {'goals':>5} {'correct':>8} {'pos err m':>10} {'rot err deg':>12} {'latency ms':>11} "
-          f"{'cpu s':>7}  compute per goal")
+    print(f"  {'method':<12} {'goals':>5} {'correct':>8} {'category':>8} {'pos err m':>10} {'rot err deg':>12} "
+          f"{'latency ms':>11} {'cpu s':>7}  compute per goal")
     for m, s in res["summary"].items():
         comp = ", ".join(f"{k} {v:.0f}" for k, v in s["compute_median"].items() if math.isfinite(v))
-        print(f"  {m:<12} {s['goals']:>5} {s['correct_instance']:>8.2f} {s['position_error_median_m']:>10.2f} "
+        print(f"  {m:<12} {s['goals']:>5} {s['correct_instance']:>8.2f} {s.get('category_correct', math.nan):>8.2f} "
+              f"{s['position_error_median_m']:>10.2f} "
               f"{s['rotation_error_median_deg']:>12.1f} {s['latency_median_ms']:>11.0f} {s['cpu_median_s']:>7.2f}  {comp}"
               + (f"  ({s['errors']} errors)" if s["errors"] else ""))
     g, n = res["summary"].get("gauscoremap"), res["summary"].get("gaussnav")

@@ -141,5 +141,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="a real RGB-D recording (e.g. ../shared/data/7scenes-redkitchen-50; repeatable) instead of a "
                         "generated home: map it with held-out frames, localize those (--work: one folder per recording)")
     b.add_argument("--holdout-every", type=int, default=10, help="--real: every N-th frame is a goal, not mapped")
+    b.add_argument("--no-category", action="store_true",
+                   help="generated homes: do not give the goal's category (Instance ImageNav): the localizer decides")
     b.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     b.set_defaults(func=_bench)

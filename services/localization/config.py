@@ -121,6 +121,76 @@ class RayConfig(_Section):
         "network", description="camera up from the scorer's up head, or assume no roll (world z is up)")
 
 
+class OpenCategoryConfig(_Section):
+    """Region selection when the caller names no goal category (Instance ImageNav gives none).
+
+    The paper's path bets on one category: the closed-vocabulary classifier's top-1 guess, whose
+    regions are the only candidates. On rendered goal images that guess is often wrong (a potted plant
+    read as toilet .29 / bed .29 / couch .16 / chair .13 / potted plant .07), and on the weak lifted
+    fields of the evaluation's maps even the right category's regions often miss the object. So with
+    ``enabled`` the candidates are (a) the global regions of *every* category in ``categories``, at
+    most ``regions_per_category`` each (cached per map version and category: cheap after the first
+    goal), and (b) class-agnostic regions around the peaks of the goal image's attention over the
+    whole map (one sparse pass of ``peak_rays`` rays from every Gaussian); all of them are scored
+    together in one sparse-ray pass (``pose.region_scores``) and a candidate's score is its share
+    times a prior to the power ``prior_power``: the classifier's probability of its category for a
+    semantic region, ``peak_prior`` for a peak region. The winner's category is the goal's category
+    (the classifier's top-1 when a peak region wins).
+
+    Measured (10-12 goals on each of 4 maps; correct = the candidate's centre on the goal object;
+    session-3 probes of the selection pass alone): the classifier's top-1 regions 0.20 / 0.20 on two
+    maps of the evaluation (homes 100 and 101 as the real pipeline built them, 50-63k Gaussians) and
+    0.75 / 0.42 on the bench homes 0 and 3; every category's regions without prior or peaks 0.10 / 0.30
+    / 0.58 / 0.25 (regions of categories the image does not show draw attention: a prior is needed);
+    every category's regions with the prior (power 0.5) plus 4 peak regions (prior 0.2) 0.50 / 0.50 /
+    0.75 / 0.50 (power 1 with peak prior 0.35 the same). Peak regions alone: 0.40 / 0.50 / 0.58 / 0.25.
+    On the evaluation maps most goal objects are in no category's regions at all (the lifted field is
+    weak there): the peak regions are what finds them. Through the whole localizer, category not
+    given, correct instance on those 4 maps: the paper's path on the top-1 guess 0.20 / 0.10 / 0.83 /
+    0.67, this selection 0.40 / 0.50 / 0.83 / 0.50 (``no_global`` 0.20 / 0.20 / 0.67 / 0.33); in
+    ``gsm eval iin --preset fast`` on homes 100-103 (40 episodes) SR 0.68, correct 0.47 against
+    ``no_global``'s 0.60 / 0.35 in the same run (the 2026-12-13 run on those homes: 0.38 / 0.17)."""
+
+    enabled: bool = Field(True, description="with no category from the caller: every category's regions plus "
+                                            "attention-peak regions, scored together (False: the paper's path "
+                                            "on the classifier's top-1 category)")
+    categories: tuple[str, ...] | None = Field(None, description="the categories whose regions are candidates "
+                                                                 "(None: the encoder's goal vocabulary)")
+    regions_per_category: int = Field(8, ge=1, description="best regions of each category that become candidates "
+                                                           "(6 categories x 8 = 48 at most; 4 and 8 measured the "
+                                                           "same, 2 lost a goal on bench home 3)")
+    sparse_rays_total: int = Field(8192, ge=64, description="rays of the selection pass, split over the candidates "
+                                                            "(~160 each for 52; the paper's path: 16 x 1024). With "
+                                                            "peak_rays, halved from 16384: correct instance 0.40 / 0.50 "
+                                                            "/ 0.83 / 0.50 -> 0.50 / 0.40 / 0.92 / 0.50 (eval homes 100, "
+                                                            "101, bench homes 0, 3), ~0.3 s less per goal")
+    min_rays_per_region: int = Field(64, ge=8, description="never fewer rays per candidate than this")
+    fine_candidates: int = Field(0, ge=0, description="the best this many candidates of the coarse pass (~300 rays "
+                                                      "each) are scored again in a fine pass with fine_rays_per_region "
+                                                      "rays each, which decides (0: the coarse pass decides). Off: with "
+                                                      "4, correct instance went 0.40 / 0.50 / 0.83 / 0.50 -> 0.40 / "
+                                                      "0.40 / 0.83 / 0.42 on eval homes 100, 101 and bench homes 0, 3")
+    fine_rays_per_region: int = Field(1024, ge=16, description="rays per candidate in the fine pass (the paper's "
+                                                               "path: 1024)")
+    prior_power: float = Field(0.5, ge=0, description="candidate score = share x prior^power (0: the classifier is "
+                                                      "ignored, which lost a third of the goals on the bench homes; "
+                                                      "0.5 tempers a poorly calibrated classifier and measured as 1)")
+    peaks: int = Field(4, ge=0, description="class-agnostic candidates around the goal image's attention peaks over "
+                                            "the whole map (0: none; they took the evaluation maps from 0.2 to 0.5)")
+    peak_rays: int = Field(8192, ge=64, description="rays of the whole-map pass that finds the peaks (see "
+                                                    "sparse_rays_total for 16384 vs 8192)")
+    peak_cell_m: float = Field(0.5, gt=0, description="floor cells (m) in which the rays' centre-weighted attention "
+                                                      "is summed (with their 8 neighbours)")
+    peak_radius_m: float = Field(0.6, gt=0, description="a peak region: the Gaussians within this distance (m) of "
+                                                        "the peak; peaks closer than twice this are one")
+    peak_min_z_m: float = Field(0.05, description="Gaussians below this height (the floor) cast no peak rays and "
+                                                  "join no peak region")
+    peak_prior: float = Field(0.2, gt=0, le=1, description="prior of a peak region (in place of p(category)); with "
+                                                           "power 0.5, 0.2 measured best of 0.1-0.5 (0.1 lost 2 goals "
+                                                           "of 44, 0.35 and 0.5 traded bench-home goals for eval ones)")
+    peak_min_gaussians: int = Field(20, ge=1, description="smaller peak regions are dropped")
+
+
 class ScorerConfig(_Section):
     """The ray/image cross-attention network (6DGS architecture, sized for 2 CPU cores)."""
 
@@ -239,6 +309,7 @@ class LocalizationSettings(BaseSettings):
     localizer: LocalizerConfig = Field(default_factory=LocalizerConfig)
     global_scoring: GlobalScoringConfig = Field(default_factory=GlobalScoringConfig)
     rays: RayConfig = Field(default_factory=RayConfig)
+    open_category: OpenCategoryConfig = Field(default_factory=OpenCategoryConfig)
     scorer: ScorerConfig = Field(default_factory=ScorerConfig)
     train: TrainConfig = Field(default_factory=TrainConfig)
     refine: RefineConfig = Field(default_factory=RefineConfig)

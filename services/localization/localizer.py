@@ -14,11 +14,20 @@
                    line intersection of the top-k rays (camera centre), one round of rays re-cast at that
                    centre, rotation from the patches' attended points (or 6DGS's mean direction) plus the
                    predicted up vector. PnP falls back to the rays solver when too few patches agree.
+                   Without a category from the caller (Instance ImageNav; ``OpenCategoryConfig``,
+                   on by default) the candidates are the regions of *every* category (prior: the
+                   classifier's probability) plus class-agnostic regions around the goal image's
+                   attention peaks over the whole map, all scored in the one sparse pass
+                   (share x prior^power); the winner's category is the goal's
+                   (:meth:`GauScoreMapLocalizer._localize_open`). With ``enabled=False`` the paper's
+                   path runs on the classifier's top-1 category.
 ``no_global``      the same ray stages over the whole map (no semantic prefilter, no regions)
 ``no_local``       the best semantic region's centre (global scoring's first candidate, ranked by
                    ``GlobalScoringConfig.rank_regions_by``); pose = a camera looking at it from the robot's side
 ``no_finetune``    ``gauscoremap`` with the scorer's weights before the per-map fine-tuning
-``gt_region``      ``gauscoremap`` with the region chosen by an oracle position (evaluation only)
+``gt_region``      ``gauscoremap`` with the region chosen by an oracle position (evaluation only; with no
+                   category given it searches the classifier's top-1 regions, then the Gaussians
+                   around the oracle position)
 ``gaussnav``       the GaussNav-style peer (:mod:`services.localization.peers`)
 ``retrieval``      the retrieval floor (:mod:`services.localization.peers`)
 ``<m>+refine``     method ``m`` followed by the render-and-match refinement of its pose
@@ -79,12 +88,17 @@ class CandidateScore:
     n_gaussians: int
     semantic_score: float
     geometric_score: float | None = None
+    #: the category whose global scoring found the region (open-category selection: ``None`` for a
+    #: class-agnostic attention-peak region); None on the paper's path (the estimate's category)
+    category: str | None = None
+    kind: str = "semantic"
 
     def to_dict(self) -> dict:
         return {"region_id": int(self.region_id), "centroid": [float(v) for v in self.centroid],
                 "extent": [float(v) for v in self.extent], "n_gaussians": int(self.n_gaussians),
                 "semantic_score": float(self.semantic_score),
-                "geometric_score": None if self.geometric_score is None else float(self.geometric_score)}
+                "geometric_score": None if self.geometric_score is None else float(self.geometric_score),
+                "category": self.category, "kind": self.kind}
 
 
 @dataclass
@@ -189,19 +203,25 @@ def robot_xy(robot_pose) -> np.ndarray | None:
     return xy
 
 
-def goal_category(encoder, rgb: np.ndarray, category: str | None) -> tuple[str, str]:
-    """(category, source) of a goal image: the caller's, else the encoder's classification."""
+def goal_classification(encoder, rgb: np.ndarray, category: str | None):
+    """The goal image's :class:`~shared.encoders.base.Classification`: the caller's category (source
+    ``"caller"``), else the encoder's classification (its probabilities over the vocabulary)."""
     from shared.encoders.errors import EncoderError
     from shared.encoders.errors import UnknownCategoryError as EncUnknown
 
     try:
-        c = encoder.goal_category(rgb, category)
+        return encoder.goal_category(rgb, category)
     except EncUnknown as exc:
         raise UnknownCategoryError(str(exc)) from None
     except EncoderError as exc:
         if category is None:
             raise InvalidInputError(f"the goal image's category cannot be determined ({exc}); pass category=") from None
         raise
+
+
+def goal_category(encoder, rgb: np.ndarray, category: str | None) -> tuple[str, str]:
+    """(category, source) of a goal image: the caller's, else the encoder's classification."""
+    c = goal_classification(encoder, rgb, category)
     return c.category, c.source
 
 
@@ -454,11 +474,16 @@ class GauScoreMapLocalizer(Localizer):
         if self.method == "gt_region" and oracle_position is None:
             raise InvalidInputError("method gt_region needs the oracle position of the goal object (oracle_position)")
         with timer.stage("category"):
-            cat, cat_src = goal_category(self.encoder, rgb, category)
+            cls = goal_classification(self.encoder, rgb, category)
+        cat, cat_src = cls.category, cls.source
         compute: dict[str, float] = {}
         details: dict[str, Any] = {"category_source": cat_src, "hfov_deg": float(np.degrees(2 * np.arctan(W / (2 * K[0, 0]))))}
         sem = None
         regions = []
+        oc = self.settings.open_category
+        open_sel = category is None and oc.enabled and self.method in ("gauscoremap", "no_finetune")
+        if open_sel:
+            return self._localize_open(timer, rng, rgb, K, cls, compute, details)
         if self.method != "no_global":
             sem, gres = self._global(timer, cat)
             regions = gres.regions
@@ -513,6 +538,148 @@ class GauScoreMapLocalizer(Localizer):
         geo_g = self._geometric_per_gaussian(len(self.ctx.means), dense_sr)
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, None if winner is None else int(winner.id),
                         candidate_list(regions, geo), timer.total(), compute, details, sem, geo_g)
+
+    def _localize_open(self, timer: Timer, rng, rgb, K, cls, compute: dict, details: dict) -> Estimate:
+        """No category from the caller (``OpenCategoryConfig``): the candidates are every category's
+        global regions (prior: the classifier's probability of the category) and class-agnostic
+        regions around the peaks of the goal image's attention over the whole map; one sparse pass
+        scores them together, share x prior decides; then the dense pass, pose and target as on the
+        paper's path. The goal's category is the winning region's (the classifier's top-1 when a peak
+        region wins); ``details`` say where it came from."""
+        from services.localization.pose import centre_weights, target_from_region
+
+        oc = self.settings.open_category
+        H, W = rgb.shape[:2]
+        probs = {str(c): float(p) for c, p in cls.scores.items()}
+        cats = list(oc.categories) if oc.categories is not None else list(getattr(self.encoder, "vocabulary", ()) or probs)
+        if not cats:
+            raise UnknownCategoryError("no categories to search: the encoder has no vocabulary and "
+                                       "OpenCategoryConfig.categories is empty")
+        cands = self._semantic_candidates(timer, cats, probs, oc.regions_per_category)
+        trained, net = self._net()
+        src = self.ctx.ray_source()
+        with timer.stage("patches"):
+            patches = self.backbone.patches(rgb, K, self.settings.scorer.goal_long_side)
+            q = self._queries(net, patches)
+        compute["patches"] = int(patches.num_patches)
+        w = centre_weights(patches.bearings, self.settings.rays.region_centre_sigma)
+        if oc.peaks > 0:
+            cands += self._peak_candidates(timer, net, q, w, src, rng, compute, start_id=len(cands))
+        compute["regions"] = len(cands)
+        compute["regions_semantic"] = sum(c.kind == "semantic" for c in cands)
+        compute["regions_peak"] = sum(c.kind == "peak" for c in cands)
+        details.update({"classifier_category": cls.category, "classifier_probs": probs,
+                        "open_categories": cats})
+        if not cands:
+            raise NoCandidatesError(f"no candidate region for the goal image in map {self.ctx.map_id!r} "
+                                    f"(no category region of {cats} and no attention peak)")
+        best, scores, shares = self._select_open(timer, net, q, w, cands, src, rng, compute)
+        winner = best.region
+        if best.kind == "semantic":
+            cat, cat_src = best.category, "regions"
+        else:
+            cat, cat_src = cls.category, "classifier"
+        details.update({"category_source": cat_src, "winner_kind": best.kind,
+                        "winner_prior": float(best.prior), "winner_share": float(shares[winner.id])})
+        sem = self._global(timer, cat)[0] if cat in cats else None
+        pool = self._dense_pool(winner)
+        T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute, winner.centroid, (W, H))
+        details.update(pinfo)
+        with timer.stage("target"):
+            if best.kind == "semantic":
+                tgt, how = target_from_region(self.ctx.means, self.ctx.opacities, winner.gaussian_ids, T, K, W, H)
+            else:  # a peak region is a ball around the object, walls and floor included: where the image looks
+                tgt, how = self._gaze_point(dense_sr, patches, T), "gaze_point"
+        details["target_rule"] = how
+        sem_factor = float(np.clip(winner.mean_score, 0.0, 1.0)) if best.kind == "semantic" else float(best.prior)
+        conf = float(np.clip(scores[winner.id] * sem_factor, 0.0, 1.0))
+        geo_g = self._geometric_per_gaussian(len(self.ctx.means), dense_sr)
+        cl = [CandidateScore(c.region.id, c.region.centroid, c.region.extent, c.region.size, c.region.mean_score,
+                             float(scores[c.region.id]), c.category, c.kind) for c in cands]
+        return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, int(winner.id), cl, timer.total(),
+                        compute, details, sem, geo_g)
+
+    def _semantic_candidates(self, timer: Timer, cats, probs: dict, cap: int):
+        """The best ``cap`` global regions of every category (cached per map version and category),
+        renumbered so that the ids are unique among all candidates."""
+        from dataclasses import replace
+
+        from services.localization.open_category import OpenCandidate
+
+        out = []
+        for c in cats:
+            _, gres = self._global(timer, c)
+            for r in gres.regions[:cap]:
+                out.append(OpenCandidate(replace(r, id=len(out)), "semantic", c, float(probs.get(c, 0.0))))
+        return out
+
+    def _peak_candidates(self, timer: Timer, net, q, w, src, rng, compute: dict, start_id: int):
+        """Class-agnostic regions where the goal image's (centre-weighted) attention over the whole map
+        peaks: ``peak_rays`` rays from Gaussians above the floor, scored together; their scores summed
+        per floor cell (``open_category.attention_peaks``); each peak's region = the Gaussians within
+        ``peak_radius_m``."""
+        from services.localization.global_scoring import region_from_ids
+        from services.localization.open_category import OpenCandidate, attention_peaks, ball_region_ids
+        from services.localization.pose import score_rays
+        from services.localization.rays import sample_rays
+
+        oc = self.settings.open_category
+        P = self.ctx.means
+        with timer.stage("peak_rays"):
+            pool = np.flatnonzero(src.valid & (P[:, 2] > oc.peak_min_z_m))
+            if pool.size == 0:
+                return []
+            ids = rng.choice(pool, size=min(oc.peak_rays, pool.size), replace=False)
+            rays = sample_rays(src, ids, 1, rng, max_offset=self.settings.rays.max_offset)
+            if len(rays) == 0:
+                return []
+            sr = score_rays(net, q, rays, self.ctx.trained.gaussian_features, keep_attention=w is not None)
+            s = sr.scores if w is None else np.asarray(w, np.float64) @ sr.attention
+            compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
+            centres = attention_peaks(P[rays.gaussian_ids], np.clip(s, 0.0, None), oc.peak_cell_m, oc.peaks,
+                                      2.0 * oc.peak_radius_m)
+            out = []
+            for c in centres:
+                g = ball_region_ids(P, c, oc.peak_radius_m, oc.peak_min_z_m)
+                if g.size >= oc.peak_min_gaussians:
+                    out.append(OpenCandidate(region_from_ids(start_id + len(out), g, P, None), "peak", None,
+                                             float(oc.peak_prior)))
+        return out
+
+    def _select_open(self, timer: Timer, net, q, w, cands, src, rng, compute):
+        """Sparse rays of every candidate scored together (``pose.region_scores``), then share x
+        prior^power. Returns (best candidate, combined scores by region id, shares by region id)."""
+        from services.localization.open_category import combined_scores
+        from services.localization.pose import region_scores
+
+        oc = self.settings.open_category
+        rc = self.settings.rays
+        n_rays = max(oc.min_rays_per_region, oc.sparse_rays_total // len(cands))
+        with timer.stage("sparse_rays"):
+            _, shares = region_scores(net, q, src, [c.region.gaussian_ids for c in cands], n_rays, rng,
+                                      self.ctx.trained.gaussian_features, rays_per_gaussian=self._infer_rpg(),
+                                      max_offset=rc.max_offset, patch_weights=w)
+        compute["rays_scored"] = compute.get("rays_scored", 0) + n_rays * len(cands)
+        priors = np.array([c.prior for c in cands])
+        comb = combined_scores(shares, priors, oc.prior_power)
+        k = min(oc.fine_candidates, len(cands))
+        if k >= 2:  # the fine pass: the best k again, with more rays each; it decides among them
+            top = np.argsort(-comb, kind="stable")[:k]
+            with timer.stage("fine_rays"):
+                _, fs = region_scores(net, q, src, [cands[i].region.gaussian_ids for i in top], oc.fine_rays_per_region,
+                                      rng, self.ctx.trained.gaussian_features, rays_per_gaussian=self._infer_rpg(),
+                                      max_offset=rc.max_offset, patch_weights=w)
+            compute["rays_scored"] += oc.fine_rays_per_region * k
+            fc = combined_scores(fs, priors[top], oc.prior_power)
+            # the fine pass splits the top candidates' coarse mass anew; the others keep theirs
+            mass = float(comb[top].sum())
+            comb = comb.copy()
+            comb[top] = fc * mass
+            shares = np.asarray(shares, np.float64).copy()
+            shares[top] = np.asarray(fs) * float(shares[top].sum())
+        b = int(np.argmax(comb))
+        return cands[b], {c.region.id: float(v) for c, v in zip(cands, comb)}, \
+            {c.region.id: float(v) for c, v in zip(cands, shares)}
 
     def _gaze_confidence(self, sr) -> float:
         """Without regions: how concentrated the top rays are (share of the score in the top 1 %)."""
@@ -648,5 +815,5 @@ def methods_needing(method: str) -> set[str]:
 
 
 __all__ = ["Localizer", "GauScoreMapLocalizer", "RefinedLocalizer", "REFINE_SUFFIX", "split_method", "Estimate", "CandidateScore", "UnknownMethodError", "METHODS",
-           "SCORER_METHODS", "make_localizer", "methods_needing", "goal_intrinsics", "goal_category",
+           "SCORER_METHODS", "make_localizer", "methods_needing", "goal_intrinsics", "goal_category", "goal_classification",
            "category_scores", "global_regions", "region_by_oracle", "DEFAULT_HFOV_DEG", "Timer"]

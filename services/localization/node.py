@@ -43,7 +43,8 @@ def estimate_message(req: GoalQuery, est) -> TargetEstimate:
         candidates=[Candidate(region_id=int(c.region_id), centroid=[float(v) for v in c.centroid],
                               extent=[float(v) for v in c.extent], n_gaussians=int(c.n_gaussians),
                               semantic_score=float(c.semantic_score),
-                              geometric_score=None if c.geometric_score is None else float(c.geometric_score))
+                              geometric_score=None if c.geometric_score is None else float(c.geometric_score),
+                              category=c.category, kind=c.kind)
                     for c in est.candidates],
         timings_ms={k: float(v) for k, v in est.timings_ms.items()})
 
