@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export OMP_WAIT_POLICY ?= PASSIVE
 export HF_HUB_OFFLINE := 1
 
-.PHONY: setup demo demo-quick test bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize bench-load bench-eval schemas
+.PHONY: setup demo demo-quick test bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize bench-localize-open bench-load bench-eval schemas
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -40,6 +40,10 @@ bench-plan: setup
 
 bench-localize: setup
 	$(GSM) localize bench
+
+bench-localize-open: setup
+	$(GSM) localize bench --seed 0 --episodes 12 --no-category --methods gauscoremap,no_global,gaussnav
+	$(GSM) localize bench --seed 3 --episodes 12 --no-category --methods gauscoremap,no_global,gaussnav
 
 bench-load: setup
 	$(GSM) gateway bench --work out/bench-load
