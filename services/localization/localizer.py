@@ -342,6 +342,14 @@ class GauScoreMapLocalizer(Localizer):
                              torch.from_numpy(np.asarray(patches.colours, np.float32)[None]))
         return q
 
+    def _goal_patches(self, timer: Timer, net, rgb: np.ndarray, K: np.ndarray, compute: dict):
+        """The goal image's patch tokens and the scorer's queries of them."""
+        with timer.stage("patches"):
+            patches = self.backbone.patches(rgb, K, self.settings.scorer.goal_long_side)
+            q = self._queries(net, patches)
+        compute["patches"] = int(patches.num_patches)
+        return patches, q
+
     def _sample(self, src, ids: np.ndarray, n_rays: int, rng: np.random.Generator):
         from services.localization.rays import sample_rays
 
@@ -504,10 +512,7 @@ class GauScoreMapLocalizer(Localizer):
 
         trained, net = self._net()
         src = self.ctx.ray_source()
-        with timer.stage("patches"):
-            patches = self.backbone.patches(rgb, K, self.settings.scorer.goal_long_side)
-            q = self._queries(net, patches)
-        compute["patches"] = int(patches.num_patches)
+        patches, q = self._goal_patches(timer, net, rgb, K, compute)
 
         # ---- region selection
         winner, geo, share = None, None, 1.0
@@ -558,10 +563,7 @@ class GauScoreMapLocalizer(Localizer):
         cands = self._semantic_candidates(timer, cats, probs, oc.regions_per_category)
         trained, net = self._net()
         src = self.ctx.ray_source()
-        with timer.stage("patches"):
-            patches = self.backbone.patches(rgb, K, self.settings.scorer.goal_long_side)
-            q = self._queries(net, patches)
-        compute["patches"] = int(patches.num_patches)
+        patches, q = self._goal_patches(timer, net, rgb, K, compute)
         w = centre_weights(patches.bearings, self.settings.rays.region_centre_sigma)
         if oc.peaks > 0:
             cands += self._peak_candidates(timer, net, q, w, src, rng, compute, start_id=len(cands))
