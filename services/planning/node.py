@@ -69,6 +69,9 @@ from shared.settings import CommonSettings
 log = logging.getLogger("gsm.planning")
 
 
+_IMAGE_WAIT_S = 3.0  # a picture of the explorer's map waits this long for the running step (s)
+
+
 @dataclass
 class _MapEntry:
     occupancy: OccupancyMap | None = None
@@ -97,8 +100,11 @@ class PlanningNode:
         self._loop_stop = threading.Event()
         self._loop_kind: str | None = None
         self.explorer: Explorer | None = None
-        # the explore loop mutates the explorer's map; status and picture queries read it from other threads
+        # the explore loop mutates the explorer's map; picture queries read it from other threads under
+        # this lock, status queries read what the loop wrote after its last step (never wait for a step:
+        # the first one compiles numba kernels, seconds on a fresh machine)
         self._explore_lock = threading.Lock()
+        self._explore_coverage_m2 = 0.0
         self.navigator: Navigator | None = None
         self._explore_status = ExploreStatus(robot_id=self.robot_id, running=False, steps=0)
         self._pub_cmd = None
@@ -198,9 +204,13 @@ class PlanningNode:
         ex = self.explorer
         img = None
         if ex is not None and req.map_id == self.common.map_id:
-            with self._explore_lock:
+            if not self._explore_lock.acquire(timeout=_IMAGE_WAIT_S):
+                raise ServiceError(ErrorCode.unavailable, "the explorer is busy with a step; ask again")
+            try:
                 if ex.map.grid is not None:
                     img = ex.image(robot)
+            finally:
+                self._explore_lock.release()
         if img is None:
             om = self.occupancy(req.map_id)
             L = om.layers()
@@ -273,6 +283,7 @@ class PlanningNode:
                 st = self.settings
                 ex_cfg = st.exploration.model_copy(update={"budget_steps": cmd.budget_steps})
                 self.explorer = Explorer(OccupancyMap(st.occupancy), ex_cfg, st.controller, st.planner)
+                self._explore_coverage_m2 = 0.0
                 self._start_loop("explore", self._explore_loop)
         elif cmd.action == "stop":
             self._stop_loop("stopped")
@@ -283,13 +294,9 @@ class PlanningNode:
         if ex is None:
             return ExploreStatus(robot_id=self.robot_id, running=False, steps=0)
         running = self._loop is not None and self._loop.is_alive() and self._loop_kind == "explore" and ex.running
-        with self._explore_lock:
-            seen = 0.0
-            if ex.map.grid is not None:
-                seen = float(ex.map.layers().free.sum() * ex.map.config.cell_size**2)
-            return ExploreStatus(robot_id=self.robot_id, running=running, steps=ex.steps, coverage_m2=seen,
-                                 frontiers=ex.num_frontiers,
-                                 done_reason=None if running else (ex.done_reason or None))
+        return ExploreStatus(robot_id=self.robot_id, running=running, steps=ex.steps,
+                             coverage_m2=self._explore_coverage_m2, frontiers=ex.num_frontiers,
+                             done_reason=None if running else (ex.done_reason or None))
 
     def _explore_loop(self) -> None:
         ex = self.explorer
@@ -313,6 +320,8 @@ class PlanningNode:
                                   f.world_from_camera.matrix())
                 else:
                     res = ex.step(x, y, yaw, s.camera_pitch_rad)
+                if ex.map.grid is not None:
+                    self._explore_coverage_m2 = float(ex.map.layers().free.sum() * ex.map.config.cell_size**2)
             last_step, last_stamp = s.step, s.stamp_ns
             if not res.running:
                 break
