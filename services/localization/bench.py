@@ -124,6 +124,9 @@ def run(args: argparse.Namespace) -> dict:
                                       args.iters_per_keyframe, args.train_budget)
     settings = LocalizationSettings()
     settings.train.time_budget_s = float(args.train_budget)
+    pre = getattr(args, "pretrained", None)
+    if pre is not None:  # the fine-tuning's start weights ('none': random init)
+        settings.train.pretrained = None if pre == "none" else pre
     svc, mid = LocalizationService.for_map_dir(mdir, settings, auto_train=False)
     t = time.perf_counter()
     from services.localization.mapstate import readiness

@@ -4,6 +4,8 @@
 ``gsm localize --map MAPDIR --goal IMAGE [--category C] [--method M] --json``   localize a goal image
 ``gsm localize bench``                                          gauscoremap / gaussnav / retrieval side by side on
                                                                 a small generated home
+``gsm localize pretrain [--seeds 11,12] [--map DIR] [--out PT]``  pre-train one scorer on generated homes (and/or
+                                                                maps); fine-tuning starts from it (``--pretrained``)
 """
 
 from __future__ import annotations
@@ -96,6 +98,50 @@ def _bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
+#: the generated homes ``gsm localize pretrain`` trains on by default (not 0 or 3: the bench homes)
+DEFAULT_PRETRAIN_SEEDS = "11,12"
+
+
+def _pretrain(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from services.localization import pretrain
+    from services.localization.errors import LocalizationError
+    from services.localization.mapstate import load_backbone
+    from shared.encoders import EncoderError
+    from shared.mapdir import MapDirError
+
+    text = args.seeds if args.seeds is not None else ("" if args.map else DEFAULT_PRETRAIN_SEEDS)
+    try:
+        seeds = [int(round(v)) for v in parse_floats(text, tuple(range(1, 65)), "--seeds")] if text.strip() else []
+    except argparse.ArgumentTypeError as exc:
+        print(f"gsm localize pretrain: {exc}", file=sys.stderr)
+        return 2
+    if not seeds and not args.map:
+        print("gsm localize pretrain: give --seeds (generated homes) and/or --map DIR", file=sys.stderr)
+        return 2
+    s = _settings(args)
+    if args.max_keyframes is not None:
+        s.train.max_keyframes = int(args.max_keyframes)
+    try:
+        work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="gsm-pretrain-"))
+        maps = pretrain.prepare_homes(seeds, work, rooms=args.rooms, area=args.area, width=args.width,
+                                      height=args.height, max_frames=args.max_frames,
+                                      iters_per_keyframe=args.iters_per_keyframe) if seeds else []
+        maps += list(args.map)
+        backbone = load_backbone(encoder_settings(args), s.scorer.patch_blocks)
+        rep = pretrain.pretrain_on_maps(maps, args.out, s, backbone, seed=args.seed, progress=not args.quiet,
+                                        extra={"home_seeds": seeds, "home": {"rooms": args.rooms, "area_m2": args.area,
+                                                                            "width": args.width, "height": args.height}})
+    except (LocalizationError, EncoderError, MapDirError) as exc:
+        print(f"gsm localize pretrain: {exc}", file=sys.stderr)
+        return 2
+    print(rep.summary())
+    if args.json:
+        Path(args.json).write_text(json.dumps(rep.to_dict(), indent=2, default=float) + "\n")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     from services.localization.localizer import METHODS, REFINE_SUFFIX
 
@@ -133,6 +179,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"comma-separated, of {', '.join(METHODS)}")
     b.add_argument("--work", type=Path, default=None, help="keep the home, survey and map here (reused when present)")
     b.add_argument("--train-budget", type=float, default=180.0, help="fine-tuning seconds")
+    b.add_argument("--pretrained", default=None, help="fine-tuning start weights: 'builtin', a checkpoint path or "
+                                                      "'none' (random); only used when the map is not trained yet")
     b.add_argument("--max-frames", type=int, default=None, help="survey frames at most")
     b.add_argument("--width", type=int, default=320)
     b.add_argument("--height", type=int, default=240)
@@ -145,3 +193,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="generated homes: do not give the goal's category (Instance ImageNav): the localizer decides")
     b.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     b.set_defaults(func=_bench)
+
+    pp = lsub.add_parser("pretrain", help="pre-train one scorer on generated homes (and/or maps): the start of every "
+                                          "map's fine-tuning")
+    pp.add_argument("--seeds", default=None, help=f"generated home seeds, comma-separated (default {DEFAULT_PRETRAIN_SEEDS} "
+                                                  "without --map, none with it; 0 and 3 are the bench homes)")
+    pp.add_argument("--map", type=Path, action="append", default=[], metavar="DIR",
+                    help="also train on this existing map directory (repeatable)")
+    pp.add_argument("--work", type=Path, default=None, help="keep the homes here (home<seed>/; reused when present)")
+    pp.add_argument("--out", type=Path, default=None,
+                    help="checkpoint path (default: the builtin weights, services/localization/weights/scorer_pretrained.pt)")
+    pp.add_argument("--seed", type=int, default=0, help="training seed (init, rays, crops)")
+    pp.add_argument("--time-budget", type=float, default=600.0, help="training seconds (after encoding)")
+    pp.add_argument("--iterations", type=int, default=None, help="steps at most (default GSM_LOCALIZATION_TRAIN__ITERATIONS)")
+    pp.add_argument("--max-keyframes", type=int, default=None, help="keyframes per map (evenly spaced)")
+    pp.add_argument("--rooms", type=int, default=2)
+    pp.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
+    pp.add_argument("--width", type=int, default=320)
+    pp.add_argument("--height", type=int, default=240)
+    pp.add_argument("--max-frames", type=int, default=None, help="survey frames at most per home")
+    pp.add_argument("--iters-per-keyframe", type=int, default=None, help="mapping optimisation steps per keyframe")
+    add_encoder_args(pp)
+    pp.add_argument("--quiet", action="store_true", help="no progress bars")
+    pp.add_argument("--json", type=Path, default=None, help="write the report here")
+    pp.set_defaults(func=_pretrain)
