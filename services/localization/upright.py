@@ -8,13 +8,13 @@ slides along its weakest direction: on a small generated home the wrong poses sa
 tilted up and rolled by up to 50 deg while every true goal camera had zero roll.
 
 :func:`upright_refine` takes a PnP hypothesis, removes its roll and polishes the 5 remaining degrees
-of freedom (position, yaw, pitch) by robust least squares on the correspondences;
-:func:`prefer_upright` says which of the two stands. A hard constraint would be wrong for cameras
-that do roll: on 7-Scenes (handheld Kinect) the level pose kept 22-76 % of the free pose's inliers
-and the error went from 0.02 m to 0.59 m. So the level pose wins where it explains the
-correspondences nearly as well, or where the free pose is rolled further than a photo plausibly is. Fixing the roll
-also took the wrong poses' heights back up, so no height prior is needed (a probe with one,
-0.5-1.8 m above the floor, changed no estimate).
+of freedom (position, yaw, pitch) by robust least squares on the correspondences; :func:`choose_pose`
+says which of the two stands. A hard constraint would be wrong for cameras that do roll: on 7-Scenes
+(handheld Kinect) the level pose kept 22-76 % of the free pose's inliers and the error went from
+0.02 m to 0.59 m. So the level pose wins where it explains the correspondences nearly as well, or
+where the free pose rolls further than a photo plausibly does. Fixing the roll also took the wrong
+poses' heights back up, so no height prior is needed (a probe with one, 0.5-1.8 m above the floor,
+changed no estimate).
 """
 
 from __future__ import annotations
