@@ -425,6 +425,10 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         if ck is not None:
             from services.localization.config import ScorerConfig
 
+            made_with = ck.get("backbone")
+            if made_with and dict(made_with) != dict(backbone.identity):
+                raise InvalidInputError(f"pretrained weights {pre_desc} were made with the backbone {made_with}; "
+                                        f"this service runs {backbone.identity}")
             if "scorer_config" in ck:
                 scorer_cfg = ScorerConfig(**ck["scorer_config"])
             st = _checkpoint_state(ck)

@@ -132,6 +132,21 @@ def test_fine_tuning_starts_from_the_pretrained_weights(pretrained, two_maps, ba
     assert any(not torch.equal(ft["finetuned"][k], pre[k]) for k in pre if k not in PER_MAP)  # and it trained
 
 
+def test_fine_tuning_refuses_weights_made_with_another_backbone(pretrained, two_maps, backbone, tmp_path):
+    out, _ = pretrained
+    ck = torch.load(out, weights_only=False)
+    ck["backbone"] = {**dict(ck["backbone"]), "name": "some-other-encoder"}
+    other = tmp_path / "other.pt"
+    torch.save(ck, other)
+    m = tmp_path / "m"
+    shutil.copytree(two_maps[0], m)
+    s = _settings()
+    s.train.pretrained = str(other)
+    s.train.iterations = 1
+    with pytest.raises(InvalidInputError, match="backbone"):
+        train_map(m, s, backbone, progress=False)
+
+
 def test_pretrain_refuses_bad_input(tmp_path, backbone):
     with pytest.raises(InvalidInputError):
         pretrain_on_maps([], tmp_path / "x.pt", _settings(), backbone, progress=False)
