@@ -51,17 +51,22 @@ def _sort3(s0, s1, s2):
     return a, b
 
 
+@njit(cache=True, inline="always")
+def _clip_limits(fx, fy, cx, cy, width, height):
+    """Bounds (+x, -x, +y, -y) of x/z and y/z in the EWA Jacobian: the image plus 30 % of the half
+    field of view on each side (as the torch projection clamps them)."""
+    tan_fovx = 0.5 * width / fx
+    tan_fovy = 0.5 * height / fy
+    return ((width - cx) / fx + 0.3 * tan_fovx, cx / fx + 0.3 * tan_fovx,
+            (height - cy) / fy + 0.3 * tan_fovy, cy / fy + 0.3 * tan_fovy)
+
+
 @njit(cache=True, parallel=True)
 def project_forward(means, quats, scales, opac, W, t, fx, fy, cx, cy, width, height, near, far, eps2d, plane,
                     max_tan, out_m2, out_conic, out_depth, out_cov, out_ext, out_dgrad, ok):
     """Every output row i is filled where ``ok[i]`` (visible), as torch's ``project`` computes it."""
     n = means.shape[0]
-    tan_fovx = 0.5 * width / fx
-    tan_fovy = 0.5 * height / fy
-    lim_xp = (width - cx) / fx + 0.3 * tan_fovx
-    lim_xn = cx / fx + 0.3 * tan_fovx
-    lim_yp = (height - cy) / fy + 0.3 * tan_fovy
-    lim_yn = cy / fy + 0.3 * tan_fovy
+    lim_xp, lim_xn, lim_yp, lim_yn = _clip_limits(fx, fy, cx, cy, width, height)
     for i in prange(n):
         ok[i] = False
         m0, m1, m2 = np.float64(means[i, 0]), np.float64(means[i, 1]), np.float64(means[i, 2])
@@ -153,12 +158,7 @@ def project_forward(means, quats, scales, opac, W, t, fx, fy, cx, cy, width, hei
 def project_backward(idx, means, quats, scales, W, t, fx, fy, cx, cy, width, height, eps2d, plane, max_tan,
                      g_m2, g_conic, g_depth, g_dgrad, g_means, g_quats, g_scales):
     """Gradients of the visible rows ``idx`` (M,) w.r.t. means, raw quats and scales (M rows each)."""
-    tan_fovx = 0.5 * width / fx
-    tan_fovy = 0.5 * height / fy
-    lim_xp = (width - cx) / fx + 0.3 * tan_fovx
-    lim_xn = cx / fx + 0.3 * tan_fovx
-    lim_yp = (height - cy) / fy + 0.3 * tan_fovy
-    lim_yn = cy / fy + 0.3 * tan_fovy
+    lim_xp, lim_xn, lim_yp, lim_yn = _clip_limits(fx, fy, cx, cy, width, height)
     for j in prange(idx.shape[0]):
         i = idx[j]
         m0, m1, m2 = np.float64(means[i, 0]), np.float64(means[i, 1]), np.float64(means[i, 2])
