@@ -30,6 +30,14 @@ def _settings(args):
     return s
 
 
+def _report(rep, json_path: str | None) -> int:
+    """Print a training report's summary (and write it as JSON to ``json_path``); exit code 0."""
+    print(rep.summary())
+    if json_path:
+        Path(json_path).write_text(json.dumps(rep.to_dict(), indent=2, default=float) + "\n")
+    return 0
+
+
 def _train(args: argparse.Namespace) -> int:
     from services.localization.errors import LocalizationError
     from services.localization.service import LocalizationService
@@ -46,10 +54,7 @@ def _train(args: argparse.Namespace) -> int:
     except (LocalizationError, EncoderError, MapDirError) as exc:
         print(f"gsm map train: {exc}", file=sys.stderr)
         return 2
-    print(rep.summary())
-    if args.json:
-        Path(args.json).write_text(json.dumps(rep.to_dict(), indent=2, default=float) + "\n")
-    return 0
+    return _report(rep, args.json)
 
 
 def _localize(args: argparse.Namespace) -> int:
@@ -136,10 +141,7 @@ def _pretrain(args: argparse.Namespace) -> int:
     except (LocalizationError, EncoderError, MapDirError) as exc:
         print(f"gsm localize pretrain: {exc}", file=sys.stderr)
         return 2
-    print(rep.summary())
-    if args.json:
-        Path(args.json).write_text(json.dumps(rep.to_dict(), indent=2, default=float) + "\n")
-    return 0
+    return _report(rep, args.json)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
