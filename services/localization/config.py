@@ -84,9 +84,9 @@ class RayConfig(_Section):
     pnp_min_inliers: int = Field(8, ge=4)
     pnp_upright: bool = Field(True, description="also solve each PnP hypothesis with zero roll (image goals are level "
                                                 "photos) and keep the level pose by the two rules below "
-                                                "(services.localization.upright). On the gateway bench's home (6 goals, "
-                                                "category given) the goal camera went from 1.07 m to 0.65 m median; "
-                                                "7-Scenes (handheld, rolls) kept 0.017 m")
+                                                "(services.localization.upright). Bench home 0 (category given): "
+                                                "0.31 m -> 0.25 m median, +0.34 CPU s per goal; 7-Scenes (handheld, "
+                                                "rolls) kept 0.017 m")
     upright_min_support: float = Field(0.8, gt=0, description="the level pose wins if it keeps this share of the free "
                                                               "pose's inliers ...")
     upright_max_free_roll_deg: float = Field(25.0, ge=0, le=90, description="... or if the free pose rolls more than this")
