@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -71,6 +72,32 @@ def _die_with_parent() -> None:
 
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def free_base_port(n_services: int, avoid: tuple[int, ...] = (), tries: int = 100) -> int:
+    """A ``base_port`` for :func:`launch` whose whole block ``base .. base + n_services`` is free on
+    loopback now (one free port is not enough: the services listen on the ports after it), and
+    holds none of ``avoid``."""
+    for _ in range(tries):
+        socks: list[socket.socket] = []
+        try:
+            s = socket.socket()
+            socks.append(s)
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+            if base + n_services > 65535 or any(base <= a <= base + n_services for a in avoid):
+                continue
+            for k in range(1, n_services + 1):
+                t = socket.socket()
+                socks.append(t)
+                t.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError(f"no block of {n_services + 1} free loopback ports found")
 
 
 def launch(

@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from services.up import Topology, launch
+from services.up import Topology, free_base_port, launch
 from shared import geometry, keys
 from shared.messages import Pose, RobotState
 from shared.runtime import Service
@@ -96,7 +96,8 @@ class Deployment:
 
         self.out, self.map_id = out, map_id
         self.api_key = secrets.token_urlsafe(24)
-        base, self.http_port = free_ports(2)
+        (self.http_port,) = free_ports(1)
+        base = free_base_port(len(SERVICES), avoid=(self.http_port,))
         env = {
             "GSM_DATA_DIR": str(out / "data"), "GSM_MAP_ID": map_id, "GSM_ROBOT_ID": "robot0",
             "GSM_LOG_FORMAT": "json", "GSM_SIM_SCENE": str(scene_dir),

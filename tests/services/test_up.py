@@ -6,9 +6,12 @@ import time
 
 import httpx
 
+from services.up import free_base_port
+
 
 def test_up_starts_shows_alive_and_stops_on_ctrl_c(spawn, ports, tmp_path):
-    base, http = ports(2)
+    http, = ports(1)
+    base = free_base_port(1, avoid=(http,))  # the gateway listens on base + 1
     p = spawn("-m", "services.cli", "up", "--services", "gateway", "--base-port", str(base),
               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
               env={"GSM_DATA_DIR": str(tmp_path), "GSM_GATEWAY_PORT": str(http), "GSM_LOG_FORMAT": "text"})
@@ -33,6 +36,26 @@ def test_up_starts_shows_alive_and_stops_on_ctrl_c(spawn, ports, tmp_path):
         pass
 
 
+def test_free_base_port_gives_a_whole_free_block():
+    import socket
+
+    base = free_base_port(4)
+    socks = [socket.socket() for _ in range(5)]
+    try:
+        for k, s in enumerate(socks):
+            s.bind(("127.0.0.1", base + k))  # every port of the block binds
+    finally:
+        for s in socks:
+            s.close()
+    held = socket.socket()
+    held.bind(("127.0.0.1", 0))
+    try:
+        b = free_base_port(3, avoid=(held.getsockname()[1],))
+        assert not b <= held.getsockname()[1] <= b + 3
+    finally:
+        held.close()
+
+
 def test_up_refuses_unknown_service(spawn):
     p = spawn("-m", "services.cli", "up", "--services", "teleporter", stdout=subprocess.PIPE,
               stderr=subprocess.PIPE, text=True)
@@ -43,7 +66,8 @@ def test_up_refuses_unknown_service(spawn):
 def test_services_die_with_a_killed_launcher(spawn, ports, tmp_path):
     import os
 
-    base, http = ports(2)
+    http, = ports(1)
+    base = free_base_port(1, avoid=(http,))  # the gateway listens on base + 1
     p = spawn("-m", "services.cli", "up", "--services", "gateway", "--base-port", str(base),
               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
               env={"GSM_DATA_DIR": str(tmp_path), "GSM_GATEWAY_PORT": str(http), "GSM_LOG_FORMAT": "text"})
