@@ -30,16 +30,23 @@ SERVICES = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
 
 
 def service_env(train_budget_s: float | None = None, keyframe_translation_m: float | None = None,
-                keyframe_rotation_deg: float | None = None) -> dict[str, str]:
-    """Environment of the service processes for a run's budgets: the scorer's per-map fine-tuning (s)
-    and the mapping service's keyframe spacing (m, deg); None leaves a service's own default."""
+                keyframe_rotation_deg: float | None = None, train_steps: int | None = None,
+                machine_independent: bool = False) -> dict[str, str]:
+    """Environment of the service processes for a run's budgets: the scorer's per-map fine-tuning (s, or
+    ``train_steps`` steps) and the mapping service's keyframe spacing (m, deg); None leaves a service's own
+    default. ``machine_independent``: no wall-clock cap in the live mapper either, so that the map and the
+    scorer do not depend on how fast or busy the machine is (tests; a robot wants the caps)."""
     env = {}
     if train_budget_s is not None:
         env["GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S"] = str(train_budget_s)
+    if train_steps is not None:
+        env["GSM_LOCALIZATION_TRAIN__ITERATIONS"] = str(train_steps)
     if keyframe_translation_m is not None:
         env["GSM_MAPPING_KEYFRAMES__MIN_TRANSLATION_M"] = str(keyframe_translation_m)
     if keyframe_rotation_deg is not None:
         env["GSM_MAPPING_KEYFRAMES__MIN_ROTATION_DEG"] = str(keyframe_rotation_deg)
+    if machine_independent:
+        env["GSM_MAPPING_OPTIM__LIVE_BACKLOG_KEYFRAMES"] = str(10**9)  # the wall cap never applies
     return env
 
 

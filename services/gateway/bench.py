@@ -56,15 +56,23 @@ class HomeSpec:
     sim_size: tuple[int, int] = (160, 120)
     train_budget_s: float = 40.0
     goals: int = 6
+    train_steps: int | None = None  # a step count instead of the time budget (with machine_independent)
+    machine_independent: bool = False  # budgets as counts only: the same map and scorer on any machine
 
     def key(self) -> str:
-        blob = json.dumps(asdict(self), sort_keys=True).encode()
+        d = asdict(self)
+        d = {k: v for k, v in d.items() if k not in ("train_steps", "machine_independent") or v}  # old keys hold
+        blob = json.dumps(d, sort_keys=True).encode()
         return hashlib.sha1(blob).hexdigest()[:10]
 
     def env(self) -> dict[str, str]:
         from services.eval.pipeline import service_env
 
-        return service_env(self.train_budget_s)
+        if self.machine_independent:
+            # the step count is the budget; the time budget stays only as a guard against a hang
+            return service_env(max(self.train_budget_s, 1800.0), train_steps=self.train_steps,
+                               machine_independent=True)
+        return service_env(self.train_budget_s, train_steps=self.train_steps)
 
 
 @dataclass

@@ -170,15 +170,24 @@ def lift_map(
     # ---- carry over the running sums, or start afresh
     acc: LiftAccumulator | None = None
     reason = ""
+    final = md.status("mapping") == "done"
+    final_version = -1  # the map version whose every keyframe the state lifted from scratch
     if not rebuild and md.has_artifact(STATE_ARTIFACT):
         state = md.read_artifact_npz(STATE_ARTIFACT)
         prev = LiftAccumulator.from_state(state)
         prev_version = int(state["map_version"]) if "map_version" in state else -1
+        final_version = int(state["final_version"]) if "final_version" in state else -1
         try:
             prev.encoder.require_same(ident, what=f"the lifting state of map {md.map_id}")
         except EncoderMismatchError as exc:
             raise FieldMismatchError(f"{exc}. Re-lift with --rebuild to switch encoders.") from None
-        if ids is not None and np.all(prev.ids >= 0):
+        if final and final_version != md.version:
+            # Incremental sums are a live preview: keyframes were lifted against earlier Gaussians, and
+            # Gaussians seeded later never saw them. A finished map gets one pass over every keyframe
+            # with its final Gaussians (eq. f_g over all views), which also makes the field independent
+            # of when the live passes ran.
+            reason = "full lift: the map is final (every keyframe against the final Gaussians)"
+        elif ids is not None and np.all(prev.ids >= 0):
             acc, kept = prev.remap(ids)
             reason = f"incremental: kept the sums of {kept}/{G} Gaussians"
         elif ids is None and np.all(prev.ids < 0) and len(prev) == G and prev_version == md.version:
@@ -248,7 +257,9 @@ def lift_map(
                 progress(n + 1, total, f"keyframe {k}: {st['gaussians']} Gaussians")
         field_ = acc.to_field(cfg.min_weight, md.version)
         if cfg.keep_state:
-            md.write_artifact_npz(STATE_ARTIFACT, **acc.state_arrays(), map_version=np.array(md.version))
+            fv = md.version if (final and full and keyframe_ids is None) else (-1 if full else final_version)
+            md.write_artifact_npz(STATE_ARTIFACT, **acc.state_arrays(), map_version=np.array(md.version),
+                                  final_version=np.array(fv))
         save_field(md, field_)
         report = LiftReport(
             map_id=md.map_id,

@@ -245,7 +245,8 @@ class PlanningNode:
 
     def _next_observation(self, after_step: int | None, after_stamp: int | None) -> tuple[RobotState, RgbdFrame | None] | None:
         """The robot's state after the last command (a higher step count, or a newer stamp after
-        ``step_timeout_s``) and the frame published with it (or the newest one)."""
+        ``step_timeout_s``) and the frame published with it (same stamp; else the newest one, after
+        waiting up to ``frame_wait_s`` for one at least as new as the state)."""
         deadline = time.monotonic() + self.settings.step_timeout_s
         with self._cv:
             while not self._loop_stop.is_set():
@@ -260,6 +261,17 @@ class PlanningNode:
                 self._cv.wait(min(left, 0.2))
             else:
                 return None
+            # The frame and the state travel on two keys, so the state can arrive first: wait (briefly)
+            # for a frame at least as new as the state, else the map would be built from the previous
+            # step's depth and the route would depend on thread timing.
+            frame_deadline = time.monotonic() + self.settings.frame_wait_s
+            while not self._loop_stop.is_set():
+                if self._frames and self._frames[-1].stamp_ns >= s.stamp_ns:
+                    break
+                left = frame_deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cv.wait(left)
             frame = next((f for f in reversed(self._frames) if f.stamp_ns == s.stamp_ns), None)
             if frame is None and self._frames:
                 frame = self._frames[-1]

@@ -9,8 +9,11 @@ its category is sent with the image (the API's optional ``category`` field), and
 camera's HFOV and the robot's start pose.
 
 History of the 1 m bound (2-core VM, loaded by other work): before level goal cameras
-(services/localization/upright.py) four runs gave 0.97, 1.68, 0.30 and 1.06 m (two failures, so the
-test was kept out of the suite); with them 0.31, 0.75, 0.64, 0.36 and 0.46 m (182-222 s at load 2-7).
+(services/localization/upright.py) four runs gave 0.97, 1.68, 0.30 and 1.06 m; with them 0.31, 0.75,
+0.64, 0.36 and 0.46 m here, then 3.21 m on CI and 1.56 m here: the route, the lifted field and the
+scorer depended on timing (a state paired with the previous step's frame, live lifting passes, a
+training time budget). With counted budgets, the planner waiting for the state's frame and a final
+full lift, two runs gave bit-identical maps and fields and 0.21 m both times.
 """
 
 import json
@@ -21,8 +24,10 @@ import pytest
 from services.eval.pipeline import Deployment
 from services.gateway.bench import HomeSpec, prepare_home
 
-# gsm demo --quick's home: seed 7, 2 rooms, 32 m², 300 exploration steps, 160x120 camera, 40 s training
-SPEC = HomeSpec(goals=1)
+# gsm demo --quick's home: seed 7, 2 rooms, 32 m², 300 exploration steps, 160x120 camera; every budget
+# a count (350 training steps, about 40 s here; no wall-clock cap in the live mapper), so that the map
+# and the scorer are the same on a slower or busier machine
+SPEC = HomeSpec(goals=1, train_steps=350, machine_independent=True)
 MAP_ID = "e2e"
 
 

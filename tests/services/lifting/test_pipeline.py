@@ -72,6 +72,30 @@ def test_incremental_after_the_map_grew(tmp_path, oracle, map_kit):
     assert after.weight[len(g):].max() > 0  # the new Gaussians collected from the new keyframe
 
 
+def test_a_finished_map_is_lifted_once_in_full(tmp_path, oracle, map_kit):
+    """Live passes are incremental; once mapping is done, one pass lifts every keyframe against the final
+    Gaussians (the same field as a rebuild, whatever the live passes saw), and only once."""
+    from shared.geometry import intrinsics_from_hfov, look_at
+
+    md, g, _ = map_kit.make_map(tmp_path / "f", n_keyframes=2)
+    lift_map(md, oracle, CFG)  # a live pass on the growing map
+    g2, _ = map_kit.wall_map(ids=True, n_extra=50)
+    g2.ids[len(g):] = 100_000 + np.arange(50)
+    md.save_gaussians(g2)
+    W, H = map_kit.size
+    eye, tgt = map_kit.poses[2]
+    map_kit.add_keyframe(md, g2, 2, look_at(eye, tgt), intrinsics_from_hfov(W, H, 70.0))
+    md.set_status("mapping", "done")
+    rep = lift_map(md, oracle, CFG)
+    assert rep.full_lift and rep.keyframes_lifted == 3 and "final" in rep.reason
+    final = load_field(md)
+    assert lift_map(md, oracle, CFG).keyframes_lifted == 0  # lifted in full once
+    lift_map(md, oracle, CFG, rebuild=True)
+    batch = load_field(md)
+    assert np.allclose(final.weight, batch.weight, atol=1e-5)
+    assert np.allclose(final.coords.astype(np.float32), batch.coords.astype(np.float32), atol=2e-3)
+
+
 def test_map_without_ids_relifts_when_gaussians_change(tmp_path, oracle, map_kit):
     md, g, _ = map_kit.make_map(tmp_path / "c", ids=False)
     lift_map(md, oracle, CFG)

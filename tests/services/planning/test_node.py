@@ -189,3 +189,32 @@ def test_navigate_drives_a_robot_to_the_object_over_the_bus(tmp_path, box_map_fa
     finally:
         robot.shutdown()
         node.close()
+
+
+def test_a_state_that_arrives_before_its_frame_waits_for_it(tmp_path):
+    """Frame and state come on two keys: the loop must pair a state with the frame taken with it, not with
+    the previous step's (that made the explored route, and so the map, depend on thread timing)."""
+    import threading
+
+    from services.planning.node import PlanningNode
+    from services.sim.node import rgbd_message
+    from shared.messages import Pose, RobotState
+    from shared.settings import CommonSettings
+
+    node = PlanningNode(PlanningSettings(maps_dir=str(tmp_path / "maps"), frame_wait_s=5.0), CommonSettings())
+    K = np.array([[10.0, 0, 4], [0, 10.0, 3], [0, 0, 1]])
+
+    def frame(stamp):
+        return rgbd_message(np.zeros((6, 8, 3), np.uint8), np.ones((6, 8), np.float32), K, np.eye(4), stamp, 0,
+                            node.robot_id)
+
+    node._on_frame(frame(100))  # step 0's frame
+    node._on_state(RobotState(stamp_ns=200, robot_id=node.robot_id, world_from_base=Pose.from_matrix(np.eye(4)),
+                              step=1))
+    late = threading.Timer(0.3, node._on_frame, args=(frame(200),))
+    late.start()
+    t0 = time.monotonic()
+    s, f = node._next_observation(0, 100)
+    late.join()
+    assert s.step == 1 and f is not None and f.stamp_ns == 200
+    assert time.monotonic() - t0 < 4.0  # returned when the frame came, not at the deadline
