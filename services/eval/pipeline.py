@@ -34,8 +34,9 @@ def service_env(train_budget_s: float | None = None, keyframe_translation_m: flo
                 machine_independent: bool = False) -> dict[str, str]:
     """Environment of the service processes for a run's budgets: the scorer's per-map fine-tuning (s, or
     ``train_steps`` steps) and the mapping service's keyframe spacing (m, deg); None leaves a service's own
-    default. ``machine_independent``: no wall-clock cap in the live mapper either, so that the map and the
-    scorer do not depend on how fast or busy the machine is (tests; a robot wants the caps)."""
+    default. ``machine_independent``: no wall-clock cap in the live mapper and no frame dropped for a busy
+    mapper either, so that the map and the scorer do not depend on how fast or busy the machine is
+    (tests; a robot wants the caps, and bounded queues)."""
     env = {}
     if train_budget_s is not None:
         env["GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S"] = str(train_budget_s)
@@ -46,7 +47,11 @@ def service_env(train_budget_s: float | None = None, keyframe_translation_m: flo
     if keyframe_rotation_deg is not None:
         env["GSM_MAPPING_KEYFRAMES__MIN_ROTATION_DEG"] = str(keyframe_rotation_deg)
     if machine_independent:
-        env["GSM_MAPPING_OPTIM__LIVE_BACKLOG_KEYFRAMES"] = str(10**9)  # the wall cap never applies
+        # fusion may lag the stream (a cold numba cache compiles for seconds): no wall-clock cap on its
+        # steps and no frame dropped for a full queue, so that it catches up with the same map
+        env["GSM_MAPPING_OPTIM__LIVE_BACKLOG_KEYFRAMES"] = str(10**9)
+        env["GSM_MAPPING_FUSION_QUEUE_SIZE"] = str(10**6)
+        env["GSM_MAPPING_QUEUE_SIZE"] = str(10**6)
     return env
 
 

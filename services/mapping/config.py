@@ -51,6 +51,11 @@ class KeyframeConfig(_Section):
     min_overlap: float = Field(0.8, ge=0, le=1, description="keyframe when less of the frame reprojects "
                                                           "into the last keyframe than this")
     max_gap_frames: int = Field(30, ge=1, description="keyframe at least every this many accepted frames")
+    static_translation_m: float = Field(0.002, ge=0, description="a frame this close to the last accepted one ...")
+    static_rotation_deg: float = Field(0.2, ge=0, description="... and turned less than this is a static view: "
+                                                              "skipped, not counted (a robot at rest streams the "
+                                                              "same view; counting it would make keyframes and "
+                                                              "submaps depend on how long it rested)")
 
 
 class SubmapConfig(_Section):

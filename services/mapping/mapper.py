@@ -178,6 +178,8 @@ class Mapper:
         self.frames_in = 0
         self.frames_accepted = 0
         self.last_stamp_ns: int | None = None
+        self.last_accepted_pose: np.ndarray | None = None  # world_from_camera of the last accepted frame
+        self.static_frames = 0  # frames skipped as static views
         self.size: tuple[int, int] | None = None
         self.last_kf: dict | None = None  # {"pose", "depth", "K", "frame", "id"}
         self.num_keyframes = 0
@@ -225,6 +227,7 @@ class Mapper:
         return {
             "frames_in": self.frames_in,
             "frames_accepted": self.frames_accepted,
+            "static_frames": self.static_frames,
             "rejected": self.rejections.as_dict(),
             "keyframes": self.num_keyframes,
             "submaps": self.closed_submaps + (1 if self.submap is not None else 0),
@@ -262,8 +265,12 @@ class Mapper:
         except FrameRejected as e:
             self.rejections.add(e)
             return FrameResult(False, reason=str(e)), None
+        if not force_keyframe and self._is_static(f):
+            self.static_frames += 1
+            return FrameResult(False, reason="static view: the camera has not moved since the last accepted frame"), None
         self.frames_accepted += 1
         self.last_stamp_ns = f.stamp_ns
+        self.last_accepted_pose = f.world_from_camera
         self.size = (f.width, f.height)
         if not (force_keyframe or self._is_keyframe(f)):
             return FrameResult(True), None
@@ -318,6 +325,15 @@ class Mapper:
         res = self._add_keyframe(f, kf_id, frame_index if frame_index is not None else self.frames_accepted)
         self.t_fusion += time.perf_counter() - t0
         return res
+
+    def _is_static(self, f: MapFrame) -> bool:
+        """Whether ``f`` sees what the last accepted frame saw (same pose within the static tolerances)."""
+        last = self.last_accepted_pose
+        if last is None:
+            return False
+        k = self.cfg.keyframes
+        dt = float(np.linalg.norm(f.world_from_camera[:3, 3] - last[:3, 3]))
+        return dt < k.static_translation_m and rotation_angle_deg(last[:3, :3], f.world_from_camera[:3, :3]) < k.static_rotation_deg
 
     def _is_keyframe(self, f: MapFrame) -> bool:
         k = self.cfg.keyframes

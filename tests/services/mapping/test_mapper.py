@@ -137,3 +137,21 @@ def test_own_pixels_at_a_lower_render_resolution(small_frames, fast_cfg):
     assert own_full.shape == own_half.shape == f.depth.shape
     assert (own_full == own_half).mean() > 0.9
     assert own_full.any() and own_half.any()  # frame 9 sees beyond the closed submaps
+
+
+def test_a_robot_at_rest_adds_no_keyframes(small_frames, fast_cfg):
+    """Frames of an unchanged pose are skipped, not counted: else keyframes (every max_gap_frames) and
+    submaps (every max_frames) would depend on how long the robot stood still."""
+    from services.mapping.frames import MapFrame
+
+    m = Mapper(fast_cfg)
+    f0 = small_frames[0]
+    assert m.add_frame(f0).keyframe
+    for i in range(1, 2 * fast_cfg.keyframes.max_gap_frames):
+        r = m.add_frame(MapFrame(f0.rgb, f0.depth, f0.K, f0.world_from_camera, f0.stamp_ns + i, f0.seq + i))
+        assert not r.accepted and "static" in r.reason
+    st = m.stats()
+    assert st["keyframes"] == 1 and st["frames_accepted"] == 1 and st["static_frames"] == 2 * fast_cfg.keyframes.max_gap_frames - 1
+    later = small_frames[1]
+    moved = MapFrame(later.rgb, later.depth, later.K, later.world_from_camera, f0.stamp_ns + 10_000, later.seq)
+    assert m.add_frame(moved).accepted
