@@ -180,5 +180,8 @@ class MappingConfig(BaseSettings):
     queue_size: int = Field(16, ge=1, description="node: incoming frames buffered (oldest dropped and counted)")
     fusion_queue_size: int = Field(32, ge=1, description="node: keyframes waiting for fusion; when full, new "
                                                          "frames are dropped and counted")
+    finalize_drain_s: float = Field(60.0, gt=0, description="node: finalize freezes the map once the frames "
+                                                           "received before the request are handled, or after "
+                                                           "this many seconds")
     snapshot_every_keyframes: int = Field(10, ge=1, description="node: persist a snapshot this often")
     progress_every_frames: int = Field(10, ge=1, description="node: publish progress this often")

@@ -8,7 +8,8 @@
 * answers ``map.info`` (MapInfo), ``maps.list`` (MapList), ``map.render`` (RenderReply: colour,
   depth, alpha at a pose), ``map.gaussians`` (GaussianSet, optionally a box / a cap) and
   ``map.finalize`` (the robot is done exploring: close the last submap, snapshot with mapping status
-  ``done``; the map is frozen from then on, later frames are counted, not fused);
+  ``done``; the map freezes once the frames received before the request are handled, later frames
+  are counted, not fused);
 * the map lives in ``<maps_dir>/<GSM_MAP_ID>``; on start it restarts from the last snapshot (and
   fuses keyframes stored after it); on SIGTERM it drains briefly, then snapshots.
 """
@@ -16,6 +17,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
@@ -62,6 +64,11 @@ class MappingNode:
         self.live: LiveMapper | None = None
         self._pub_updated = None
         self._pub_progress = None
+        # finalize keeps the frames received before the request (they may still wait in the
+        # subscription's queue while fusion is busy): the map freezes once that many were handled
+        self._fin_lock = threading.Lock()
+        self._frames_handled = 0
+        self._finalize_at: int | None = None
 
     # ---- wiring -------------------------------------------------------------------------------
     def start(self) -> "MappingNode":
@@ -92,12 +99,19 @@ class MappingNode:
 
     # ---- handlers -----------------------------------------------------------------------------
     def _on_frame(self, msg: RgbdFrame) -> None:
-        f = MapFrame(msg.rgb, msg.depth_m(), msg.intrinsics.K_matrix(), msg.world_from_camera.matrix(),
-                     msg.stamp_ns, msg.seq)
-        res = self.live.submit(f)
-        self.service.counters.inc("frames.accepted" if res.accepted else "frames.not_fused")
-        if not res.accepted:
-            log.debug("frame not fused", extra={"reason": res.reason, "seq": msg.seq})
+        try:
+            f = MapFrame(msg.rgb, msg.depth_m(), msg.intrinsics.K_matrix(), msg.world_from_camera.matrix(),
+                         msg.stamp_ns, msg.seq)
+            res = self.live.submit(f)
+            self.service.counters.inc("frames.accepted" if res.accepted else "frames.not_fused")
+            if not res.accepted:
+                log.debug("frame not fused", extra={"reason": res.reason, "seq": msg.seq})
+        finally:
+            with self._fin_lock:
+                self._frames_handled += 1
+                due = self._finalize_at is not None and self._frames_handled >= self._finalize_at
+            if due:
+                self.live.finalize(wait=False)
 
     def _on_event(self, ev: LiveEvent) -> None:
         if self._pub_updated is None or self._pub_progress is None:
@@ -151,11 +165,24 @@ class MappingNode:
 
     def _on_finalize(self, req: MapRequest, ctx: QueryContext) -> MapInfo:
         self._check_map(req.map_id)
-        if len(self.live.view) == 0 and not self.live.stats()["fusion_queue"]:
-            raise ServiceError(ErrorCode.not_ready, f"map {self.map_id!r} has no keyframes to finalize")
-        # Answer at once: the map is frozen now, the final merge runs in the background and map info
-        # says mapping "ready" when it is on disk (then lifting and training follow).
-        self.live.finalize(wait=False)
+        # Answer at once: the map freezes once the frames received before this request are handled
+        # (at most finalize_drain_s later), the final merge runs in the background and map info says
+        # mapping "ready" when it is on disk (then lifting and training follow).
+        c = self.service.counters
+        with self._fin_lock:
+            at = self._finalize_at
+            if at is None:
+                at = c.get("sub.rgbd.received") - c.get("sub.rgbd.dropped") - c.get("sub.rgbd.malformed")
+            due = self._frames_handled >= at
+            if due and len(self.live.view) == 0 and not self.live.stats()["fusion_queue"]:
+                raise ServiceError(ErrorCode.not_ready, f"map {self.map_id!r} has no keyframes to finalize")
+            self._finalize_at = at
+        if due:
+            self.live.finalize(wait=False)
+        else:  # a malformed sample still queued never reaches the handler: freeze by this time anyway
+            t = threading.Timer(self.cfg.finalize_drain_s, self.live.finalize, kwargs={"wait": False})
+            t.daemon = True
+            t.start()
         return self.info()
 
     def _on_list(self, req: Empty, ctx: QueryContext) -> MapList:

@@ -222,3 +222,43 @@ def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, po
         finally:
             live.stop()
         assert MapDir.open(tmp_path / "maps" / "home").version == version
+
+
+def test_finalize_keeps_the_frames_received_before_it(tmp_path, small_frames, port):
+    """Frames still waiting in the subscription's queue when finalize arrives are fused (a busy mapper,
+    e.g. compiling its kernels on a fresh machine, had lost the end of the exploration)."""
+    from services.mapping.mapper import Mapper
+    from services.mapping.node import MappingNode
+    from shared import keys
+    from shared.messages import MapInfo, MapRequest, MapStage, RgbdFrame
+    from shared.runtime import Service
+    from shared.settings import CommonSettings
+
+    frames = small_frames[:6]
+    offline = Mapper(_cfg(tmp_path))
+    expected = sum(offline.select(f)[1] is not None for f in frames)
+    ep = f"tcp/127.0.0.1:{port}"
+    node = MappingNode(_cfg(tmp_path), CommonSettings(zenoh_listen=[ep], map_id="home")).start()
+    real_submit = node.live.submit
+
+    def slow_submit(f):  # the handler lags the stream: frames queue up behind it
+        time.sleep(0.3)
+        return real_submit(f)
+
+    node.live.submit = slow_submit
+    try:
+        with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
+            assert _wait(lambda: cli.alive("mapping"), 10)
+            pub = cli.publisher(keys.key("robot.rgbd", robot_id="robot0"), RgbdFrame)
+            time.sleep(0.3)
+            for f in frames:
+                pub.put(_msg(f))
+            assert _wait(lambda: node.service.counters.get("sub.rgbd.received") == len(frames), 10)
+            assert node.service.counters.get("frames.accepted") < len(frames)  # still queued
+            cli.query(keys.key("map.finalize", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
+            assert _wait(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
+                                           timeout=10).status.mapping == MapStage.ready, 120)
+            assert node.service.counters.get("frames.not_fused") == 0
+            assert node.live.stats()["keyframes"] == expected
+    finally:
+        node.service.shutdown()
