@@ -10,10 +10,12 @@ camera's HFOV and the robot's start pose.
 
 History of the 1 m bound (2-core VM, loaded by other work): before level goal cameras
 (services/localization/upright.py) four runs gave 0.97, 1.68, 0.30 and 1.06 m; with them 0.31, 0.75,
-0.64, 0.36 and 0.46 m here, then 3.21 m on CI and 1.56 m here: the route, the lifted field and the
-scorer depended on timing (a state paired with the previous step's frame, live lifting passes, a
-training time budget). With counted budgets, the planner waiting for the state's frame and a final
-full lift, two runs gave bit-identical maps and fields and 0.21 m both times.
+0.64, 0.36 and 0.46 m here, then 3.21 m on CI and 1.56 m here: the route, the map, the lifted field
+and the scorer depended on timing (a state paired with the previous step's frame, frames lost while a
+cold mapper lagged, resting frames counted, live lifting passes, a training time budget). With counted
+budgets, the planner waiting for the state's frame, finalize keeping the queued frames, static frames
+skipped and a final full lift, two runs from fresh checkouts (cold numba cache) gave the same 110
+keyframes and 43,517 Gaussians and 0.20 m both times.
 """
 
 import json
