@@ -24,6 +24,9 @@ class LiftingSettings(BaseSettings):
     min_weight: float = Field(
         0.05, ge=0.0, description="Gaussians with less summed alpha*T weight are flagged invalid"
     )
+    feature_cache_mb: float = Field(512.0, ge=0, description="node: keep the keyframes' encoder features (fp16) of "
+                                                            "maps being mapped, up to this many MB, so that the final "
+                                                            "full lift does not encode them again (0: off)")
     keep_state: bool = Field(True, description="store the running sums (float32) for incremental lifting")
     numba_threads: int | None = Field(None, ge=1, description="numba threads of the renderer (default: numba's)")
     torch_threads: int = Field(1, ge=1, description="torch threads while lifting (numba renders beside it)")

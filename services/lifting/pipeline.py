@@ -14,6 +14,7 @@ later collect only from the keyframes lifted after them. ``rebuild`` gives the e
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -114,7 +115,55 @@ def _open(mapdir):
     return mapdir if isinstance(mapdir, MapDir) else MapDir.open(mapdir)
 
 
-def _dense(encoder: ImageEncoder, md, info) -> DenseFeatures:
+class FeatureCache:
+    """Encoder features of keyframes (fp16), by map directory and keyframe, within a byte budget:
+    a map is lifted incrementally while it grows and once more in full when it is final, and the
+    keyframes' features do not change in between."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self.nbytes = 0
+        self._maps: dict[str, dict[tuple, DenseFeatures]] = {}
+        self._guard = threading.Lock()
+
+    def get(self, map_key: str, kf_key: tuple, encoder_id: str) -> DenseFeatures | None:
+        d = self._maps.get(map_key, {}).get((kf_key, encoder_id))
+        if d is None:
+            return None
+        return DenseFeatures(d.features.astype(np.float32), d.xs, d.ys, d.image_hw)
+
+    def put(self, map_key: str, kf_key: tuple, encoder_id: str, d: DenseFeatures) -> None:
+        f16 = d.features.astype(np.float16)
+        with self._guard:
+            if self.nbytes + f16.nbytes > self.max_bytes:
+                return
+            self._maps.setdefault(map_key, {})[(kf_key, encoder_id)] = DenseFeatures(f16, d.xs, d.ys, d.image_hw)
+            self.nbytes += f16.nbytes
+
+    def drop(self, map_key: str) -> None:
+        with self._guard:
+            for d in self._maps.pop(map_key, {}).values():
+                self.nbytes -= d.features.nbytes
+
+
+def _dense(encoder: ImageEncoder, md, info, cache: FeatureCache | None = None) -> DenseFeatures:
+    """The encoder's features of keyframe ``info`` (from ``cache`` when it holds them)."""
+    # a keyframe is its id and stamp (a map re-created under the same path has new stamps)
+    key, kf_key, enc_id = str(md.path), (info.id, info.stamp_ns), encoder.identity.describe()
+    if cache is not None:
+        hit = cache.get(key, kf_key, enc_id)
+        if hit is not None:
+            return hit
+    d = _encode(encoder, md, info)
+    if cache is not None:
+        cache.put(key, kf_key, enc_id, d)
+        # the cache holds fp16: a keyframe gives the same numbers whether or not it was cached, so the
+        # field does not depend on which keyframes the live passes happened to see
+        d = DenseFeatures(d.features.astype(np.float16).astype(np.float32), d.xs, d.ys, d.image_hw)
+    return d
+
+
+def _encode(encoder: ImageEncoder, md, info) -> DenseFeatures:
     kf = info.load()
     semantic = keyframe_semantic(md, info) if getattr(encoder, "needs_semantic", False) else None
     if getattr(encoder, "needs_semantic", False) and semantic is None:
@@ -134,12 +183,15 @@ def lift_map(
     rebuild: bool = False,
     progress: ProgressFn | None = None,
     keyframe_ids: Iterable[int] | None = None,
+    feature_cache: FeatureCache | None = None,
 ) -> LiftReport:
     """Lift (incrementally) the map at ``mapdir`` with ``encoder``; writes the field and the state.
 
     ``contributions_fn(gmap, world_from_camera, K, width, height)`` returns an object with
     ``pixel_index``, ``gaussian_id``, ``weight`` (default: :func:`shared.render.contributions`).
-    ``keyframe_ids`` restricts the keyframes considered (default: all of the map)."""
+    ``keyframe_ids`` restricts the keyframes considered (default: all of the map). ``feature_cache``
+    keeps the keyframes' encoder features between calls (the final full lift of a map then encodes
+    nothing again; the cache forgets the map after that lift)."""
     cfg = settings or LiftingSettings()
     t_start = time.perf_counter()
     md = _open(mapdir)
@@ -221,7 +273,7 @@ def lift_map(
             per = max(1, cfg.pca_samples // len(fit_ids))
             for k in fit_ids:
                 t0 = time.perf_counter()
-                d = _dense(encoder, md, md.keyframe_info(k))
+                d = _dense(encoder, md, md.keyframe_info(k), feature_cache)
                 t_enc += time.perf_counter() - t0
                 buffered[k] = d
                 flat = d.flat()
@@ -238,7 +290,7 @@ def lift_map(
                 dense = buffered.pop(k)
             else:
                 t0 = time.perf_counter()
-                dense = _dense(encoder, md, info)
+                dense = _dense(encoder, md, info, feature_cache)
                 t_enc += time.perf_counter() - t0
             w, h = render_size(info.width, info.height, cfg.render_long_side)
             K = scaled_K(info.K, info.width, info.height, w, h)
@@ -288,4 +340,6 @@ def lift_map(
     except BaseException as exc:
         md.set_status("lifting", "failed", reason=f"{type(exc).__name__}: {exc}")
         raise
+    if feature_cache is not None and final:
+        feature_cache.drop(str(md.path))  # a final map is lifted in full once; later passes add nothing
     return report

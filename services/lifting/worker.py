@@ -21,7 +21,7 @@ import numpy as np
 from services.lifting.config import LiftingSettings
 from services.lifting.errors import FieldNotFoundError, LiftInputError
 from services.lifting.field import FIELD_ARTIFACT, FeatureField, load_field, score_gaussians
-from services.lifting.pipeline import LiftReport, lift_map
+from services.lifting.pipeline import FeatureCache, LiftReport, lift_map
 from shared.encoders import EncoderSettings, ImageEncoder, load_encoder
 
 log = logging.getLogger("gsm.lifting")
@@ -47,6 +47,8 @@ class LiftingWorker:
         self._fields: dict[str, tuple[float, FeatureField]] = {}
         self.lifts = 0
         self.last_reports: dict[str, LiftReport] = {}
+        mb = self.settings.feature_cache_mb
+        self.feature_cache = FeatureCache(int(mb * 1e6)) if mb > 0 else None
 
     @property
     def encoder(self) -> ImageEncoder:
@@ -110,7 +112,7 @@ class LiftingWorker:
                 self.progress(map_id, 0.99 * (done / total) if total else 0.99, msg)
 
         report = lift_map(self.map_path(map_id), self.encoder, self.settings,
-                          contributions_fn=self.contributions_fn, progress=prog)
+                          contributions_fn=self.contributions_fn, progress=prog, feature_cache=self.feature_cache)
         self.lifts += 1
         self.last_reports[map_id] = report
         if self.progress:

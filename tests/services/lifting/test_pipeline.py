@@ -96,6 +96,33 @@ def test_a_finished_map_is_lifted_once_in_full(tmp_path, oracle, map_kit):
     assert np.allclose(final.coords.astype(np.float32), batch.coords.astype(np.float32), atol=2e-3)
 
 
+def test_the_final_lift_takes_the_features_of_the_live_passes_from_the_cache(tmp_path, oracle, map_kit, monkeypatch):
+    from services.lifting.pipeline import FeatureCache
+
+    md, g, _ = map_kit.make_map(tmp_path / "g", n_keyframes=3)
+    calls = []
+    real = oracle.dense_features
+
+    def counted(rgb, **kw):  # the real encoder, counted
+        calls.append(1)
+        return real(rgb, **kw)
+
+    monkeypatch.setattr(oracle, "dense_features", counted)
+    cache = FeatureCache(10**8)
+    lift_map(md, oracle, CFG, feature_cache=cache, keyframe_ids=[0, 1])
+    lift_map(md, oracle, CFG, feature_cache=cache)
+    assert len(calls) == 3 and cache.nbytes > 0
+    md.set_status("mapping", "done")
+    rep = lift_map(md, oracle, CFG, feature_cache=cache)
+    assert rep.full_lift and rep.keyframes_lifted == 3 and len(calls) == 3  # nothing encoded again
+    assert cache.nbytes == 0  # a final map's features are forgotten
+    cached = load_field(md)
+    lift_map(md, oracle, CFG, rebuild=True)
+    fresh = load_field(md)
+    assert np.allclose(cached.weight, fresh.weight, atol=1e-5)
+    assert np.allclose(cached.coords.astype(np.float32), fresh.coords.astype(np.float32), atol=5e-3)
+
+
 def test_map_without_ids_relifts_when_gaussians_change(tmp_path, oracle, map_kit):
     md, g, _ = map_kit.make_map(tmp_path / "c", ids=False)
     lift_map(md, oracle, CFG)
