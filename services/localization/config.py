@@ -51,8 +51,14 @@ class GlobalScoringConfig(_Section):
                                                       "the mass the restart feeds, so gaps do not fill)")
     diffused_threshold: float = Field(0.35, gt=0, lt=1, description="diffused mass that selects a Gaussian")
     support_hops: int = Field(6, ge=0, description="diffusion runs on Gaussians within this many graph hops of a seed")
-    link_factor: float = Field(3.0, gt=0, description="selected neighbours closer than factor x median "
-                                                      "nearest-neighbour distance are one region")
+    link_factor: float = Field(8.0, gt=0, description="selected neighbours (kNN graph edges) closer than factor x "
+                                                      "median nearest-neighbour distance are one region. 8 (~10 cm "
+                                                      "on the bench maps) instead of 3: at 3 (3.8 cm) a couch's "
+                                                      "~2000 selected Gaussians fell apart into many regions, three "
+                                                      "of them among the 16 candidates, splitting its attention. Region-level "
+                                                      "correct on bench homes 3 / 0 with region_semantic_power 1: "
+                                                      "0.67 / 1.00 at 8, 0.33 / 0.83 at 12 (joins neighbouring "
+                                                      "objects); at 3 with power 0 (before) 0.42 / 0.92")
     min_region_gaussians: int = Field(20, ge=1)
     max_regions: int = Field(16, ge=0, description="keep the best regions (0: all). With a weak lifted field a small "
                                                    "goal object ranks low by mass (a potted plant: 12th of 15 regions "
@@ -82,10 +88,16 @@ class RayConfig(_Section):
                                                                "hypothesis each; the one with most inliers that sees "
                                                                "the winning region wins")
     pnp_min_inliers: int = Field(8, ge=4)
+    pnp_ransac_solver: Literal["epnp", "ap3p"] = Field("epnp", description="minimal solver inside the PnP-RANSAC "
+                                                                         "(OpenCV): EPnP on 5 correspondences or "
+                                                                         "AP3P on 4")
+    pnp_ransac_iterations: int = Field(1000, ge=10, description="RANSAC iterations per threshold hypothesis")
     pnp_upright: bool = Field(True, description="also solve each PnP hypothesis with zero roll (image goals are level "
                                                 "photos) and keep the level pose by the two rules below "
                                                 "(services.localization.upright). Bench home 0 (category given): "
-                                                "0.31 m -> 0.25 m median, +0.34 CPU s per goal; 7-Scenes (handheld, "
+                                                "0.31 m -> 0.25 m median, +0.34 CPU s per goal with a finite-difference "
+                                                "Jacobian; the analytic one took the solver from 7.6 s to 1.8 s of "
+                                                "process time for 12 goals (cProfile, home 0); 7-Scenes (handheld, "
                                                 "rolls) kept 0.017 m")
     upright_min_support: float = Field(0.8, gt=0, description="the level pose wins if it keeps this share of the free "
                                                               "pose's inliers ...")
@@ -100,6 +112,16 @@ class RayConfig(_Section):
                                                                       "patches")
     pnp_top_m: int = Field(4, ge=1, description="attended rays averaged into each patch's 3-D point")
     sparse_rays_per_region: int = Field(1024, ge=16, description="rays per candidate region in the selection pass")
+    cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and encoded keys per map "
+                                                      "version and category (they do not depend on the goal image; "
+                                                      "~13 MB each at 16 x 1024 rays): the same result, ~20 % less "
+                                                      "CPU per goal")
+    region_semantic_power: float = Field(1.0, ge=0, description="the winning region has the best sparse-ray share x "
+                                                                "(its mean semantic score / the best candidate's) ^ "
+                                                                "power (pose.semantic_weighted); 0 = the share alone "
+                                                                "(the paper). Region-level correct on bench homes 3 / 0 "
+                                                                "(link_factor 8): 0.42 / 1.00 at 0, 0.67 / 1.00 at 0.5, "
+                                                                "1, 2 and 3")
     region_centre_sigma: float | None = Field(0.25, gt=0, description="region selection weighs each patch's attention "
                                                                       "by exp(-|bearing|^2 / 2 sigma^2): image goals "
                                                                       "are taken of their object, which sits near the "
@@ -175,6 +197,10 @@ class OpenCategoryConfig(_Section):
     prior_power: float = Field(0.5, ge=0, description="candidate score = share x prior^power (0: the classifier is "
                                                       "ignored, which lost a third of the goals on the bench homes; "
                                                       "0.5 tempers a poorly calibrated classifier and measured as 1)")
+    semantic_power: float = Field(0.0, ge=0, description="a semantic candidate's score is also multiplied by (its "
+                                                         "mean semantic score / the best of its category's "
+                                                         "candidates) ^ power (localizer.relative_semantic; the "
+                                                         "open-category form of RayConfig.region_semantic_power)")
     peaks: int = Field(4, ge=0, description="class-agnostic candidates around the goal image's attention peaks over "
                                             "the whole map (0: none; they took the evaluation maps from 0.2 to 0.5)")
     peak_rays: int = Field(8192, ge=64, description="rays of the whole-map pass that finds the peaks (see "
@@ -291,6 +317,12 @@ class GaussNavConfig(_Section):
     ransac_px: float = Field(4.0, gt=0)
     pnp: bool = Field(True, description="pose of the goal camera by PnP on the best view's matches (its depth)")
     long_side: int = Field(320, ge=32)
+    region_link_factor: float | None = Field(3.0, gt=0, description="the peer's candidate instances: global scoring "
+                                                                     "with this GlobalScoringConfig.link_factor "
+                                                                     "(None: the scorer's). 3 = the peer as measured "
+                                                                     "before the scorer's regions went to 8: with 8 "
+                                                                     "its correct instance fell 0.67 -> 0.42 on bench "
+                                                                     "home 0 (fewer, larger candidates)")
 
 
 class LocalizerConfig(_Section):

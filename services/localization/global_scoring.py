@@ -237,14 +237,15 @@ def region_from_ids(rid: int, ids: np.ndarray, centres: np.ndarray, scores: np.n
 
 
 def connected_regions(graph: KnnGraph, selected: np.ndarray, scores: np.ndarray, cfg: GlobalScoringConfig) -> list[Region]:
-    """Connected components of the selected Gaussians (edges shorter than ``graph.link_length``),
-    at least ``cfg.min_region_gaussians`` each, sorted by summed (or mean) score, at most
-    ``cfg.max_regions``."""
+    """Connected components of the selected Gaussians (graph edges shorter than ``cfg.link_factor`` x
+    the graph's median nearest-neighbour distance; the factor is read from ``cfg``, not from the
+    graph, so that a changed factor takes effect on a cached graph), at least
+    ``cfg.min_region_gaussians`` each, sorted by summed (or mean) score, at most ``cfg.max_regions``."""
     sel = np.flatnonzero(np.asarray(selected, dtype=bool))
     if sel.size == 0:
         return []
     D = graph.distances[sel][:, sel].tocsr()
-    D.data = (D.data <= graph.link_length).astype(np.float64)
+    D.data = (D.data <= cfg.link_factor * graph.median_edge).astype(np.float64)
     D.eliminate_zeros()
     ncomp, labels = connected_components(D, directed=False)
     regions = []

@@ -8,7 +8,8 @@
                    (threshold, diffusion, connected components: candidate regions) -> sparse rays of every
                    region scored *together* by the trained ray/image network (one softmax over all rays, so
                    the regions compete for each patch's attention); region score = sum of its rays' scores;
-                   best region wins -> dense rays in and around it -> the pose: with
+                   best region wins (share x relative mean semantic score ^ ``RayConfig.region_semantic_power``)
+                   -> dense rays in and around it -> the pose: with
                    ``RayConfig.pose_solver="pnp"`` (default, beyond the paper) PnP-RANSAC on each patch's
                    pixel vs the point its most attended rays start from; with ``"rays"`` (6DGS) the robust
                    line intersection of the top-k rays (camera centre), one round of rays re-cast at that
@@ -269,6 +270,21 @@ def global_regions(ctx, encoder, category: str, cfg, timer: "Timer | None" = Non
     return out
 
 
+def relative_semantic(cands, power: float) -> np.ndarray:
+    """Per open-category candidate: a semantic region's mean score relative to the best mean among its
+    category's candidates, ``^ power`` (the cosine scales of different queries differ, so the means are
+    compared within a category only); 1 for a peak region."""
+    out = np.ones(len(cands))
+    best: dict[str, float] = {}
+    for c in cands:
+        if c.kind == "semantic":
+            best[c.category] = max(best.get(c.category, 1e-6), float(c.region.mean_score))
+    for i, c in enumerate(cands):
+        if c.kind == "semantic":
+            out[i] = (max(float(c.region.mean_score), 1e-6) / best[c.category]) ** float(power)
+    return out
+
+
 def candidate_list(regions, geo: dict[int, float] | None = None) -> list[CandidateScore]:
     return [CandidateScore(r.id, r.centroid, r.extent, r.size, r.mean_score,
                            None if geo is None else geo.get(r.id)) for r in regions]
@@ -400,7 +416,8 @@ class GauScoreMapLocalizer(Localizer):
                                                  threshold_cells=rc.pnp_threshold_cells, min_inliers=rc.pnp_min_inliers,
                                                  top_m=rc.pnp_top_m, seed=self.settings.localizer.seed,
                                                  min_conf_quantile=rc.pnp_min_conf_quantile,
-                                                 must_see=must_see, image_size=image_size, upright=self._upright_rule())
+                                                 must_see=must_see, image_size=image_size, upright=self._upright_rule(),
+                                                 iterations=rc.pnp_ransac_iterations, solver=rc.pnp_ransac_solver)
                     return T, sr, {"pose_solver": "pnp", "pnp_inliers": info["inliers"],
                                    "pnp_threshold_cells": info["threshold_cells"]}
                 except DegenerateRaysError as exc:
@@ -526,8 +543,11 @@ class GauScoreMapLocalizer(Localizer):
                 winner = region_by_oracle(regions, self.ctx.means, oracle_position)
                 pool = self._dense_pool(winner)
             else:
-                winner, geo, share = self._select(timer, net, q, patches, regions, src, rng, compute)
-                pool = self._dense_pool(winner)
+                ck = f"{cat}:{self.settings.global_scoring.model_dump_json()}"
+                winner, geo, share = self._select(timer, net, q, patches, regions, src, rng, compute, cache_key=ck)
+                # the pool depends on the map and the region only: kept per map version like the regions
+                pool = self.ctx.cached(f"pool:{ck}:{winner.id}:{self.settings.rays.dense_margin}",
+                                       lambda: self._dense_pool(winner))
         T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute,
                                         None if winner is None else winner.centroid, (W, H))
         details.update(pinfo)
@@ -622,21 +642,39 @@ class GauScoreMapLocalizer(Localizer):
         ``peak_radius_m``."""
         from services.localization.global_scoring import region_from_ids
         from services.localization.open_category import OpenCandidate, attention_peaks, ball_region_ids
-        from services.localization.pose import score_rays
+        import json
+
+        from services.localization.pose import encode_keys, score_rays
         from services.localization.rays import sample_rays
 
         oc = self.settings.open_category
         P = self.ctx.means
+        gf = self.ctx.trained.gaussian_features
         with timer.stage("peak_rays"):
-            pool = np.flatnonzero(src.valid & (P[:, 2] > oc.peak_min_z_m))
-            if pool.size == 0:
+            def sample():
+                # the whole-map rays and their keys depend on the map and the generator's state only:
+                # kept per map version like the selection pass's (RayConfig.cache_sparse_keys)
+                pool = np.flatnonzero(src.valid & (P[:, 2] > oc.peak_min_z_m))
+                if pool.size == 0:
+                    return None
+                ids = rng.choice(pool, size=min(oc.peak_rays, pool.size), replace=False)
+                rays = sample_rays(src, ids, 1, rng, max_offset=self.settings.rays.max_offset)
+                return rays, (encode_keys(net, rays, gf) if len(rays) else None), rng.bit_generator.state
+
+            if self.settings.rays.cache_sparse_keys:
+                got = self.ctx.cached(f"peaks:{self.method != 'no_finetune'}:{oc.peak_rays}:{oc.peak_min_z_m}:"
+                                      f"{self.settings.rays.max_offset}:"
+                                      f"{json.dumps(rng.bit_generator.state, sort_keys=True)}", sample)
+            else:
+                got = sample()
+            if got is None:
                 return []
-            ids = rng.choice(pool, size=min(oc.peak_rays, pool.size), replace=False)
-            rays = sample_rays(src, ids, 1, rng, max_offset=self.settings.rays.max_offset)
+            rays, keys, state = got
+            rng.bit_generator.state = state
             if len(rays) == 0:
                 return []
-            sr = score_rays(net, q, rays, self.ctx.trained.gaussian_features, keep_attention=w is not None)
-            s = sr.scores if w is None else np.asarray(w, np.float64) @ sr.attention
+            sr = score_rays(net, q, rays, gf, keep_attention=w is not None, keys=keys)
+            s = sr.scores if w is None else (np.asarray(w, np.float32) @ sr.attention).astype(np.float64)
             compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
             centres = attention_peaks(P[rays.gaussian_ids], np.clip(s, 0.0, None), oc.peak_cell_m, oc.peaks,
                                       2.0 * oc.peak_radius_m)
@@ -664,6 +702,8 @@ class GauScoreMapLocalizer(Localizer):
         compute["rays_scored"] = compute.get("rays_scored", 0) + n_rays * len(cands)
         priors = np.array([c.prior for c in cands])
         comb = combined_scores(shares, priors, oc.prior_power)
+        if oc.semantic_power > 0:
+            comb = comb * relative_semantic(cands, oc.semantic_power)
         k = min(oc.fine_candidates, len(cands))
         if k >= 2:  # the fine pass: the best k again, with more rays each; it decides among them
             top = np.argsort(-comb, kind="stable")[:k]
@@ -696,20 +736,47 @@ class GauScoreMapLocalizer(Localizer):
         pool = np.flatnonzero(inside)
         return np.union1d(pool, region.gaussian_ids)
 
-    def _select(self, timer: Timer, net, q, patches, regions, src, rng, compute):
+    def _select(self, timer: Timer, net, q, patches, regions, src, rng, compute, cache_key: str | None = None):
         """Sparse rays of every region, scored together (``pose.region_scores``: one softmax over all
-        rays); region score = sum of its rays' scores, shown as each region's share."""
-        from services.localization.pose import centre_weights, region_scores
+        rays); region score = sum of its rays' scores, shown as each region's share; the winner has the
+        best share x relative mean semantic score ^ ``RayConfig.region_semantic_power``
+        (``pose.semantic_weighted``).
+
+        The sparse rays and their encoded keys depend on the map, the regions and the generator's
+        state only (not on the goal image): with ``cache_key`` (the category's global scoring) they
+        are kept per map version (``RayConfig.cache_sparse_keys``), keyed by the generator's state,
+        and the generator is left where sampling them left it, so a cached pass gives the same
+        result as a fresh one."""
+        import json
+
+        from services.localization.pose import (
+            centre_weights, encode_keys, region_ray_sets, score_region_sets, semantic_weighted,
+        )
+        from services.localization.rays import RaySet
 
         rc = self.settings.rays
+        gf = self.ctx.trained.gaussian_features
         with timer.stage("sparse_rays"):
             w = centre_weights(patches.bearings, rc.region_centre_sigma)
-            _, shares = region_scores(net, q, src, [r.gaussian_ids for r in regions], rc.sparse_rays_per_region, rng,
-                                      self.ctx.trained.gaussian_features, rays_per_gaussian=self._infer_rpg(),
-                                      max_offset=rc.max_offset, patch_weights=w)
+
+            def sample():
+                sets = region_ray_sets(src, [r.gaussian_ids for r in regions], rc.sparse_rays_per_region, rng,
+                                       rays_per_gaussian=self._infer_rpg(), max_offset=rc.max_offset)
+                allr = RaySet.concat(sets)
+                return sets, allr, encode_keys(net, allr, gf), rng.bit_generator.state
+
+            if cache_key is not None and rc.cache_sparse_keys:
+                name = (f"sparse:{cache_key}:{self.method != 'no_finetune'}:{rc.sparse_rays_per_region}:"
+                        f"{self._infer_rpg()}:{rc.max_offset}:{json.dumps(rng.bit_generator.state, sort_keys=True)}")
+                sets, allr, keys, state = self.ctx.cached(name, sample)
+                rng.bit_generator.state = state
+            else:
+                sets, allr, keys, _ = sample()
+            _, shares = score_region_sets(net, q, sets, gf, patch_weights=w, rays=allr, keys=keys)
         compute["rays_scored"] = compute.get("rays_scored", 0) + rc.sparse_rays_per_region * len(regions)
         geo = {r.id: float(sh) for r, sh in zip(regions, shares)}
-        best = max(regions, key=lambda r: geo[r.id])
+        comb = semantic_weighted(shares, [r.mean_score for r in regions], rc.region_semantic_power)
+        best = regions[int(np.argmax(comb))]
         return best, geo, geo[best.id]
 
     def _look_from_side(self, target: np.ndarray, rxy: np.ndarray | None) -> np.ndarray:

@@ -225,7 +225,10 @@ class GaussNavLocalizer(Localizer):
         compute: dict[str, float] = {}
         with timer.stage("category"):
             cat, cat_src = goal_category(self.encoder, rgb, category)
-        s, gres = global_regions(self.ctx, self.encoder, cat, self.settings.global_scoring, timer)
+        gs = self.settings.global_scoring
+        if self.cfg.region_link_factor is not None:
+            gs = gs.model_copy(update={"link_factor": float(self.cfg.region_link_factor)})
+        s, gres = global_regions(self.ctx, self.encoder, cat, gs, timer)
         regions = gres.regions
         details: dict[str, Any] = {"category_source": cat_src, "features": self.cfg.features,
                                    "view_source": self.cfg.view_source}

@@ -102,10 +102,10 @@ def patch_points(sr: ScoredRays, top_m: int = 8) -> tuple[np.ndarray, np.ndarray
     the attention mass on them ``[P]`` (how sure the patch is)."""
     if sr.attention is None:
         raise InvalidInputError("patch_points needs the attention matrix (score_rays(keep_attention=True))")
-    A = sr.attention
+    A = np.ascontiguousarray(sr.attention)
     m = int(min(top_m, A.shape[1]))
-    idx = np.argpartition(-A, m - 1, axis=1)[:, :m]  # [P, m]
-    w = np.take_along_axis(A, idx, axis=1)
+    wt, it = torch.topk(torch.from_numpy(A), m, dim=1, sorted=False)  # [P, m] (a partial sort: fast)
+    w, idx = wt.numpy(), it.numpy()
     X = np.einsum("pm,pmc->pc", w, sr.rays.origins[idx].astype(np.float64)) / np.maximum(w.sum(1, keepdims=True), 1e-12)
     return X, w.sum(1)
 
@@ -195,13 +195,19 @@ def target_from_region(means: np.ndarray, weights: np.ndarray | None, region_ids
     return np.average(P, axis=0, weights=w + 1e-12), "region"
 
 
-def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None):
+#: minimal solvers of the PnP-RANSAC (OpenCV flags): EPnP samples 5 correspondences, AP3P 4
+RANSAC_SOLVERS = ("epnp", "ap3p")
+
+
+def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None, solver: str = "epnp"):
     import cv2
 
+    if solver not in RANSAC_SOLVERS:
+        raise InvalidInputError(f"unknown PnP-RANSAC solver {solver!r}; known: {', '.join(RANSAC_SOLVERS)}")
     cv2.setRNGSeed(int(seed))
     ok, rvec, tvec, inl = cv2.solvePnPRansac(X, px, K, None, reprojectionError=float(thr_px),
                                              iterationsCount=int(iterations), confidence=0.999,
-                                             flags=cv2.SOLVEPNP_EPNP)
+                                             flags=cv2.SOLVEPNP_EPNP if solver == "epnp" else cv2.SOLVEPNP_AP3P)
     n_in = 0 if inl is None else int(len(inl))
     if not ok or n_in < min_inliers:
         return None
@@ -233,7 +239,7 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
                        threshold_cells: float | tuple[float, ...] = (1.0, 1.5, 2.5), min_inliers: int = 8,
                        top_m: int = 4, iterations: int = 1000, seed: int = 0, must_see: np.ndarray | None = None,
                        image_size: tuple[int, int] | None = None, min_conf_quantile: float = 0.2,
-                       upright: UprightRule | None = None) -> tuple[np.ndarray, dict]:
+                       upright: UprightRule | None = None, solver: str = "epnp") -> tuple[np.ndarray, dict]:
     """Goal camera (world_from_camera) by PnP-RANSAC on the patch -> attended-origin correspondences.
 
     Each patch's 3-D point is the attention-weighted origin of its ``top_m`` most attended rays
@@ -270,7 +276,7 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     common = min(thrs) * cell_px
     best, why = None, []
     for k, t in enumerate(thrs):
-        h = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k, upright)
+        h = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k, upright, solver)
         if h is None:
             why.append(f"{t:g} cells: < {min_inliers} inliers")
             continue
@@ -309,16 +315,11 @@ def centre_weights(bearings: np.ndarray, sigma: float | None) -> np.ndarray | No
     return np.exp(-0.5 * np.sum(b * b, axis=1) / float(sigma) ** 2)
 
 
-def region_scores(net: RayImageScorer, q: Queries, source, regions: list[np.ndarray], rays_per_region: int,
-                  rng: np.random.Generator, gaussian_features: np.ndarray | None = None, *,
-                  rays_per_gaussian: int = 1, max_offset: float = 0.1,
-                  patch_weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Local scoring for region selection (paper §3.4.1): ``rays_per_region`` rays from each region's
-    Gaussians (``regions``: index arrays into ``source``), all scored *together* (one softmax over every
-    ray, so the regions compete for each patch's attention); a region's score is the sum of its rays'
-    scores, a ray's score the sum of its attention over the patches -- weighted by ``patch_weights[P]``
-    when given (:func:`centre_weights`). Returns (scores[n_regions], shares[n_regions] summing to 1)."""
-    from services.localization.rays import RaySet, sample_rays
+def region_ray_sets(source, regions: list[np.ndarray], rays_per_region: int, rng: np.random.Generator, *,
+                    rays_per_gaussian: int = 1, max_offset: float = 0.1) -> list[RaySet]:
+    """The sparse rays of region selection: ``rays_per_region`` rays from each region's valid Gaussians
+    (``regions``: index arrays into ``source``; a region without any gets an empty set)."""
+    from services.localization.rays import sample_rays
 
     sets = []
     for ids in regions:
@@ -330,14 +331,58 @@ def region_scores(net: RayImageScorer, q: Queries, source, regions: list[np.ndar
         n_g = max(1, rays_per_region // rays_per_gaussian)
         g = rng.choice(ids, size=n_g, replace=ids.size < n_g)
         sets.append(sample_rays(source, g, rays_per_gaussian, rng, max_offset=max_offset))
-    allr = RaySet.concat(sets)
+    return sets
+
+
+def score_region_sets(net: RayImageScorer, q: Queries, sets: list[RaySet], gaussian_features: np.ndarray | None = None,
+                      *, patch_weights: np.ndarray | None = None, rays: RaySet | None = None,
+                      keys: Keys | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Scores and shares of the regions whose rays are ``sets`` (see :func:`region_scores`); ``rays`` /
+    ``keys``: their concatenation and its encoded keys when the caller has them (they depend on the
+    map and the rays only, not on the goal image)."""
+    allr = RaySet.concat(sets) if rays is None else rays
     if len(allr) == 0:
         raise DegenerateRaysError("no region casts rays")
-    sr = score_rays(net, q, allr, gaussian_features, keep_attention=patch_weights is not None)
-    ray_s = sr.scores if patch_weights is None else np.asarray(patch_weights, np.float64) @ sr.attention
-    out, s0 = [], 0
-    for rs in sets:
-        out.append(float(ray_s[s0:s0 + len(rs)].sum()))
-        s0 += len(rs)
-    out = np.asarray(out)
+    sr = score_rays(net, q, allr, gaussian_features, keep_attention=patch_weights is not None, keys=keys)
+    # the weighted sum over patches in the attention's float32 (a float64 copy of [P, R] cost more than the sum)
+    ray_s = sr.scores if patch_weights is None else \
+        (np.asarray(patch_weights, np.float32) @ sr.attention).astype(np.float64)
+    ends = np.cumsum([len(rs) for rs in sets])
+    csum = np.concatenate([[0.0], np.cumsum(ray_s)])
+    out = csum[ends] - csum[np.concatenate([[0], ends[:-1]])]
     return out, out / max(out.sum(), 1e-12)
+
+
+def region_scores(net: RayImageScorer, q: Queries, source, regions: list[np.ndarray], rays_per_region: int,
+                  rng: np.random.Generator, gaussian_features: np.ndarray | None = None, *,
+                  rays_per_gaussian: int = 1, max_offset: float = 0.1,
+                  patch_weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Local scoring for region selection (paper §3.4.1): ``rays_per_region`` rays from each region's
+    Gaussians (``regions``: index arrays into ``source``), all scored *together* (one softmax over every
+    ray, so the regions compete for each patch's attention); a region's score is the sum of its rays'
+    scores, a ray's score the sum of its attention over the patches -- weighted by ``patch_weights[P]``
+    when given (:func:`centre_weights`). Returns (scores[n_regions], shares[n_regions] summing to 1)."""
+    sets = region_ray_sets(source, regions, rays_per_region, rng, rays_per_gaussian=rays_per_gaussian,
+                           max_offset=max_offset)
+    return score_region_sets(net, q, sets, gaussian_features, patch_weights=patch_weights)
+
+
+def semantic_weighted(shares, mean_scores, power: float) -> np.ndarray:
+    """Region selection's combined score: each region's attention ``shares[n]`` times its mean semantic
+    score relative to the best candidate's, ``(mean / max mean) ^ power`` (scores at or below 0 count
+    as a tiny positive number; ``power`` 0 = the shares alone, the paper's rule).
+
+    Both stages of the hierarchy then vote: on a weak feature field the sparse-ray shares of the
+    candidates differ by a few per cent (16 candidates, best ~0.13), and the semantic score separates
+    the goal object's fragments from same-looking surfaces the threshold let through (bench home 3:
+    the couch's regions had the three best means of 16 yet lost to a bed region by 0.133 to 0.115)."""
+    sh = np.asarray(shares, np.float64).reshape(-1)
+    m = np.asarray(mean_scores, np.float64).reshape(-1)
+    if sh.shape != m.shape:
+        raise InvalidInputError(f"{sh.size} shares for {m.size} mean scores")
+    if power < 0 or not np.isfinite(power):
+        raise InvalidInputError(f"power must be finite and >= 0, got {power}")
+    if sh.size == 0 or power == 0:
+        return sh.copy()
+    m = np.maximum(np.where(np.isfinite(m), m, 0.0), 1e-6)
+    return sh * (m / m.max()) ** float(power)

@@ -81,6 +81,10 @@ class RayEncoder(nn.Module):
         self.in_dim = din
 
     def forward(self, origins_n, dirs, colours, feats=None) -> torch.Tensor:
+        return self.l4(self.hidden(origins_n, dirs, colours, feats))
+
+    def hidden(self, origins_n, dirs, colours, feats=None) -> torch.Tensor:
+        """The MLP's last hidden layer (``forward`` = ``l4`` of it)."""
         parts = [positional_encoding(colours * 2.0 - 1.0, self.cfg.colour_freqs)]
         if self.cfg.ray_origin:
             parts.append(positional_encoding(origins_n, self.cfg.origin_freqs))
@@ -93,8 +97,7 @@ class RayEncoder(nn.Module):
         x = torch.cat(parts, dim=-1)
         h = F.relu(self.l1(x))
         h = F.relu(self.l2(h))
-        h = F.relu(self.l3(torch.cat([h, x], dim=-1)))
-        return self.l4(h)
+        return F.relu(self.l3(torch.cat([h, x], dim=-1)))
 
 
 class PatchEncoder(nn.Module):
@@ -167,8 +170,14 @@ class RayImageScorer(nn.Module):
     def encode_rays(self, origins, dirs, colours, feats=None, centre=None, scale=None) -> Keys:
         c = self.scene_centre if centre is None else centre
         s = self.scene_scale if scale is None else scale
-        k = self.key(self.rays((origins - c) / s, dirs, colours, feats if self.cfg.ray_features else None))
-        return Keys(k, feats if self.cfg.ray_features else None)
+        f = feats if self.cfg.ray_features else None
+        if torch.is_grad_enabled():
+            k = self.key(self.rays((origins - c) / s, dirs, colours, f))
+        else:  # inference: the two last linear maps (ray MLP output, key projection) as one
+            h = self.rays.hidden((origins - c) / s, dirs, colours, f)
+            W = self.key.weight @ self.rays.l4.weight
+            k = F.linear(h, W, self.key.weight @ self.rays.l4.bias + self.key.bias)
+        return Keys(k, f)
 
     def encode_image(self, feats, bearings, colours=None) -> Queries:
         """``feats[B, P, feature_dim]`` (from :meth:`project_tokens_np`), ``bearings[B, P, 2]``,
@@ -177,6 +186,15 @@ class RayImageScorer(nn.Module):
 
     def logits(self, q: Queries, k: Keys) -> torch.Tensor:
         """``[B, P, R]`` attention logits."""
+        if not torch.is_grad_enabled():  # inference: scale the small query side, accumulate in place
+            out = torch.matmul(q.q * (1.0 / math.sqrt(self.cfg.dim)), k.k.transpose(-1, -2))
+            if k.f is not None:
+                qf = q.f * F.softplus(self.prior_logit)
+                if out.dim() == 3 and qf.dim() == 3:
+                    out.baddbmm_(qf, k.f.transpose(-1, -2).expand(qf.shape[0], -1, -1))
+                else:
+                    out += torch.matmul(qf, k.f.transpose(-1, -2))
+            return out
         out = torch.matmul(q.q, k.k.transpose(-1, -2)) / math.sqrt(self.cfg.dim)
         if k.f is not None:
             out = out + F.softplus(self.prior_logit) * torch.matmul(q.f, k.f.transpose(-1, -2))

@@ -79,14 +79,44 @@ def _pose(p: np.ndarray) -> np.ndarray:
     return T
 
 
+def _project_with_jacobian(p: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels ``uv [N, 2]``, depths ``z [N]`` and the Jacobian ``d uv / d p [N, 2, 5]`` of the points
+    ``X [N, 3]`` seen by the upright camera ``p = (x, y, z, yaw, pitch)`` (:func:`upright_rotation`)."""
+    cy, sy, cp, sp = math.cos(p[3]), math.sin(p[3]), math.cos(p[4]), math.sin(p[4])
+    f = np.array([cp * cy, cp * sy, sp])
+    r = np.array([sy, -cy, 0.0])
+    d = np.cross(f, r)
+    f_y, f_p = np.array([-cp * sy, cp * cy, 0.0]), np.array([-sp * cy, -sp * sy, cp])
+    r_y = np.array([cy, sy, 0.0])
+    d_y, d_p = np.cross(f_y, r) + np.cross(f, r_y), np.cross(f_p, r)
+    Y = X - p[:3]
+    xc, yc, zc = Y @ r, Y @ d, Y @ f
+    fx, fy = K[0, 0], K[1, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = 1.0 / zc
+        uv = np.stack([fx * xc * iz + K[0, 2], fy * yc * iz + K[1, 2]], axis=1)
+        # derivatives of (xc, yc, zc) by the 5 parameters: [N, 3 coords, 5]
+        dc = np.empty((len(X), 3, 5))
+        dc[:, 0, :3], dc[:, 1, :3], dc[:, 2, :3] = -r, -d, -f
+        dc[:, 0, 3], dc[:, 1, 3], dc[:, 2, 3] = Y @ r_y, Y @ d_y, Y @ f_y
+        dc[:, 0, 4], dc[:, 1, 4], dc[:, 2, 4] = 0.0, Y @ d_p, Y @ f_p
+        J = np.empty((len(X), 2, 5))
+        J[:, 0] = fx * (dc[:, 0] - (xc * iz)[:, None] * dc[:, 2]) * iz[:, None]
+        J[:, 1] = fy * (dc[:, 1] - (yc * iz)[:, None] * dc[:, 2]) * iz[:, None]
+    return uv, zc, J
+
+
 def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray, *, scale_px: float,
                    rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Upright world_from_camera near hypothesis ``T0`` and its inlier indices into ``X``.
 
     ``X [N, 3]`` world points (m) seen at pixels ``px [N, 2]`` of a camera with intrinsics ``K``.
     The pose starts at ``T0``'s centre, yaw and pitch and minimises the Cauchy-robust reprojection
-    error (scale ``scale_px``) over those 5 degrees of freedom; the inliers (reprojection below
-    ``scale_px``, in front of the camera) are re-selected and the pose polished ``rounds`` times."""
+    error (scale ``scale_px``: ``sum s^2 log(1 + (r / s)^2)``) over those 5 degrees of freedom, with
+    the projection's analytic Jacobian (:func:`_project_with_jacobian`; a finite-difference one cost
+    six residual evaluations per step); a point behind the camera costs a constant. The inliers
+    (reprojection below ``scale_px``, in front of the camera) are re-selected and the pose polished
+    ``rounds`` times."""
     from scipy.optimize import least_squares
 
     X = np.asarray(X, np.float64)
@@ -95,13 +125,25 @@ def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray,
     if X.ndim != 2 or X.shape[1] != 3 or px.shape != (X.shape[0], 2) or X.shape[0] < 3:
         raise InvalidInputError(f"upright_refine needs >= 3 points [N, 3] with pixels [N, 2]; got {X.shape}, {px.shape}")
     s = float(scale_px)
+    memo: dict = {}
+
+    def project(p: np.ndarray, idx: np.ndarray):
+        key = (p.tobytes(), id(idx))
+        if memo.get("key") != key:
+            memo["key"], memo["val"] = key, _project_with_jacobian(p, X[idx], K)
+        return memo["val"]
 
     def residuals(p: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        uv, z, _ = project_to_camera(X[idx], _pose(p), K, _ANY, _ANY)
+        uv, z, _ = project(p, idx)
         r = (uv - px[idx]).ravel()
-        r = np.where(np.repeat(z, 2) > 0.05, r, 10.0 * s)  # behind the camera: a constant large cost
-        # Cauchy-robust terms: their squares sum to s^2 log(1 + (r/s)^2)
-        return np.sign(r) * s * np.sqrt(np.log1p((r / s) ** 2))
+        front = np.repeat(z, 2) > 0.05
+        return np.where(front, r, 10.0 * s)  # behind the camera: a constant large cost
+
+    def jacobian(p: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        _, z, J = project(p, idx)
+        J = J.reshape(-1, 5).copy()
+        J[~(np.repeat(z, 2) > 0.05)] = 0.0
+        return J
 
     def inliers(p: np.ndarray) -> np.ndarray:
         uv, z, _ = project_to_camera(X, _pose(p), K, _ANY, _ANY)
@@ -111,7 +153,7 @@ def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray,
     p = np.array([*np.asarray(T0)[:3, 3], yaw, pitch], dtype=np.float64)
     idx = np.arange(len(X))
     for _ in range(max(1, rounds)):
-        p = least_squares(residuals, p, args=(idx,), max_nfev=200).x
+        p = least_squares(residuals, p, jac=jacobian, args=(idx,), loss="cauchy", f_scale=s, max_nfev=200).x
         inl = inliers(p)
         if inl.size < 3:
             break
