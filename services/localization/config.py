@@ -51,14 +51,14 @@ class GlobalScoringConfig(_Section):
                                                       "the mass the restart feeds, so gaps do not fill)")
     diffused_threshold: float = Field(0.35, gt=0, lt=1, description="diffused mass that selects a Gaussian")
     support_hops: int = Field(6, ge=0, description="diffusion runs on Gaussians within this many graph hops of a seed")
-    link_factor: float = Field(8.0, gt=0, description="selected neighbours (kNN graph edges) closer than factor x "
-                                                      "median nearest-neighbour distance are one region. 8 (~10 cm "
-                                                      "on the bench maps) instead of 3: at 3 (3.8 cm) a couch's "
-                                                      "~2000 selected Gaussians fell apart into many regions, three "
-                                                      "of them among the 16 candidates, splitting its attention. Region-level "
-                                                      "correct on bench homes 3 / 0 with region_semantic_power 1: "
-                                                      "0.67 / 1.00 at 8, 0.33 / 0.83 at 12 (joins neighbouring "
-                                                      "objects); at 3 with power 0 (before) 0.42 / 0.92")
+    link_factor: float = Field(3.0, gt=0, description="selected neighbours (kNN graph edges) closer than factor x "
+                                                      "median nearest-neighbour distance are one region (3: ~3.8 cm "
+                                                      "on the bench maps). 8 (~10 cm) keeps a couch in one region "
+                                                      "(at 3 home 3's couch fell into many; correct on bench homes "
+                                                      "3 / 0: 0.67 / 1.00 at 8 against 0.42 / 0.92 at 3) but joins "
+                                                      "a weak field's wall fragments into strips metres long whose "
+                                                      "dense pass is off: home 0's median position 0.25 -> 0.46 m, "
+                                                      "and the end-to-end goal 0.21 -> 1.15 m")
     min_region_gaussians: int = Field(20, ge=1)
     max_regions: int = Field(16, ge=0, description="keep the best regions (0: all). With a weak lifted field a small "
                                                    "goal object ranks low by mass (a potted plant: 12th of 15 regions "
@@ -319,10 +319,9 @@ class GaussNavConfig(_Section):
     long_side: int = Field(320, ge=32)
     region_link_factor: float | None = Field(3.0, gt=0, description="the peer's candidate instances: global scoring "
                                                                      "with this GlobalScoringConfig.link_factor "
-                                                                     "(None: the scorer's). 3 = the peer as measured "
-                                                                     "before the scorer's regions went to 8: with 8 "
-                                                                     "its correct instance fell 0.67 -> 0.42 on bench "
-                                                                     "home 0 (fewer, larger candidates)")
+                                                                     "(None: the scorer's). 3 = the peer as measured; "
+                                                                     "with 8 its correct instance fell 0.67 -> 0.42 "
+                                                                     "on bench home 0 (fewer, larger candidates)")
 
 
 class LocalizerConfig(_Section):

@@ -40,8 +40,8 @@ def test_link_factor_joins_an_objects_fragments_but_not_two_objects():
     X = np.concatenate([A, B])
     lab = np.r_[np.zeros(len(A)), np.ones(len(B))]
     s = np.full(len(X), 0.9)
-    cfg = GlobalScoringConfig(threshold="fixed", fixed_threshold=0.5, diffusion=False, knn=16)
-    graph = build_knn_graph(X, None, cfg)  # built at the default factor (8: 8 cm here)
+    cfg = GlobalScoringConfig(threshold="fixed", fixed_threshold=0.5, diffusion=False, knn=16, link_factor=8.0)
+    graph = build_knn_graph(X, None, cfg)  # built at factor 8 (8 cm here)
     # the strip's 5 cm edges are kNN edges: at 8 x the 1 cm median spacing A is one region, B another
     assert graph.median_edge == pytest.approx(0.01, rel=0.05)
     regs = global_scoring(s, graph, cfg).regions
