@@ -23,7 +23,17 @@ def test_up_starts_shows_alive_and_stops_on_ctrl_c(spawn, ports, tmp_path):
         if line.startswith("alive:") and "gateway" in line:
             break
     assert any("alive: gateway" in l for l in lines), "".join(lines)
-    assert httpx.get(f"http://127.0.0.1:{http}/healthz", timeout=5).json() == {"status": "ok"}
+    # alive = on the bus (its liveliness token); uvicorn binds the HTTP port a moment later
+    end = time.monotonic() + 30
+    while True:
+        try:
+            r = httpx.get(f"http://127.0.0.1:{http}/healthz", timeout=5)
+            break
+        except httpx.ConnectError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.2)
+    assert r.json() == {"status": "ok"}
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=30)
     assert p.returncode == 0, out
