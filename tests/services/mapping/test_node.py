@@ -262,3 +262,42 @@ def test_finalize_keeps_the_frames_received_before_it(tmp_path, small_frames, po
             assert node.live.stats()["keyframes"] == expected
     finally:
         node.service.shutdown()
+
+
+def test_finalize_does_not_wait_forever_for_a_malformed_sample(tmp_path, small_frames, port):
+    """A malformed sample queued before finalize never reaches the frame handler: the map still freezes,
+    after ``finalize_drain_s``, with the good frames fused."""
+    from services.mapping.node import MappingNode
+    from shared import keys
+    from shared.messages import MapInfo, MapRequest, MapStage, RgbdFrame
+    from shared.runtime import Service
+    from shared.settings import CommonSettings
+
+    ep = f"tcp/127.0.0.1:{port}"
+    cfg = _cfg(tmp_path)
+    cfg.finalize_drain_s = 2.0
+    node = MappingNode(cfg, CommonSettings(zenoh_listen=[ep], map_id="home")).start()
+    real_submit = node.live.submit
+
+    def slow_submit(f):  # the handler lags: the malformed sample is still queued at finalize
+        time.sleep(0.3)
+        return real_submit(f)
+
+    node.live.submit = slow_submit
+    try:
+        with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
+            assert _wait(lambda: cli.alive("mapping"), 10)
+            key = keys.key("robot.rgbd", robot_id="robot0")
+            pub = cli.publisher(key, RgbdFrame)
+            time.sleep(0.3)
+            for f in small_frames[:3]:
+                pub.put(_msg(f))
+            cli.session.put(key, b"not a frame")
+            assert _wait(lambda: node.service.counters.get("sub.rgbd.received") == 4, 10)
+            cli.query(keys.key("map.finalize", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
+            assert _wait(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
+                                           timeout=10).status.mapping == MapStage.ready, 120)
+            assert node.service.counters.get("sub.rgbd.malformed") == 1
+            assert node.live.stats()["keyframes"] >= 1 and node.service.counters.get("frames.not_fused") == 0
+    finally:
+        node.service.shutdown()
