@@ -102,12 +102,25 @@ class RayConfig(_Section):
     upright_min_support: float = Field(0.8, gt=0, description="the level pose wins if it keeps this share of the free "
                                                               "pose's inliers ...")
     upright_max_free_roll_deg: float = Field(25.0, ge=0, le=90, description="... or if the free pose rolls more than this")
+    camera_height_range_m: tuple[float, float] | None = Field(
+        (0.3, 2.2), description="plausible goal-camera heights above the map's floor (m; a person or a robot holds the "
+                                "camera; Instance ImageNav v3: 0.78-1.56): a PnP hypothesis outside them brings its "
+                                "mirror image in the attended points' plane, and hypotheses inside win (a bed or couch "
+                                "top is nearly planar; the mirror, below the floor looking up, won 4 of 24 bench "
+                                "goals); None: off")
 
     @field_validator("pnp_threshold_cells", mode="before")
     @classmethod
     def _thresholds_tuple(cls, v):
         # one number (e.g. GSM_LOCALIZATION_RAYS__PNP_THRESHOLD_CELLS=1.5) is a one-hypothesis tuple
         return (v,) if isinstance(v, (int, float, str)) and not isinstance(v, bool) else v
+
+    @field_validator("camera_height_range_m")
+    @classmethod
+    def _height_range_ordered(cls, v):
+        if v is not None and not v[0] < v[1]:
+            raise ValueError(f"camera_height_range_m must be (low, high) with low < high, got {v}")
+        return v
     pnp_min_conf_quantile: float = Field(0.2, ge=0, lt=1, description="leave out this share of the least confident "
                                                                       "patches")
     pnp_top_m: int = Field(4, ge=1, description="attended rays averaged into each patch's 3-D point")

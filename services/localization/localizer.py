@@ -417,9 +417,11 @@ class GauScoreMapLocalizer(Localizer):
                                                  top_m=rc.pnp_top_m, seed=self.settings.localizer.seed,
                                                  min_conf_quantile=rc.pnp_min_conf_quantile,
                                                  must_see=must_see, image_size=image_size, upright=self._upright_rule(),
-                                                 iterations=rc.pnp_ransac_iterations, solver=rc.pnp_ransac_solver)
+                                                 iterations=rc.pnp_ransac_iterations, solver=rc.pnp_ransac_solver,
+                                                 height_band=self._height_band())
                     return T, sr, {"pose_solver": "pnp", "pnp_inliers": info["inliers"],
-                                   "pnp_threshold_cells": info["threshold_cells"]}
+                                   "pnp_threshold_cells": info["threshold_cells"],
+                                   "pnp_in_height_band": info["in_height_band"]}
                 except DegenerateRaysError as exc:
                     compute["pnp_fallback"] = 1
                     fallback_reason = str(exc)
@@ -459,6 +461,13 @@ class GauScoreMapLocalizer(Localizer):
         if rc.pose_solver == "pnp":
             info["pnp_fallback"] = fallback_reason
         return pose_matrix(R, centre), sr, info
+
+    def _height_band(self) -> tuple[float, float] | None:
+        """World z range of plausible goal cameras: ``RayConfig.camera_height_range_m`` above the map's
+        floor (None without a range or a floor)."""
+        r = self.settings.rays.camera_height_range_m
+        f = None if r is None else self.ctx.floor_z
+        return None if f is None else (f + r[0], f + r[1])
 
     def _upright_rule(self):
         from services.localization.upright import UprightRule

@@ -282,6 +282,23 @@ class MapContext:
         return self._get("cameras", lambda: [CameraView(i.world_from_camera, i.K, i.width, i.height)
                                               for i in self.keyframe_infos])
 
+    @property
+    def floor_z(self) -> float | None:
+        """The map's floor height (world z, m): the lowest strong mode of the flat Gaussians' heights
+        below the lowest keyframe camera (:func:`shared.floor.estimate_floor_from_gaussians`); None
+        when nothing below the cameras looks like a floor."""
+        def make():
+            from shared.floor import FloorError, estimate_floor_from_gaussians
+
+            cams = self.cameras()
+            below = min(c.centre[2] for c in cams) - 0.3 if cams else None
+            try:
+                return float(estimate_floor_from_gaussians(self.means, self.gmap.covariances(), self.opacities, below))
+            except FloorError:
+                return None
+
+        return self._get("floor_z", make)
+
     # -- lifting
     @property
     def field(self):

@@ -199,22 +199,17 @@ def target_from_region(means: np.ndarray, weights: np.ndarray | None, region_ids
 RANSAC_SOLVERS = ("epnp", "ap3p")
 
 
-def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None, solver: str = "epnp"):
+def _polish(T: np.ndarray, X, px, K, inl: np.ndarray, thr_px: float, min_inliers: int, upright=None):
+    """Levenberg-Marquardt on the inliers ``inl`` from the world_from_camera ``T``, inliers re-selected
+    at half the RANSAC threshold ``thr_px`` (wrong correspondences that happen to land within the
+    coarse threshold pull the least squares) and polished again, then the level pose where the
+    ``upright`` rule says so. Returns (T, inliers) or None."""
     import cv2
 
-    if solver not in RANSAC_SOLVERS:
-        raise InvalidInputError(f"unknown PnP-RANSAC solver {solver!r}; known: {', '.join(RANSAC_SOLVERS)}")
-    cv2.setRNGSeed(int(seed))
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(X, px, K, None, reprojectionError=float(thr_px),
-                                             iterationsCount=int(iterations), confidence=0.999,
-                                             flags=cv2.SOLVEPNP_EPNP if solver == "epnp" else cv2.SOLVEPNP_AP3P)
-    n_in = 0 if inl is None else int(len(inl))
-    if not ok or n_in < min_inliers:
-        return None
-    inl = inl.ravel()
-    rvec, tvec = cv2.solvePnPRefineLM(X[inl], px[inl], K, None, rvec, tvec)
-    # re-select the inliers at half the RANSAC threshold (wrong correspondences that happen to land
-    # within the coarse threshold pull the least squares), then polish again
+    Rcw = T[:3, :3].T
+    rvec, _ = cv2.Rodrigues(Rcw)
+    tvec = -Rcw @ T[:3, 3]
+    rvec, tvec = cv2.solvePnPRefineLM(X[inl], px[inl], K, None, rvec, tvec.reshape(3, 1))
     proj, _ = cv2.projectPoints(X, rvec, tvec, K, None)
     err = np.linalg.norm(proj.reshape(-1, 2) - px, axis=1)
     tight = np.flatnonzero(err < 0.5 * thr_px)
@@ -235,11 +230,78 @@ def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None, sol
     return T, inl
 
 
+def mirrored_pose(T: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """The world_from_camera seen from the other side of the plane fitted to the points ``X [N, 3]``
+    (the camera centre and optical axis reflected in it; the camera's x axis stays horizontal).
+
+    Why: the points a goal image's patches attend to are often nearly planar (a bed's top, a couch's
+    seat, a tv's screen), and PnP on a plane has two minima, the true pose and its mirror image in
+    the plane; on the bench homes the mirror (below the floor, looking up) won 4 of 24 goals."""
+    import math
+
+    from services.localization.upright import upright_rotation
+
+    X = np.asarray(X, np.float64)
+    c = X.mean(0)
+    n = np.linalg.svd(X - c, full_matrices=False)[2][-1]
+    C, f = T[:3, 3], T[:3, 2]
+    C2 = C - 2.0 * float((C - c) @ n) * n
+    f2 = f - 2.0 * float(f @ n) * n
+    f2 = f2 / max(float(np.linalg.norm(f2)), 1e-12)
+    yaw, pitch = math.atan2(f2[1], f2[0]), math.asin(float(np.clip(f2[2], -1.0, 1.0)))
+    return make_se3(upright_rotation(yaw, pitch), C2)
+
+
+def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None, solver: str = "epnp",
+              height_band: tuple[float, float] | None = None):
+    """One PnP-RANSAC hypothesis at threshold ``thr_px`` (polished, :func:`_polish`) and, when its
+    camera centre lies outside ``height_band`` (world z, m), the polished mirror hypothesis
+    (:func:`mirrored_pose`) too. Returns a list of (T, inliers)."""
+    import cv2
+
+    if solver not in RANSAC_SOLVERS:
+        raise InvalidInputError(f"unknown PnP-RANSAC solver {solver!r}; known: {', '.join(RANSAC_SOLVERS)}")
+    cv2.setRNGSeed(int(seed))
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(X, px, K, None, reprojectionError=float(thr_px),
+                                             iterationsCount=int(iterations), confidence=0.999,
+                                             flags=cv2.SOLVEPNP_EPNP if solver == "epnp" else cv2.SOLVEPNP_AP3P)
+    n_in = 0 if inl is None else int(len(inl))
+    if not ok or n_in < min_inliers:
+        return []
+    inl = inl.ravel()
+    Rcw, _ = cv2.Rodrigues(rvec)
+    T0 = make_se3(Rcw.T, -Rcw.T @ tvec.ravel())
+    out = []
+    h = _polish(T0, X, px, K, inl, thr_px, min_inliers, upright)
+    if h is not None:
+        out.append(h)
+    if height_band is not None and (h is None or not in_height_band(h[0], height_band)):
+        # the least squares can slide a plausible RANSAC pose into the mirror below the floor: the
+        # RANSAC pose and the polished pose's mirror, each held level, stand as hypotheses if they
+        # stay inside the band
+        for Ts in (T0, mirrored_pose(T0 if h is None else h[0], X[inl])):
+            if not in_height_band(Ts, height_band):
+                continue
+            if upright is not None:
+                Ts, _ = upright_refine(Ts, X, px, K, scale_px=0.5 * thr_px)
+            uv, z, _ = project_to_camera(X, Ts, K, 1 << 30, 1 << 30)
+            inl_s = np.flatnonzero((z > 0) & (np.linalg.norm(uv - px, axis=1) < thr_px))
+            if np.all(np.isfinite(Ts)) and in_height_band(Ts, height_band) and inl_s.size >= min_inliers:
+                out.append((Ts, inl_s))
+    return out
+
+
+def in_height_band(T: np.ndarray, band: tuple[float, float]) -> bool:
+    """Whether the camera centre of world_from_camera ``T`` lies within ``band = (z_lo, z_hi)`` (world m)."""
+    return bool(band[0] <= float(T[2, 3]) <= band[1])
+
+
 def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cell_px: float,
                        threshold_cells: float | tuple[float, ...] = (1.0, 1.5, 2.5), min_inliers: int = 8,
                        top_m: int = 4, iterations: int = 1000, seed: int = 0, must_see: np.ndarray | None = None,
                        image_size: tuple[int, int] | None = None, min_conf_quantile: float = 0.2,
-                       upright: UprightRule | None = None, solver: str = "epnp") -> tuple[np.ndarray, dict]:
+                       upright: UprightRule | None = None, solver: str = "epnp",
+                       height_band: tuple[float, float] | None = None) -> tuple[np.ndarray, dict]:
     """Goal camera (world_from_camera) by PnP-RANSAC on the patch -> attended-origin correspondences.
 
     Each patch's 3-D point is the attention-weighted origin of its ``top_m`` most attended rays
@@ -252,7 +314,10 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     are compared by their support at one common scale (correspondences within the *smallest*
     threshold: a larger threshold always collects more inliers); :class:`DegenerateRaysError` when none
     has ``min_inliers``. ``upright``: each hypothesis is also re-solved with zero roll and the level
-    pose replaces it where the rule says so (:mod:`services.localization.upright`).
+    pose replaces it where the rule says so (:mod:`services.localization.upright`). ``height_band``
+    (world z range, m, of plausible goal cameras): a hypothesis whose camera lies outside it brings its
+    mirror image in the inliers' plane as a second hypothesis (:func:`mirrored_pose`), and hypotheses
+    inside the band win over those outside it (which stand only when no hypothesis is inside).
 
     Why (beyond the 6DGS rule of intersecting the top rays): a ray's score mixes *which* surface point
     a patch sees -- appearance, which holds across viewpoints -- with *which direction* the camera lies
@@ -276,27 +341,28 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     common = min(thrs) * cell_px
     best, why = None, []
     for k, t in enumerate(thrs):
-        h = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k, upright, solver)
-        if h is None:
+        hyps = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k, upright, solver, height_band)
+        if not hyps:
             why.append(f"{t:g} cells: < {min_inliers} inliers")
             continue
-        T, inl = h
-        if must_see is not None and image_size is not None:
-            _, _, inside = project_to_camera(np.asarray(must_see, np.float64).reshape(1, 3), T, Kd,
-                                             int(image_size[0]), int(image_size[1]))
-            if not inside[0]:
-                why.append(f"{t:g} cells: the pose does not see the region")
-                continue
-        uv, z, _ = project_to_camera(X, T, Kd, 1 << 30, 1 << 30)
-        support = int(np.count_nonzero((z > 0) & (np.linalg.norm(uv - px, axis=1) < common)))
-        if best is None or support > best[3]:
-            best = (T, inl, t, support)
+        for T, inl in hyps:
+            if must_see is not None and image_size is not None:
+                _, _, inside = project_to_camera(np.asarray(must_see, np.float64).reshape(1, 3), T, Kd,
+                                                 int(image_size[0]), int(image_size[1]))
+                if not inside[0]:
+                    why.append(f"{t:g} cells: the pose does not see the region")
+                    continue
+            uv, z, _ = project_to_camera(X, T, Kd, 1 << 30, 1 << 30)
+            support = int(np.count_nonzero((z > 0) & (np.linalg.norm(uv - px, axis=1) < common)))
+            rank = (height_band is None or in_height_band(T, height_band), support)
+            if best is None or rank > best[3]:
+                best = (T, inl, t, rank)
     if best is None:
         raise DegenerateRaysError("PnP on the attention found no pose: " + "; ".join(why))
-    T, inl, t, support = best
+    T, inl, t, (in_band, support) = best
     return T, {"inliers": int(len(inl)), "inlier_ratio": len(inl) / float(X.shape[0]), "patches": int(X.shape[0]),
                "threshold_cells": float(t), "support": support, "mean_confidence": float(np.mean(conf[inl])),
-               "rejected": why}
+               "in_height_band": bool(in_band), "rejected": why}
 
 
 def centre_weights(bearings: np.ndarray, sigma: float | None) -> np.ndarray | None:
@@ -386,3 +452,4 @@ def semantic_weighted(shares, mean_scores, power: float) -> np.ndarray:
         return sh.copy()
     m = np.maximum(np.where(np.isfinite(m), m, 0.0), 1e-6)
     return sh * (m / m.max()) ** float(power)
+

@@ -190,3 +190,12 @@ def test_refinement_is_a_method_suffix_and_a_setting(ctx, oracle, backbone, goal
     assert isinstance(on, RefinedLocalizer) and on.method == "gauscoremap"
     assert not isinstance(make_localizer("retrieval", ctx, oracle, backbone, s), RefinedLocalizer)
     assert make_localizer("retrieval+refine", ctx, oracle, backbone, s).method == "retrieval+refine"
+
+
+def test_the_map_floor_bounds_the_plausible_goal_cameras(ctx, oracle, backbone):
+    assert abs(ctx.floor_z) < 0.03  # the synthetic room's floor is z = 0
+    loc = make_localizer("gauscoremap", ctx, oracle, backbone, ctx.settings.model_copy(deep=True))
+    lo, hi = loc.settings.rays.camera_height_range_m
+    assert np.allclose(loc._height_band(), (ctx.floor_z + lo, ctx.floor_z + hi))
+    loc.settings.rays.camera_height_range_m = None
+    assert loc._height_band() is None

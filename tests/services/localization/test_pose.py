@@ -69,6 +69,27 @@ def test_pnp_from_attention_recovers_the_goal_camera():
         P.pnp_from_attention(sr, px, K, cell_px=2.0, top_m=1, min_inliers=12)
 
 
+def test_mirrored_pose_reflects_the_camera_in_the_points_plane():
+    rng = np.random.default_rng(2)
+    X = np.column_stack([rng.uniform(1.0, 2.0, 50), rng.uniform(0.0, 1.0, 50), np.full(50, 0.5)])  # a bed top
+    T = look_at([0.3, -0.2, 1.2], [1.5, 0.5, 0.5])
+    M = P.mirrored_pose(T, X)
+    assert np.allclose(M[:3, 3], [0.3, -0.2, -0.2], atol=1e-9)  # 0.7 m above the plane -> 0.7 m below
+    assert np.allclose(M[:3, 2], T[:3, 2] * [1, 1, -1], atol=1e-9)  # looking up at it instead of down
+    assert abs(M[2, 0]) < 1e-9 and abs(np.linalg.det(M[:3, :3]) - 1) < 1e-9  # level, a proper rotation
+
+
+def test_pnp_height_band_prefers_cameras_inside_it_and_never_refuses_for_it():
+    rng = np.random.default_rng(1)
+    sr, px, K, T = _attention_case(rng)  # the true camera is 1.2 m high
+    Te, info = P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1, height_band=(0.3, 2.2))
+    assert info["in_height_band"] and np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 1e-3
+    # a band that excludes every pose the correspondences allow: the best outside it still stands
+    Te, info = P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1, height_band=(2.5, 3.0))
+    assert not info["in_height_band"] and np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 1e-3
+    assert P.in_height_band(T, (1.0, 1.3)) and not P.in_height_band(T, (1.3, 2.0))
+
+
 def test_target_is_the_part_of_the_region_the_goal_camera_sees():
     rng = np.random.default_rng(2)
     A = rng.normal([3.0, 0.0, 0.5], 0.1, size=(200, 3))  # in front of the camera

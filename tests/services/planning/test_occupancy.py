@@ -14,7 +14,6 @@ from services.planning.occupancy import (
     UNKNOWN,
     OccupancyError,
     OccupancyMap,
-    estimate_floor_height,
 )
 from shared.geometry import camera_pose_from_base, intrinsics_from_hfov, make_se3
 
@@ -130,15 +129,6 @@ def test_bad_gaussian_input_raises():
         om.set_gaussians(np.full((3, 3), np.nan), np.zeros((3, 3)), np.zeros(3))
     with pytest.raises(OccupancyError):
         om.layers()
-
-
-def test_floor_estimate_prefers_lowest_strong_mode():
-    rng = np.random.default_rng(3)
-    z = np.r_[rng.normal(0.3, 0.004, 5000), rng.normal(1.05, 0.004, 3000), rng.uniform(0.3, 2.8, 4000),
-              rng.normal(0.1, 0.01, 50)]  # floor, table top, walls, a little noise below the floor
-    assert abs(estimate_floor_height(z) - 0.3) < 0.01
-    with pytest.raises(OccupancyError):
-        estimate_floor_height(z, below=-1.0)
 
 
 # ------------------------------------------------------------------------------------- depth frames
