@@ -102,6 +102,20 @@ class RayConfig(_Section):
     upright_min_support: float = Field(0.8, gt=0, description="the level pose wins if it keeps this share of the free "
                                                               "pose's inliers ...")
     upright_max_free_roll_deg: float = Field(25.0, ge=0, le=90, description="... or if the free pose rolls more than this")
+    verify_regions: int = Field(3, ge=0, description="render-and-compare verification of region selection with a "
+                                                      "category (beyond the paper; GauScoreMapLocalizer._verify): the "
+                                                      "best this many regions by share are posed and rendered, share x "
+                                                      "(1 + NCC) / 2 decides; 0 or 1: off (the share alone, the paper). "
+                                                      "Bench homes 3 / 0, 12 goals each: correct instance 0.42 / 0.92 "
+                                                      "-> 0.67 / 0.92 at 3 (4: 0.67 / 0.75), CPU per goal ~0.5 -> "
+                                                      "~1.3 s; without a category (the open selection) it changed "
+                                                      "nothing and is not applied there")
+    verify_margin: float = Field(1.5, ge=1, description="no verification when the best share is this many times the "
+                                                       "second's")
+    verify_dense_rays: int = Field(8192, ge=64, description="rays of each verification pose's dense pass")
+    verify_long_side: int = Field(160, ge=32, description="size (px) of the verification renders")
+    verify_pnp_iterations: int = Field(300, ge=10, description="RANSAC iterations of a verification pose (one "
+                                                               "threshold, the middle of pnp_threshold_cells)")
     camera_height_range_m: tuple[float, float] | None = Field(
         (0.3, 2.2), description="plausible goal-camera heights above the map's floor (m; a person or a robot holds the "
                                 "camera; Instance ImageNav v3: 0.78-1.56): a PnP hypothesis outside them brings its "
@@ -307,12 +321,20 @@ class RefineConfig(_Section):
     """Optional pose refinement by rendering the map at the estimate and 2D-3D matching (PnP)."""
 
     enabled: bool = False
-    features: Literal["orb", "sift"] = "sift"
+    features: Literal["flow", "sift", "orb", "sift+flow", "orb+flow"] = Field(
+        "flow", description="correspondences goal -> render: dense optical flow (DIS, forward-backward checked; "
+                            "refine.flow_matches), local features (ratio-tested matches), or features and, when "
+                            "they give no correction, the flow. Bench home 0 (12 goals, 4 iterations): sift 0.21 m "
+                            "/ 10.5 deg median (no correction on any potted plant), flow 0.07 m / 2.4 deg")
+    flow_step_px: int = Field(6, ge=1, description="grid spacing (render pixels) of the flow correspondences")
+    flow_blur_sigma_px: float = Field(2.0, ge=0, description="the goal image is blurred by this (render pixels) "
+                                                            "toward the render's softness before the flow (0 / 2 / 3: "
+                                                            "3.5 / 2.4 / 3.0 deg on bench home 0)")
     ratio: float = Field(0.8, gt=0, lt=1)
     ransac_px: float = Field(5.0, gt=0)
     min_inliers: int = Field(8, ge=4)
     render_long_side: int = Field(320, ge=32)
-    iterations: int = Field(2, ge=1)
+    iterations: int = Field(4, ge=1)
     max_correction_m: float = Field(1.0, gt=0, description="corrections larger than this are rejected")
     min_improvement: float = Field(0.7, gt=0, le=1, description="a correction must bring the inliers' median "
                                                                 "reprojection error below this fraction of the "

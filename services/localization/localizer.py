@@ -388,8 +388,11 @@ class GauScoreMapLocalizer(Localizer):
         return 1 if rc.pose_solver == "pnp" else 4
 
     def _pose(self, timer: Timer, net, q, patches, pool: np.ndarray, rng: np.random.Generator, compute: dict,
-              must_see: np.ndarray | None = None, image_size: tuple[int, int] | None = None):
-        """Dense rays from ``pool`` -> camera centre (+ re-cast rounds) -> rotation. Returns (T, sr, info)."""
+              must_see: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
+              n_rays: int | None = None, quick: bool = False):
+        """Dense rays from ``pool`` (``n_rays``, default ``RayConfig.dense_rays``) -> camera centre
+        (+ re-cast rounds) -> rotation. ``quick``: PnP with one RANSAC threshold (the middle one) and
+        ``RayConfig.verify_pnp_iterations`` (a verification pose). Returns (T, sr, info)."""
         import torch
 
         from services.localization.pose import (
@@ -401,7 +404,7 @@ class GauScoreMapLocalizer(Localizer):
         src = self.ctx.ray_source()
         gf = self.ctx.trained.gaussian_features
         with timer.stage("dense_rays"):
-            rays = self._sample(src, pool, rc.dense_rays, rng)
+            rays = self._sample(src, pool, rc.dense_rays if n_rays is None else int(n_rays), rng)
             if len(rays) < 2:
                 raise DegenerateRaysError("the winning region casts no rays (no valid Gaussians)")
             sr = score_rays(net, q, rays, gf, keep_attention=True)
@@ -412,12 +415,15 @@ class GauScoreMapLocalizer(Localizer):
             with timer.stage("pnp"):
                 cell = float(np.median(np.diff(patches.xs))) if len(patches.xs) > 1 else 16.0
                 try:
+                    thr = rc.pnp_threshold_cells
+                    thr = (sorted(thr)[len(thr) // 2],) if quick else thr
                     T, info = pnp_from_attention(sr, patches.pixels, patches.K, cell_px=cell,
-                                                 threshold_cells=rc.pnp_threshold_cells, min_inliers=rc.pnp_min_inliers,
+                                                 threshold_cells=thr, min_inliers=rc.pnp_min_inliers,
                                                  top_m=rc.pnp_top_m, seed=self.settings.localizer.seed,
                                                  min_conf_quantile=rc.pnp_min_conf_quantile,
                                                  must_see=must_see, image_size=image_size, upright=self._upright_rule(),
-                                                 iterations=rc.pnp_ransac_iterations, solver=rc.pnp_ransac_solver,
+                                                 iterations=rc.verify_pnp_iterations if quick else rc.pnp_ransac_iterations,
+                                                 solver=rc.pnp_ransac_solver,
                                                  height_band=self._height_band())
                     return T, sr, {"pose_solver": "pnp", "pnp_inliers": info["inliers"],
                                    "pnp_threshold_cells": info["threshold_cells"],
@@ -554,9 +560,12 @@ class GauScoreMapLocalizer(Localizer):
             else:
                 ck = f"{cat}:{self.settings.global_scoring.model_dump_json()}"
                 winner, geo, share = self._select(timer, net, q, patches, regions, src, rng, compute, cache_key=ck)
+                if self.settings.rays.verify_regions >= 2:
+                    winner = self._verify(timer, net, q, patches, regions, geo, rgb, K,
+                                          lambda r: self._cached_pool(ck, r), compute, details)
+                    share = geo[winner.id]
                 # the pool depends on the map and the region only: kept per map version like the regions
-                pool = self.ctx.cached(f"pool:{ck}:{winner.id}:{self.settings.rays.dense_margin}",
-                                       lambda: self._dense_pool(winner))
+                pool = self._cached_pool(ck, winner)
         T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute,
                                         None if winner is None else winner.centroid, (W, H))
         details.update(pinfo)
@@ -787,6 +796,52 @@ class GauScoreMapLocalizer(Localizer):
         comb = semantic_weighted(shares, [r.mean_score for r in regions], rc.region_semantic_power)
         best = regions[int(np.argmax(comb))]
         return best, geo, geo[best.id]
+
+    def _cached_pool(self, cache_key: str, region) -> np.ndarray:
+        return self.ctx.cached(f"pool:{cache_key}:{region.id}:{self.settings.rays.dense_margin}",
+                               lambda: self._dense_pool(region))
+
+    def _verify(self, timer: Timer, net, q, patches, regions, score: dict, rgb: np.ndarray, K: np.ndarray,
+                pool_of, compute: dict, details: dict):
+        """Render-and-compare verification of region selection (beyond the paper): the best
+        ``RayConfig.verify_regions`` regions by ``score`` (region id -> the selection's share) are each
+        posed (a dense pass of ``verify_dense_rays`` rays from ``pool_of(region)`` and a quick PnP),
+        the map is rendered at each pose and compared with the goal image
+        (:func:`services.localization.refine.render_similarity`, NCC in [-1, 1]); the region with the
+        best score x (1 + NCC) / 2 wins (a failed pose counts NCC -1). Skipped when the best score is
+        ``verify_margin`` times the second's. Returns the winner.
+
+        Why: the shares of a weak field's candidates differ by a few per cent, and a wrong region's
+        pose shows a view that is not the goal image (bench home 3: the couch's regions ranked 3rd
+        and 4th by share, their renders' NCC 0.45 / 0.34 against -0.07 / -0.03 for the two above)."""
+        from services.localization.refine import render_similarity
+
+        rc = self.settings.rays
+        H, W = rgb.shape[:2]
+        order = sorted(regions, key=lambda r: -score[r.id])[: rc.verify_regions]
+        if len(order) < 2 or score[order[0].id] >= rc.verify_margin * max(score[order[1].id], 1e-12):
+            details["verified"] = "skipped (clear winner)"
+            return order[0]
+        rows = []
+        with timer.stage("verify"):
+            for k, r in enumerate(order):
+                # its own generator: the main one stays where the selection left it, so a verified
+                # top region gets the pose it gets without verification
+                vr = np.random.default_rng([self.settings.localizer.seed, 7, k])
+                vc: dict = {}
+                try:
+                    T, _, _ = self._pose(Timer(), net, q, patches, pool_of(r), vr, vc, r.centroid, (W, H),
+                                         n_rays=rc.verify_dense_rays, quick=True)
+                    sim = render_similarity(self.ctx.gmap, rgb, K, T, rc.verify_long_side)
+                except DegenerateRaysError:
+                    sim = -1.0
+                compute["rays_scored"] = compute.get("rays_scored", 0) + vc.get("rays_scored", 0)
+                rows.append((r, score[r.id], sim))
+        best = max(rows, key=lambda x: x[1] * (1.0 + x[2]) / 2.0)
+        details["verified"] = [{"region_id": int(r.id), "score": round(sc, 4), "ncc": round(sim, 3)}
+                               for r, sc, sim in rows]
+        compute["regions_verified"] = len(rows)
+        return best[0]
 
     def _look_from_side(self, target: np.ndarray, rxy: np.ndarray | None) -> np.ndarray:
         """A camera ``NO_LOCAL_DISTANCE_M`` from ``target`` toward the robot (else toward the nearest

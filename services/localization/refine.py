@@ -1,9 +1,10 @@
-"""Optional pose refinement (beyond the paper): render the map at the estimated goal camera, match the
-goal image to the render with local features, lift the render's keypoints to 3-D with the rendered
-depth, and solve PnP-RANSAC for a corrected pose; repeat a few times.
+"""Optional pose refinement (beyond the paper): render the map at the estimated goal camera, find
+correspondences between the goal image and the render (dense optical flow by default, or local
+features), lift the render's pixels to 3-D with the rendered depth, and solve PnP-RANSAC for a
+corrected pose; repeat a few times.
 
 Only the Gaussians inside the estimate's (widened) frustum are rendered, so one iteration costs one
-small render plus two feature extractions. A correction is accepted only with enough inliers and when
+small render plus the flow (or two feature extractions). A correction is accepted only with enough inliers and when
 it moves the camera less than ``max_correction_m`` and when it explains the goal image's keypoints
 clearly better than the current pose (median reprojection error of the inliers below
 ``min_improvement`` x the current pose's); otherwise the previous pose stands (the info says why).
@@ -41,6 +42,83 @@ def _match(da, db, norm, ratio: float):
     return [p[0] for p in m if len(p) == 2 and p[0].distance < ratio * p[1].distance]
 
 
+def _standardize(gray: np.ndarray) -> np.ndarray:
+    """uint8 image with mean 128 and standard deviation 40 (clipped)."""
+    a = gray.astype(np.float32)
+    return np.clip((a - a.mean()) / max(float(a.std()), 1.0) * 40.0 + 128.0, 0, 255).astype(np.uint8)
+
+
+def flow_matches(goal_gray: np.ndarray, render_gray: np.ndarray, step: int = 6, max_fb_px: float = 1.0,
+                 blur_sigma_px: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """Dense correspondences goal -> render (uint8 grey images of one size) by DIS optical flow
+    (OpenCV), on a grid every ``step`` pixels, kept where the backward flow returns within
+    ``max_fb_px`` (forward-backward check) and the goal image has texture; the goal image is blurred
+    by ``blur_sigma_px`` and both are standardised first. Returns pixel arrays
+    ``(goal [M, 2], render [M, 2])``.
+
+    Why: SIFT on a Gaussian render finds few repeatable corners on soft or repetitive surfaces (a
+    potted plant's leaves: 12-29 matches and no PnP consensus on all 3 bench-home-0 goals), while the
+    flow uses every textured pixel around them (the pot, the floor, the wall behind)."""
+    # the render is softer and differently exposed than the photo; DIS assumes constant brightness
+    g_in = cv2.GaussianBlur(goal_gray, (0, 0), blur_sigma_px) if blur_sigma_px > 0 else goal_gray
+    g_in, r_in = _standardize(g_in), _standardize(render_gray)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    fwd = dis.calc(g_in, r_in, None)
+    bwd = dis.calc(r_in, g_in, None)
+    h, w = goal_gray.shape
+    ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
+    pg = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    f = fwd[ys.ravel(), xs.ravel()].astype(np.float64)
+    pr = pg + f
+    inside = (pr[:, 0] >= 0) & (pr[:, 0] <= w - 1) & (pr[:, 1] >= 0) & (pr[:, 1] <= h - 1)
+    ri = np.clip(np.rint(pr[:, 1]).astype(int), 0, h - 1)
+    ci = np.clip(np.rint(pr[:, 0]).astype(int), 0, w - 1)
+    back = bwd[ri, ci].astype(np.float64)
+    fb = np.linalg.norm(f + back, axis=1)
+    gx = cv2.Sobel(goal_gray, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(goal_gray, cv2.CV_32F, 0, 1, ksize=3)
+    tex = np.hypot(gx, gy)[ys.ravel(), xs.ravel()] > 8.0
+    keep = inside & (fb < max_fb_px) & tex
+    return pg[keep], pr[keep]
+
+
+def render_similarity(gmap, goal_rgb: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray,
+                      long_side: int = 160, *, render=None) -> float:
+    """How much the map rendered at ``world_from_camera`` (optical, intrinsics ``K`` of the goal image)
+    looks like the goal image: normalised cross-correlation in [-1, 1] of the two grey images at
+    ``long_side`` pixels (the goal blurred by 1.5 px toward the render's softness); -1 when the pose
+    sees almost nothing of the map. ``render`` as in :func:`refine_pose`."""
+    if render is None:
+        from shared.render.api import render_numpy
+
+        def render(g, T, Kr, w, h):
+            rgb, depth, _ = render_numpy(g, T, Kr, w, h)
+            return rgb, depth
+    H, W = goal_rgb.shape[:2]
+    s = long_side / max(H, W)
+    w, h = max(16, int(round(W * s))), max(16, int(round(H * s)))
+    Ks = _scaled_intrinsics(K, W, H, w, h)
+    ids = frustum_subset(gmap, world_from_camera, Ks, w, h, margin=0.1)
+    if ids.size < 50:
+        return -1.0
+    rgb_r, _ = render(gmap.subset(ids), np.asarray(world_from_camera, np.float64), Ks, w, h)
+    a = cv2.GaussianBlur(_gray(cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA)), (0, 0), 1.5)
+    b = _gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8))
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    a, b = (a - a.mean()) / max(a.std(), 1.0), (b - b.mean()) / max(b.std(), 1.0)
+    return float(np.clip((a * b).mean(), -1.0, 1.0))
+
+
+def _scaled_intrinsics(K: np.ndarray, W: int, H: int, w: int, h: int) -> np.ndarray:
+    """``K`` of a W x H image for the same image resized to w x h (pixel centres kept)."""
+    Ks = np.asarray(K, np.float64).copy()
+    Ks[0, :] *= w / W
+    Ks[1, :] *= h / H
+    Ks[0, 2] = (K[0, 2] + 0.5) * w / W - 0.5
+    Ks[1, 2] = (K[1, 2] + 0.5) * h / H - 0.5
+    return Ks
+
+
 def frustum_subset(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: int, height: int,
                    margin: float = 0.25, max_depth: float = 10.0) -> np.ndarray:
     """Indices of the Gaussians whose centres project within the image widened by ``margin`` (a
@@ -49,6 +127,53 @@ def frustum_subset(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: in
     mw, mh = margin * width, margin * height
     ok = (z > 0.02) & (z < max_depth) & (uv[:, 0] > -mw) & (uv[:, 0] < width + mw) & (uv[:, 1] > -mh) & (uv[:, 1] < height + mh)
     return np.flatnonzero(ok)
+
+
+def _correct(T: np.ndarray, pg: np.ndarray, pr: np.ndarray, depth_r: np.ndarray, Ks: np.ndarray,
+             cfg: RefineConfig) -> tuple[np.ndarray | None, dict]:
+    """One correction of the world_from_camera ``T`` from pixel correspondences goal ``pg [M, 2]`` ->
+    render ``pr [M, 2]`` (the render at ``T`` with intrinsics ``Ks`` and z-depth ``depth_r``, m):
+    lift the render's pixels with its depth, PnP-RANSAC against the goal's pixels, accept by the
+    rules of the module docstring. Returns (corrected pose or None, what happened)."""
+    h, w = depth_r.shape
+    step: dict = {"matches": int(len(pg))}
+    if len(pg) < cfg.min_inliers:
+        return None, {**step, "result": "too few matches"}
+    ui = np.clip(np.rint(pr[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.rint(pr[:, 1]).astype(int), 0, h - 1)
+    z = depth_r[vi, ui].astype(np.float64)
+    ok = z > 0.05
+    if ok.sum() < cfg.min_inliers:
+        return None, {**step, "result": "matches without rendered depth"}
+    pg, pr, z = pg[ok], pr[ok], z[ok]
+    pc = np.stack([(pr[:, 0] - Ks[0, 2]) / Ks[0, 0] * z, (pr[:, 1] - Ks[1, 2]) / Ks[1, 1] * z, z], 1)
+    Xw = pc @ T[:3, :3].T + T[:3, 3]
+    good, rvec, tvec, inl = cv2.solvePnPRansac(Xw, pg, Ks, None, reprojectionError=cfg.ransac_px,
+                                               iterationsCount=500, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    n_in = 0 if inl is None else len(inl)
+    step["inliers"] = int(n_in)
+    if not good or n_in < cfg.min_inliers:
+        return None, {**step, "result": "PnP failed"}
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(Xw[inl], pg[inl], Ks, None, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    T1 = make_se3(R.T, -R.T @ tvec.ravel())
+    dt = float(np.linalg.norm(T1[:3, 3] - T[:3, 3]))
+    step["moved_m"] = round(dt, 4)
+    step["turned_deg"] = round(rotation_angle_deg(T1[:3, :3], T[:3, :3]), 3)
+    if not np.all(np.isfinite(T1)) or dt > cfg.max_correction_m:
+        return None, {**step, "result": "correction rejected (too large)"}
+    # the current pose reprojects the inliers' 3-D points onto the render's pixels: its error is
+    # the correspondence displacement. A correction must explain the goal's pixels clearly better,
+    # else the pose already agrees with the image and the move only fits noise and bias (the
+    # render's blur, colour / depth misregistration of real sensors)
+    e_old = float(np.median(np.linalg.norm(pr[inl] - pg[inl], axis=1)))
+    uv1, _ = cv2.projectPoints(Xw[inl], rvec, tvec, Ks, None)
+    e_new = float(np.median(np.linalg.norm(uv1.reshape(-1, 2) - pg[inl], axis=1)))
+    step["reproj_px_before"], step["reproj_px_after"] = round(e_old, 3), round(e_new, 3)
+    if e_old > 0 and e_new > cfg.min_improvement * e_old:
+        return None, {**step, "result": "correction rejected (no clear improvement)"}
+    return T1, {**step, "result": "accepted"}
 
 
 def refine_pose(gmap, goal_rgb: np.ndarray, K: np.ndarray, T0: np.ndarray, cfg: RefineConfig | None = None,
@@ -67,14 +192,12 @@ def refine_pose(gmap, goal_rgb: np.ndarray, K: np.ndarray, T0: np.ndarray, cfg: 
     H, W = goal_rgb.shape[:2]
     s = cfg.render_long_side / max(H, W)
     w, h = max(16, int(round(W * s))), max(16, int(round(H * s)))
-    Ks = np.asarray(K, np.float64).copy()
-    Ks[0, :] *= w / W
-    Ks[1, :] *= h / H
-    Ks[0, 2] = (K[0, 2] + 0.5) * w / W - 0.5
-    Ks[1, 2] = (K[1, 2] + 0.5) * h / H - 0.5
+    Ks = _scaled_intrinsics(K, W, H, w, h)
     goal = cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA)
-    det, norm = _detector(cfg.features)
-    kg, dg = det.detectAndCompute(_gray(goal), None)
+    goal_g = _gray(goal)
+    kinds = cfg.features.split("+")  # "sift+flow": the flow when the features find no correction
+    dets = {k: _detector(k) for k in kinds if k != "flow"}
+    kps = {k: d.detectAndCompute(goal_g, None) for k, (d, _) in dets.items()}
     info: dict = {"iterations": [], "accepted": 0}
     t0 = time.perf_counter()
     for it in range(cfg.iterations):
@@ -83,62 +206,26 @@ def refine_pose(gmap, goal_rgb: np.ndarray, K: np.ndarray, T0: np.ndarray, cfg: 
             info["stopped"] = "the estimate sees almost no Gaussians"
             break
         rgb_r, depth_r = render(gmap.subset(ids), T, Ks, w, h)
-        img_r = (np.clip(rgb_r, 0, 1) * 255).astype(np.uint8)
-        kr, dr = det.detectAndCompute(_gray(img_r), None)
-        m = _match(dg, dr, norm, cfg.ratio)
-        step = {"matches": len(m)}
-        if len(m) < cfg.min_inliers:
-            step["result"] = "too few matches"
-            info["iterations"].append(step)
-            break
-        pg = np.float64([kg[x.queryIdx].pt for x in m])
-        pr = np.float64([kr[x.trainIdx].pt for x in m])
-        ui = np.clip(np.rint(pr[:, 0]).astype(int), 0, w - 1)
-        vi = np.clip(np.rint(pr[:, 1]).astype(int), 0, h - 1)
-        z = depth_r[vi, ui].astype(np.float64)
-        ok = z > 0.05
-        if ok.sum() < cfg.min_inliers:
-            step["result"] = "matches without rendered depth"
-            info["iterations"].append(step)
-            break
-        pc = np.stack([(pr[ok, 0] - Ks[0, 2]) / Ks[0, 0] * z[ok], (pr[ok, 1] - Ks[1, 2]) / Ks[1, 1] * z[ok], z[ok]], 1)
-        Xw = pc @ T[:3, :3].T + T[:3, 3]
-        good, rvec, tvec, inl = cv2.solvePnPRansac(Xw, pg[ok], Ks, None, reprojectionError=cfg.ransac_px,
-                                                   iterationsCount=500, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-        n_in = 0 if inl is None else len(inl)
-        step["inliers"] = int(n_in)
-        if not good or n_in < cfg.min_inliers:
-            step["result"] = "PnP failed"
-            info["iterations"].append(step)
-            break
-        inl = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(Xw[inl], pg[ok][inl], Ks, None, rvec, tvec)
-        R, _ = cv2.Rodrigues(rvec)
-        T1 = make_se3(R.T, -R.T @ tvec.ravel())
-        dt = float(np.linalg.norm(T1[:3, 3] - T[:3, 3]))
-        step["moved_m"] = round(dt, 4)
-        step["turned_deg"] = round(rotation_angle_deg(T1[:3, :3], T[:3, :3]), 3)
-        if not np.all(np.isfinite(T1)) or dt > cfg.max_correction_m:
-            step["result"] = "correction rejected (too large)"
-            info["iterations"].append(step)
-            break
-        # the current pose reprojects the inliers' 3-D points onto the render's keypoints: its error
-        # is the match displacement. A correction must explain the goal's keypoints clearly better,
-        # else the pose already agrees with the image and the move only fits noise and bias (the
-        # render's blur, colour / depth misregistration of real sensors)
-        e_old = float(np.median(np.linalg.norm(pr[ok][inl] - pg[ok][inl], axis=1)))
-        uv1, _ = cv2.projectPoints(Xw[inl], rvec, tvec, Ks, None)
-        e_new = float(np.median(np.linalg.norm(uv1.reshape(-1, 2) - pg[ok][inl], axis=1)))
-        step["reproj_px_before"], step["reproj_px_after"] = round(e_old, 3), round(e_new, 3)
-        if e_old > 0 and e_new > cfg.min_improvement * e_old:
-            step["result"] = "correction rejected (no clear improvement)"
-            info["iterations"].append(step)
+        img_g = _gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8))
+        for kind in kinds:
+            if kind == "flow":
+                pg, pr = flow_matches(goal_g, img_g, cfg.flow_step_px, blur_sigma_px=cfg.flow_blur_sigma_px)
+            else:
+                (det, norm), (kg, dg) = dets[kind], kps[kind]
+                kr, dr = det.detectAndCompute(img_g, None)
+                m = _match(dg, dr, norm, cfg.ratio)
+                pg = np.float64([kg[x.queryIdx].pt for x in m]).reshape(-1, 2)
+                pr = np.float64([kr[x.trainIdx].pt for x in m]).reshape(-1, 2)
+            T1, step = _correct(T, pg, pr, depth_r, Ks, cfg)
+            step = {"correspondences": kind, **step}
+            if T1 is not None:
+                break
+        info["iterations"].append(step)
+        if T1 is None:
             break
         T = T1
         info["accepted"] += 1
-        step["result"] = "accepted"
-        info["iterations"].append(step)
-        if dt < 0.005 and step["turned_deg"] < 0.2:
+        if step["moved_m"] < 0.005 and step["turned_deg"] < 0.2:
             break
     info["ms"] = round((time.perf_counter() - t0) * 1000.0, 1)
     return T, info

@@ -199,3 +199,45 @@ def test_the_map_floor_bounds_the_plausible_goal_cameras(ctx, oracle, backbone):
     assert np.allclose(loc._height_band(), (ctx.floor_z + lo, ctx.floor_z + hi))
     loc.settings.rays.camera_height_range_m = None
     assert loc._height_band() is None
+
+
+def test_verification_prefers_the_region_whose_pose_renders_like_the_goal(ctx, oracle, backbone, goal_views,
+                                                                          room_map, monkeypatch):
+    from services.localization.localizer import Timer, goal_intrinsics
+    from services.localization.refine import render_similarity
+
+    rgb, T_true = goal_views[1][0]
+    _, T_other = goal_views[2][0]  # a view of the other chair: what a wrong region's pose shows
+    settings = ctx.settings.model_copy(deep=True)
+    settings.rays.verify_regions = 2
+    loc = make_localizer("gauscoremap", ctx, oracle, backbone, settings)
+    K = goal_intrinsics(rgb, HFOV)
+    regions = loc._global(Timer(), "chair")[1].regions
+    right, wrong = _region_of_regions(regions, room_map.room, 1), _region_of_regions(regions, room_map.room, 2)
+    assert render_similarity(ctx.gmap, rgb, K, T_true) > render_similarity(ctx.gmap, rgb, K, T_other)
+
+    def pose(timer, net, q, patches, pool, rng, compute, must_see=None, image_size=None, n_rays=None, quick=False):
+        assert quick and n_rays == settings.rays.verify_dense_rays
+        return (T_true if np.allclose(must_see, right.centroid) else T_other), None, {}
+
+    monkeypatch.setattr(loc, "_pose", pose)
+    trained, net = loc._net()
+    patches, q = loc._goal_patches(Timer(), net, rgb, K, {})
+    details, compute = {}, {}
+    # the wrong chair's region has the (slightly) better share: verification overturns it
+    score = {r.id: 0.01 for r in regions} | {wrong.id: 0.32, right.id: 0.30}
+    got = loc._verify(Timer(), net, q, patches, regions, score, rgb, K, loc._dense_pool, compute, details)
+    assert got.id == right.id and compute["regions_verified"] == 2
+    assert [d["region_id"] for d in details["verified"]] == [wrong.id, right.id]
+    # a clear winner by share is not verified
+    score = {r.id: 0.01 for r in regions} | {wrong.id: 0.6, right.id: 0.3}
+    details = {}
+    assert loc._verify(Timer(), net, q, patches, regions, score, rgb, K, loc._dense_pool, {}, details).id == wrong.id
+    assert details["verified"] == "skipped (clear winner)"
+
+
+def _region_of_regions(regions, room, label):
+    box = _box(room, label, 0.2)
+    hits = [r for r in regions if _inside(np.asarray(r.centroid), box)]
+    assert hits, f"no region on object {label}"
+    return hits[0]
