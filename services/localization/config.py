@@ -102,14 +102,14 @@ class RayConfig(_Section):
     upright_min_support: float = Field(0.8, gt=0, description="the level pose wins if it keeps this share of the free "
                                                               "pose's inliers ...")
     upright_max_free_roll_deg: float = Field(25.0, ge=0, le=90, description="... or if the free pose rolls more than this")
-    verify_regions: int = Field(3, ge=0, description="render-and-compare verification of region selection with a "
+    verify_regions: int = Field(0, ge=0, description="render-and-compare verification of region selection with a "
                                                       "category (beyond the paper; GauScoreMapLocalizer._verify): the "
                                                       "best this many regions by share are posed and rendered, share x "
                                                       "(1 + NCC) / 2 decides; 0 or 1: off (the share alone, the paper). "
-                                                      "Bench homes 3 / 0, 12 goals each: correct instance 0.42 / 0.92 "
-                                                      "-> 0.67 / 0.92 at 3 (4: 0.67 / 0.75), CPU per goal ~0.5 -> "
-                                                      "~1.3 s; without a category (the open selection) it changed "
-                                                      "nothing and is not applied there")
+                                                      "Bench homes 0 / 1 / 3 (12 goals each) at 3: correct instance "
+                                                      "0.92 / 0.58 / 0.42 -> 0.92 / 0.58 / 0.67 (one goal image of "
+                                                      "home 3), +0.2-0.6 s CPU per goal (4: home 0 lost 0.17); "
+                                                      "without a category it changed nothing and is not applied")
     verify_margin: float = Field(1.5, ge=1, description="no verification when the best share is this many times the "
                                                        "second's")
     verify_dense_rays: int = Field(8192, ge=64, description="rays of each verification pose's dense pass")
@@ -120,7 +120,7 @@ class RayConfig(_Section):
         (0.3, 2.2), description="plausible goal-camera heights above the map's floor (m; a person or a robot holds the "
                                 "camera; Instance ImageNav v3: 0.78-1.56): a PnP hypothesis outside them brings its "
                                 "mirror image in the attended points' plane, and hypotheses inside win (a bed or couch "
-                                "top is nearly planar; the mirror, below the floor looking up, won 4 of 24 bench "
+                                "top is nearly planar; the mirror, below the floor looking up, won 6 of 24 bench "
                                 "goals); None: off")
 
     @field_validator("pnp_threshold_cells", mode="before")

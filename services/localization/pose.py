@@ -236,7 +236,7 @@ def mirrored_pose(T: np.ndarray, X: np.ndarray) -> np.ndarray:
 
     Why: the points a goal image's patches attend to are often nearly planar (a bed's top, a couch's
     seat, a tv's screen), and PnP on a plane has two minima, the true pose and its mirror image in
-    the plane; on the bench homes the mirror (below the floor, looking up) won 4 of 24 goals."""
+    the plane; on the bench homes poses below the floor, looking up, won 6 of 24 goals."""
     import math
 
     from services.localization.upright import upright_rotation
@@ -254,9 +254,10 @@ def mirrored_pose(T: np.ndarray, X: np.ndarray) -> np.ndarray:
 
 def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None, solver: str = "epnp",
               height_band: tuple[float, float] | None = None):
-    """One PnP-RANSAC hypothesis at threshold ``thr_px`` (polished, :func:`_polish`) and, when its
-    camera centre lies outside ``height_band`` (world z, m), the polished mirror hypothesis
-    (:func:`mirrored_pose`) too. Returns a list of (T, inliers)."""
+    """The PnP-RANSAC hypothesis at threshold ``thr_px``, polished (:func:`_polish`), and, when the
+    polished camera lies outside ``height_band`` (world z, m), the unpolished RANSAC pose and the
+    mirror of the polished one (:func:`mirrored_pose`), each held level, if they lie inside it.
+    Returns a list of (T, inliers)."""
     import cv2
 
     if solver not in RANSAC_SOLVERS:
@@ -315,9 +316,10 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     threshold: a larger threshold always collects more inliers); :class:`DegenerateRaysError` when none
     has ``min_inliers``. ``upright``: each hypothesis is also re-solved with zero roll and the level
     pose replaces it where the rule says so (:mod:`services.localization.upright`). ``height_band``
-    (world z range, m, of plausible goal cameras): a hypothesis whose camera lies outside it brings its
-    mirror image in the inliers' plane as a second hypothesis (:func:`mirrored_pose`), and hypotheses
-    inside the band win over those outside it (which stand only when no hypothesis is inside).
+    (world z range, m, of plausible goal cameras): a hypothesis whose camera lies outside it brings the
+    RANSAC pose before the polish and the mirror image in the inliers' plane (:func:`mirrored_pose`) as
+    further hypotheses (:func:`_pnp_once`), and hypotheses inside the band win over those outside it
+    (which stand only when no hypothesis is inside).
 
     Why (beyond the 6DGS rule of intersecting the top rays): a ray's score mixes *which* surface point
     a patch sees -- appearance, which holds across viewpoints -- with *which direction* the camera lies

@@ -42,6 +42,14 @@ def _match(da, db, norm, ratio: float):
     return [p[0] for p in m if len(p) == 2 and p[0].distance < ratio * p[1].distance]
 
 
+def _render(gmap, T: np.ndarray, K: np.ndarray, w: int, h: int):
+    """(rgb float [0, 1] [h, w, 3], z-depth m [h, w]) of ``gmap`` seen by world_from_camera ``T``."""
+    from shared.render.api import render_numpy
+
+    rgb, depth, _ = render_numpy(gmap, T, K, w, h)
+    return rgb, depth
+
+
 def _standardize(gray: np.ndarray) -> np.ndarray:
     """uint8 image with mean 128 and standard deviation 40 (clipped)."""
     a = gray.astype(np.float32)
@@ -88,12 +96,7 @@ def render_similarity(gmap, goal_rgb: np.ndarray, K: np.ndarray, world_from_came
     looks like the goal image: normalised cross-correlation in [-1, 1] of the two grey images at
     ``long_side`` pixels (the goal blurred by 1.5 px toward the render's softness); -1 when the pose
     sees almost nothing of the map. ``render`` as in :func:`refine_pose`."""
-    if render is None:
-        from shared.render.api import render_numpy
-
-        def render(g, T, Kr, w, h):
-            rgb, depth, _ = render_numpy(g, T, Kr, w, h)
-            return rgb, depth
+    render = render or _render
     H, W = goal_rgb.shape[:2]
     s = long_side / max(H, W)
     w, h = max(16, int(round(W * s))), max(16, int(round(H * s)))
@@ -182,12 +185,7 @@ def refine_pose(gmap, goal_rgb: np.ndarray, K: np.ndarray, T0: np.ndarray, cfg: 
 
     ``render(gmap, T, K, w, h) -> (rgb float [0,1], depth m)`` defaults to the mapping renderer."""
     cfg = cfg or RefineConfig()
-    if render is None:
-        from shared.render.api import render_numpy
-
-        def render(g, T, Kr, w, h):
-            rgb, depth, _ = render_numpy(g, T, Kr, w, h)
-            return rgb, depth
+    render = render or _render
     T = np.asarray(T0, np.float64).copy()
     H, W = goal_rgb.shape[:2]
     s = cfg.render_long_side / max(H, W)

@@ -12,9 +12,9 @@ of freedom (position, yaw, pitch) by robust least squares on the correspondences
 says which of the two stands. A hard constraint would be wrong for cameras that do roll: on 7-Scenes
 (handheld Kinect) the level pose kept 22-76 % of the free pose's inliers and the error went from
 0.02 m to 0.59 m. So the level pose wins where it explains the correspondences nearly as well, or
-where the free pose rolls further than a photo plausibly does. Fixing the roll also took the wrong
-poses' heights back up, so no height prior is needed (a probe with one, 0.5-1.8 m above the floor,
-changed no estimate).
+where the free pose rolls further than a photo plausibly does. Fixing the roll also took most wrong
+poses' heights back up; those left below the floor are mirror images in a planar object's surface,
+which the height band of :func:`services.localization.pose.pnp_from_attention` handles.
 """
 
 from __future__ import annotations
