@@ -27,8 +27,13 @@ class GlobalScoringConfig(_Section):
     """Per-Gaussian semantic score, threshold, diffusion, connected components (paper §3.3)."""
 
     score: Literal["cosine", "relevancy"] = Field(
-        "cosine", description="cosine of the feature with the query (paper eq. S_g) or relevancy against "
-                              "the encoder's negatives (LERF-style readout)")
+        "relevancy", description="relevancy against the encoder's negatives (LERF-style readout; for the offline "
+                                 "ImageNet encoder: the category's probability against the other categories and "
+                                 "the indoor negatives) or the cosine of the feature with the query (paper eq. "
+                                 "S_g). Bench homes 0 / 1 / 3, 12 goals each, correct instance cosine -> "
+                                 "relevancy: 0.92 / 0.58 / 0.42 -> 1.00 / 0.83 / 0.42 with the category, 0.92 / "
+                                 "0.75 / 0.50 -> 1.00 / 0.92 / 0.50 without (home 3's median pose got worse: "
+                                 "0.79 -> 2.16 m without the category)")
     threshold: Literal["otsu", "fixed", "quantile", "otsu+quantile"] = Field(
         "otsu+quantile", description="how the seed threshold tau is chosen: Otsu's, a fixed value, a quantile of "
                                      "the scores, or the larger of Otsu's and the quantile (default: an instance is a "
