@@ -660,8 +660,6 @@ class GauScoreMapLocalizer(Localizer):
         ``peak_radius_m``."""
         from services.localization.global_scoring import region_from_ids
         from services.localization.open_category import OpenCandidate, attention_peaks, ball_region_ids
-        import json
-
         from services.localization.pose import encode_keys, score_rays
         from services.localization.rays import sample_rays
 
@@ -671,7 +669,7 @@ class GauScoreMapLocalizer(Localizer):
         with timer.stage("peak_rays"):
             def sample():
                 # the whole-map rays and their keys depend on the map and the generator's state only:
-                # kept per map version like the selection pass's (RayConfig.cache_sparse_keys)
+                # kept per map version like the selection pass's (_rng_cached)
                 pool = np.flatnonzero(src.valid & (P[:, 2] > oc.peak_min_z_m))
                 if pool.size == 0:
                     return None
@@ -679,16 +677,11 @@ class GauScoreMapLocalizer(Localizer):
                 rays = sample_rays(src, ids, 1, rng, max_offset=self.settings.rays.max_offset)
                 return rays, (encode_keys(net, rays, gf) if len(rays) else None), rng.bit_generator.state
 
-            if self.settings.rays.cache_sparse_keys:
-                got = self.ctx.cached(f"peaks:{self.method != 'no_finetune'}:{oc.peak_rays}:{oc.peak_min_z_m}:"
-                                      f"{self.settings.rays.max_offset}:"
-                                      f"{json.dumps(rng.bit_generator.state, sort_keys=True)}", sample)
-            else:
-                got = sample()
+            got = self._rng_cached(f"peaks:{self.method != 'no_finetune'}:{oc.peak_rays}:{oc.peak_min_z_m}:"
+                                   f"{self.settings.rays.max_offset}", rng, sample)
             if got is None:
                 return []
-            rays, keys, state = got
-            rng.bit_generator.state = state
+            rays, keys, _ = got
             if len(rays) == 0:
                 return []
             sr = score_rays(net, q, rays, gf, keep_attention=w is not None, keys=keys)
@@ -764,9 +757,7 @@ class GauScoreMapLocalizer(Localizer):
         state only (not on the goal image): with ``cache_key`` (the category's global scoring) they
         are kept per map version (``RayConfig.cache_sparse_keys``), keyed by the generator's state,
         and the generator is left where sampling them left it, so a cached pass gives the same
-        result as a fresh one."""
-        import json
-
+        result as a fresh one (:meth:`_rng_cached`)."""
         from services.localization.pose import (
             centre_weights, encode_keys, region_ray_sets, score_region_sets, semantic_weighted,
         )
@@ -783,11 +774,10 @@ class GauScoreMapLocalizer(Localizer):
                 allr = RaySet.concat(sets)
                 return sets, allr, encode_keys(net, allr, gf), rng.bit_generator.state
 
-            if cache_key is not None and rc.cache_sparse_keys:
-                name = (f"sparse:{cache_key}:{self.method != 'no_finetune'}:{rc.sparse_rays_per_region}:"
-                        f"{self._infer_rpg()}:{rc.max_offset}:{json.dumps(rng.bit_generator.state, sort_keys=True)}")
-                sets, allr, keys, state = self.ctx.cached(name, sample)
-                rng.bit_generator.state = state
+            if cache_key is not None:
+                sets, allr, keys, _ = self._rng_cached(f"sparse:{cache_key}:{self.method != 'no_finetune'}:"
+                                                       f"{rc.sparse_rays_per_region}:{self._infer_rpg()}:"
+                                                       f"{rc.max_offset}", rng, sample)
             else:
                 sets, allr, keys, _ = sample()
             _, shares = score_region_sets(net, q, sets, gf, patch_weights=w, rays=allr, keys=keys)
@@ -796,6 +786,20 @@ class GauScoreMapLocalizer(Localizer):
         comb = semantic_weighted(shares, [r.mean_score for r in regions], rc.region_semantic_power)
         best = regions[int(np.argmax(comb))]
         return best, geo, geo[best.id]
+
+    def _rng_cached(self, name: str, rng: np.random.Generator, sample):
+        """``sample()`` -- rays drawn from ``rng`` and their encoded keys, a tuple whose last item is
+        the generator's state after drawing, or None -- kept per map version under ``name`` and the
+        generator's state before (``RayConfig.cache_sparse_keys``); on a hit the generator is moved to
+        where drawing left it, so a cached pass gives what a fresh one would."""
+        import json
+
+        if not self.settings.rays.cache_sparse_keys:
+            return sample()
+        got = self.ctx.cached(f"{name}:{json.dumps(rng.bit_generator.state, sort_keys=True)}", sample)
+        if got is not None:
+            rng.bit_generator.state = got[-1]
+        return got
 
     def _cached_pool(self, cache_key: str, region) -> np.ndarray:
         return self.ctx.cached(f"pool:{cache_key}:{region.id}:{self.settings.rays.dense_margin}",

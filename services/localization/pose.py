@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +22,7 @@ import torch
 from services.localization.errors import DegenerateRaysError, InvalidInputError
 from services.localization.rays import RaySet, project_to_camera, triangulate_robust
 from services.localization.scorer import Keys, Queries, RayImageScorer
-from services.localization.upright import UprightRule, choose_pose, upright_refine
+from services.localization.upright import UprightRule, choose_pose, upright_refine, upright_rotation
 from shared.geometry import look_at, make_se3
 
 
@@ -285,11 +286,17 @@ def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None, sol
                 continue
             if upright is not None:
                 Ts, _ = upright_refine(Ts, X, px, K, scale_px=0.5 * thr_px)
-            uv, z, _ = project_to_camera(X, Ts, K, 1 << 30, 1 << 30)
-            inl_s = np.flatnonzero((z > 0) & (np.linalg.norm(uv - px, axis=1) < thr_px))
+            inl_s = np.flatnonzero(reprojected_within(X, px, K, Ts, thr_px))
             if np.all(np.isfinite(Ts)) and in_height_band(Ts, height_band) and inl_s.size >= min_inliers:
                 out.append((Ts, inl_s))
     return out
+
+
+def reprojected_within(X: np.ndarray, px: np.ndarray, K: np.ndarray, T: np.ndarray, thr_px: float) -> np.ndarray:
+    """``[N]`` bool: the world points ``X [N, 3]`` lie in front of the camera world_from_camera ``T``
+    (intrinsics ``K``) and project within ``thr_px`` pixels of ``px [N, 2]``."""
+    uv, z, _ = project_to_camera(X, T, K, 1 << 30, 1 << 30)
+    return (z > 0) & (np.linalg.norm(uv - px, axis=1) < thr_px)
 
 
 def in_height_band(T: np.ndarray, band: tuple[float, float]) -> bool:
@@ -354,8 +361,7 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
                 if not inside[0]:
                     why.append(f"{t:g} cells: the pose does not see the region")
                     continue
-            uv, z, _ = project_to_camera(X, T, Kd, 1 << 30, 1 << 30)
-            support = int(np.count_nonzero((z > 0) & (np.linalg.norm(uv - px, axis=1) < common)))
+            support = int(np.count_nonzero(reprojected_within(X, px, Kd, T, common)))
             rank = (height_band is None or in_height_band(T, height_band), support)
             if best is None or rank > best[3]:
                 best = (T, inl, t, rank)

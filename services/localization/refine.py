@@ -4,9 +4,9 @@ features), lift the render's pixels to 3-D with the rendered depth, and solve Pn
 corrected pose; repeat a few times.
 
 Only the Gaussians inside the estimate's (widened) frustum are rendered, so one iteration costs one
-small render plus the flow (or two feature extractions). A correction is accepted only with enough inliers and when
-it moves the camera less than ``max_correction_m`` and when it explains the goal image's keypoints
-clearly better than the current pose (median reprojection error of the inliers below
+small render plus the flow (or two feature extractions). A correction is accepted only with enough
+inliers and when it moves the camera less than ``max_correction_m`` and when it explains the goal
+image's pixels clearly better than the current pose (median reprojection error of the inliers below
 ``min_improvement`` x the current pose's); otherwise the previous pose stands (the info says why).
 """
 
@@ -97,10 +97,7 @@ def render_similarity(gmap, goal_rgb: np.ndarray, K: np.ndarray, world_from_came
     ``long_side`` pixels (the goal blurred by 1.5 px toward the render's softness); -1 when the pose
     sees almost nothing of the map. ``render`` as in :func:`refine_pose`."""
     render = render or _render
-    H, W = goal_rgb.shape[:2]
-    s = long_side / max(H, W)
-    w, h = max(16, int(round(W * s))), max(16, int(round(H * s)))
-    Ks = _scaled_intrinsics(K, W, H, w, h)
+    w, h, Ks = _render_frame(goal_rgb, K, long_side)
     ids = frustum_subset(gmap, world_from_camera, Ks, w, h, margin=0.1)
     if ids.size < 50:
         return -1.0
@@ -112,14 +109,18 @@ def render_similarity(gmap, goal_rgb: np.ndarray, K: np.ndarray, world_from_came
     return float(np.clip((a * b).mean(), -1.0, 1.0))
 
 
-def _scaled_intrinsics(K: np.ndarray, W: int, H: int, w: int, h: int) -> np.ndarray:
-    """``K`` of a W x H image for the same image resized to w x h (pixel centres kept)."""
+def _render_frame(goal_rgb: np.ndarray, K: np.ndarray, long_side: int) -> tuple[int, int, np.ndarray]:
+    """(w, h, K) of renders compared with the goal image (intrinsics ``K``): its size scaled to
+    ``long_side`` pixels on the longer side (16 at least), pixel centres kept."""
+    H, W = goal_rgb.shape[:2]
+    s = long_side / max(H, W)
+    w, h = max(16, int(round(W * s))), max(16, int(round(H * s)))
     Ks = np.asarray(K, np.float64).copy()
     Ks[0, :] *= w / W
     Ks[1, :] *= h / H
     Ks[0, 2] = (K[0, 2] + 0.5) * w / W - 0.5
     Ks[1, 2] = (K[1, 2] + 0.5) * h / H - 0.5
-    return Ks
+    return w, h, Ks
 
 
 def frustum_subset(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: int, height: int,
@@ -187,10 +188,7 @@ def refine_pose(gmap, goal_rgb: np.ndarray, K: np.ndarray, T0: np.ndarray, cfg: 
     cfg = cfg or RefineConfig()
     render = render or _render
     T = np.asarray(T0, np.float64).copy()
-    H, W = goal_rgb.shape[:2]
-    s = cfg.render_long_side / max(H, W)
-    w, h = max(16, int(round(W * s))), max(16, int(round(H * s)))
-    Ks = _scaled_intrinsics(K, W, H, w, h)
+    w, h, Ks = _render_frame(goal_rgb, K, cfg.render_long_side)
     goal = cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA)
     goal_g = _gray(goal)
     kinds = cfg.features.split("+")  # "sift+flow": the flow when the features find no correction
