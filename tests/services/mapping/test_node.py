@@ -40,6 +40,26 @@ def _wait(pred, timeout=30.0):
     return False
 
 
+def _lag_handler(node, delay_s: float = 0.3) -> None:
+    """Make the node's frame handler lag the stream, so that frames queue up behind it."""
+    real_submit = node.live.submit
+
+    def slow_submit(f):
+        time.sleep(delay_s)
+        return real_submit(f)
+
+    node.live.submit = slow_submit
+
+
+def _wait_frozen(cli, timeout: float = 120.0) -> bool:
+    """Whether the map "home" reports mapping ready (frozen) within ``timeout`` s."""
+    from shared import keys
+    from shared.messages import MapInfo, MapRequest, MapStage
+
+    return _wait(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
+                                   timeout=10).status.mapping == MapStage.ready, timeout)
+
+
 def test_node_streams_answers_and_restarts_with_the_same_gaussians(tmp_path, small_frames, port):
     pytest.importorskip("zenoh")
     from services.mapping.node import MappingNode
@@ -201,8 +221,7 @@ def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, po
             assert info.status.mapping == MapStage.running
             info = cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=30)
             assert info.status.mapping in (MapStage.running, MapStage.ready)  # answered at once
-            assert _wait(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
-                                           timeout=10).status.mapping == MapStage.ready, 120)
+            assert _wait_frozen(cli)
             assert MapDir.open(tmp_path / "maps" / "home").status("mapping") == "done"
             n_kf = node.live.stats()["keyframes"]
             for f in small_frames[4:6]:  # frozen: counted, not fused
@@ -230,7 +249,7 @@ def test_finalize_keeps_the_frames_received_before_it(tmp_path, small_frames, po
     from services.mapping.mapper import Mapper
     from services.mapping.node import MappingNode
     from shared import keys
-    from shared.messages import MapInfo, MapRequest, MapStage, RgbdFrame
+    from shared.messages import MapInfo, MapRequest, RgbdFrame
     from shared.runtime import Service
     from shared.settings import CommonSettings
 
@@ -239,13 +258,7 @@ def test_finalize_keeps_the_frames_received_before_it(tmp_path, small_frames, po
     expected = sum(offline.select(f)[1] is not None for f in frames)
     ep = f"tcp/127.0.0.1:{port}"
     node = MappingNode(_cfg(tmp_path), CommonSettings(zenoh_listen=[ep], map_id="home")).start()
-    real_submit = node.live.submit
-
-    def slow_submit(f):  # the handler lags the stream: frames queue up behind it
-        time.sleep(0.3)
-        return real_submit(f)
-
-    node.live.submit = slow_submit
+    _lag_handler(node)
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
             assert _wait(lambda: cli.alive("mapping"), 10)
@@ -256,8 +269,7 @@ def test_finalize_keeps_the_frames_received_before_it(tmp_path, small_frames, po
             assert _wait(lambda: node.service.counters.get("sub.rgbd.received") == len(frames), 10)
             assert node.service.counters.get("frames.accepted") < len(frames)  # still queued
             cli.query(keys.key("map.finalize", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
-            assert _wait(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
-                                           timeout=10).status.mapping == MapStage.ready, 120)
+            assert _wait_frozen(cli)
             assert node.service.counters.get("frames.not_fused") == 0
             assert node.live.stats()["keyframes"] == expected
     finally:
@@ -269,7 +281,7 @@ def test_finalize_does_not_wait_forever_for_a_malformed_sample(tmp_path, small_f
     after ``finalize_drain_s``, with the good frames fused."""
     from services.mapping.node import MappingNode
     from shared import keys
-    from shared.messages import MapInfo, MapRequest, MapStage, RgbdFrame
+    from shared.messages import MapInfo, MapRequest, RgbdFrame
     from shared.runtime import Service
     from shared.settings import CommonSettings
 
@@ -277,13 +289,7 @@ def test_finalize_does_not_wait_forever_for_a_malformed_sample(tmp_path, small_f
     cfg = _cfg(tmp_path)
     cfg.finalize_drain_s = 2.0
     node = MappingNode(cfg, CommonSettings(zenoh_listen=[ep], map_id="home")).start()
-    real_submit = node.live.submit
-
-    def slow_submit(f):  # the handler lags: the malformed sample is still queued at finalize
-        time.sleep(0.3)
-        return real_submit(f)
-
-    node.live.submit = slow_submit
+    _lag_handler(node)  # the malformed sample is still queued at finalize
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
             assert _wait(lambda: cli.alive("mapping"), 10)
@@ -295,8 +301,7 @@ def test_finalize_does_not_wait_forever_for_a_malformed_sample(tmp_path, small_f
             cli.session.put(key, b"not a frame")
             assert _wait(lambda: node.service.counters.get("sub.rgbd.received") == 4, 10)
             cli.query(keys.key("map.finalize", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
-            assert _wait(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
-                                           timeout=10).status.mapping == MapStage.ready, 120)
+            assert _wait_frozen(cli)
             assert node.service.counters.get("sub.rgbd.malformed") == 1
             assert node.live.stats()["keyframes"] >= 1 and node.service.counters.get("frames.not_fused") == 0
     finally:
