@@ -239,7 +239,7 @@ def score_gaussians(
     method: Literal["relevancy", "cosine"] = "relevancy",
     index: np.ndarray | None = None,
     invalid_score: float = 0.0,
-    chunk: int = 65536,
+    chunk: int = 16384,
 ) -> np.ndarray:
     """Score Gaussians (all, or rows ``index``) against ``query``: ``float32[n]``.
 
@@ -271,18 +271,20 @@ def score_gaussians(
         scale = 1.0
     else:
         raise LiftInputError(f"unknown scoring method {method!r} (relevancy | cosine)")
+    # float32 from here on: the products are over the field's few PCA dimensions, and float64 made a
+    # category's first query take ~4 s on a 200k-Gaussian map
+    A, c = A.astype(np.float32), c.astype(np.float32)
     for s in range(0, rows.shape[0], chunk):
         ri = rows[s : s + chunk]
-        z = field.coords[ri].astype(np.float64)
-        lin = z @ A.T + c  # [n, R]  = W f
+        lin = field.coords[ri].astype(np.float32) @ A.T + c  # [n, R]  = W f
         if normalize:
-            n = field.norms[ri].astype(np.float64)[:, None]
+            n = field.norms[ri].astype(np.float32)[:, None]
             lin = np.where(n > 0, lin / np.maximum(n, 1e-12), 0.0)
         if method == "cosine":
             val = lin[:, 0] * scale
         else:
-            logits = temp * (lin + bias)
-            val = relevancy_from_logits(logits.astype(np.float32), query.readout.groups, query.readout.mode)
+            logits = (temp * (lin + bias)).astype(np.float32)
+            val = relevancy_from_logits(logits, query.readout.groups, query.readout.mode)
         out[s : s + chunk] = val
     valid = field.valid[rows]
     out[~valid] = invalid_score

@@ -148,13 +148,14 @@ class RayConfig(_Section):
                                                       "version and category (they do not depend on the goal image; "
                                                       "~13 MB each at 16 x 1024 rays): the same result, ~20 % less "
                                                       "CPU per goal")
-    region_semantic_power: float = Field(0.0, ge=0, description="the winning region has the best sparse-ray share x "
+    region_semantic_power: float = Field(0.5, ge=0, description="the winning region has the best sparse-ray share x "
                                                                 "(its mean semantic score / the best candidate's) ^ "
                                                                 "power (pose.semantic_weighted); 0 = the share alone "
-                                                                "(the paper). With link_factor 8, region-level correct "
-                                                                "on bench homes 3 / 0: 0.42 / 1.00 at 0, 0.67 / 1.00 at "
-                                                                "0.5-3; with link_factor 3 (the default) power 1 lost "
-                                                                "home 0 (correct 0.92 -> 0.75), so it pairs with 8 only")
+                                                                "(the paper). With the relevancy score, 12 goals a "
+                                                                "home, correct on bench homes 0 / 1 / 3: 1.00 / 0.83 "
+                                                                "/ 0.42 at 0, 1.00 / 0.83 / 0.58 at 0.25-1, 0.42 on "
+                                                                "home 3 at 2 (an object split into several regions "
+                                                                "loses the shares to a lone region of a lower score)")
     region_centre_sigma: float | None = Field(0.25, gt=0, description="region selection weighs each patch's attention "
                                                                       "by exp(-|bearing|^2 / 2 sigma^2): image goals "
                                                                       "are taken of their object, which sits near the "

@@ -313,19 +313,32 @@ class PatchFeatures:
 # ----------------------------------------------------------------------------------------- relevancy
 def group_logsumexp(logits: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
     """Per-group logsumexp of ``logits[..., R]`` by ``groups[R]`` (every int in ``0..n_groups-1``
-    must own at least one row)."""
+    must own at least one row): ``float32[..., n_groups]``.
+
+    Why this shape: the sums of ``exp(x - row max)`` per group are one matmul with the groups' one-hot
+    matrix (200k Gaussians x 1000 ImageNet rows: ~0.5 s, against ~4 s for a per-group reduce). A
+    group lying so far below the row's maximum that its sum underflows (> ~87 nats with float32)
+    is recomputed with its own maximum."""
     logits = np.asarray(logits, dtype=np.float32)
     groups = np.asarray(groups)
-    order = np.argsort(groups, kind="stable")
-    g_sorted = groups[order]
-    starts = np.searchsorted(g_sorted, np.arange(n_groups))
-    if np.any(np.bincount(groups, minlength=n_groups)[:n_groups] == 0):
+    counts = np.bincount(groups, minlength=n_groups)
+    if groups.size == 0 or counts.size > n_groups or np.any(counts == 0):
         raise ValueError("every group needs at least one row")
-    x = logits[..., order] if not np.array_equal(order, np.arange(len(order))) else logits
-    m = np.maximum.reduceat(x, starts, axis=-1)
-    mx = np.repeat(m, np.diff(np.append(starts, len(order))), axis=-1)
-    ssum = np.add.reduceat(np.exp(x - mx), starts, axis=-1)
-    return (m + np.log(ssum)).astype(np.float32)
+    x = logits.reshape(-1, groups.size)
+    onehot = np.zeros((groups.size, n_groups), dtype=np.float32)
+    onehot[np.arange(groups.size), groups] = 1.0
+    m = x.max(axis=1, keepdims=True)
+    ssum = np.exp(x - m) @ onehot
+    with np.errstate(divide="ignore"):
+        out = m + np.log(ssum)
+    rows, gs = np.nonzero(ssum <= np.finfo(np.float32).tiny)
+    for g in np.unique(gs):
+        # exact for the underflowing (row, group) pairs, with the group's own maximum
+        r = rows[gs == g]
+        xg = x[np.ix_(r, groups == g)]
+        mg = xg.max(axis=1)
+        out[r, g] = mg + np.log(np.exp(xg - mg[:, None]).sum(axis=1))
+    return out.reshape(logits.shape[:-1] + (n_groups,)).astype(np.float32)
 
 
 def relevancy_from_logits(

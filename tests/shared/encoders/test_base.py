@@ -84,6 +84,19 @@ def test_group_logsumexp_matches_direct():
         group_logsumexp(L, groups, 6)
 
 
+def test_group_logsumexp_exact_when_a_group_underflows():
+    # groups lying > 87 nats below the row's maximum underflow in one float32 pass: recomputed exactly
+    rng = np.random.default_rng(3)
+    L = (rng.normal(size=(40, 12)) * 80).astype(np.float32)
+    groups = np.array([0, 1, 2, 3, 0, 1, 2, 3, 4, 4, 5, 5])
+    out = group_logsumexp(L, groups, 6)
+    ref = np.stack([np.logaddexp.reduce(L[:, groups == g].astype(np.float64), axis=1) for g in range(6)], axis=1)
+    assert np.all(np.isfinite(out))
+    assert np.allclose(out, ref, rtol=1e-5, atol=1e-3)
+    one = group_logsumexp(L[7], groups, 6)  # one row, no leading axis
+    assert one.shape == (6,) and np.allclose(one, ref[7], rtol=1e-5, atol=1e-3)
+
+
 def test_relevancy_modes():
     logits = np.array([[2.0, 1.0, 0.0], [0.0, 3.0, 0.0]], np.float32)
     groups = np.arange(3)
