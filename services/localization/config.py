@@ -210,6 +210,13 @@ class OpenCategoryConfig(_Section):
     enabled: bool = Field(True, description="with no category from the caller: every category's regions plus "
                                             "attention-peak regions, scored together (False: the paper's path "
                                             "on the classifier's top-1 category)")
+    with_category: bool = Field(False, description="a caller's category goes this way too: its regions (all of "
+                                                   "them, prior 1) and the attention-peak regions scored together. "
+                                                   "Correct instance on eval homes 100 / 101 and bench homes 3 / 1 "
+                                                   "/ 0 (12 goals each) 0.17 / 0.25 / 0.58 / 0.83 / 1.00 -> 0.42 / "
+                                                   "0.33 / 0.58 / 0.83 / 1.00, median pose 3.42 / 1.75 / 1.22 / "
+                                                   "0.16 / 0.28 m -> 2.87 / 1.59 / 2.54 / 0.25 / 0.25 m: off, as "
+                                                   "the bench homes lose pose accuracy")
     categories: tuple[str, ...] | None = Field(None, description="the categories whose regions are candidates "
                                                                  "(None: the encoder's goal vocabulary)")
     regions_per_category: int = Field(8, ge=1, description="best regions of each category that become candidates "
@@ -231,10 +238,14 @@ class OpenCategoryConfig(_Section):
     prior_power: float = Field(0.5, ge=0, description="candidate score = share x prior^power (0: the classifier is "
                                                       "ignored, which lost a third of the goals on the bench homes; "
                                                       "0.5 tempers a poorly calibrated classifier and measured as 1)")
-    semantic_power: float = Field(0.0, ge=0, description="a semantic candidate's score is also multiplied by (its "
+    semantic_power: float = Field(0.5, ge=0, description="a semantic candidate's score is also multiplied by (its "
                                                          "mean semantic score / the best of its category's "
                                                          "candidates) ^ power (localizer.relative_semantic; the "
-                                                         "open-category form of RayConfig.region_semantic_power)")
+                                                         "open-category form of RayConfig.region_semantic_power). "
+                                                         "With the relevancy score, 0 -> 0.5: correct instance on eval "
+                                                         "homes 100 / 101 and bench homes 3 / 1 / 0 (12 goals each, no "
+                                                         "category) 0.50 / 0.33 / 0.50 / 0.83 / 1.00 -> 0.50 / 0.42 / "
+                                                         "0.67 / 0.83 / 1.00")
     peaks: int = Field(4, ge=0, description="class-agnostic candidates around the goal image's attention peaks over "
                                             "the whole map (0: none; they took the evaluation maps from 0.2 to 0.5)")
     peak_rays: int = Field(8192, ge=64, description="rays of the whole-map pass that finds the peaks (see "

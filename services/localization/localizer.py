@@ -521,7 +521,7 @@ class GauScoreMapLocalizer(Localizer):
         sem = None
         regions = []
         oc = self.settings.open_category
-        open_sel = category is None and oc.enabled and self.method in ("gauscoremap", "no_finetune")
+        open_sel = (category is None or oc.with_category) and oc.enabled and self.method in ("gauscoremap", "no_finetune")
         if open_sel:
             return self._localize_open(timer, rng, rgb, K, cls, compute, details)
         if self.method != "no_global":
@@ -594,11 +594,15 @@ class GauScoreMapLocalizer(Localizer):
         oc = self.settings.open_category
         H, W = rgb.shape[:2]
         probs = {str(c): float(p) for c, p in cls.scores.items()}
-        cats = list(oc.categories) if oc.categories is not None else list(getattr(self.encoder, "vocabulary", ()) or probs)
+        cap = oc.regions_per_category
+        if cls.source == "caller":  # OpenCategoryConfig.with_category: the caller's category only
+            cats, probs, cap = [cls.category], {cls.category: 1.0}, None
+        else:
+            cats = list(oc.categories) if oc.categories is not None else list(getattr(self.encoder, "vocabulary", ()) or probs)
         if not cats:
             raise UnknownCategoryError("no categories to search: the encoder has no vocabulary and "
                                        "OpenCategoryConfig.categories is empty")
-        cands = self._semantic_candidates(timer, cats, probs, oc.regions_per_category)
+        cands = self._semantic_candidates(timer, cats, probs, cap)
         trained, net = self._net()
         src = self.ctx.ray_source()
         patches, q = self._goal_patches(timer, net, rgb, K, compute)
@@ -618,7 +622,7 @@ class GauScoreMapLocalizer(Localizer):
         if best.kind == "semantic":
             cat, cat_src = best.category, "regions"
         else:
-            cat, cat_src = cls.category, "classifier"
+            cat, cat_src = cls.category, ("caller" if cls.source == "caller" else "classifier")
         details.update({"category_source": cat_src, "winner_kind": best.kind,
                         "winner_prior": float(best.prior), "winner_share": float(shares[winner.id])})
         sem = self._global(timer, cat)[0] if cat in cats else None
@@ -639,8 +643,8 @@ class GauScoreMapLocalizer(Localizer):
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, int(winner.id), cl, timer.total(),
                         compute, details, sem, geo_g)
 
-    def _semantic_candidates(self, timer: Timer, cats, probs: dict, cap: int):
-        """The best ``cap`` global regions of every category (cached per map version and category),
+    def _semantic_candidates(self, timer: Timer, cats, probs: dict, cap: int | None):
+        """The best ``cap`` (None: all) global regions of every category (cached per map version and category),
         renumbered so that the ids are unique among all candidates."""
         from dataclasses import replace
 
@@ -715,6 +719,7 @@ class GauScoreMapLocalizer(Localizer):
         comb = combined_scores(shares, priors, oc.prior_power)
         if oc.semantic_power > 0:
             comb = comb * relative_semantic(cands, oc.semantic_power)
+            comb = comb / max(float(comb.sum()), 1e-12)  # still a distribution over the candidates
         k = min(oc.fine_candidates, len(cands))
         if k >= 2:  # the fine pass: the best k again, with more rays each; it decides among them
             top = np.argsort(-comb, kind="stable")[:k]

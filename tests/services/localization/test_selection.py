@@ -186,3 +186,24 @@ def test_cached_peak_pass_gives_the_fresh_result(room_map, oracle, backbone, goa
     assert [c.geometric_score for c in a.candidates] == pytest.approx([c.geometric_score for c in b.candidates], rel=1e-6)
     assert a.region_id == b.region_id and a.category == b.category
     assert np.allclose(a.world_from_camera, b.world_from_camera, atol=1e-6)
+
+
+def test_a_callers_category_can_take_the_open_selection(room_map, oracle, backbone, goal_views):
+    """``OpenCategoryConfig.with_category``: the caller's category's regions (all, prior 1) and the
+    attention-peak regions are the candidates; no other category's region is one, and the estimate keeps
+    the caller's category."""
+    from services.localization.localizer import make_localizer
+    from services.localization.mapstate import MapContext
+
+    s = room_map.settings.model_copy(deep=True)
+    s.open_category.with_category = True
+    s.open_category.categories = ("chair", "table")
+    ctx = MapContext(room_map.path, s)
+    rgb, _ = goal_views[1][0]
+    est = make_localizer("gauscoremap", ctx, oracle, backbone, s).localize(rgb, "chair", hfov_deg=75.0)
+    n_chair = len(make_localizer("gauscoremap", MapContext(room_map.path, room_map.settings), oracle, backbone,
+                                 room_map.settings).localize(rgb, "chair", hfov_deg=75.0).candidates)
+    assert est.compute["regions_semantic"] == n_chair >= 1 and est.compute["regions_peak"] >= 1
+    assert {c.category for c in est.candidates if c.kind == "semantic"} == {"chair"}
+    assert est.category == "chair" and est.details["category_source"] in ("regions", "caller")
+    assert est.details["open_categories"] == ["chair"]
