@@ -35,13 +35,14 @@ class GlobalScoringConfig(_Section):
                                  "0.75 / 0.50 -> 1.00 / 0.92 / 0.50 without (home 3's median pose got worse: "
                                  "0.79 -> 2.16 m without the category)")
     threshold: Literal["otsu", "fixed", "quantile", "otsu+quantile"] = Field(
-        "quantile", description="how the seed threshold tau is chosen: Otsu's, a fixed value, a quantile of the "
-                                "scores, or the larger of Otsu's and the quantile (an instance is a small part of a "
-                                "home, and on a weak feature field Otsu alone splits the home in halves; a probe on a "
-                                "lifted 354k-Gaussian home seeded 45 % of it). With the relevancy score Otsu's lies "
-                                "above the top 1 % on bench home 3 and leaves its tv out of every region; the "
-                                "quantile with max_regions 24 took correct instance on bench homes 0 / 1 / 3 from "
-                                "1.00 / 0.83 / 0.58 to 1.00 / 0.92 / 0.67 (eval homes 100 / 101: 0.17 / 0.25 both)")
+        "otsu+quantile", description="how the seed threshold tau is chosen: Otsu's, a fixed value, a quantile of "
+                                     "the scores, or the larger of Otsu's and the quantile (default: an instance is a "
+                                     "small part of a home, and on a weak feature field Otsu alone splits the home "
+                                     "in halves; a probe on a lifted 354k-Gaussian home seeded 45 % of it). The "
+                                     "quantile alone (with max_regions 24), 12 goals a home: correct instance with "
+                                     "the category 1.00 / 0.92 / 0.58 -> 1.00 / 0.92 / 0.67 on bench homes 0 / 1 / 3, "
+                                     "without it 1.00 / 0.83 / 0.67 / 0.50 / 0.42 -> 0.83 / 0.83 / 0.67 / 0.42 / 0.42 "
+                                     "on bench homes 0 / 1 / 3 and eval homes 100 / 101")
     fixed_threshold: float = Field(0.5, description="tau when threshold='fixed'")
     seed_quantile: float = Field(0.97, gt=0, lt=1, description="tau when threshold='quantile' (the top 3 %)")
     min_score: float | None = Field(None, description="never threshold below this score (None: no floor)")
@@ -72,8 +73,8 @@ class GlobalScoringConfig(_Section):
                                                    "goal object ranks low by mass (a potted plant: 12th of 15 regions "
                                                    "on a generated home); 16 instead of 8 candidates (1024 sparse rays "
                                                    "each instead of 1536) took the right-instance rate from 0.67 to "
-                                                   "0.92 and 0.17 to 0.42 on two homes (12 goals each); 24 with the "
-                                                   "quantile threshold, see threshold")
+                                                   "0.92 and 0.17 to 0.42 on two homes (12 goals each); 24 instead of "
+                                                   "16 took bench home 1 from 0.83 to 0.92 (homes 0 and 3 the same)")
     rank_regions_by: Literal["mass", "mean"] = Field("mass", description="order of the candidates: summed score "
                                                                         "(size x mean; big coherent regions first) "
                                                                         "or mean score")
