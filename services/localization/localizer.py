@@ -588,7 +588,8 @@ class GauScoreMapLocalizer(Localizer):
         regions around the peaks of the goal image's attention over the whole map; one sparse pass
         scores them together, share x prior decides; then the dense pass, pose and target as on the
         paper's path. The goal's category is the winning region's (the classifier's top-1 when a peak
-        region wins); ``details`` say where it came from."""
+        region wins); ``details`` say where it came from. With ``with_category`` a caller's category
+        comes this way too: its regions only (all of them, prior 1) and the peak regions."""
         from services.localization.pose import centre_weights, target_from_region
 
         oc = self.settings.open_category
