@@ -238,10 +238,6 @@ def mirrored_pose(T: np.ndarray, X: np.ndarray) -> np.ndarray:
     Why: the points a goal image's patches attend to are often nearly planar (a bed's top, a couch's
     seat, a tv's screen), and PnP on a plane has two minima, the true pose and its mirror image in
     the plane; on the bench homes poses below the floor, looking up, won 6 of 24 goals."""
-    import math
-
-    from services.localization.upright import upright_rotation
-
     X = np.asarray(X, np.float64)
     c = X.mean(0)
     n = np.linalg.svd(X - c, full_matrices=False)[2][-1]
