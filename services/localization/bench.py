@@ -5,7 +5,8 @@ Stages (each reused from ``--work`` when already there): generate the home (``se
 coverage survey (``record_survey``), build the map offline (``services.mapping.build.build_map``), lift
 it (``services.lifting.pipeline.lift_map`` with the configured encoder), fine-tune the scorer
 (:func:`services.localization.mapstate.train_map`, ``--train-budget`` seconds), sample Instance
-ImageNav episodes (``sample_episodes``) and localize each episode's goal image with every method.
+ImageNav episodes (``sample_episodes``; by default one per distinct goal image, :func:`bench_episodes`)
+and localize each episode's goal image with every method.
 
 Per method: correct instance rate (the estimated target lies on the goal object: its box grown by
 0.25 m in x, y, the rule of ``gsm eval iin``), goal-camera position / rotation error medians, latency
@@ -112,7 +113,6 @@ def run(args: argparse.Namespace) -> dict:
     from services.localization.config import LocalizationSettings
     from services.localization.service import LocalizationService
     from services.sim.metrics import target_on_goal_object
-    from services.sim import EpisodeConfig, sample_episodes
     from shared.geometry import rotation_angle_deg
 
     torch.set_num_threads(2)
@@ -136,12 +136,12 @@ def run(args: argparse.Namespace) -> dict:
         rep = svc.train(mid, progress_bar=True)
         times["train_steps"] = rep.steps
     times["train_s"] = time.perf_counter() - t
-    eps = sample_episodes(scene, args.episodes, seed=args.seed, config=EpisodeConfig())
+    eps, picked = bench_episodes(scene, args.episodes, args.seed, distinct=getattr(args, "goals", "distinct") == "distinct")
     from shared.mapdir import MapDir
 
     md = MapDir.open(mdir)
     goals = []
-    for ep in eps.episodes:
+    for ep in picked:
         ig = eps.image_goal_of(ep)
         goals.append((ep, eps.goal_of(ep), ig, ig.render(scene).rgb))
     rows: dict[str, list[dict]] = {m: [] for m in methods}
@@ -198,6 +198,9 @@ def run(args: argparse.Namespace) -> dict:
     times["total_s"] = time.perf_counter() - t_all
     return {"machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}",
             "category": "none given (the localizer decides)" if no_cat else "the episode's (given)",
+            "goal_set": (f"{len(picked)} distinct goal images" if getattr(args, "goals", "distinct") == "distinct"
+                         else f"the first {len(picked)} episodes ({len({(e.goal_key, e.goal_image_id) for e in picked})} "
+                              f"distinct goal images)"),
             "open_category": settings.open_category.model_dump(mode="json"),
             "home": {"seed": int(scene.meta.get("seed", args.seed)), "rooms": int(scene.meta.get("n_rooms", args.rooms)),
                      "area_m2": round(float(scene.meta.get("area_m2", args.area)), 1), "objects": len(scene.objects),
@@ -206,12 +209,39 @@ def run(args: argparse.Namespace) -> dict:
             "work": str(work), "times_s": times, "summary": summary, "rows": rows}
 
 
+def bench_episodes(scene, n: int, seed: int, distinct: bool = True, draw_factor: int = 5):
+    """The bench's goals: ``(EpisodeSet, episodes)`` with ``n`` episodes of ``scene``'s seeded episode set.
+
+    ``distinct``: the first episode of each distinct goal image (goal object, goal image id) of a
+    longer draw (``draw_factor`` x ``n`` episodes; the episode sampler is prefix-stable, so its first
+    episodes are the plain set's), at most ``n`` of them -- fewer when the home has fewer goal images.
+    The plain set repeats images (a home's 5 goal objects x 3 images: 11, 9 and 8 distinct images in
+    the first 12 episodes of bench homes 0, 1 and 3), which weighs the medians by the repeats.
+    """
+    from services.sim import EpisodeConfig, sample_episodes
+
+    if not distinct:
+        eps = sample_episodes(scene, n, seed=seed, config=EpisodeConfig())
+        return eps, list(eps.episodes)
+    eps = sample_episodes(scene, draw_factor * n, seed=seed, config=EpisodeConfig())
+    seen: set[tuple[str, int]] = set()
+    picked = []
+    for ep in eps.episodes:
+        key = (ep.goal_key, int(ep.goal_image_id))
+        if key not in seen:
+            seen.add(key)
+            picked.append(ep)
+        if len(picked) == n:
+            break
+    return eps, picked
+
+
 def print_summary(res: dict) -> None:
     print(f"localization bench: home seed {res['home']['seed']} ({res['home']['rooms']} rooms, {res['home']['area_m2']} m2, "
           f"{res['home']['objects']} objects), map {res['map']['gaussians']} Gaussians / {res['map']['keyframes']} "
           f"keyframes, {res['machine']}")
     oc = res.get("open_category") or {}
-    print(f"  goal category: {res.get('category', 'given')}" + (
+    print(f"  goals: {res.get('goal_set', 'episodes')}; goal category: {res.get('category', 'given')}" + (
         f"; open-category selection {'on' if oc.get('enabled') else 'off'}" if res.get("category", "").startswith("none") else ""))
     t = res["times_s"]
     print("  prep: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))

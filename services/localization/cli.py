@@ -176,7 +176,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--seed", type=int, default=0, help="home seed")
     b.add_argument("--rooms", type=int, default=2)
     b.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
-    b.add_argument("--episodes", type=int, default=12)
+    b.add_argument("--episodes", type=int, default=12, help="goals (episodes) per home")
+    b.add_argument("--goals", choices=["distinct", "episodes"], default="distinct",
+                   help="distinct: one episode per distinct goal image (default); episodes: the first --episodes "
+                        "episodes as sampled (goal images repeat)")
     b.add_argument("--methods", default="gauscoremap,gaussnav,retrieval",
                    help=f"comma-separated, of {', '.join(METHODS)}")
     b.add_argument("--work", type=Path, default=None, help="keep the home, survey and map here (reused when present)")

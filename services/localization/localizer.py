@@ -566,7 +566,7 @@ class GauScoreMapLocalizer(Localizer):
                     share = geo[winner.id]
                 # the pool depends on the map and the region only: kept per map version like the regions
                 pool = self._cached_pool(ck, winner)
-        T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute,
+        T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, self._dense_rng(pool), compute,
                                         None if winner is None else winner.centroid, (W, H))
         details.update(pinfo)
         with timer.stage("target"):
@@ -628,7 +628,8 @@ class GauScoreMapLocalizer(Localizer):
                         "winner_prior": float(best.prior), "winner_share": float(shares[winner.id])})
         sem = self._global(timer, cat)[0] if cat in cats else None
         pool = self._dense_pool(winner)
-        T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, rng, compute, winner.centroid, (W, H))
+        T, dense_sr, pinfo = self._pose(timer, net, q, patches, pool, self._dense_rng(pool), compute, winner.centroid,
+                                        (W, H))
         details.update(pinfo)
         with timer.stage("target"):
             if best.kind == "semantic":
@@ -745,6 +746,16 @@ class GauScoreMapLocalizer(Localizer):
         s = np.sort(sr.scores)[::-1]
         k = max(1, len(s) // 100)
         return float(s[:k].sum() / max(s.sum(), 1e-12))
+
+    def _dense_rng(self, pool: np.ndarray) -> np.random.Generator:
+        """The dense pass's generator, seeded by ``LocalizerConfig.seed`` and the pool's Gaussian ids: a
+        region's pose depends on the region alone, not on how many candidates the selection drew
+        rays for before it (with the selection's generator, an unrelated region appearing or going
+        moved the medians by tenths of a metre)."""
+        import zlib
+
+        ids = np.ascontiguousarray(np.asarray(pool, dtype=np.int64))
+        return np.random.default_rng([int(self.settings.localizer.seed), zlib.crc32(ids.tobytes())])
 
     def _dense_pool(self, region) -> np.ndarray:
         m = self.settings.rays.dense_margin

@@ -106,6 +106,9 @@ def test_ablation_switches_select_different_paths(ctx, oracle, backbone, goal_vi
     gt = out["gt_region"]
     assert gt.region_id == _region_of(g, room, 2)
     assert "sparse_rays" not in gt.timings_ms
+    # a region's pose depends on the region alone: the selection's sparse pass (which gt_region skips)
+    # does not move the dense pass's rays
+    assert gt.region_id == g.region_id and np.array_equal(gt.world_from_camera, g.world_from_camera)
 
 
 def test_target_position_rule(ctx, oracle, backbone, goal_views, room_map):
