@@ -98,10 +98,21 @@ class RayConfig(_Section):
                                                                "hypothesis each; the one with most inliers that sees "
                                                                "the winning region wins")
     pnp_min_inliers: int = Field(8, ge=4)
-    pnp_ransac_solver: Literal["epnp", "ap3p"] = Field("epnp", description="minimal solver inside the PnP-RANSAC "
-                                                                         "(OpenCV): EPnP on 5 correspondences or "
-                                                                         "AP3P on 4")
-    pnp_ransac_iterations: int = Field(1000, ge=10, description="RANSAC iterations per threshold hypothesis")
+    pnp_ransac: Literal["usac", "classic"] = Field(
+        "usac", description="the PnP-RANSAC (pose._ransac): OpenCV's USAC with PROSAC sampling over the patches "
+                            "ordered by attention mass, MSAC scoring and local optimisation, or the classic "
+                            "cv2.solvePnPRansac (uniform sampling, pnp_ransac_solver). Bench homes 0 / 1 / 3 (12 "
+                            "distinct goal images each, category given, pnp_top_m 2), ray-stage median classic "
+                            "1000 iterations -> usac 3000 at most: 0.24 m / 9.5 deg -> 0.23 m / 7.2 deg, 0.31 m / "
+                            "13.0 deg -> 0.26 m / 8.4 deg, 2.55 m / 60 deg -> 2.25 m / 42 deg, at half the CPU (0.07 "
+                            "s against 0.15 s per goal for the PnP stage; classic needed 5000 iterations, 0.4-0.5 s, "
+                            "for the same on home 1)")
+    pnp_ransac_solver: Literal["epnp", "ap3p"] = Field("epnp", description="minimal solver inside the classic "
+                                                                         "PnP-RANSAC (OpenCV): EPnP on 5 "
+                                                                         "correspondences or AP3P on 4")
+    pnp_ransac_iterations: int = Field(3000, ge=10, description="RANSAC iterations per threshold hypothesis (at "
+                                                                "most: usac stops at 99.9 % confidence; 3000 and "
+                                                                "10000 gave the same poses on bench homes 0 and 1)")
     pnp_upright: bool = Field(True, description="also solve each PnP hypothesis with zero roll (image goals are level "
                                                 "photos) and keep the level pose by the two rules below "
                                                 "(services.localization.upright). Bench home 0 (category given): "
@@ -147,7 +158,12 @@ class RayConfig(_Section):
         return v
     pnp_min_conf_quantile: float = Field(0.2, ge=0, lt=1, description="leave out this share of the least confident "
                                                                       "patches")
-    pnp_top_m: int = Field(4, ge=1, description="attended rays averaged into each patch's 3-D point")
+    pnp_top_m: int = Field(2, ge=1, description="attended rays averaged into each patch's 3-D point (more blend "
+                                                "the surfaces a patch attends to: bench homes 0 / 1, 12 distinct goal "
+                                                "images each, classic RANSAC, ray-stage median 1 / 2 / 3 / 4 / 8: "
+                                                "0.25 / 0.24 / 0.29 / 0.26 / 0.24 m on home 0, 0.38 / 0.31 / 0.47 / "
+                                                "0.38 m on home 1 (1-4); rotation 9.8 / 9.5 / 14.8 / 11.9 / 11.7 deg "
+                                                "and 12.0 / 13.0 / 16.4 / 15.5 deg)")
     sparse_rays_per_region: int = Field(1024, ge=16, description="rays per candidate region in the selection pass")
     cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and encoded keys per map "
                                                       "version and category (they do not depend on the goal image; "

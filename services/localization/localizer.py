@@ -423,7 +423,7 @@ class GauScoreMapLocalizer(Localizer):
                                                  min_conf_quantile=rc.pnp_min_conf_quantile,
                                                  must_see=must_see, image_size=image_size, upright=self._upright_rule(),
                                                  iterations=rc.verify_pnp_iterations if quick else rc.pnp_ransac_iterations,
-                                                 solver=rc.pnp_ransac_solver,
+                                                 solver=rc.pnp_ransac_solver, ransac=rc.pnp_ransac,
                                                  height_band=self._height_band())
                     return T, sr, {"pose_solver": "pnp", "pnp_inliers": info["inliers"],
                                    "pnp_threshold_cells": info["threshold_cells"],

@@ -198,6 +198,33 @@ def target_from_region(means: np.ndarray, weights: np.ndarray | None, region_ids
 
 #: minimal solvers of the PnP-RANSAC (OpenCV flags): EPnP samples 5 correspondences, AP3P 4
 RANSAC_SOLVERS = ("epnp", "ap3p")
+RANSAC_KINDS = ("usac", "classic")
+
+
+def _ransac(X, px, K, thr_px: float, iterations: int, solver: str, kind: str):
+    """One OpenCV PnP-RANSAC on ``X [N, 3]`` <-> ``px [N, 2]`` at ``thr_px``: ``usac`` (OpenCV's USAC:
+    PROSAC sampling -- the correspondences must come best first --, MSAC scoring, inner local
+    optimisation; it stops once ``iterations`` or its confidence is reached) or ``classic``
+    (``cv2.solvePnPRansac`` with the ``solver`` minimal solver, uniform sampling). Returns
+    (ok, rvec, tvec, inliers or None)."""
+    import cv2
+
+    if kind not in RANSAC_KINDS:
+        raise InvalidInputError(f"unknown PnP-RANSAC kind {kind!r}; known: {', '.join(RANSAC_KINDS)}")
+    if kind == "classic":
+        return cv2.solvePnPRansac(X, px, K, None, reprojectionError=float(thr_px), iterationsCount=int(iterations),
+                                  confidence=0.999, flags=cv2.SOLVEPNP_EPNP if solver == "epnp" else cv2.SOLVEPNP_AP3P)
+    p = cv2.UsacParams()
+    p.threshold = float(thr_px)
+    p.maxIterations = int(iterations)
+    p.confidence = 0.999
+    p.sampler = cv2.SAMPLING_PROSAC
+    p.score = cv2.SCORE_METHOD_MSAC
+    p.loMethod = cv2.LOCAL_OPTIM_INNER_LO
+    p.loIterations = 10
+    p.loSampleSize = 14
+    ok, _, rvec, tvec, inl = cv2.solvePnPRansac(X, px, K, None, params=p)
+    return ok, rvec, tvec, inl
 
 
 def _polish(T: np.ndarray, X, px, K, inl: np.ndarray, thr_px: float, min_inliers: int, upright=None):
@@ -250,19 +277,17 @@ def mirrored_pose(T: np.ndarray, X: np.ndarray) -> np.ndarray:
 
 
 def _pnp_once(X, px, K, thr_px, min_inliers, iterations, seed, upright=None, solver: str = "epnp",
-              height_band: tuple[float, float] | None = None):
-    """The PnP-RANSAC hypothesis at threshold ``thr_px``, polished (:func:`_polish`), and, when the
-    polished camera lies outside ``height_band`` (world z, m), the unpolished RANSAC pose and the
-    mirror of the polished one (:func:`mirrored_pose`), each held level, if they lie inside it.
-    Returns a list of (T, inliers)."""
+              height_band: tuple[float, float] | None = None, ransac: str = "usac"):
+    """The PnP-RANSAC hypothesis (:func:`_ransac`, of kind ``ransac``) at threshold ``thr_px``,
+    polished (:func:`_polish`), and, when the polished camera lies outside ``height_band`` (world z,
+    m), the unpolished RANSAC pose and the mirror of the polished one (:func:`mirrored_pose`), each
+    held level, if they lie inside it. Returns a list of (T, inliers)."""
     import cv2
 
     if solver not in RANSAC_SOLVERS:
         raise InvalidInputError(f"unknown PnP-RANSAC solver {solver!r}; known: {', '.join(RANSAC_SOLVERS)}")
     cv2.setRNGSeed(int(seed))
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(X, px, K, None, reprojectionError=float(thr_px),
-                                             iterationsCount=int(iterations), confidence=0.999,
-                                             flags=cv2.SOLVEPNP_EPNP if solver == "epnp" else cv2.SOLVEPNP_AP3P)
+    ok, rvec, tvec, inl = _ransac(X, px, K, thr_px, iterations, solver, ransac)
     n_in = 0 if inl is None else int(len(inl))
     if not ok or n_in < min_inliers:
         return []
@@ -305,16 +330,18 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
                        top_m: int = 4, iterations: int = 1000, seed: int = 0, must_see: np.ndarray | None = None,
                        image_size: tuple[int, int] | None = None, min_conf_quantile: float = 0.2,
                        upright: UprightRule | None = None, solver: str = "epnp",
-                       height_band: tuple[float, float] | None = None) -> tuple[np.ndarray, dict]:
+                       height_band: tuple[float, float] | None = None, ransac: str = "usac") -> tuple[np.ndarray, dict]:
     """Goal camera (world_from_camera) by PnP-RANSAC on the patch -> attended-origin correspondences.
 
     Each patch's 3-D point is the attention-weighted origin of its ``top_m`` most attended rays
     (:func:`patch_points`); ``pixels[P, 2]`` are the patch centres in the goal image with intrinsics
     ``K``; the least confident ``min_conf_quantile`` of the patches (attention mass on their top rays)
     are left out. One hypothesis per RANSAC threshold in ``threshold_cells`` (patch cells of ``cell_px``
-    pixels): EPnP inside RANSAC, Levenberg-Marquardt on the inliers, inliers re-selected at half the
-    threshold and polished again. With ``must_see`` (a world point, e.g. the winning region's centroid)
-    and ``image_size`` (w, h), a hypothesis whose camera does not see that point is dropped. Hypotheses
+    pixels): a RANSAC of kind ``ransac`` (:func:`_ransac`; for ``usac`` the correspondences are
+    ordered by confidence, most confident first, which its PROSAC sampling draws from first),
+    Levenberg-Marquardt on the inliers, inliers re-selected at half the threshold and polished again.
+    With ``must_see`` (a world point, e.g. the winning region's centroid) and ``image_size`` (w, h), a
+    hypothesis whose camera does not see that point is dropped. Hypotheses
     are compared by their support at one common scale (correspondences within the *smallest*
     threshold: a larger threshold always collects more inliers); :class:`DegenerateRaysError` when none
     has ``min_inliers``. ``upright``: each hypothesis is also re-solved with zero roll and the level
@@ -342,11 +369,15 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
         X, px, conf = X[keep], px[keep], conf[keep]
     if X.shape[0] < max(4, min_inliers):
         raise DegenerateRaysError(f"only {X.shape[0]} patches")
+    if ransac == "usac":
+        order = np.argsort(-conf, kind="stable")
+        X, px, conf = X[order], px[order], conf[order]
     thrs = (threshold_cells,) if np.isscalar(threshold_cells) else tuple(threshold_cells)
     common = min(thrs) * cell_px
     best, why = None, []
     for k, t in enumerate(thrs):
-        hyps = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k, upright, solver, height_band)
+        hyps = _pnp_once(X, px, Kd, t * cell_px, min_inliers, iterations, seed + k, upright, solver, height_band,
+                         ransac)
         if not hyps:
             why.append(f"{t:g} cells: < {min_inliers} inliers")
             continue

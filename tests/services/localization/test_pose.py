@@ -52,21 +52,30 @@ def _attention_case(rng, outlier_frac=0.0, n=120):
     return P.ScoredRays(rays, A.sum(0), A), px, K, T
 
 
-def test_pnp_from_attention_recovers_the_goal_camera():
+@pytest.mark.parametrize("ransac", P.RANSAC_KINDS)
+def test_pnp_from_attention_recovers_the_goal_camera(ransac):
     rng = np.random.default_rng(1)
     sr, px, K, T = _attention_case(rng)
-    Te, info = P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1)
+    Te, info = P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1, ransac=ransac)
     assert np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 1e-3
     assert rotation_angle_deg(Te[:3, :3], T[:3, :3]) < 0.05
     # a third of the patches attend to wrong rays: RANSAC keeps the rest
     sr, px, K, T = _attention_case(rng, outlier_frac=0.33)
-    Te, info = P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1)
+    Te, info = P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1, ransac=ransac)
     assert np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 1e-2
     assert 0.55 < info["inlier_ratio"] < 0.8
     # nothing consistent: refused
     sr, px, K, T = _attention_case(rng, outlier_frac=1.0, n=40)
     with pytest.raises(DegenerateRaysError):
-        P.pnp_from_attention(sr, px, K, cell_px=2.0, top_m=1, min_inliers=12)
+        P.pnp_from_attention(sr, px, K, cell_px=2.0, top_m=1, min_inliers=12, ransac=ransac)
+
+
+def test_unknown_ransac_kind_is_a_typed_error():
+    from services.localization.errors import InvalidInputError
+
+    sr, px, K, _ = _attention_case(np.random.default_rng(1))
+    with pytest.raises(InvalidInputError, match="usac"):
+        P.pnp_from_attention(sr, px, K, cell_px=16.0, top_m=1, ransac="lmeds")
 
 
 def test_mirrored_pose_reflects_the_camera_in_the_points_plane():
