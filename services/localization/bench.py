@@ -4,7 +4,9 @@ small generated home, on the same goals (printed, never asserted).
 Stages (each reused from ``--work`` when already there): generate the home (``services.sim``), record a
 coverage survey (``record_survey``), build the map offline (``services.mapping.build.build_map``), lift
 it (``services.lifting.pipeline.lift_map`` with the configured encoder), fine-tune the scorer
-(:func:`services.localization.mapstate.train_map`, ``--train-budget`` seconds), sample Instance
+(:func:`services.localization.mapstate.train_map`, ``--train-budget`` seconds), prepare every goal
+category's global regions as the service does after training (``LocalizationService.prepare``; per
+map, reported with the preparation times, not per goal), sample Instance
 ImageNav episodes (``sample_episodes``; by default one per distinct goal image, :func:`bench_episodes`)
 and localize each episode's goal image with every method.
 
@@ -136,6 +138,10 @@ def run(args: argparse.Namespace) -> dict:
         rep = svc.train(mid, progress_bar=True)
         times["train_steps"] = rep.steps
     times["train_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if settings.localizer.prepare_regions:  # per map, as the service does after training (both methods' regions)
+        svc.prepare(mid)
+    times["prepare_regions_s"] = time.perf_counter() - t
     eps, picked = bench_episodes(scene, args.episodes, args.seed, distinct=getattr(args, "goals", "distinct") == "distinct")
     from shared.mapdir import MapDir
 
@@ -396,6 +402,10 @@ def run_real_bench(recording: Path, work: Path, methods: Sequence[str], *, holdo
         rep = svc.train(mid, progress_bar=progress)
         times["train_steps"] = rep.steps
     times["train_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if settings.localizer.prepare_regions:
+        svc.prepare(mid)
+    times["prepare_regions_s"] = time.perf_counter() - t
     goals = []
     for i in held:
         fr = ds[i]

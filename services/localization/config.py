@@ -404,6 +404,9 @@ class LocalizerConfig(_Section):
     use_local_scoring: bool = Field(True, description="ablation 'w.o. local geometric scoring' when False")
     use_finetuning: bool = Field(True, description="ablation 'w.o. fine-tuning' when False (pre-trained weights)")
     seed: int = 0
+    prepare_regions: bool = Field(True, description="once a map is trained (and for trained maps the service finds), "
+                                                    "compute every goal category's global regions in the background "
+                                                    "(localizer.prepare_regions), so that no goal pays for them")
 
 
 class LocalizationSettings(BaseSettings):

@@ -270,6 +270,30 @@ def global_regions(ctx, encoder, category: str, cfg, timer: "Timer | None" = Non
     return out
 
 
+def goal_categories(encoder, open_cfg) -> list[str]:
+    """The categories a goal can be of: ``OpenCategoryConfig.categories``, else the encoder's vocabulary."""
+    if open_cfg.categories is not None:
+        return list(open_cfg.categories)
+    return list(getattr(encoder, "vocabulary", ()) or ())
+
+
+def prepare_regions(ctx, encoder, categories, cfg) -> dict[str, float]:
+    """Compute and cache (:func:`global_regions`) the global regions of every category in
+    ``categories`` on the map; returns the seconds each took (0 for one already cached).
+
+    Why: a category's regions depend on the map only, and their first computation (0.8 s of semantic
+    scores plus the diffusion on a 240k-Gaussian map, 2-3 s of CPU) would otherwise fall on the first
+    goal of each category -- or, without a category, on the first goal of all of them."""
+    import time
+
+    out = {}
+    for c in categories:
+        t = time.perf_counter()
+        global_regions(ctx, encoder, c, cfg)
+        out[str(c)] = time.perf_counter() - t
+    return out
+
+
 def relative_semantic(cands, power: float) -> np.ndarray:
     """Per open-category candidate: a semantic region's mean score relative to the best mean among its
     category's candidates, ``^ power`` (the cosine scales of different queries differ, so the means are
@@ -599,7 +623,7 @@ class GauScoreMapLocalizer(Localizer):
         if cls.source == "caller":  # OpenCategoryConfig.with_category: the caller's category only
             cats, probs, cap = [cls.category], {cls.category: 1.0}, None
         else:
-            cats = list(oc.categories) if oc.categories is not None else list(getattr(self.encoder, "vocabulary", ()) or probs)
+            cats = goal_categories(self.encoder, oc) or list(probs)
         if not cats:
             raise UnknownCategoryError("no categories to search: the encoder has no vocabulary and "
                                        "OpenCategoryConfig.categories is empty")
@@ -970,4 +994,4 @@ def methods_needing(method: str) -> set[str]:
 
 __all__ = ["Localizer", "GauScoreMapLocalizer", "RefinedLocalizer", "REFINE_SUFFIX", "split_method", "Estimate", "CandidateScore", "UnknownMethodError", "METHODS",
            "SCORER_METHODS", "make_localizer", "methods_needing", "goal_intrinsics", "goal_category", "goal_classification",
-           "category_scores", "global_regions", "region_by_oracle", "DEFAULT_HFOV_DEG", "Timer"]
+           "category_scores", "global_regions", "goal_categories", "prepare_regions", "region_by_oracle", "DEFAULT_HFOV_DEG", "Timer"]

@@ -135,6 +135,13 @@ class View:
     keyframe_id: int | None = None
 
 
+def peer_global_scoring(settings: LocalizationSettings):
+    """The global scoring config of the GaussNav-style peer's candidate instances (its own link factor)."""
+    gs = settings.global_scoring
+    lf = settings.gaussnav.region_link_factor
+    return gs if lf is None else gs.model_copy(update={"link_factor": float(lf)})
+
+
 class GaussNavLocalizer(Localizer):
     method = "gaussnav"
 
@@ -225,10 +232,7 @@ class GaussNavLocalizer(Localizer):
         compute: dict[str, float] = {}
         with timer.stage("category"):
             cat, cat_src = goal_category(self.encoder, rgb, category)
-        gs = self.settings.global_scoring
-        if self.cfg.region_link_factor is not None:
-            gs = gs.model_copy(update={"link_factor": float(self.cfg.region_link_factor)})
-        s, gres = global_regions(self.ctx, self.encoder, cat, gs, timer)
+        s, gres = global_regions(self.ctx, self.encoder, cat, peer_global_scoring(self.settings), timer)
         regions = gres.regions
         details: dict[str, Any] = {"category_source": cat_src, "features": self.cfg.features,
                                    "view_source": self.cfg.view_source}

@@ -34,7 +34,9 @@ from services.localization.errors import (
     DegenerateRaysError, InvalidInputError, LocalizationError, NoCandidatesError, NoMapError, NotLiftedError,
     NotTrainedError, UnknownCategoryError, UnreadableImageError,
 )
-from services.localization.localizer import Estimate, UnknownMethodError, make_localizer, methods_needing, split_method
+from services.localization.localizer import (
+    Estimate, UnknownMethodError, goal_categories, make_localizer, methods_needing, prepare_regions, split_method,
+)
 from services.localization.mapstate import (
     Backbone, MapContext, Readiness, TrainReport, load_backbone, load_text_encoder, readiness, train_map,
 )
@@ -94,6 +96,8 @@ class LocalizationService:
         self._guard = threading.RLock()
         self._contexts: dict[str, tuple[tuple, MapContext]] = {}
         self._training: dict[str, threading.Thread] = {}
+        self._preparing: dict[str, threading.Thread] = {}
+        self._prepared: dict[str, tuple] = {}  # map id -> the context stamp its regions were prepared for
         self._last: dict[str, Estimate] = {}
         self._stop = threading.Event()
         self.trainings = 0
@@ -217,9 +221,46 @@ class LocalizationService:
     def last_estimate(self, map_id: str) -> Estimate | None:
         return self._last.get(map_id)
 
+    # ----------------------------------------------------------------------------- preparation
+    def prepare(self, map_id: str) -> dict[str, float]:
+        """Compute every goal category's global regions on the map now (blocking; kept in the map's
+        context until its version changes, :func:`~services.localization.localizer.prepare_regions`);
+        returns the seconds per category."""
+        from services.localization.peers import peer_global_scoring
+
+        self._check_ready(map_id, "no_local")  # the regions need the lifted field only
+        ctx = self.context(map_id)
+        cats = goal_categories(self.text_encoder, self.settings.open_category)
+        secs = prepare_regions(ctx, self.text_encoder, cats, self.settings.global_scoring)
+        peer = peer_global_scoring(self.settings)
+        if peer != self.settings.global_scoring:  # the GaussNav-style peer's candidates: the same work for it
+            for c, t in prepare_regions(ctx, self.text_encoder, cats, peer).items():
+                secs[c] += t
+        with self._guard:
+            self._prepared[map_id] = ctx.stamp()
+        return secs
+
+    def _prepare_quietly(self, map_id: str) -> None:
+        try:
+            secs = self.prepare(map_id)
+            log.info("regions prepared", extra={"map_id": map_id, "seconds": round(sum(secs.values()), 2)})
+        except Exception:  # noqa: BLE001 - the first goal of each category computes them instead
+            log.exception("preparing the regions failed", extra={"map_id": map_id})
+
+    def _prepare_due(self, map_id: str, r: Readiness) -> bool:
+        if not (self.settings.localizer.prepare_regions and r.trained):
+            return False
+        with self._guard:
+            t = self._preparing.get(map_id)
+            if t is not None and t.is_alive():
+                return False
+            hit = self._contexts.get(map_id)
+            return hit is None or self._prepared.get(map_id) != hit[0]
+
     # ------------------------------------------------------------------------------------ training
     def on_map_event(self, map_id: str) -> bool:
-        """Start the map's fine-tuning in the background if it is due; True if it started."""
+        """Start the map's fine-tuning in the background if it is due (True if it started); a trained map
+        whose regions are not prepared gets them prepared in the background."""
         if not self.auto_train or self._stop.is_set():
             return False
         try:
@@ -227,6 +268,12 @@ class LocalizationService:
         except InvalidInputError:
             return False
         if not r.should_train:
+            if self._prepare_due(map_id, r):
+                with self._guard:
+                    t = threading.Thread(target=self._prepare_quietly, args=(map_id,),
+                                         name=f"localization-prepare-{map_id}", daemon=True)
+                    self._preparing[map_id] = t
+                    t.start()
             return False
         with self._guard:
             t = self._training.get(map_id)
@@ -245,6 +292,8 @@ class LocalizationService:
         try:
             rep = self.train(map_id)
             log.info("trained", extra={"map_id": map_id, "steps": rep.steps, "seconds": rep.seconds_train})
+            if self.settings.localizer.prepare_regions and not self._stop.is_set():
+                self._prepare_quietly(map_id)
         except TrainingCancelled:
             log.info("training cancelled", extra={"map_id": map_id})
         except Exception as exc:  # noqa: BLE001 - a failed training is recorded in the map's status
@@ -291,7 +340,10 @@ class LocalizationService:
 
     def close(self, timeout: float = 10.0) -> None:
         self._stop.set()
+        end = time.monotonic() + timeout
         self.wait_training(timeout)
+        for t in list(self._preparing.values()):
+            t.join(max(0.0, end - time.monotonic()))
 
     # ------------------------------------------------------------------------------------ pictures
     def _last_or_error(self, map_id: str) -> tuple[Estimate, MapContext]:

@@ -99,6 +99,33 @@ def test_training_runs_once_in_the_background_when_mapping_and_lifting_are_done(
     rgb, _ = goal_views[1][0]
     e = s.localize("copy", rgb, "chair", hfov_deg=HFOV)
     assert e.region_id is not None
+    # the training thread went on to prepare every category's regions: no goal computes them
+    assert "global_cached" in e.timings_ms and "semantic_scores" not in e.timings_ms
+
+
+def test_a_restarted_service_prepares_a_trained_maps_regions_in_the_background(room_map, oracle, backbone,
+                                                                              goal_views, tmp_path):
+    root = tmp_path / "maps"
+    shutil.copytree(room_map.path, root / "copy")
+    md, _ = build_room_map(root / "raw", n_keyframes=8, lifted=False)
+    s = LocalizationService(root, room_map.settings, text_encoder=oracle, backbone=backbone)
+    with pytest.raises(NotLiftedError):
+        s.prepare("raw")
+    assert s.on_map_event("copy") is False  # trained already: nothing to train ...
+    s.close(120)  # ... but its regions were prepared
+    e = s.localize("copy", goal_views[1][0][0], "chair", hfov_deg=HFOV)
+    assert "global_cached" in e.timings_ms and "semantic_scores" not in e.timings_ms
+    secs = s.prepare("copy")  # cached now: every category of the vocabulary, at no cost
+    assert set(secs) == set(oracle.vocabulary) and "chair" in secs and max(secs.values()) < 0.05
+    s._stop.clear()
+    assert s.on_map_event("copy") is False and not s._preparing["copy"].is_alive()
+    # switched off: the first goal of a category computes its regions
+    off = room_map.settings.model_copy(deep=True)
+    off.localizer.prepare_regions = False
+    s2 = LocalizationService(root, off, text_encoder=oracle, backbone=backbone)
+    s2.on_map_event("copy")
+    assert not s2._preparing
+    assert "semantic_scores" in s2.localize("copy", goal_views[1][0][0], "chair", hfov_deg=HFOV).timings_ms
 
 
 def test_score_pictures_and_plys(svc, goal_views, tmp_path):
