@@ -231,13 +231,16 @@ class OpenCategoryConfig(_Section):
     enabled: bool = Field(True, description="with no category from the caller: every category's regions plus "
                                             "attention-peak regions, scored together (False: the paper's path "
                                             "on the classifier's top-1 category)")
-    with_category: bool = Field(False, description="a caller's category goes this way too: its regions (all of "
-                                                   "them, prior 1) and the attention-peak regions scored together. "
-                                                   "Correct instance on eval homes 100 / 101 and bench homes 3 / 1 "
-                                                   "/ 0 (12 goals each) 0.17 / 0.25 / 0.58 / 0.83 / 1.00 -> 0.42 / "
-                                                   "0.33 / 0.58 / 0.83 / 1.00, median pose 3.42 / 1.75 / 1.22 / "
-                                                   "0.16 / 0.28 m -> 2.87 / 1.59 / 2.54 / 0.25 / 0.25 m: off, as "
-                                                   "the bench homes lose pose accuracy")
+    with_category: bool = Field(True, description="a caller's category goes this way too: its regions (all of "
+                                                  "them, prior 1) and the attention-peak regions scored together. "
+                                                  "Correct instance on bench homes 0 / 1 / 3 and eval homes 100 / "
+                                                  "101 (12 distinct goal images each, USAC PnP) 1.00 / 0.83 / 0.42 "
+                                                  "/ 0.17 / 0.25 -> 1.00 / 0.83 / 0.50 / 0.50 / 0.33, median pose "
+                                                  "0.23 / 0.26 / 2.25 / 3.70 / 2.69 m -> 0.24 / 0.26 / 1.57 / 1.64 "
+                                                  "/ 1.78 m, +0.1 s CPU per goal (the peaks' pass). With the "
+                                                  "classic PnP and the repeated goals of the plain episode list it "
+                                                  "had cost the bench homes pose accuracy (home 3 1.22 -> 2.54 m) "
+                                                  "and was off")
     categories: tuple[str, ...] | None = Field(None, description="the categories whose regions are candidates "
                                                                  "(None: the encoder's goal vocabulary)")
     regions_per_category: int = Field(8, ge=1, description="best regions of each category that become candidates "

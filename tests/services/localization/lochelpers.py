@@ -81,6 +81,10 @@ def tiny_settings(**train):
     s.rays.recast_rays = 2048
     s.rays.sparse_rays_per_region = 768
     s.gaussnav.views_per_instance = 4
+    # a caller's category takes the paper's path here (its regions only, the sparse pass, the dense pass),
+    # which these tests take apart; the default open selection with a category is tested in
+    # test_selection.py and runs in the end-to-end test
+    s.open_category.with_category = False
     return s
 
 
