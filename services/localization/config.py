@@ -124,7 +124,8 @@ class RayConfig(_Section):
                                                               "pose's inliers ...")
     upright_max_free_roll_deg: float = Field(25.0, ge=0, le=90, description="... or if the free pose rolls more than this")
     verify_regions: int = Field(0, ge=0, description="render-and-compare verification of region selection with a "
-                                                      "category (beyond the paper; GauScoreMapLocalizer._verify): the "
+                                                      "category on the paper's path (open_category.with_category "
+                                                      "off; beyond the paper; GauScoreMapLocalizer._verify): the "
                                                       "best this many regions by share are posed and rendered, share x "
                                                       "(1 + NCC) / 2 decides; 0 or 1: off (the share alone, the paper). "
                                                       "Bench homes 0 / 1 / 3 (12 goals each) at 3: correct instance "
