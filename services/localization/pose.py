@@ -205,8 +205,9 @@ def _ransac(X, px, K, thr_px: float, iterations: int, solver: str, kind: str):
     """One OpenCV PnP-RANSAC on ``X [N, 3]`` <-> ``px [N, 2]`` at ``thr_px``: ``usac`` (OpenCV's USAC:
     PROSAC sampling -- the correspondences must come best first --, MSAC scoring, inner local
     optimisation; it stops once ``iterations`` or its confidence is reached) or ``classic``
-    (``cv2.solvePnPRansac`` with the ``solver`` minimal solver, uniform sampling). Returns
-    (ok, rvec, tvec, inliers or None)."""
+    (``cv2.solvePnPRansac`` with the ``solver`` minimal solver, uniform sampling, drawing from
+    OpenCV's global generator, ``cv2.setRNGSeed``). USAC keeps its own generator at its default state:
+    the same correspondences give the same pose. Returns (ok, rvec, tvec, inliers or None)."""
     import cv2
 
     if kind not in RANSAC_KINDS:
