@@ -169,7 +169,10 @@ class RayConfig(_Section):
     cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and encoded keys per map "
                                                       "version and category (they do not depend on the goal image; "
                                                       "~13 MB each at 16 x 1024 rays): the same result, ~20 % less "
-                                                      "CPU per goal")
+                                                      "CPU per goal; in the open selection the same for the attention "
+                                                      "peaks' whole-map rays and the semantic candidates' rays (bench "
+                                                      "homes 0 / 1, category given: 0.48 / 0.51 -> 0.46 / 0.44 CPU s "
+                                                      "per goal, the same poses)")
     region_semantic_power: float = Field(0.5, ge=0, description="the winning region has the best sparse-ray share x "
                                                                 "(its mean semantic score / the best candidate's) ^ "
                                                                 "power (pose.semantic_weighted); 0 = the share alone "

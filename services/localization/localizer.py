@@ -730,16 +730,37 @@ class GauScoreMapLocalizer(Localizer):
     def _select_open(self, timer: Timer, net, q, w, cands, src, rng, compute):
         """Sparse rays of every candidate scored together (``pose.region_scores``), then share x
         prior^power. Returns (best candidate, combined scores by region id, shares by region id)."""
+        import zlib
+
         from services.localization.open_category import combined_scores
-        from services.localization.pose import region_scores
+        from services.localization.pose import (
+            concat_keys, encode_keys, region_ray_sets, region_scores, score_region_sets,
+        )
+        from services.localization.rays import RaySet
 
         oc = self.settings.open_category
         rc = self.settings.rays
+        gf = self.ctx.trained.gaussian_features
         n_rays = max(oc.min_rays_per_region, oc.sparse_rays_total // len(cands))
         with timer.stage("sparse_rays"):
-            _, shares = region_scores(net, q, src, [c.region.gaussian_ids for c in cands], n_rays, rng,
-                                      self.ctx.trained.gaussian_features, rays_per_gaussian=self._infer_rpg(),
-                                      max_offset=rc.max_offset, patch_weights=w)
+            # the semantic candidates come first and are the same for every goal of a category set, and
+            # the generator reaches this pass in the same state (the peaks' pass restores it): their
+            # rays and keys are kept per map version (_rng_cached), the peak regions' drawn after them
+            n_sem = next((i for i, c in enumerate(cands) if c.kind != "semantic"), len(cands))
+
+            def draw(part):
+                sets = region_ray_sets(src, [c.region.gaussian_ids for c in part], n_rays, rng,
+                                       rays_per_gaussian=self._infer_rpg(), max_offset=rc.max_offset)
+                allr = RaySet.concat(sets)
+                return sets, allr, (encode_keys(net, allr, gf) if len(allr) else None), rng.bit_generator.state
+
+            ident = ";".join(f"{c.category}:{c.region.size}:{c.region.gaussian_ids[:1].tolist()}" for c in cands[:n_sem])
+            sem = self._rng_cached(f"opensparse:{self.method != 'no_finetune'}:{zlib.crc32(ident.encode())}:{n_sem}:"
+                                   f"{n_rays}:{self._infer_rpg()}:{rc.max_offset}", rng, lambda: draw(cands[:n_sem]))
+            peaks = draw(cands[n_sem:])
+            sets = sem[0] + peaks[0]
+            _, shares = score_region_sets(net, q, sets, gf, patch_weights=w, rays=RaySet.concat([sem[1], peaks[1]]),
+                                          keys=concat_keys([sem[2], peaks[2]]))
         compute["rays_scored"] = compute.get("rays_scored", 0) + n_rays * len(cands)
         priors = np.array([c.prior for c in cands])
         comb = combined_scores(shares, priors, oc.prior_power)

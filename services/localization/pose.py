@@ -436,6 +436,17 @@ def region_ray_sets(source, regions: list[np.ndarray], rays_per_region: int, rng
     return sets
 
 
+def concat_keys(parts: list[Keys | None]) -> Keys | None:
+    """The encoded keys of concatenated ray sets, in order (None or empty parts: no rays; None if all are)."""
+    parts = [p for p in parts if p is not None and len(p.k)]
+    if not parts:
+        return None
+    if len(parts) == 1:
+        return parts[0]
+    f = None if parts[0].f is None else torch.cat([p.f for p in parts])
+    return Keys(torch.cat([p.k for p in parts]), f)
+
+
 def score_region_sets(net: RayImageScorer, q: Queries, sets: list[RaySet], gaussian_features: np.ndarray | None = None,
                       *, patch_weights: np.ndarray | None = None, rays: RaySet | None = None,
                       keys: Keys | None = None) -> tuple[np.ndarray, np.ndarray]:

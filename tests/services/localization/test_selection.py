@@ -156,8 +156,9 @@ def test_cached_selection_pass_gives_the_fresh_result(room_map, oracle, backbone
 
 
 def test_cached_peak_pass_gives_the_fresh_result(room_map, oracle, backbone, goal_views):
-    """No category given (open selection with attention-peak regions): the whole-map peak rays and
-    their keys are kept per map; the second goal's estimate equals an uncached localizer's."""
+    """No category given (open selection with attention-peak regions): the whole-map peak rays, the
+    semantic candidates' selection rays and their keys are kept per map; the second goal's estimate
+    equals an uncached localizer's."""
     from shared.encoders.base import Classification
     from shared.encoders.oracle import OracleEncoder
 
@@ -180,8 +181,10 @@ def test_cached_peak_pass_gives_the_fresh_result(room_map, oracle, backbone, goa
     (rgb1, _), (rgb2, _) = goal_views[1][0], goal_views[2][0]
     cached.localize(rgb1, None, hfov_deg=HFOV)
     assert any(k.startswith("x:peaks:") for k in cached_ctx._cache)
+    # the semantic candidates' selection rays too (one entry per category set and ray budget)
+    assert sum(k.startswith("x:opensparse:") for k in cached_ctx._cache) == 1
     a, b = cached.localize(rgb2, None, hfov_deg=HFOV), fresh.localize(rgb2, None, hfov_deg=HFOV)
-    assert not any(k.startswith("x:peaks:") for k in fresh_ctx._cache)
+    assert not any(k.startswith(("x:peaks:", "x:opensparse:")) for k in fresh_ctx._cache)
     assert a.compute["regions_peak"] == b.compute["regions_peak"] >= 1
     assert [c.geometric_score for c in a.candidates] == pytest.approx([c.geometric_score for c in b.candidates], rel=1e-6)
     assert a.region_id == b.region_id and a.category == b.category
