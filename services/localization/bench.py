@@ -138,11 +138,9 @@ def run(args: argparse.Namespace) -> dict:
         rep = svc.train(mid, progress_bar=True)
         times["train_steps"] = rep.steps
     times["train_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    if settings.localizer.prepare_regions:  # per map, as the service does after training (both methods' regions)
-        svc.prepare(mid)
-    times["prepare_regions_s"] = time.perf_counter() - t
-    eps, picked = bench_episodes(scene, args.episodes, args.seed, distinct=getattr(args, "goals", "distinct") == "distinct")
+    times["prepare_regions_s"] = _prepare(svc, mid, settings)
+    distinct = getattr(args, "goals", "distinct") == "distinct"
+    eps, picked = bench_episodes(scene, args.episodes, args.seed, distinct=distinct)
     from shared.mapdir import MapDir
 
     md = MapDir.open(mdir)
@@ -204,7 +202,7 @@ def run(args: argparse.Namespace) -> dict:
     times["total_s"] = time.perf_counter() - t_all
     return {"machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}",
             "category": "none given (the localizer decides)" if no_cat else "the episode's (given)",
-            "goal_set": (f"{len(picked)} distinct goal images" if getattr(args, "goals", "distinct") == "distinct"
+            "goal_set": (f"{len(picked)} distinct goal images" if distinct
                          else f"the first {len(picked)} episodes ({len({(e.goal_key, e.goal_image_id) for e in picked})} "
                               f"distinct goal images)"),
             "open_category": settings.open_category.model_dump(mode="json"),
@@ -213,6 +211,15 @@ def run(args: argparse.Namespace) -> dict:
                      "name": str(scene.meta.get("name", ""))},
             "map": {"gaussians": int(md.meta.get("num_gaussians", 0)), "keyframes": int(md.meta.get("num_keyframes", 0))},
             "work": str(work), "times_s": times, "summary": summary, "rows": rows}
+
+
+def _prepare(svc, mid: str, settings) -> float:
+    """Every goal category's regions of the map, as the service computes them after training (both
+    methods' regions; ``LocalizerConfig.prepare_regions``), before any goal is timed; returns seconds."""
+    t = time.perf_counter()
+    if settings.localizer.prepare_regions:
+        svc.prepare(mid)
+    return time.perf_counter() - t
 
 
 def bench_episodes(scene, n: int, seed: int, distinct: bool = True, draw_factor: int = 5):
@@ -402,10 +409,7 @@ def run_real_bench(recording: Path, work: Path, methods: Sequence[str], *, holdo
         rep = svc.train(mid, progress_bar=progress)
         times["train_steps"] = rep.steps
     times["train_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    if settings.localizer.prepare_regions:
-        svc.prepare(mid)
-    times["prepare_regions_s"] = time.perf_counter() - t
+    times["prepare_regions_s"] = _prepare(svc, mid, settings)
     goals = []
     for i in held:
         fr = ds[i]

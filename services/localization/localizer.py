@@ -733,9 +733,7 @@ class GauScoreMapLocalizer(Localizer):
         import zlib
 
         from services.localization.open_category import combined_scores
-        from services.localization.pose import (
-            concat_keys, encode_keys, region_ray_sets, region_scores, score_region_sets,
-        )
+        from services.localization.pose import concat_keys, region_scores, score_region_sets
         from services.localization.rays import RaySet
 
         oc = self.settings.open_category
@@ -749,10 +747,7 @@ class GauScoreMapLocalizer(Localizer):
             n_sem = next((i for i, c in enumerate(cands) if c.kind != "semantic"), len(cands))
 
             def draw(part):
-                sets = region_ray_sets(src, [c.region.gaussian_ids for c in part], n_rays, rng,
-                                       rays_per_gaussian=self._infer_rpg(), max_offset=rc.max_offset)
-                allr = RaySet.concat(sets)
-                return sets, allr, (encode_keys(net, allr, gf) if len(allr) else None), rng.bit_generator.state
+                return self._draw_region_rays(net, src, [c.region.gaussian_ids for c in part], n_rays, rng)
 
             ident = ";".join(f"{c.category}:{c.region.size}:{c.region.gaussian_ids[:1].tolist()}" for c in cands[:n_sem])
             sem = self._rng_cached(f"opensparse:{self.method != 'no_finetune'}:{zlib.crc32(ident.encode())}:{n_sem}:"
@@ -820,10 +815,7 @@ class GauScoreMapLocalizer(Localizer):
         are kept per map version (``RayConfig.cache_sparse_keys``), keyed by the generator's state,
         and the generator is left where sampling them left it, so a cached pass gives the same
         result as a fresh one (:meth:`_rng_cached`)."""
-        from services.localization.pose import (
-            centre_weights, encode_keys, region_ray_sets, score_region_sets, semantic_weighted,
-        )
-        from services.localization.rays import RaySet
+        from services.localization.pose import centre_weights, score_region_sets, semantic_weighted
 
         rc = self.settings.rays
         gf = self.ctx.trained.gaussian_features
@@ -831,10 +823,8 @@ class GauScoreMapLocalizer(Localizer):
             w = centre_weights(patches.bearings, rc.region_centre_sigma)
 
             def sample():
-                sets = region_ray_sets(src, [r.gaussian_ids for r in regions], rc.sparse_rays_per_region, rng,
-                                       rays_per_gaussian=self._infer_rpg(), max_offset=rc.max_offset)
-                allr = RaySet.concat(sets)
-                return sets, allr, encode_keys(net, allr, gf), rng.bit_generator.state
+                return self._draw_region_rays(net, src, [r.gaussian_ids for r in regions], rc.sparse_rays_per_region,
+                                              rng)
 
             if cache_key is not None:
                 sets, allr, keys, _ = self._rng_cached(f"sparse:{cache_key}:{self.method != 'no_finetune'}:"
@@ -848,6 +838,18 @@ class GauScoreMapLocalizer(Localizer):
         comb = semantic_weighted(shares, [r.mean_score for r in regions], rc.region_semantic_power)
         best = regions[int(np.argmax(comb))]
         return best, geo, geo[best.id]
+
+    def _draw_region_rays(self, net, src, id_lists, n_rays: int, rng: np.random.Generator):
+        """The selection pass's rays of the regions ``id_lists`` (``n_rays`` each, ``pose.region_ray_sets``),
+        their concatenation and encoded keys, and the generator's state after drawing: what
+        :meth:`_rng_cached` keeps."""
+        from services.localization.pose import encode_keys, region_ray_sets
+        from services.localization.rays import RaySet
+
+        rc = self.settings.rays
+        sets = region_ray_sets(src, id_lists, n_rays, rng, rays_per_gaussian=self._infer_rpg(), max_offset=rc.max_offset)
+        allr = RaySet.concat(sets)
+        return sets, allr, encode_keys(net, allr, self.ctx.trained.gaussian_features), rng.bit_generator.state
 
     def _rng_cached(self, name: str, rng: np.random.Generator, sample):
         """``sample()`` -- rays drawn from ``rng`` and their encoded keys, a tuple whose last item is
