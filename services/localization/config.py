@@ -106,7 +106,8 @@ class RayConfig(_Section):
                             "1000 iterations -> usac 3000 at most: 0.24 m / 9.5 deg -> 0.23 m / 7.2 deg, 0.31 m / "
                             "13.0 deg -> 0.26 m / 8.4 deg, 2.55 m / 60 deg -> 2.25 m / 42 deg, at half the CPU (0.07 "
                             "s against 0.15 s per goal for the PnP stage; classic needed 5000 iterations, 0.4-0.5 s, "
-                            "for the same on home 1)")
+                            "for the same on home 1: a one-off replay of the bench goals' PnP inputs; the usac "
+                            "figures confirmed by gsm localize bench)")
     pnp_ransac_solver: Literal["epnp", "ap3p"] = Field("epnp", description="minimal solver inside the classic "
                                                                          "PnP-RANSAC (OpenCV): EPnP on 5 "
                                                                          "correspondences or AP3P on 4")
@@ -164,7 +165,8 @@ class RayConfig(_Section):
                                                 "images each, classic RANSAC, ray-stage median 1 / 2 / 3 / 4 / 8: "
                                                 "0.25 / 0.24 / 0.29 / 0.26 / 0.24 m on home 0, 0.38 / 0.31 / 0.47 / "
                                                 "0.38 m on home 1 (1-4); rotation 9.8 / 9.5 / 14.8 / 11.9 / 11.7 deg "
-                                                "and 12.0 / 13.0 / 16.4 / 15.5 deg)")
+                                                "and 12.0 / 13.0 / 16.4 / 15.5 deg; a one-off replay of the bench "
+                                                "goals' PnP inputs, not the bench)")
     sparse_rays_per_region: int = Field(1024, ge=16, description="rays per candidate region in the selection pass")
     cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and encoded keys per map "
                                                       "version and category (they do not depend on the goal image; "
