@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> dict:
         rep = svc.train(mid, progress_bar=True)
         times["train_steps"] = rep.steps
     times["train_s"] = time.perf_counter() - t
-    times["prepare_regions_s"] = _prepare(svc, mid, settings)
+    times.update(_prepare(svc, mid, settings))
     distinct = getattr(args, "goals", "distinct") == "distinct"
     eps, picked = bench_episodes(scene, args.episodes, args.seed, distinct=distinct)
     from shared.mapdir import MapDir
@@ -213,13 +213,13 @@ def run(args: argparse.Namespace) -> dict:
             "work": str(work), "times_s": times, "summary": summary, "rows": rows}
 
 
-def _prepare(svc, mid: str, settings) -> float:
-    """Every goal category's regions of the map, as the service computes them after training (both
-    methods' regions; ``LocalizerConfig.prepare_regions``), before any goal is timed; returns seconds."""
-    t = time.perf_counter()
-    if settings.localizer.prepare_regions:
-        svc.prepare(mid)
-    return time.perf_counter() - t
+def _prepare(svc, mid: str, settings) -> dict[str, float]:
+    """Every goal category's regions of the map (both methods') and the scorer's per-Gaussian keys, as
+    the service computes them after training (``LocalizerConfig.prepare_regions``), before any goal
+    is timed; returns the seconds of each."""
+    secs = svc.prepare(mid) if settings.localizer.prepare_regions else {}
+    keys = secs.pop("gaussian_keys", 0.0)
+    return {"prepare_regions_s": sum(secs.values()), "prepare_keys_s": keys}
 
 
 def bench_episodes(scene, n: int, seed: int, distinct: bool = True, draw_factor: int = 5):
@@ -409,7 +409,7 @@ def run_real_bench(recording: Path, work: Path, methods: Sequence[str], *, holdo
         rep = svc.train(mid, progress_bar=progress)
         times["train_steps"] = rep.steps
     times["train_s"] = time.perf_counter() - t
-    times["prepare_regions_s"] = _prepare(svc, mid, settings)
+    times.update(_prepare(svc, mid, settings))
     goals = []
     for i in held:
         fr = ds[i]

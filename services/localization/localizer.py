@@ -431,7 +431,7 @@ class GauScoreMapLocalizer(Localizer):
             rays = self._sample(src, pool, rc.dense_rays if n_rays is None else int(n_rays), rng)
             if len(rays) < 2:
                 raise DegenerateRaysError("the winning region casts no rays (no valid Gaussians)")
-            sr = score_rays(net, q, rays, gf, keep_attention=True)
+            sr = score_rays(net, q, rays, gf, keep_attention=True, keys=self._keys(net, rays))
             compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
         if rc.pose_solver == "pnp":
             from services.localization.pose import pnp_from_attention
@@ -466,7 +466,7 @@ class GauScoreMapLocalizer(Localizer):
                 if len(extra) == 0:
                     break
                 both = RaySet.concat([rays, extra])
-                sr2 = score_rays(net, q, both, gf, keep_attention=True)
+                sr2 = score_rays(net, q, both, gf, keep_attention=True, keys=self._keys(net, both))
                 compute["rays_scored"] += len(both)
                 try:
                     centre2, idx2 = camera_centre(sr2, rc.top_k, rc.robust_iters)
@@ -690,7 +690,9 @@ class GauScoreMapLocalizer(Localizer):
         ``peak_radius_m``."""
         from services.localization.global_scoring import region_from_ids
         from services.localization.open_category import OpenCandidate, attention_peaks, ball_region_ids
-        from services.localization.pose import encode_keys, score_rays
+        from scipy.spatial import cKDTree
+
+        from services.localization.pose import score_rays
         from services.localization.rays import sample_rays
 
         oc = self.settings.open_category
@@ -705,7 +707,7 @@ class GauScoreMapLocalizer(Localizer):
                     return None
                 ids = rng.choice(pool, size=min(oc.peak_rays, pool.size), replace=False)
                 rays = sample_rays(src, ids, 1, rng, max_offset=self.settings.rays.max_offset)
-                return rays, (encode_keys(net, rays, gf) if len(rays) else None), rng.bit_generator.state
+                return rays, (self._keys(net, rays) if len(rays) else None), rng.bit_generator.state
 
             got = self._rng_cached(f"peaks:{self.method != 'no_finetune'}:{oc.peak_rays}:{oc.peak_min_z_m}:"
                                    f"{self.settings.rays.max_offset}", rng, sample)
@@ -720,8 +722,9 @@ class GauScoreMapLocalizer(Localizer):
             centres = attention_peaks(P[rays.gaussian_ids], np.clip(s, 0.0, None), oc.peak_cell_m, oc.peaks,
                                       2.0 * oc.peak_radius_m)
             out = []
+            tree = self.ctx.cached("means_kdtree", lambda: cKDTree(P)) if centres else None
             for c in centres:
-                g = ball_region_ids(P, c, oc.peak_radius_m, oc.peak_min_z_m)
+                g = ball_region_ids(P, c, oc.peak_radius_m, oc.peak_min_z_m, tree=tree)
                 if g.size >= oc.peak_min_gaussians:
                     out.append(OpenCandidate(region_from_ids(start_id + len(out), g, P, None), "peak", None,
                                              float(oc.peak_prior)))
@@ -843,13 +846,33 @@ class GauScoreMapLocalizer(Localizer):
         """The selection pass's rays of the regions ``id_lists`` (``n_rays`` each, ``pose.region_ray_sets``),
         their concatenation and encoded keys, and the generator's state after drawing: what
         :meth:`_rng_cached` keeps."""
-        from services.localization.pose import encode_keys, region_ray_sets
+        from services.localization.pose import region_ray_sets
         from services.localization.rays import RaySet
 
         rc = self.settings.rays
         sets = region_ray_sets(src, id_lists, n_rays, rng, rays_per_gaussian=self._infer_rpg(), max_offset=rc.max_offset)
         allr = RaySet.concat(sets)
-        return sets, allr, encode_keys(net, allr, self.ctx.trained.gaussian_features), rng.bit_generator.state
+        return sets, allr, self._keys(net, allr), rng.bit_generator.state
+
+    def gaussian_keys(self, net=None):
+        """The map's per-Gaussian key store of this method's scorer (``pose.GaussianKeys``, kept per map
+        version), or None when ``RayConfig.cache_gaussian_keys`` is off or the keys depend on more than
+        the ray's Gaussian."""
+        from services.localization.pose import GaussianKeys
+
+        net = self._net()[1] if net is None else net
+        src = self.ctx.ray_source()
+        if not (self.settings.rays.cache_gaussian_keys and GaussianKeys.applies(net, src)):
+            return None
+        return self.ctx.cached(f"gaussian_keys:{self.method != 'no_finetune'}",
+                               lambda: GaussianKeys(net, src, self.ctx.trained.gaussian_features))
+
+    def _keys(self, net, rays):
+        """Encoded keys of ``rays``: gathered from :meth:`gaussian_keys` where it applies, else encoded."""
+        from services.localization.pose import encode_keys
+
+        gk = self.gaussian_keys(net)
+        return encode_keys(net, rays, self.ctx.trained.gaussian_features) if gk is None else gk.keys(rays.gaussian_ids)
 
     def _rng_cached(self, name: str, rng: np.random.Generator, sample):
         """``sample()`` -- rays drawn from ``rng`` and their encoded keys, a tuple whose last item is

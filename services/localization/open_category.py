@@ -89,15 +89,22 @@ def attention_peaks(points: np.ndarray, weights: np.ndarray, cell: float, count:
 
 
 def ball_region_ids(means: np.ndarray, centre: np.ndarray, radius: float, min_z: float | None = None,
-                    valid: np.ndarray | None = None) -> np.ndarray:
-    """Indices of the Gaussians within ``radius`` of ``centre`` (above ``min_z`` and ``valid`` when given)."""
-    P = np.asarray(means, np.float64)
-    m = np.sum((P - np.asarray(centre, np.float64)) ** 2, axis=1) <= float(radius) ** 2
+                    valid: np.ndarray | None = None, tree=None) -> np.ndarray:
+    """Indices (ascending) of the Gaussians ``means [N, 3]`` within ``radius`` (m) of ``centre`` (above
+    ``min_z`` and ``valid`` when given). ``tree``: a ``scipy.spatial.cKDTree`` of ``means`` that
+    proposes the candidates (the same answer; a scan of 240k centres costs ~12 ms, the tree ~0.1 ms)."""
+    c = np.asarray(centre, np.float64)
+    if tree is None:
+        ids = np.arange(len(means))
+    else:  # a hair wider than the exact test below, which decides
+        ids = np.sort(np.asarray(tree.query_ball_point(c, float(radius) * (1 + 1e-9) + 1e-12), np.int64))
+    P = np.asarray(means[ids], np.float64)
+    m = np.sum((P - c) ** 2, axis=1) <= float(radius) ** 2
     if min_z is not None:
         m &= P[:, 2] > float(min_z)
     if valid is not None:
-        m &= np.asarray(valid, bool)
-    return np.flatnonzero(m)
+        m &= np.asarray(valid, bool)[ids]
+    return ids[m]
 
 
 def combined_scores(shares: np.ndarray, priors: np.ndarray, power: float) -> np.ndarray:

@@ -47,6 +47,67 @@ def encode_keys(net: RayImageScorer, rays: RaySet, gaussian_features: np.ndarray
     return Keys(torch.cat(ks), None if fs[0] is None else torch.cat(fs))
 
 
+class GaussianKeys:
+    """Per-Gaussian ray keys of one scorer on one map, computed once per Gaussian and kept.
+
+    A ray's key reads its origin and direction only with ``ScorerConfig.ray_origin`` /
+    ``ray_direction`` (off by default) and its colour, which depends on the direction only through
+    view-dependent SH (none in a degree-0 map); otherwise every ray of a Gaussian has that Gaussian's
+    key (its colour and lifted feature), and encoding each drawn ray again -- 24576 of them in the
+    dense pass, ~0.1 s of CPU per goal -- recomputes the same numbers. :meth:`applies` says whether
+    that holds; :meth:`keys` encodes the Gaussians not seen before and gathers. ``[N, dim]`` float32 at
+    most (123 MB for 240k Gaussians at dim 128), filled only where asked (:meth:`fill` for all).
+    """
+
+    def __init__(self, net: RayImageScorer, source, gaussian_features: np.ndarray | None):
+        import threading
+
+        if not self.applies(net, source):
+            raise InvalidInputError("this scorer's ray keys depend on more than the ray's Gaussian")
+        self.net, self.source, self.features = net, source, gaussian_features
+        self._k: torch.Tensor | None = None
+        self._have = np.zeros(len(source), dtype=bool)
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def applies(net: RayImageScorer, source) -> bool:
+        """Whether the keys of ``net`` on rays of ``source`` (a :class:`~services.localization.rays.RaySource`)
+        are a function of the ray's Gaussian alone."""
+        view_dependent = source.sh_rest is not None and source.sh_rest.shape[1] > 0
+        return not (net.cfg.ray_origin or net.cfg.ray_direction or view_dependent)
+
+    @property
+    def filled(self) -> int:
+        return int(self._have.sum())
+
+    def fill(self, gaussian_ids: np.ndarray | None = None, chunk: int = 65536) -> None:
+        """Encode the Gaussians ``gaussian_ids`` (all of the source's valid ones by default) not yet encoded."""
+        from services.localization.rays import eval_sh_colour
+
+        ids = np.flatnonzero(self.source.valid) if gaussian_ids is None else np.unique(np.asarray(gaussian_ids, np.int64))
+        with self._lock:
+            todo = ids[~self._have[ids]]
+            if todo.size == 0:
+                return
+            if self._k is None:
+                self._k = torch.empty((len(self.source), self.net.cfg.dim), dtype=torch.float32)
+            for s in range(0, todo.size, chunk):
+                g = todo[s:s + chunk]
+                # the colour exactly as sample_rays computes it (degree 0: the direction does not enter)
+                col = eval_sh_colour(self.source.sh_dc[g], None, np.zeros((g.size, 3))).astype(np.float32)
+                rays = RaySet(np.zeros((g.size, 3), np.float32), np.zeros((g.size, 3), np.float32), col, g)
+                self._k[torch.from_numpy(g)] = encode_keys(self.net, rays, self.features).k
+            self._have[todo] = True
+
+    def keys(self, gaussian_ids: np.ndarray) -> Keys:
+        """The keys of rays from ``gaussian_ids [R]`` (a ray set's ``gaussian_ids``)."""
+        g = np.asarray(gaussian_ids, np.int64)
+        if not self._have[g].all():
+            self.fill(g)
+        f = None if self.features is None or not self.net.cfg.ray_features else torch.from_numpy(self.features[g])
+        return Keys(self._k[torch.from_numpy(g)], f)
+
+
 @torch.no_grad()
 def score_rays(net: RayImageScorer, q: Queries, rays: RaySet, gaussian_features: np.ndarray | None = None,
                keep_attention: bool = False, keys: Keys | None = None) -> ScoredRays:

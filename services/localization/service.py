@@ -35,7 +35,8 @@ from services.localization.errors import (
     NotTrainedError, UnknownCategoryError, UnreadableImageError,
 )
 from services.localization.localizer import (
-    Estimate, UnknownMethodError, goal_categories, make_localizer, methods_needing, prepare_regions, split_method,
+    SCORER_METHODS, Estimate, GauScoreMapLocalizer, UnknownMethodError, goal_categories, make_localizer, methods_needing,
+    prepare_regions, split_method,
 )
 from services.localization.mapstate import (
     Backbone, MapContext, Readiness, TrainReport, load_backbone, load_text_encoder, readiness, train_map,
@@ -67,14 +68,27 @@ def error_code(exc: BaseException) -> str:
     return "internal"
 
 
-def _inference_threads(n: int = 1) -> None:
-    """One torch thread for a goal: the per-goal tensors are small, and on shared cores a second
-    intra-op thread spin-waits (measured on the 2-core VM: the goal's backbone pass 0.04 s with one
-    thread, 0.8-1.6 s with two while other processes ran)."""
-    import torch
+_BLAS_POOLS = None
 
+
+def _inference_threads(n: int = 1):
+    """One torch thread for a goal, and a context manager that holds the BLAS libraries (numpy's,
+    scipy's, OpenCV's OpenBLAS) at ``n`` threads while it is entered.
+
+    Why: the per-goal arrays are small, and a second thread mostly spin-waits. For torch, measured on
+    the 2-core VM: the goal's backbone pass 0.04 s with one thread, 0.8-1.6 s with two while other
+    processes ran. For OpenBLAS, whose idle threads spin after each call (the PnP's and the upright
+    refinement's small solves): bench home 0, 12 goals, CPU per goal 0.37 -> 0.24 s, wall 0.21 ->
+    0.24 s; the GaussNav-style peer's CPU did not change (1.04 s)."""
+    import torch
+    from threadpoolctl import ThreadpoolController
+
+    global _BLAS_POOLS
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+    if _BLAS_POOLS is None:  # the libraries loaded by now (numpy, scipy, cv2); 0.02 ms a goal after that
+        _BLAS_POOLS = ThreadpoolController()
+    return _BLAS_POOLS.limit(limits=n, user_api="blas")
 
 
 class TrainingCancelled(Exception):
@@ -199,11 +213,11 @@ class LocalizationService:
         if isinstance(image, (bytes, bytearray, memoryview)):
             image = decode_image(bytes(image))
         self._check_ready(map_id, method)
-        _inference_threads()
         ctx = self.context(map_id)
         needs_backbone = split_method(method)[0] != "no_local"
         loc = make_localizer(method, ctx, self.text_encoder, self.backbone if needs_backbone else None, self.settings)
-        est = loc.localize(image, category, robot_pose, hfov_deg, oracle_position=oracle_position)
+        with _inference_threads():
+            est = loc.localize(image, category, robot_pose, hfov_deg, oracle_position=oracle_position)
         with self._guard:
             self._last[map_id] = est
             self.localizations += 1
@@ -224,11 +238,13 @@ class LocalizationService:
     # ----------------------------------------------------------------------------- preparation
     def prepare(self, map_id: str) -> dict[str, float]:
         """Compute every goal category's global regions on the map now (blocking; kept in the map's
-        context until its version changes, :func:`~services.localization.localizer.prepare_regions`);
-        returns the seconds per category."""
+        context until its version changes, :func:`~services.localization.localizer.prepare_regions`)
+        and, once the map is trained, the configured scorer method's per-Gaussian ray keys
+        (``GauScoreMapLocalizer.gaussian_keys``); returns the seconds per category and, for the keys,
+        under ``"gaussian_keys"``."""
         from services.localization.peers import peer_global_scoring
 
-        self._check_ready(map_id, "no_local")  # the regions need the lifted field only
+        r = self._check_ready(map_id, "no_local")  # the regions need the lifted field only
         ctx = self.context(map_id)
         cats = goal_categories(self.text_encoder, self.settings.open_category)
         secs = prepare_regions(ctx, self.text_encoder, cats, self.settings.global_scoring)
@@ -236,6 +252,13 @@ class LocalizationService:
         if peer != self.settings.global_scoring:  # the GaussNav-style peer's candidates: the same work for it
             for c, t in prepare_regions(ctx, self.text_encoder, cats, peer).items():
                 secs[c] += t
+        method = split_method(self.settings.localizer.method)[0]
+        if r.trained and method in SCORER_METHODS:
+            t = time.perf_counter()
+            gk = GauScoreMapLocalizer(ctx, self.text_encoder, self.backbone, self.settings, method).gaussian_keys()
+            if gk is not None:
+                gk.fill()
+                secs["gaussian_keys"] = time.perf_counter() - t
         with self._guard:
             self._prepared[map_id] = ctx.stamp()
         return secs

@@ -159,3 +159,16 @@ def test_candidates_keep_their_category_and_kind_on_the_bus(room_map, wrong, bac
                        TargetEstimate)
     assert [(c.category, c.kind) for c in msg.candidates] == [(c.category, c.kind) for c in est.candidates]
     assert {c.kind for c in msg.candidates} == {"semantic", "peak"}
+
+
+def test_ball_region_ids_from_a_tree_equal_the_scan():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(2)
+    P = rng.uniform(-2, 2, size=(5000, 3))
+    valid = rng.random(5000) > 0.1
+    tree = cKDTree(P)
+    for c in rng.uniform(-1, 1, size=(10, 3)) + [0, 0, 0.5]:
+        for kw in ({}, {"min_z": 0.0}, {"valid": valid}):
+            a = ball_region_ids(P, c, 0.7, **kw)
+            assert a.size > 0 and np.array_equal(a, ball_region_ids(P, c, 0.7, tree=tree, **kw))

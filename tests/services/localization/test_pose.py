@@ -139,3 +139,48 @@ def test_region_scores_prefer_the_region_the_image_shows():
     q = net.encode_image(torch.from_numpy(patches), torch.zeros(1, 20, 2), torch.full((1, 20, 3), 0.5))
     scores, shares = P.region_scores(net, q, src, [np.arange(n), np.arange(n, N)], 256, rng, f)
     assert shares[0] > 0.95 and abs(scores.sum() - 20.0) < 1e-3
+
+
+def _key_case(seed=5, n=300, sh_rest=None, **cfg_kw):
+    rng = np.random.default_rng(seed)
+    means = rng.normal(size=(n, 3))
+    src = RaySource(means, np.tile(np.eye(3), (n, 1, 1)), np.full((n, 3), 0.02), np.tile([0, 0, 1.0], (n, 1)),
+                    rng.normal(size=(n, 3)), sh_rest, valid=rng.random(n) > 0.2)
+    f = rng.normal(size=(n, 8)).astype(np.float32)
+    f /= np.linalg.norm(f, axis=1, keepdims=True)
+    torch.manual_seed(seed)
+    net = build_scorer(ScorerConfig(feature_dim=8, **cfg_kw), 8).eval()
+    with torch.no_grad():  # a scorer whose learned term is not near zero, so the keys differ per Gaussian
+        net.key.weight.normal_()
+    return rng, src, f, net
+
+
+def test_gaussian_keys_equal_the_encoded_rays_keys_and_are_filled_where_asked():
+    from services.localization.rays import sample_rays
+
+    rng, src, f, net = _key_case()
+    gk = P.GaussianKeys(net, src, f)
+    ids = np.flatnonzero(src.valid)[:50]
+    rays = sample_rays(src, rng.choice(ids, 400), 3, rng)  # several rays per Gaussian, directions differ
+    want = P.encode_keys(net, rays, f)
+    got = gk.keys(rays.gaussian_ids)
+    assert gk.filled == len(np.unique(rays.gaussian_ids))  # only the Gaussians asked for were encoded
+    assert torch.allclose(got.k, want.k, atol=1e-5) and torch.equal(got.f, want.f)
+    a = P.score_rays(net, net.encode_image(torch.from_numpy(f[None, :20]), torch.zeros(1, 20, 2),
+                                           torch.full((1, 20, 3), 0.5)), rays, f, keys=got).scores
+    b = P.score_rays(net, net.encode_image(torch.from_numpy(f[None, :20]), torch.zeros(1, 20, 2),
+                                           torch.full((1, 20, 3), 0.5)), rays, f).scores
+    assert np.allclose(a, b, atol=1e-5)
+    gk.fill()
+    assert gk.filled == int(src.valid.sum())
+
+
+@pytest.mark.parametrize("case", [{"ray_origin": True}, {"ray_direction": True}, {"sh": True}])
+def test_gaussian_keys_refuse_keys_that_depend_on_more_than_the_gaussian(case):
+    from services.localization.errors import InvalidInputError
+
+    sh = np.zeros((300, 3, 3)) if case.pop("sh", False) else None
+    _, src, f, net = _key_case(sh_rest=sh, **case)
+    assert not P.GaussianKeys.applies(net, src)
+    with pytest.raises(InvalidInputError):
+        P.GaussianKeys(net, src, f)

@@ -12,7 +12,7 @@ from lochelpers import build_room_map, lifted_field_from_labels, tiny_settings
 from services.localization.errors import (
     InvalidInputError, NoMapError, NotLiftedError, NotTrainedError, UnknownCategoryError, UnreadableImageError,
 )
-from services.localization.localizer import UnknownMethodError
+from services.localization.localizer import GauScoreMapLocalizer, UnknownMethodError
 from services.localization.service import LocalizationService, error_code
 from shared.mapdir import MapDir
 
@@ -115,8 +115,10 @@ def test_a_restarted_service_prepares_a_trained_maps_regions_in_the_background(r
     s.close(120)  # ... but its regions were prepared
     e = s.localize("copy", goal_views[1][0][0], "chair", hfov_deg=HFOV)
     assert "global_cached" in e.timings_ms and "semantic_scores" not in e.timings_ms
-    secs = s.prepare("copy")  # cached now: every category of the vocabulary, at no cost
-    assert set(secs) == set(oracle.vocabulary) and "chair" in secs and max(secs.values()) < 0.05
+    secs = s.prepare("copy")  # cached now: every category of the vocabulary and the keys, at no cost
+    assert set(secs) == set(oracle.vocabulary) | {"gaussian_keys"} and "chair" in secs and max(secs.values()) < 0.05
+    gk = GauScoreMapLocalizer(s.context("copy"), oracle, backbone, room_map.settings).gaussian_keys()
+    assert gk.filled == int(s.context("copy").ray_source().valid.sum())  # every Gaussian's key, kept per map version
     s._stop.clear()
     assert s.on_map_event("copy") is False and not s._preparing["copy"].is_alive()
     # switched off: the first goal of a category computes its regions
@@ -213,3 +215,15 @@ def test_a_goal_query_from_the_bus_with_robot_pose_and_hfov_localizes(svc, goal_
     one = LocalizationService(svc.maps_dir, s, text_encoder=svc.text_encoder, backbone=svc.backbone, auto_train=False)
     e = one.localize_query(req.model_copy(update={"method": "gauscoremap"}))
     assert np.all(np.isfinite(e.world_from_camera))
+
+
+def test_a_goal_runs_with_one_blas_thread_and_the_pools_are_restored_after():
+    from threadpoolctl import threadpool_info
+
+    from services.localization.service import _inference_threads
+
+    before = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    with _inference_threads():
+        inside = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    assert inside and set(inside.values()) == {1}
+    assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == before
