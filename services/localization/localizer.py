@@ -688,10 +688,10 @@ class GauScoreMapLocalizer(Localizer):
         peaks: ``peak_rays`` rays from Gaussians above the floor, scored together; their scores summed
         per floor cell (``open_category.attention_peaks``); each peak's region = the Gaussians within
         ``peak_radius_m``."""
-        from services.localization.global_scoring import region_from_ids
-        from services.localization.open_category import OpenCandidate, attention_peaks, ball_region_ids
         from scipy.spatial import cKDTree
 
+        from services.localization.global_scoring import region_from_ids
+        from services.localization.open_category import OpenCandidate, attention_peaks, ball_region_ids
         from services.localization.pose import score_rays
         from services.localization.rays import sample_rays
 

@@ -102,9 +102,11 @@ class GaussianKeys:
     def keys(self, gaussian_ids: np.ndarray) -> Keys:
         """The keys of rays from ``gaussian_ids [R]`` (a ray set's ``gaussian_ids``)."""
         g = np.asarray(gaussian_ids, np.int64)
+        f = None if self.features is None or not self.net.cfg.ray_features else torch.from_numpy(self.features[g])
+        if g.size == 0:
+            return Keys(torch.zeros((0, self.net.cfg.dim)), f)
         if not self._have[g].all():
             self.fill(g)
-        f = None if self.features is None or not self.net.cfg.ray_features else torch.from_numpy(self.features[g])
         return Keys(self._k[torch.from_numpy(g)], f)
 
 

@@ -173,6 +173,7 @@ def test_gaussian_keys_equal_the_encoded_rays_keys_and_are_filled_where_asked():
     assert np.allclose(a, b, atol=1e-5)
     gk.fill()
     assert gk.filled == int(src.valid.sum())
+    assert gk.keys(np.zeros(0, np.int64)).k.shape == (0, net.cfg.dim)  # an empty ray set has empty keys
 
 
 @pytest.mark.parametrize("case", [{"ray_origin": True}, {"ray_direction": True}, {"sh": True}])
