@@ -282,6 +282,15 @@ class OpenCategoryConfig(_Section):
                                                          "homes 100 / 101 and bench homes 3 / 1 / 0 (12 goals each, no "
                                                          "category) 0.50 / 0.33 / 0.50 / 0.83 / 1.00 -> 0.50 / 0.42 / "
                                                          "0.67 / 0.83 / 1.00")
+    size_power: float = Field(0.15, ge=0, description="a semantic candidate's score is also multiplied by (its "
+                                                      "Gaussians / its category's largest candidate's) ^ power "
+                                                      "(localizer.relative_semantic): a 35- or 60-Gaussian fragment "
+                                                      "no longer outranks its category's whole object on share alone. "
+                                                      "0 -> 0.15, correct instance (12 distinct goal images a map, "
+                                                      "with / without the category): bench homes 0 / 1 / 3 and eval "
+                                                      "home 100 70 -> 73 of 96 goals (home 1 0.83 -> 0.92 both ways, "
+                                                      "home 3 0.50 -> 0.58 with the category, no goal lost); held-out "
+                                                      "eval homes 104-109 89 -> 90 of 144; 0.3 lost a home-0 goal")
     peaks: int = Field(4, ge=0, description="class-agnostic candidates around the goal image's attention peaks over "
                                             "the whole map (0: none; they took the evaluation maps from 0.2 to 0.5)")
     peak_rays: int = Field(8192, ge=64, description="rays of the whole-map pass that finds the peaks (see "

@@ -294,18 +294,23 @@ def prepare_regions(ctx, encoder, categories, cfg) -> dict[str, float]:
     return out
 
 
-def relative_semantic(cands, power: float) -> np.ndarray:
+def relative_semantic(cands, power: float, size_power: float = 0.0) -> np.ndarray:
     """Per open-category candidate: a semantic region's mean score relative to the best mean among its
     category's candidates, ``^ power`` (the cosine scales of different queries differ, so the means are
-    compared within a category only); 1 for a peak region."""
+    compared within a category only), times its size relative to its category's largest candidate
+    ``^ size_power``; 1 for a peak region."""
     out = np.ones(len(cands))
     best: dict[str, float] = {}
+    big: dict[str, int] = {}
     for c in cands:
         if c.kind == "semantic":
             best[c.category] = max(best.get(c.category, 1e-6), float(c.region.mean_score))
+            big[c.category] = max(big.get(c.category, 1), int(c.region.size))
     for i, c in enumerate(cands):
         if c.kind == "semantic":
             out[i] = (max(float(c.region.mean_score), 1e-6) / best[c.category]) ** float(power)
+            if size_power:
+                out[i] *= (int(c.region.size) / big[c.category]) ** float(size_power)
     return out
 
 
@@ -762,8 +767,8 @@ class GauScoreMapLocalizer(Localizer):
         compute["rays_scored"] = compute.get("rays_scored", 0) + n_rays * len(cands)
         priors = np.array([c.prior for c in cands])
         comb = combined_scores(shares, priors, oc.prior_power)
-        if oc.semantic_power > 0:
-            comb = comb * relative_semantic(cands, oc.semantic_power)
+        if oc.semantic_power > 0 or oc.size_power > 0:
+            comb = comb * relative_semantic(cands, oc.semantic_power, oc.size_power)
             comb = comb / max(float(comb.sum()), 1e-12)  # still a distribution over the candidates
         k = min(oc.fine_candidates, len(cands))
         if k >= 2:  # the fine pass: the best k again, with more rays each; it decides among them

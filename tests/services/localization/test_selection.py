@@ -88,6 +88,21 @@ def test_relative_semantic_compares_means_within_a_category():
     assert np.allclose(relative_semantic(cands, 2.0), [1.0, 0.25, 1.0, 1.0])
 
 
+def test_relative_semantic_size_factor_compares_sizes_within_a_category():
+    X = np.random.default_rng(0).normal(size=(400, 3))
+
+    def reg(i, n, m=0.5):
+        r = region_from_ids(i, np.arange(n), X, None)
+        r.mean_score = m
+        return r
+
+    # a 25-Gaussian tv region beside a 400-Gaussian one; the bed's size does not enter the tv's factor
+    cands = [OpenCandidate(reg(0, 400), "semantic", "tv", 0.5), OpenCandidate(reg(1, 25), "semantic", "tv", 0.5),
+             OpenCandidate(reg(2, 100), "semantic", "bed", 0.2), OpenCandidate(reg(3, 50), "peak", None, 0.2)]
+    assert np.allclose(relative_semantic(cands, 1.0, 0.0), [1.0, 1.0, 1.0, 1.0])
+    assert np.allclose(relative_semantic(cands, 1.0, 0.5), [1.0, 0.25, 1.0, 1.0])
+
+
 def test_fused_key_projection_matches_the_training_path():
     torch.manual_seed(0)
     net = build_scorer(ScorerConfig(), 112)
