@@ -86,7 +86,9 @@ def _inference_threads(n: int = 1):
     global _BLAS_POOLS
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
-    if _BLAS_POOLS is None:  # the libraries loaded by now (numpy, scipy, cv2); 0.02 ms a goal after that
+    if _BLAS_POOLS is None:  # a snapshot of the loaded libraries; 0.02 ms a goal after that
+        import scipy.linalg  # noqa: F401 - scipy's OpenBLAS (the PnP's least squares) loaded before it
+
         _BLAS_POOLS = ThreadpoolController()
     return _BLAS_POOLS.limit(limits=n, user_api="blas")
 
