@@ -92,7 +92,7 @@ def ball_region_ids(means: np.ndarray, centre: np.ndarray, radius: float, min_z:
                     valid: np.ndarray | None = None, tree=None) -> np.ndarray:
     """Indices (ascending) of the Gaussians ``means [N, 3]`` within ``radius`` (m) of ``centre`` (above
     ``min_z`` and ``valid`` when given). ``tree``: a ``scipy.spatial.cKDTree`` of ``means`` that
-    proposes the candidates (the same answer; a scan of 240k centres costs ~12 ms, the tree ~0.1 ms)."""
+    proposes the candidates (the same answer; on bench home 0, 240k centres, a scan took ~6 ms, the tree ~0.5 ms)."""
     c = np.asarray(centre, np.float64)
     if tree is None:
         ids = np.arange(len(means))
