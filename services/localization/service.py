@@ -78,7 +78,7 @@ def _inference_threads(n: int = 1):
     Why: the per-goal arrays are small, and a second thread mostly spin-waits. For torch, measured on
     the 2-core VM: the goal's backbone pass 0.04 s with one thread, 0.8-1.6 s with two while other
     processes ran. For OpenBLAS, whose idle threads spin after each call (the PnP's and the upright
-    refinement's small solves): bench home 0, 12 goals, CPU per goal 0.37 -> 0.24 s, wall 0.21 ->
+    refinement's small solves): a one-off script over bench home 0's 12 goals, CPU per goal 0.37 -> 0.24 s, wall 0.21 ->
     0.24 s; the GaussNav-style peer's CPU did not change (1.04 s)."""
     import torch
     from threadpoolctl import ThreadpoolController
