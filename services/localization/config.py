@@ -295,6 +295,17 @@ class OpenCategoryConfig(_Section):
                                             "the whole map (0: none; they took the evaluation maps from 0.2 to 0.5)")
     peak_rays: int = Field(8192, ge=64, description="rays of the whole-map pass that finds the peaks (see "
                                                     "sparse_rays_total for 16384 vs 8192)")
+    peak_quantile: float = Field(0.95, ge=0, lt=1, description="only the whole-map rays' scores above this quantile "
+                                                              "of them count towards a peak (open_category."
+                                                              "excess_weights; 0: every score, which lets walls and big "
+                                                              "furniture outweigh a small object). 0 -> 0.95, correct "
+                                                              "instance (12 distinct goal images a map, with / without "
+                                                              "the category): bench homes 0 / 1 / 3 and eval home 100 73 "
+                                                              "-> 79 of 96 (home 3 0.58 -> 0.83 / 0.75), held-out eval "
+                                                              "homes 104-109 90 -> 96 of 144; 0.98: 81 and 96, but home "
+                                                              "0 1.00 -> 0.92 / 0.83. A session-9 probe: the goal "
+                                                              "object's cell among the first 4 peaks 24 -> 34 of 36 "
+                                                              "goals (homes 0, 1, 3)")
     peak_cell_m: float = Field(0.5, gt=0, description="floor cells (m) in which the rays' centre-weighted attention "
                                                       "is summed (with their 8 neighbours)")
     peak_radius_m: float = Field(0.6, gt=0, description="a peak region: the Gaussians within this distance (m) of "

@@ -690,13 +690,13 @@ class GauScoreMapLocalizer(Localizer):
 
     def _peak_candidates(self, timer: Timer, net, q, w, src, rng, compute: dict, start_id: int):
         """Class-agnostic regions where the goal image's (centre-weighted) attention over the whole map
-        peaks: ``peak_rays`` rays from Gaussians above the floor, scored together; their scores summed
-        per floor cell (``open_category.attention_peaks``); each peak's region = the Gaussians within
-        ``peak_radius_m``."""
+        peaks: ``peak_rays`` rays from Gaussians above the floor, scored together; their scores above
+        the ``peak_quantile`` (``open_category.excess_weights``) summed per floor cell
+        (``open_category.attention_peaks``); each peak's region = the Gaussians within ``peak_radius_m``."""
         from scipy.spatial import cKDTree
 
         from services.localization.global_scoring import region_from_ids
-        from services.localization.open_category import OpenCandidate, attention_peaks, ball_region_ids
+        from services.localization.open_category import OpenCandidate, attention_peaks, ball_region_ids, excess_weights
         from services.localization.pose import score_rays
         from services.localization.rays import sample_rays
 
@@ -724,7 +724,7 @@ class GauScoreMapLocalizer(Localizer):
             sr = score_rays(net, q, rays, gf, keep_attention=w is not None, keys=keys)
             s = sr.scores if w is None else (np.asarray(w, np.float32) @ sr.attention).astype(np.float64)
             compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
-            centres = attention_peaks(P[rays.gaussian_ids], np.clip(s, 0.0, None), oc.peak_cell_m, oc.peaks,
+            centres = attention_peaks(P[rays.gaussian_ids], excess_weights(s, oc.peak_quantile), oc.peak_cell_m, oc.peaks,
                                       2.0 * oc.peak_radius_m)
             out = []
             tree = self.ctx.cached("means_kdtree", lambda: cKDTree(P)) if centres else None

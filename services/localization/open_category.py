@@ -6,8 +6,9 @@ with the classifier's probability as a prior) plus class-agnostic regions where 
 attention over the whole map peaks, and they all compete in one sparse-ray pass
 (:meth:`services.localization.localizer.GauScoreMapLocalizer._select_open`).
 
-* :func:`attention_peaks`: floor-plan cells of summed ray scores, each cell with its 8 neighbours;
-  the best cells, far enough apart, give the peak centres (score-weighted means of their points).
+* :func:`excess_weights`: each ray's score above a quantile of all of them (the top rays only).
+* :func:`attention_peaks`: floor-plan cells of summed ray weights, each cell with its 8 neighbours;
+  the best cells, far enough apart, give the peak centres (weight-weighted means of their points).
 * :func:`ball_region_ids`: the Gaussians (above the floor) within a radius of a centre.
 * :func:`combined_scores`: share x prior^power, renormalised to sum to 1.
 """
@@ -39,6 +40,22 @@ def _cell_keys(cells: np.ndarray) -> np.ndarray:
     """One int64 key per integer floor cell (x, y), |x|, |y| < 2**31."""
     c = np.asarray(cells, np.int64)
     return (c[:, 0] << 32) + (c[:, 1] & 0xFFFFFFFF)
+
+
+def excess_weights(scores: np.ndarray, quantile: float) -> np.ndarray:
+    """``max(scores - q, 0)`` with ``q`` the ``quantile`` (in [0, 1)) of ``scores [R]``; 0 keeps the
+    plain scores, clipped at 0.
+
+    Why: summed plain scores favour whatever casts the most rays (walls, floors, big furniture): a
+    cell's mass grows with its ray count even where every ray scores averagely. Above a high quantile
+    only the rays that match the goal image count, so a small object with a few good rays can peak."""
+    s = np.asarray(scores, np.float64).reshape(-1)
+    if not 0.0 <= quantile < 1.0:
+        raise InvalidInputError(f"quantile must be in [0, 1), got {quantile}")
+    if np.any(~np.isfinite(s)):
+        raise InvalidInputError("scores must be finite")
+    base = float(np.quantile(s, quantile)) if quantile > 0 and s.size else 0.0
+    return np.clip(s - base, 0.0, None)
 
 
 def attention_peaks(points: np.ndarray, weights: np.ndarray, cell: float, count: int,
@@ -120,4 +137,4 @@ def combined_scores(shares: np.ndarray, priors: np.ndarray, power: float) -> np.
     return v / t if t > 0 else np.full(len(v), 1.0 / max(len(v), 1))
 
 
-__all__ = ["OpenCandidate", "attention_peaks", "ball_region_ids", "combined_scores"]
+__all__ = ["OpenCandidate", "attention_peaks", "excess_weights", "ball_region_ids", "combined_scores"]

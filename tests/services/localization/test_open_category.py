@@ -10,7 +10,7 @@ import pytest
 from services.localization.errors import InvalidInputError
 from services.localization.localizer import make_localizer
 from services.localization.mapstate import MapContext
-from services.localization.open_category import attention_peaks, ball_region_ids, combined_scores
+from services.localization.open_category import attention_peaks, ball_region_ids, combined_scores, excess_weights
 from shared.encoders.base import Classification
 from shared.encoders.oracle import OracleEncoder
 
@@ -41,6 +41,27 @@ def test_attention_peaks_finds_separate_objects_best_first():
         attention_peaks(P[:, :2], w, 0.5, 3, 1.2)
     with pytest.raises(InvalidInputError):
         attention_peaks(P, w, 0.0, 3, 1.2)
+
+
+def test_excess_weights_let_a_small_well_matched_object_outpeak_a_big_surface():
+    rng = np.random.default_rng(1)
+    wall = rng.uniform([0, 0, 0.2], [1, 4, 2.0], (2000, 3))  # many average rays
+    obj = rng.normal([3.0, 2.0, 0.4], 0.05, (20, 3))  # a few good ones
+    P = np.concatenate([wall, obj])
+    s = np.concatenate([rng.uniform(0.4, 0.6, 2000), np.full(20, 0.9)])
+    plain = attention_peaks(P, excess_weights(s, 0.0), 0.5, 1, 1.2)
+    top = attention_peaks(P, excess_weights(s, 0.95), 0.5, 1, 1.2)
+    assert plain[0][0] < 1.5  # the summed plain scores peak on the wall
+    assert np.linalg.norm(top[0][:2] - [3.0, 2.0]) < 0.1  # above the 95th percentile only the object counts
+    w = excess_weights(s, 0.95)
+    assert np.all(w >= 0) and np.count_nonzero(w) <= 0.05 * len(s) + 1
+    assert np.array_equal(excess_weights(np.array([-1.0, 2.0]), 0.0), [0.0, 2.0])  # 0: the plain scores, clipped
+    assert excess_weights(np.zeros(0), 0.95).size == 0
+    for bad in (1.0, -0.1):
+        with pytest.raises(InvalidInputError):
+            excess_weights(s, bad)
+    with pytest.raises(InvalidInputError):
+        excess_weights(np.array([np.nan]), 0.5)
 
 
 def test_ball_region_and_combined_scores():
