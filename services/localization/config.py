@@ -303,9 +303,9 @@ class OpenCategoryConfig(_Section):
                                                               "the category): bench homes 0 / 1 / 3 and eval home 100 73 "
                                                               "-> 79 of 96 (home 3 0.58 -> 0.83 / 0.75), held-out eval "
                                                               "homes 104-109 90 -> 96 of 144; 0.98: 81 and 96, but home "
-                                                              "0 1.00 -> 0.92 / 0.83. A session-9 probe: the goal "
-                                                              "object's cell among the first 4 peaks 24 -> 34 of 36 "
-                                                              "goals (homes 0, 1, 3)")
+                                                              "0 1.00 -> 0.92 / 0.83. A one-off probe: the goal "
+                                                              "object's cell among the 4 peaks 31 -> 45 of 48 goals "
+                                                              "(bench homes 0, 1, 3, eval home 100)")
     peak_cell_m: float = Field(0.5, gt=0, description="floor cells (m) in which the rays' centre-weighted attention "
                                                       "is summed (with their 8 neighbours)")
     peak_radius_m: float = Field(0.6, gt=0, description="a peak region: the Gaussians within this distance (m) of "
