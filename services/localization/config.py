@@ -307,7 +307,7 @@ class OpenCategoryConfig(_Section):
                                                               "object's cell among the 4 peaks 31 -> 45 of 48 goals "
                                                               "(bench homes 0, 1, 3, eval home 100)")
     peak_cell_m: float = Field(0.5, gt=0, description="floor cells (m) in which the rays' centre-weighted attention "
-                                                      "is summed (with their 8 neighbours)")
+                                                      "above peak_quantile is summed (with their 8 neighbours)")
     peak_radius_m: float = Field(0.6, gt=0, description="a peak region: the Gaussians within this distance (m) of "
                                                         "the peak; peaks closer than twice this are one")
     peak_min_z_m: float = Field(0.05, description="Gaussians below this height (the floor) cast no peak rays and "
