@@ -117,6 +117,12 @@ def is_rotation(R: ArrayLike, atol: float = 1e-5) -> bool:
     return bool(np.allclose(R.T @ R, np.eye(3), atol=atol) and abs(np.linalg.det(R) - 1.0) < atol * 10)
 
 
+def cross3(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """``a x b`` of two 3-vectors ``[3]``. For single vectors in inner loops: ``np.cross`` costs ~20 us a
+    call in axis handling (the level-camera solver's Jacobian takes four a step)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def make_se3(R: ArrayLike, t: ArrayLike) -> np.ndarray:
     """4x4 transform from rotation ``R`` (3x3) and translation ``t`` (3,)."""
     T = np.eye(4)

@@ -162,6 +162,7 @@ class EfficientNetMidLevel:
         m = self.model
         dev = next(m.parameters()).device
         x = (torch.from_numpy(np.ascontiguousarray(img)).to(dev).permute(2, 0, 1)[None].float() - 127.0) / 128.0
+        x = x.contiguous(memory_format=torch.channels_last)  # the encoder's weights are channels-last
         outs = {}
         last = max(self.blocks)
         with torch.inference_mode():

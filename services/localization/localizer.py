@@ -806,10 +806,17 @@ class GauScoreMapLocalizer(Localizer):
         return np.random.default_rng([int(self.settings.localizer.seed), zlib.crc32(ids.tobytes())])
 
     def _dense_pool(self, region) -> np.ndarray:
+        """Sorted ids of the Gaussians in the region's box grown by ``RayConfig.dense_margin`` (m), and the region's own."""
         m = self.settings.rays.dense_margin
         P = self.ctx.means
-        inside = np.all((P >= region.bbox_min - m) & (P <= region.bbox_max + m), axis=1)
-        pool = np.flatnonzero(inside)
+        lo, hi = np.asarray(region.bbox_min, np.float64) - m, np.asarray(region.bbox_max, np.float64) + m
+        # the box test over the x slab only (x-sorted ids kept per map version): ~4 ms less a goal at
+        # 240k Gaussians; the slab is widened by 1 mm against float32 rounding, the test stays exact
+        order = self.ctx.cached("means_x_order", lambda: np.argsort(P[:, 0], kind="stable"))
+        xs = self.ctx.cached("means_x_sorted", lambda: P[order, 0])
+        c = order[np.searchsorted(xs, lo[0] - 1e-3, "left"):np.searchsorted(xs, hi[0] + 1e-3, "right")]
+        Q = P[c]
+        pool = c[np.all((Q >= lo) & (Q <= hi), axis=1)]
         return np.union1d(pool, region.gaussian_ids)
 
     def _select(self, timer: Timer, net, q, patches, regions, src, rng, compute, cache_key: str | None = None):

@@ -14,7 +14,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -31,6 +31,9 @@ class ScoredRays:
     rays: RaySet
     scores: np.ndarray  # [R]
     attention: np.ndarray | None = None  # [P, R]
+    # each patch's most attended rays, (values [P, m], ray indices [P, m]) in decreasing order:
+    # computed once (attention_top) for PnP, the orientation and the gaze point alike
+    _top: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
 
 @torch.no_grad()
@@ -107,7 +110,8 @@ class GaussianKeys:
             return Keys(torch.zeros((0, self.net.cfg.dim)), f)
         if not self._have[g].all():
             self.fill(g)
-        return Keys(self._k[torch.from_numpy(g)], f)
+        # index_select: a fifth of the CPU of advanced indexing for 24k rows of 128 (one-off timing, one thread)
+        return Keys(torch.index_select(self._k, 0, torch.from_numpy(g)), f)
 
 
 @torch.no_grad()
@@ -161,15 +165,24 @@ def _unit(v):
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
 
+def attention_top(sr: ScoredRays, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each patch's ``m`` largest attention values ``[P, m]`` and their ray indices ``[P, m]``, largest
+    first. Kept on ``sr`` (at least the top 8): a partial sort of ``[P, R]`` costs ~9 ms a pass at 256
+    patches x 24k rays on one core, and PnP, the orientation and the gaze point each read it."""
+    if sr.attention is None:
+        raise InvalidInputError("the patches' top rays need the attention matrix (score_rays(keep_attention=True))")
+    m = int(min(m, sr.attention.shape[1]))
+    if sr._top is None or sr._top[0].shape[1] < m:
+        k = int(min(max(m, 8), sr.attention.shape[1]))
+        wt, it = torch.topk(torch.from_numpy(np.ascontiguousarray(sr.attention)), k, dim=1, sorted=True)
+        sr._top = (wt.numpy(), it.numpy())
+    return sr._top[0][:, :m], sr._top[1][:, :m]
+
+
 def patch_points(sr: ScoredRays, top_m: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """For each patch, the attention-weighted origin of its ``top_m`` most attended rays ``[P, 3]`` and
     the attention mass on them ``[P]`` (how sure the patch is)."""
-    if sr.attention is None:
-        raise InvalidInputError("patch_points needs the attention matrix (score_rays(keep_attention=True))")
-    A = np.ascontiguousarray(sr.attention)
-    m = int(min(top_m, A.shape[1]))
-    wt, it = torch.topk(torch.from_numpy(A), m, dim=1, sorted=False)  # [P, m] (a partial sort: fast)
-    w, idx = wt.numpy(), it.numpy()
+    w, idx = attention_top(sr, top_m)
     X = np.einsum("pm,pmc->pc", w, sr.rays.origins[idx].astype(np.float64)) / np.maximum(w.sum(1, keepdims=True), 1e-12)
     return X, w.sum(1)
 

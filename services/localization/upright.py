@@ -26,6 +26,7 @@ import numpy as np
 
 from services.localization.errors import InvalidInputError
 from services.localization.rays import project_to_camera
+from shared.geometry import cross3
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,7 @@ def upright_rotation(yaw: float, pitch: float) -> np.ndarray:
     cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
     f = np.array([cp * cy, cp * sy, sp])
     r = np.array([sy, -cy, 0.0])  # the camera's +x: horizontal, to the right of the view
-    return np.stack([r, np.cross(f, r), f], axis=1)
+    return np.stack([r, cross3(f, r), f], axis=1)
 
 
 def yaw_pitch_of(R: np.ndarray) -> tuple[float, float]:
@@ -85,10 +86,10 @@ def _project_with_jacobian(p: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple
     cy, sy, cp, sp = math.cos(p[3]), math.sin(p[3]), math.cos(p[4]), math.sin(p[4])
     f = np.array([cp * cy, cp * sy, sp])
     r = np.array([sy, -cy, 0.0])
-    d = np.cross(f, r)
+    d = cross3(f, r)
     f_y, f_p = np.array([-cp * sy, cp * cy, 0.0]), np.array([-sp * cy, -sp * sy, cp])
     r_y = np.array([cy, sy, 0.0])
-    d_y, d_p = np.cross(f_y, r) + np.cross(f, r_y), np.cross(f_p, r)
+    d_y, d_p = cross3(f_y, r) + cross3(f, r_y), cross3(f_p, r)
     Y = X - p[:3]
     xc, yc, zc = Y @ r, Y @ d, Y @ f
     fx, fy = K[0, 0], K[1, 1]

@@ -122,7 +122,53 @@ def build_lite0(weights: Path, output_stride: int = 16) -> torch.nn.Module:
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    return model
+    return fuse_for_inference(model)
+
+
+def _fold_batch_norm(conv: torch.nn.Conv2d, bn: torch.nn.BatchNorm2d) -> None:
+    """``bn(conv(x))`` as one convolution: ``conv``'s weight and bias rescaled in place (eval-mode statistics)."""
+    s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    b = bn.bias - bn.running_mean * s + (0.0 if conv.bias is None else conv.bias * s)
+    conv.weight = torch.nn.Parameter((conv.weight * s.reshape(-1, 1, 1, 1)).detach(), requires_grad=False)
+    conv.bias = torch.nn.Parameter(b.detach(), requires_grad=False)
+
+
+def _symmetric_padding(conv: torch.nn.Conv2d) -> torch.nn.Conv2d:
+    """A stride-1 SAME-padded convolution as a plain ``nn.Conv2d`` padding inside the kernel call: for an
+    odd kernel the SAME padding ``(k - 1) d`` splits evenly, so the separate ``F.pad`` copy is not needed.
+    Strided convolutions (asymmetric SAME padding) come back unchanged."""
+    k, d = int(conv.weight.shape[-1]), int(conv.dilation[0])
+    if int(conv.stride[0]) != 1 or k % 2 == 0:
+        return conv
+    c = torch.nn.Conv2d(conv.in_channels, conv.out_channels, k, 1, (k - 1) * d // 2, d, conv.groups, conv.bias is not None)
+    c.weight, c.bias = conv.weight, conv.bias
+    return c
+
+
+def fuse_for_inference(model: torch.nn.Module) -> torch.nn.Module:
+    """The frozen EfficientNet-Lite for inference only (in place, returned): every batch norm folded into
+    its convolution, stride-1 convolutions padding inside the kernel, ReLU6 in place, channels-last
+    weights (inputs must be channels-last too: ``feature_map`` makes them so). Outputs agree with the
+    plain network to ~1e-5 (float rounding). Why: on one core a 320x320 goal image's classification
+    took 69-76 ms and now 51-53 ms, the goal's patch tokens 20-22 ms and now 14-16 ms (one-off timing on
+    the 2-core VM); the localizer's CPU budget per goal is 5x below the GaussNav-style peer's."""
+    m = model
+    _fold_batch_norm(m._conv_stem, m._bn0)
+    m._bn0 = torch.nn.Identity()
+    for b in m._blocks:
+        pairs = [("_expand_conv", "_bn0")] if hasattr(b, "_expand_conv") else []
+        for conv, bn in pairs + [("_depthwise_conv", "_bn1"), ("_project_conv", "_bn2")]:
+            _fold_batch_norm(getattr(b, conv), getattr(b, bn))
+            setattr(b, bn, torch.nn.Identity())
+            setattr(b, conv, _symmetric_padding(getattr(b, conv)))
+        if b.has_se:
+            b._se_reduce, b._se_expand = _symmetric_padding(b._se_reduce), _symmetric_padding(b._se_expand)
+        b._swish.inplace = True
+    _fold_batch_norm(m._conv_head, m._bn1)
+    m._bn1 = torch.nn.Identity()
+    m._conv_head = _symmetric_padding(m._conv_head)
+    m._swish.inplace = True
+    return m.to(memory_format=torch.channels_last)
 
 
 def _strided_layers(model: torch.nn.Module) -> list[tuple[int, int, int]]:
@@ -221,7 +267,7 @@ class EfficientNetLiteEncoder(ImageEncoder):
         img = self._resize(rgb, self.long_side if long_side is None else int(long_side))
         h_in, w_in = img.shape[:2]
         x = torch.from_numpy(img).to(self.device).permute(2, 0, 1)[None].float()
-        x = (x - 127.0) / 128.0
+        x = ((x - 127.0) / 128.0).contiguous(memory_format=torch.channels_last)
         f = self.model.extract_features(x)[0].permute(1, 2, 0).contiguous().cpu().numpy()
         xs = cell_centres(self.model, w_in)
         ys = cell_centres(self.model, h_in)

@@ -120,3 +120,13 @@ def test_backproject_then_project(w, h, hfov):
     assert np.allclose(uv, np.stack([u, v], -1).reshape(-1, 2)[1:], atol=1e-6)
     assert np.allclose(z, depth.reshape(-1)[1:])
     assert np.isclose(2 * np.degrees(np.arctan(w / 2 / K[0, 0])), hfov)
+
+
+def test_cross3_is_the_cross_product():
+    from shared.geometry import cross3
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        assert np.allclose(cross3(a, b), np.cross(a, b))
+    assert np.allclose(cross3([1.0, 0, 0], [0, 1.0, 0]), [0, 0, 1.0])

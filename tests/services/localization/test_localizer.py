@@ -244,3 +244,16 @@ def _region_of_regions(regions, room, label):
     hits = [r for r in regions if _inside(np.asarray(r.centroid), box)]
     assert hits, f"no region on object {label}"
     return hits[0]
+
+
+def test_the_dense_pool_is_the_grown_box_and_the_region(ctx, oracle, backbone):
+    from services.localization.localizer import Timer
+
+    loc = make_localizer("gauscoremap", ctx, oracle, backbone, ctx.settings.model_copy(deep=True))
+    P, m = ctx.means, loc.settings.rays.dense_margin
+    regions = loc._global(Timer(), "chair")[1].regions
+    assert regions
+    for r in regions:
+        inside = np.all((P >= r.bbox_min - m) & (P <= r.bbox_max + m), axis=1)
+        want = np.union1d(np.flatnonzero(inside), r.gaussian_ids)
+        assert np.array_equal(loc._dense_pool(r), want)

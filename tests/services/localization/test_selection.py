@@ -121,11 +121,16 @@ def test_patch_points_are_the_weighted_top_m_origins():
     A = rng.random((7, 50)).astype(np.float32)
     O = rng.normal(size=(50, 3)).astype(np.float32)
     rays = RaySet(O, O.copy(), np.zeros_like(O), np.arange(50))
-    X, conf = P.patch_points(P.ScoredRays(rays, A.sum(0), A), top_m=4)
-    for p in range(7):
-        top = np.argsort(-A[p])[:4]
-        assert np.allclose(X[p], (A[p, top, None] * O[top]).sum(0) / A[p, top].sum(), atol=1e-5)
-        assert conf[p] == pytest.approx(A[p, top].sum(), rel=1e-6)
+    sr = P.ScoredRays(rays, A.sum(0), A)
+    # the partial sort is kept on sr: later calls with fewer or more top rays read or widen it
+    for m in (4, 2, 12, 4):
+        X, conf = P.patch_points(sr, top_m=m)
+        for p in range(7):
+            top = np.argsort(-A[p])[:m]
+            assert np.allclose(X[p], (A[p, top, None] * O[top]).sum(0) / A[p, top].sum(), atol=1e-5)
+            assert conf[p] == pytest.approx(A[p, top].sum(), rel=1e-6)
+    with pytest.raises(P.InvalidInputError):
+        P.patch_points(P.ScoredRays(rays, A.sum(0), None))
 
 
 def test_level_camera_jacobian_matches_finite_differences():

@@ -144,3 +144,25 @@ def test_more_real_frames_classify(effnet, real_frame):
         assert effnet.classify(real_frame(f"sun3d-studyroom/seq-01/frame-{i:06d}.color.png")).category == "couch"
     for i in (1, 3, 5):
         assert effnet.classify(real_frame(f"nyu-dining-5/color/{i}.png")).category == "chair"
+
+
+@pytest.mark.parametrize("H,W", [(240, 320), (97, 131)])
+def test_inference_fusion_keeps_the_network_s_outputs(H, W):
+    """Folded batch norms and in-kernel padding compute what the plain network computes, at even and
+    odd input sizes (odd: the strided layers' asymmetric SAME padding stays separate)."""
+    from efficientnet_lite_pytorch import EfficientNet
+
+    from shared.encoders.efficientnet import _dilate_last_stage
+
+    ref = EfficientNet.from_name("efficientnet-lite0", image_size=None)
+    ref.load_state_dict(torch.load(str(default_weights_path()), map_location="cpu", weights_only=True))
+    _dilate_last_stage(ref, 16)
+    ref.eval()
+    fused = build_lite0(default_weights_path(), 16)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    x = torch.rand(1, 3, H, W, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    with torch.inference_mode():
+        a = ref.extract_features(x)
+        b = fused.extract_features(x.contiguous(memory_format=torch.channels_last))
+    assert a.shape == b.shape
+    assert torch.allclose(a, b, rtol=1e-4, atol=1e-4 * float(a.abs().max()))
