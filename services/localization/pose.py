@@ -59,7 +59,9 @@ class GaussianKeys:
     key (its colour and lifted feature), and encoding each drawn ray again -- 24576 of them in the
     dense pass, ~0.1 s of CPU per goal -- recomputes the same numbers. :meth:`applies` says whether
     that holds; :meth:`keys` encodes the Gaussians not seen before and gathers. ``[N, dim]`` float32 at
-    most (123 MB for 240k Gaussians at dim 128), filled only where asked (:meth:`fill` for all).
+    most (123 MB for 240k Gaussians at dim 128), filled only where asked (:meth:`fill` for all); a scorer
+    that reads the lifted features keeps them beside the keys, ``[N, dim + feature_dim]`` (184 MB at
+    240k), so one gather gives both and the logits take one product (``Keys.kf``).
     """
 
     def __init__(self, net: RayImageScorer, source, gaussian_features: np.ndarray | None):
@@ -92,26 +94,39 @@ class GaussianKeys:
             todo = ids[~self._have[ids]]
             if todo.size == 0:
                 return
+            d = self.net.cfg.dim
             if self._k is None:
-                self._k = torch.empty((len(self.source), self.net.cfg.dim), dtype=torch.float32)
+                self._k = torch.empty((len(self.source), d + (self.features.shape[1] if self._joint else 0)),
+                                      dtype=torch.float32)
             for s in range(0, todo.size, chunk):
                 g = todo[s:s + chunk]
                 # the colour exactly as sample_rays computes it (degree 0: the direction does not enter)
                 col = eval_sh_colour(self.source.sh_dc[g], None, np.zeros((g.size, 3))).astype(np.float32)
                 rays = RaySet(np.zeros((g.size, 3), np.float32), np.zeros((g.size, 3), np.float32), col, g)
-                self._k[torch.from_numpy(g)] = encode_keys(self.net, rays, self.features).k
+                gt = torch.from_numpy(g)
+                self._k[gt, :d] = encode_keys(self.net, rays, self.features).k
+                if self._joint:
+                    self._k[gt, d:] = torch.from_numpy(np.asarray(self.features[g], np.float32))
             self._have[todo] = True
+
+    @property
+    def _joint(self) -> bool:
+        return self.features is not None and bool(self.net.cfg.ray_features)
 
     def keys(self, gaussian_ids: np.ndarray) -> Keys:
         """The keys of rays from ``gaussian_ids [R]`` (a ray set's ``gaussian_ids``)."""
         g = np.asarray(gaussian_ids, np.int64)
-        f = None if self.features is None or not self.net.cfg.ray_features else torch.from_numpy(self.features[g])
+        d = self.net.cfg.dim
         if g.size == 0:
-            return Keys(torch.zeros((0, self.net.cfg.dim)), f)
+            f = torch.zeros((0, self.features.shape[1])) if self._joint else None
+            return Keys(torch.zeros((0, d)), f)
         if not self._have[g].all():
             self.fill(g)
         # index_select: a fifth of the CPU of advanced indexing for 24k rows of 128 (one-off timing, one thread)
-        return Keys(torch.index_select(self._k, 0, torch.from_numpy(g)), f)
+        kf = torch.index_select(self._k, 0, torch.from_numpy(g))
+        if not self._joint:
+            return Keys(kf, None)
+        return Keys(kf[:, :d], kf[:, d:], kf)
 
 
 @torch.no_grad()
@@ -519,6 +534,10 @@ def concat_keys(parts: list[Keys | None]) -> Keys | None:
         return None
     if len(parts) == 1:
         return parts[0]
+    if all(p.kf is not None for p in parts):
+        kf = torch.cat([p.kf for p in parts])
+        d = parts[0].k.shape[1]
+        return Keys(kf[:, :d], kf[:, d:], kf)
     f = None if parts[0].f is None else torch.cat([p.f for p in parts])
     return Keys(torch.cat([p.k for p in parts]), f)
 

@@ -55,6 +55,9 @@ def pe_dim(d: int, n_freqs: int) -> int:
 class Keys(NamedTuple):
     k: torch.Tensor  # [R, dim]
     f: torch.Tensor | None  # [R, feature_dim] unit token features (or None)
+    # [R, dim + feature_dim]: k and f side by side when the producer holds them so (pose.GaussianKeys);
+    # inference then takes both logit terms in one product
+    kf: torch.Tensor | None = None
 
 
 class Queries(NamedTuple):
@@ -187,6 +190,11 @@ class RayImageScorer(nn.Module):
     def logits(self, q: Queries, k: Keys) -> torch.Tensor:
         """``[B, P, R]`` attention logits."""
         if not torch.is_grad_enabled():  # inference: scale the small query side, accumulate in place
+            if k.kf is not None and k.f is not None:
+                # one product of [q / sqrt(dim), prior * q_f] and [k, f]: ~10 ms less a pass of 256 patches
+                # x 24k rays than two (one-off timing, one thread)
+                qc = torch.cat([q.q * (1.0 / math.sqrt(self.cfg.dim)), q.f * F.softplus(self.prior_logit)], dim=-1)
+                return torch.matmul(qc, k.kf.transpose(-1, -2))
             out = torch.matmul(q.q * (1.0 / math.sqrt(self.cfg.dim)), k.k.transpose(-1, -2))
             if k.f is not None:
                 qf = q.f * F.softplus(self.prior_logit)

@@ -49,6 +49,10 @@ class EncoderSettings(BaseSettings):
         "indoor", description="relevancy competitors: other categories + indoor negatives, or categories only"
     )
     efficientnet_patch_long_side: int = Field(320, ge=64, le=2048, description="input size for patch tokens")
+    efficientnet_classify_output_stride: Literal[16, 32] = Field(
+        32, description="whole-image classification's stride: 32 = undilated, as ImageNet trained it (the same "
+                        "weights; ~20 % less CPU than 16; the real test frames keep their categories)"
+    )
 
     # transformers models from local directories
     clip_path: Path | None = Field(None, description="local save_pretrained dir of a CLIP model")

@@ -145,6 +145,18 @@ def _symmetric_padding(conv: torch.nn.Conv2d) -> torch.nn.Conv2d:
     return c
 
 
+def _with_shared_weights(model: torch.nn.Module, source: torch.nn.Module) -> torch.nn.Module:
+    """``model`` (the same architecture as ``source``, other strides or dilations) reading ``source``'s
+    parameters instead of its own copies (in place, returned)."""
+    mine, theirs = dict(model.named_parameters()), dict(source.named_parameters())
+    if mine.keys() != theirs.keys() or any(p.shape != theirs[n].shape for n, p in mine.items()):
+        raise RuntimeError("the two networks' parameters differ in names or shapes")
+    for name in mine:
+        owner, _, attr = name.rpartition(".")
+        setattr(model.get_submodule(owner), attr, theirs[name])
+    return model
+
+
 def fuse_for_inference(model: torch.nn.Module) -> torch.nn.Module:
     """The frozen EfficientNet-Lite for inference only (in place, returned): every batch norm folded into
     its convolution, stride-1 convolutions padding inside the kernel, ReLU6 in place, channels-last
@@ -214,6 +226,7 @@ class EfficientNetLiteEncoder(ImageEncoder):
         negatives: str = "indoor",
         patch_long_side: int = 320,
         classify_long_side: int = 320,
+        classify_output_stride: int = 32,
         vocabulary: Sequence[str] = IIN_CATEGORIES,
         device: str = "cpu",
     ):
@@ -228,6 +241,11 @@ class EfficientNetLiteEncoder(ImageEncoder):
         self.vocabulary = tuple(canonical_category(c, tuple(CATEGORY_CLASSES)) for c in vocabulary)
         self.device = torch.device(device)
         self.model = build_lite0(self.weights, self.output_stride).to(self.device)
+        # whole-image classification at the stride ImageNet training used (and ~20 % less CPU than
+        # the dilated stride 16 of the dense features): the same weights, undilated
+        self.classify_output_stride = int(classify_output_stride)
+        self.classify_model = self.model if self.classify_output_stride == self.output_stride else \
+            _with_shared_weights(build_lite0(self.weights, self.classify_output_stride).to(self.device), self.model)
         st = self.weights.stat()
         self._sha = _file_sha256(str(self.weights), st.st_size, st.st_mtime_ns)
         self.version = f"lite0-imagenet-{self._sha[:12]}-code{_CODE_VERSION}"
@@ -260,17 +278,19 @@ class EfficientNetLiteEncoder(ImageEncoder):
         return cv2.resize(rgb, (w, h), interpolation=interp)
 
     @torch.inference_mode()
-    def feature_map(self, rgb: np.ndarray, long_side: int | None = None) -> DenseFeatures:
-        """The 1280-d feature grid of ``rgb`` run at ``long_side`` (default: the encoder's)."""
+    def feature_map(self, rgb: np.ndarray, long_side: int | None = None, model: torch.nn.Module | None = None) -> DenseFeatures:
+        """The 1280-d feature grid of ``rgb`` run at ``long_side`` (default: the encoder's) through ``model``
+        (default: the dense-feature network, at ``output_stride``)."""
         rgb = check_rgb(rgb)
+        m = self.model if model is None else model
         H, W = rgb.shape[:2]
         img = self._resize(rgb, self.long_side if long_side is None else int(long_side))
         h_in, w_in = img.shape[:2]
         x = torch.from_numpy(img).to(self.device).permute(2, 0, 1)[None].float()
         x = ((x - 127.0) / 128.0).contiguous(memory_format=torch.channels_last)
-        f = self.model.extract_features(x)[0].permute(1, 2, 0).contiguous().cpu().numpy()
-        xs = cell_centres(self.model, w_in)
-        ys = cell_centres(self.model, h_in)
+        f = m.extract_features(x)[0].permute(1, 2, 0).contiguous().cpu().numpy()
+        xs = cell_centres(m, w_in)
+        ys = cell_centres(m, h_in)
         if f.shape[:2] != (len(ys), len(xs)):
             raise RuntimeError(f"feature grid {f.shape[:2]} != predicted {(len(ys), len(xs))}")
         # network-input pixels -> original-image pixels (pixel centres at integers)
@@ -333,8 +353,9 @@ class EfficientNetLiteEncoder(ImageEncoder):
 
     # ------------------------------------------------------------------ classification
     def image_logits(self, rgb: np.ndarray) -> np.ndarray:
-        """ImageNet-1k logits of the whole image (average-pooled features at ``classify_long_side``)."""
-        d = self.feature_map(rgb, self.classify_long_side)
+        """ImageNet-1k logits of the whole image (average-pooled features at ``classify_long_side``, stride
+        ``classify_output_stride``)."""
+        d = self.feature_map(rgb, self.classify_long_side, self.classify_model)
         pooled = d.flat().mean(axis=0)
         return (self.head_weight @ pooled + self.head_bias).astype(np.float32)
 

@@ -42,6 +42,7 @@ def _build(name: str, s: EncoderSettings) -> ImageEncoder:
             output_stride=s.efficientnet_output_stride,
             negatives=s.efficientnet_negatives,
             patch_long_side=s.efficientnet_patch_long_side,
+            classify_output_stride=s.efficientnet_classify_output_stride,
             vocabulary=s.vocabulary,
             device=s.device,
         )

@@ -170,7 +170,11 @@ def test_gaussian_keys_equal_the_encoded_rays_keys_and_are_filled_where_asked():
                                            torch.full((1, 20, 3), 0.5)), rays, f, keys=got).scores
     b = P.score_rays(net, net.encode_image(torch.from_numpy(f[None, :20]), torch.zeros(1, 20, 2),
                                            torch.full((1, 20, 3), 0.5)), rays, f).scores
-    assert np.allclose(a, b, atol=1e-5)
+    assert np.allclose(a, b, atol=1e-5)  # the joint product (Keys.kf) scores what the two terms score
+    assert got.kf is not None and torch.equal(got.kf, torch.cat([got.k, got.f], dim=1))
+    half = len(rays) // 2
+    both = P.concat_keys([gk.keys(rays.gaussian_ids[:half]), gk.keys(rays.gaussian_ids[half:])])
+    assert both.kf is not None and torch.equal(both.kf, got.kf)
     gk.fill()
     assert gk.filled == int(src.valid.sum())
     assert gk.keys(np.zeros(0, np.int64)).k.shape == (0, net.cfg.dim)  # an empty ray set has empty keys

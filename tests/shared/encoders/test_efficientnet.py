@@ -166,3 +166,13 @@ def test_inference_fusion_keeps_the_network_s_outputs(H, W):
         b = fused.extract_features(x.contiguous(memory_format=torch.channels_last))
     assert a.shape == b.shape
     assert torch.allclose(a, b, rtol=1e-4, atol=1e-4 * float(a.abs().max()))
+
+
+def test_classification_runs_undilated_on_the_same_weights(effnet):
+    m, c = effnet.model, effnet.classify_model
+    assert c is not m and effnet.classify_output_stride == 32
+    # one set of parameters: the classifier reads the dense network's tensors
+    assert all(p is q for p, q in zip(c.parameters(), m.parameters()))
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    assert effnet.feature_map(rgb, 640, c).grid_hw == (15, 20)
+    assert effnet.feature_map(rgb, 640).grid_hw == (30, 40)
