@@ -69,6 +69,12 @@ class EncoderSettings(BaseSettings):
         False, description="must be true to build the oracle encoder (evaluation / ablation rows only)"
     )
 
+    @field_validator("efficientnet_output_stride", "efficientnet_classify_output_stride", mode="before")
+    @classmethod
+    def _stride_int(cls, v):
+        # an environment variable arrives as text, which a Literal of ints does not take as it is
+        return int(v) if isinstance(v, str) and v.strip().isdigit() else v
+
     @field_validator("vocabulary", mode="before")
     @classmethod
     def _split_vocab(cls, v):

@@ -77,6 +77,14 @@ def test_env_settings(monkeypatch):
     assert s.vocabulary == ("chair", "couch", "tv") and s.negatives == ("object", "stuff")
     with pytest.raises(Exception):
         EncoderSettings(prompt_template="no placeholder")
+    # the strides are numbers from the environment's text, and only 16 or 32
+    monkeypatch.setenv("GSM_ENCODER_EFFICIENTNET_OUTPUT_STRIDE", "32")
+    monkeypatch.setenv("GSM_ENCODER_EFFICIENTNET_CLASSIFY_OUTPUT_STRIDE", "16")
+    s = EncoderSettings()
+    assert s.efficientnet_output_stride == 32 and s.efficientnet_classify_output_stride == 16
+    monkeypatch.setenv("GSM_ENCODER_EFFICIENTNET_CLASSIFY_OUTPUT_STRIDE", "8")
+    with pytest.raises(Exception):
+        EncoderSettings()
 
 
 def test_oracle_from_settings_uses_the_simulator_classes():
