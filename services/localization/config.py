@@ -171,9 +171,10 @@ class RayConfig(_Section):
     cache_gaussian_keys: bool = Field(True, description="keep each Gaussian's ray key per map version when the "
                                                         "scorer's keys depend on the ray's Gaussian only (the default "
                                                         "scorer on a degree-0 map, pose.GaussianKeys; filled for the "
-                                                        "whole map when the regions are prepared, 123 MB at 240k "
-                                                        "Gaussians): the dense pass gathers its 24576 keys instead of "
-                                                        "encoding them, ~0.1 s less CPU per goal")
+                                                        "whole map when the regions are prepared; 184 MB at 240k "
+                                                        "Gaussians, the lifted features beside the keys): the dense "
+                                                        "pass gathers its 24576 keys instead of encoding them, ~0.1 s "
+                                                        "less CPU per goal")
     cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and encoded keys per map "
                                                       "version and category (they do not depend on the goal image; "
                                                       "~13 MB each at 16 x 1024 rays): the same result, ~20 % less "

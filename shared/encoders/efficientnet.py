@@ -161,7 +161,7 @@ def fuse_for_inference(model: torch.nn.Module) -> torch.nn.Module:
     """The frozen EfficientNet-Lite for inference only (in place, returned): every batch norm folded into
     its convolution, stride-1 convolutions padding inside the kernel, ReLU6 in place, channels-last
     weights (inputs must be channels-last too: ``feature_map`` makes them so). Outputs agree with the
-    plain network to ~1e-5 (float rounding). Why: on one core a 320x320 goal image's classification
+    plain network to 1e-4 of their largest value (float rounding; a test). Why: on one core a 320x320 goal image's classification
     took 69-76 ms and now 51-53 ms, the goal's patch tokens 20-22 ms and now 14-16 ms (one-off timing on
     the 2-core VM); the localizer's CPU budget per goal is 5x below the GaussNav-style peer's."""
     m = model
