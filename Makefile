@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export OMP_WAIT_POLICY ?= PASSIVE
 export HF_HUB_OFFLINE := 1
 
-.PHONY: setup demo demo-quick test bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize bench-localize-open bench-load bench-eval schemas
+.PHONY: setup demo demo-quick test pretrain bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize bench-localize-open bench-load bench-eval schemas
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -19,6 +19,11 @@ demo-quick: setup
 
 test: setup
 	$(VENV)/bin/python -m pytest
+
+# Pre-trains the scorer by the measured recipe into the builtin weights' path
+# (services/localization/weights/scorer_pretrained.pt; none ship, see the README), where fine-tuning starts.
+pretrain: setup
+	$(GSM) localize pretrain --work out/pretrain
 
 schemas: setup
 	$(GSM) schemas

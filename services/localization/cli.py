@@ -103,8 +103,11 @@ def _bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
-#: the generated homes ``gsm localize pretrain`` trains on by default (not 0 or 3: the bench homes)
-DEFAULT_PRETRAIN_SEEDS = "11,12"
+#: the measured pre-training recipe (README, Localization), ``gsm localize pretrain`` without arguments:
+#: generated homes (not the bench homes 0, 1, 3 nor the evaluation's 100-109) and survey frames per
+#: home; the 4000 steps end it inside the time budget, so the weights do not depend on the machine's speed
+DEFAULT_PRETRAIN_SEEDS = "11,12,13,14,15,16"
+DEFAULT_PRETRAIN_MAX_FRAMES = 150
 
 
 def _pretrain(args: argparse.Namespace) -> int:
@@ -202,21 +205,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pp = lsub.add_parser("pretrain", help="pre-train one scorer on generated homes (and/or maps): the start of every "
                                           "map's fine-tuning")
     pp.add_argument("--seeds", default=None, help=f"generated home seeds, comma-separated (default {DEFAULT_PRETRAIN_SEEDS} "
-                                                  "without --map, none with it; 0 and 3 are the bench homes)")
+                                                  "without --map, none with it; not the bench homes 0, 1, 3 nor the evaluation's 100-109)")
     pp.add_argument("--map", type=Path, action="append", default=[], metavar="DIR",
                     help="also train on this existing map directory (repeatable)")
     pp.add_argument("--work", type=Path, default=None, help="keep the homes here (home<seed>/; reused when present)")
     pp.add_argument("--out", type=Path, default=None,
                     help="checkpoint path (default: the builtin weights, services/localization/weights/scorer_pretrained.pt)")
     pp.add_argument("--seed", type=int, default=0, help="training seed (init, rays, crops)")
-    pp.add_argument("--time-budget", type=float, default=600.0, help="training seconds (after encoding)")
+    pp.add_argument("--time-budget", type=float, default=1800.0,
+                    help="training seconds (after encoding); the steps end the default run first")
     pp.add_argument("--iterations", type=int, default=None, help="steps at most (default GSM_LOCALIZATION_TRAIN__ITERATIONS)")
     pp.add_argument("--max-keyframes", type=int, default=None, help="keyframes per map (evenly spaced)")
     pp.add_argument("--rooms", type=int, default=2)
     pp.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
     pp.add_argument("--width", type=int, default=320)
     pp.add_argument("--height", type=int, default=240)
-    pp.add_argument("--max-frames", type=int, default=None, help="survey frames at most per home")
+    pp.add_argument("--max-frames", type=int, default=DEFAULT_PRETRAIN_MAX_FRAMES, help="survey frames at most per home")
     pp.add_argument("--iters-per-keyframe", type=int, default=None, help="mapping optimisation steps per keyframe")
     add_encoder_args(pp)
     pp.add_argument("--quiet", action="store_true", help="no progress bars")

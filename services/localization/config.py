@@ -386,8 +386,10 @@ class TrainConfig(_Section):
     holdout_lifting: bool = Field(True, description="train each view against token features lifted from the other "
                                                     "half of the keyframes (no view matches its own features)")
     seed: int = 0
-    pretrained: str | None = Field("builtin", description="initial weights: 'builtin' (shipped, if present), a path, "
-                                                          "or None for random")
+    pretrained: str | None = Field("builtin", description="initial weights: 'builtin' (services/localization/weights/"
+                                                          "scorer_pretrained.pt where present and made for this "
+                                                          "backbone and scorer, else random; none ship), a path (an "
+                                                          "error when it does not fit), or None for random")
     torch_threads: int = Field(2, ge=1)
 
 

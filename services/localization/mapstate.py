@@ -34,7 +34,7 @@ from typing import Any, Callable
 import numpy as np
 
 from services.localization.backbone import ImagePatches, image_patches
-from services.localization.config import LocalizationSettings
+from services.localization.config import LocalizationSettings, ScorerConfig
 from services.localization.errors import (
     InvalidInputError, NoMapError, NotLiftedError, NotTrainedError,
 )
@@ -71,7 +71,6 @@ class Backbone:
 
 def load_backbone(encoder_settings=None, blocks: tuple[int, ...] | None = None) -> Backbone:
     from services.localization.backbone import make_patch_backbone
-    from services.localization.config import ScorerConfig
     from shared.encoders import load_encoder
 
     enc = load_encoder(encoder_settings, role="patch")
@@ -189,6 +188,23 @@ def _resolve_pretrained(spec: str | None) -> tuple[dict | None, str]:
     return ck, str(path)
 
 
+def _builtin_if_it_fits(ck: dict | None, desc: str, backbone_identity: dict,
+                        scorer_cfg: ScorerConfig) -> tuple[dict | None, str]:
+    """The shipped weights only where they were made for this backbone and scorer configuration, else
+    a random start (with the reason in the description). Why: ``builtin`` is the default, so a user
+    who configures DINOv2 or another scorer must still be able to train; a checkpoint named by path
+    that does not fit is an error instead (:func:`train_map`)."""
+    if ck is None:
+        return None, desc
+    made_with = ck.get("backbone")
+    if made_with and dict(made_with) != dict(backbone_identity):
+        return None, f"random (the builtin weights are for the backbone {made_with.get('encoder', {}).get('name', made_with)})"
+    made_cfg = ck.get("scorer_config")
+    if made_cfg is not None and ScorerConfig(**made_cfg).model_dump() != scorer_cfg.model_dump():
+        return None, "random (the builtin weights are for another scorer configuration)"
+    return ck, desc
+
+
 def _checkpoint_state(ck: dict) -> dict:
     for k in ("finetuned", "state", "state_dict"):
         if k in ck:
@@ -200,7 +216,6 @@ def load_trained(md: MapDir, n_gaussians: int) -> TrainedScorer:
     """The map's trained scorer (:class:`NotTrainedError` when absent, stale or inconsistent)."""
     import torch
 
-    from services.localization.config import ScorerConfig
     from services.localization.scorer import build_scorer
 
     if not (md.has_artifact(SCORER_ARTIFACT) and md.has_artifact(RAYS_ARTIFACT)):
@@ -437,11 +452,11 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         cams = [CameraView(k.world_from_camera, k.K, k.width, k.height, k.depth) for k in kfs]
         src = ray_source_from_map(gmap, cams, cfg.rays)
         ck, pre_desc = _resolve_pretrained(cfg.train.pretrained)
+        if cfg.train.pretrained == "builtin":
+            ck, pre_desc = _builtin_if_it_fits(ck, pre_desc, backbone.identity, cfg.scorer)
         pca = None
         scorer_cfg = cfg.scorer
         if ck is not None:
-            from services.localization.config import ScorerConfig
-
             made_with = ck.get("backbone")
             if made_with and dict(made_with) != dict(backbone.identity):
                 raise InvalidInputError(f"pretrained weights {pre_desc} were made with the backbone {made_with}; "

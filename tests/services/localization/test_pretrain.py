@@ -147,6 +147,32 @@ def test_fine_tuning_refuses_weights_made_with_another_backbone(pretrained, two_
         train_map(m, s, backbone, progress=False)
 
 
+def test_builtin_weights_apply_only_where_they_fit(pretrained, two_maps, backbone, tmp_path, monkeypatch):
+    import services.localization.mapstate as mapstate
+
+    out, _ = pretrained
+    ck = torch.load(out, weights_only=False)
+    builtin = tmp_path / "weights" / "scorer_pretrained.pt"
+    builtin.parent.mkdir()
+    monkeypatch.setattr(mapstate, "BUILTIN_WEIGHTS", builtin)
+
+    def train(checkpoint: dict, scorer_dim: int | None = None):
+        torch.save(checkpoint, builtin)
+        m = tmp_path / f"m{len(list(tmp_path.glob('m*')))}"
+        shutil.copytree(two_maps[0], m)
+        s = _settings()
+        s.train.pretrained = "builtin"
+        s.train.iterations = 1
+        if scorer_dim is not None:
+            s.scorer.dim = scorer_dim
+        return train_map(m, s, backbone, progress=False).pretrained
+
+    assert train(ck) == str(builtin)  # made for this backbone and scorer: the start
+    other = {**ck, "backbone": {**dict(ck["backbone"]), "encoder": {"name": "dinov2-small"}}}
+    assert train(other).startswith("random (the builtin weights are for the backbone dinov2-small")
+    assert train(ck, scorer_dim=64).startswith("random (the builtin weights are for another scorer")
+
+
 def test_pretrain_refuses_bad_input(tmp_path, backbone):
     with pytest.raises(InvalidInputError):
         pretrain_on_maps([], tmp_path / "x.pt", _settings(), backbone, progress=False)
