@@ -188,19 +188,21 @@ def _resolve_pretrained(spec: str | None) -> tuple[dict | None, str]:
     return ck, str(path)
 
 
-def _builtin_if_it_fits(ck: dict | None, desc: str, backbone_identity: dict,
-                        scorer_cfg: ScorerConfig) -> tuple[dict | None, str]:
-    """The shipped weights only where they were made for this backbone and scorer configuration, else
-    a random start (with the reason in the description). Why: ``builtin`` is the default, so a user
-    who configures DINOv2 or another scorer must still be able to train; a checkpoint named by path
-    that does not fit is an error instead (:func:`train_map`)."""
-    if ck is None:
-        return None, desc
+def _fitting_checkpoint(ck: dict, desc: str, backbone_identity: dict, scorer_cfg: ScorerConfig, *,
+                        builtin: bool) -> tuple[dict | None, str]:
+    """(``ck``, ``desc``) where the start weights ``ck`` were made for this backbone -- and, for the
+    builtin weights, for this scorer configuration (a checkpoint named by path brings its own). Builtin
+    weights that do not fit give a random start, the reason in the description: ``builtin`` is the
+    default, so a user who configures DINOv2 or another scorer must still be able to train. A
+    checkpoint named by path that does not fit is an error."""
     made_with = ck.get("backbone")
     if made_with and dict(made_with) != dict(backbone_identity):
+        if not builtin:
+            raise InvalidInputError(f"pretrained weights {desc} were made with the backbone {made_with}; "
+                                    f"this service runs {backbone_identity}")
         return None, f"random (the builtin weights are for the backbone {made_with.get('encoder', {}).get('name', made_with)})"
     made_cfg = ck.get("scorer_config")
-    if made_cfg is not None and ScorerConfig(**made_cfg).model_dump() != scorer_cfg.model_dump():
+    if builtin and made_cfg is not None and ScorerConfig(**made_cfg).model_dump() != scorer_cfg.model_dump():
         return None, "random (the builtin weights are for another scorer configuration)"
     return ck, desc
 
@@ -452,15 +454,12 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         cams = [CameraView(k.world_from_camera, k.K, k.width, k.height, k.depth) for k in kfs]
         src = ray_source_from_map(gmap, cams, cfg.rays)
         ck, pre_desc = _resolve_pretrained(cfg.train.pretrained)
-        if cfg.train.pretrained == "builtin":
-            ck, pre_desc = _builtin_if_it_fits(ck, pre_desc, backbone.identity, cfg.scorer)
+        if ck is not None:
+            ck, pre_desc = _fitting_checkpoint(ck, pre_desc, backbone.identity, cfg.scorer,
+                                               builtin=cfg.train.pretrained == "builtin")
         pca = None
         scorer_cfg = cfg.scorer
         if ck is not None:
-            made_with = ck.get("backbone")
-            if made_with and dict(made_with) != dict(backbone.identity):
-                raise InvalidInputError(f"pretrained weights {pre_desc} were made with the backbone {made_with}; "
-                                        f"this service runs {backbone.identity}")
             if "scorer_config" in ck:
                 scorer_cfg = ScorerConfig(**ck["scorer_config"])
             st = _checkpoint_state(ck)
