@@ -69,6 +69,13 @@ class GlobalScoringConfig(_Section):
                                                       "dense pass is off: home 0's median position 0.25 -> 0.46 m, "
                                                       "and the end-to-end goal 0.21 -> 1.15 m")
     min_region_gaussians: int = Field(20, ge=1)
+    min_top_above_floor_m: float | None = Field(
+        None, gt=0, description="regions whose Gaussians (their 90th height percentile) stay within this of the map's "
+                                "floor are floor, not a goal object, and are dropped (None: kept; no floor estimate: "
+                                "kept). Off: at 0.1 it fixed a bench chair goal won by a floor patch and lost another "
+                                "(144 bench goals), and on the maps of a full evaluation (10 homes, 240 goals) it lost "
+                                "2 goals and moved the median pose from 0.52 to 0.62 m with the category, 0.45 to "
+                                "0.50 m without (the selection among the remaining regions changes)")
     max_regions: int = Field(24, ge=0, description="keep the best regions (0: all). With a weak lifted field a small "
                                                    "goal object ranks low by mass (a potted plant: 12th of 15 regions "
                                                    "on a generated home); 16 instead of 8 candidates (1024 sparse rays "
@@ -195,6 +202,22 @@ class RayConfig(_Section):
                                                                       "are taken of their object, which sits near the "
                                                                       "image centre (pose.centre_weights); None = plain "
                                                                       "sum over patches (the paper)")
+    target_centre_min_inliers: int | None = Field(
+        20, ge=4, description="when the goal camera's PnP pose has at least this many inliers, the target object is "
+                              "the map's first surface at the centre of its image (an image goal is taken of its "
+                              "object; refine.centre_surface_point), else the selected region's part in view "
+                              "(pose.target_from_region). A well-supported camera is often right where the "
+                              "selection picked a look-alike beside the goal (a neighbouring chair); a weakly "
+                              "supported one is the selected region's pose, often off while the region is right. "
+                              "A one-off replay (bench homes 0 / 1 / 3 with two training seeds, and the maps of two "
+                              "full evaluations; with and without the category; 528 goals): 21 goals gained, 4 "
+                              "lost; 20 was as good as or better than 15, 30 and 40 on each set. None: the "
+                              "selected region always (the paper)")
+    target_centre_window: float = Field(0.1, gt=0, le=1, description="side of the central window (share of the "
+                                                                     "image) whose first surface is the image centre's")
+    target_centre_snap_m: float = Field(0.15, gt=0, description="the region reported with an image-centre target: "
+                                                                "the candidate of the goal's category with a Gaussian "
+                                                                "this close to it (else the selected one)")
     dense_rays: int = Field(24576, ge=64, description="rays inside the winning region for the pose")
     dense_margin: float = Field(0.75, ge=0, description="the dense pass also casts from Gaussians this close (m) "
                                                         "to the winning region's box (its surroundings in the goal image)")
@@ -450,7 +473,8 @@ class LocalizerConfig(_Section):
 class LocalizationSettings(BaseSettings):
     """All settings of the localization service (env prefix ``GSM_LOCALIZATION_``)."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_LOCALIZATION_", env_nested_delimiter="__", extra="forbid")
+    model_config = SettingsConfigDict(env_prefix="GSM_LOCALIZATION_", env_nested_delimiter="__", extra="forbid",
+                                      env_parse_none_str="null")
 
     localizer: LocalizerConfig = Field(default_factory=LocalizerConfig)
     global_scoring: GlobalScoringConfig = Field(default_factory=GlobalScoringConfig)

@@ -236,11 +236,27 @@ def region_from_ids(rid: int, ids: np.ndarray, centres: np.ndarray, scores: np.n
     return Region(rid, ids, P.mean(0), P.min(0), P.max(0), ms)
 
 
-def connected_regions(graph: KnnGraph, selected: np.ndarray, scores: np.ndarray, cfg: GlobalScoringConfig) -> list[Region]:
+def on_floor(centres: np.ndarray, floor_z: float | None, min_top_m: float | None, quantile: float = 0.9) -> bool:
+    """Whether a region's Gaussian centres ``[M, 3]`` (world, m) lie on the floor: their ``quantile``
+    height is less than ``min_top_m`` above ``floor_z``. False when either is None.
+
+    Why: every Instance ImageNav category stands up from the floor, so a flat patch of floor (a rug
+    beside the dining chairs) that picked up a weak category score is never the goal, yet its rays
+    match the goal image's floor and can win the selection (bench home 1: two chair goals won by
+    2-cm-thin floor regions; off by default, see ``GlobalScoringConfig.min_top_above_floor_m``). The
+    quantile keeps a stray high Gaussian from hiding such a patch."""
+    if floor_z is None or min_top_m is None or len(centres) == 0:
+        return False
+    return bool(np.quantile(np.asarray(centres, np.float64)[:, 2], quantile) < float(floor_z) + float(min_top_m))
+
+
+def connected_regions(graph: KnnGraph, selected: np.ndarray, scores: np.ndarray, cfg: GlobalScoringConfig,
+                      floor_z: float | None = None) -> list[Region]:
     """Connected components of the selected Gaussians (graph edges shorter than ``cfg.link_factor`` x
     the graph's median nearest-neighbour distance; the factor is read from ``cfg``, not from the
     graph, so that a changed factor takes effect on a cached graph), at least
-    ``cfg.min_region_gaussians`` each, sorted by summed (or mean) score, at most ``cfg.max_regions``."""
+    ``cfg.min_region_gaussians`` each, not lying on the floor (:func:`on_floor`, with the map's
+    ``floor_z``, world z in m, when known), sorted by summed (or mean) score, at most ``cfg.max_regions``."""
     sel = np.flatnonzero(np.asarray(selected, dtype=bool))
     if sel.size == 0:
         return []
@@ -251,7 +267,7 @@ def connected_regions(graph: KnnGraph, selected: np.ndarray, scores: np.ndarray,
     regions = []
     for c in range(ncomp):
         ids = sel[labels == c]
-        if len(ids) >= cfg.min_region_gaussians:
+        if len(ids) >= cfg.min_region_gaussians and not on_floor(graph.centres[ids], floor_z, cfg.min_top_above_floor_m):
             regions.append(region_from_ids(-1, ids, graph.centres, scores))
     if cfg.rank_regions_by == "mass":
         regions.sort(key=lambda r: (-r.mean_score * r.size, -r.mean_score))
@@ -273,8 +289,10 @@ class GlobalScoringResult:
     regions: list[Region] = field(default_factory=list)
 
 
-def global_scoring(scores: np.ndarray, graph: KnnGraph, cfg: GlobalScoringConfig) -> GlobalScoringResult:
-    """Threshold the per-Gaussian ``scores``, diffuse (``cfg.diffusion``), take connected components."""
+def global_scoring(scores: np.ndarray, graph: KnnGraph, cfg: GlobalScoringConfig,
+                   floor_z: float | None = None) -> GlobalScoringResult:
+    """Threshold the per-Gaussian ``scores``, diffuse (``cfg.diffusion``), take connected components
+    (those lying on the floor at world z ``floor_z`` m dropped, :func:`connected_regions`)."""
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     if s.shape[0] != len(graph):
         raise InvalidInputError(f"{s.shape[0]} scores for a graph of {len(graph)} Gaussians")
@@ -297,5 +315,5 @@ def global_scoring(scores: np.ndarray, graph: KnnGraph, cfg: GlobalScoringConfig
     else:
         f = np.zeros_like(s)
         selected = seeds
-    regions = connected_regions(graph, selected, s.astype(np.float32), cfg)
+    regions = connected_regions(graph, selected, s.astype(np.float32), cfg, floor_z)
     return GlobalScoringResult(s.astype(np.float32), thr, seeds, f.astype(np.float32), selected, regions)

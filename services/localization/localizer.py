@@ -255,7 +255,7 @@ def global_regions(ctx, encoder, category: str, cfg, timer: "Timer | None" = Non
         with t.stage("graph"):
             graph = ctx.graph()  # query independent: built once per map version
         with t.stage("global_scoring"):
-            res = global_scoring(s, graph, cfg)
+            res = global_scoring(s, graph, cfg, ctx.floor_z if cfg.min_top_above_floor_m is not None else None)
         return s, res
 
     computed = []
@@ -518,6 +518,23 @@ class GauScoreMapLocalizer(Localizer):
                 np.add.at(g, sr.rays.gaussian_ids, sr.scores)
         return g
 
+    def _centred_target(self, T: np.ndarray, K: np.ndarray, W: int, H: int, inliers: int | None, regions):
+        """(target, region or None) when the estimated goal camera ``T`` is well supported
+        (``RayConfig.target_centre_min_inliers``): the first surface at its image centre and the region
+        of ``regions`` (candidates of the goal's category) there, if one comes within
+        ``target_centre_snap_m``; else None (off, a weak pose, nothing seen there)."""
+        from services.localization.pose import nearest_region
+        from services.localization.refine import centre_surface_point
+
+        rc = self.settings.rays
+        if rc.target_centre_min_inliers is None or inliers is None or inliers < rc.target_centre_min_inliers:
+            return None
+        p = centre_surface_point(self.ctx.gmap, T, K, W, H, rc.target_centre_window)
+        if p is None:
+            return None
+        i = nearest_region(p, self.ctx.means, [r.gaussian_ids for r in regions], rc.target_centre_snap_m)
+        return p, (None if i is None else regions[i])
+
     def _gaze_point(self, sr, patches, T: np.ndarray) -> np.ndarray:
         """Where the goal image's central patches look: attention-weighted points of the patches,
         weighted by a Gaussian of their distance to the image centre."""
@@ -599,7 +616,15 @@ class GauScoreMapLocalizer(Localizer):
                                         None if winner is None else winner.centroid, (W, H))
         details.update(pinfo)
         with timer.stage("target"):
-            if winner is not None:
+            centred = None if winner is None or self.method == "gt_region" else \
+                self._centred_target(T, K, W, H, pinfo.get("pnp_inliers"), regions)
+            if centred is not None:
+                (tgt, chosen), how = centred, "image_centre"
+                if chosen is not None and chosen.id != winner.id:
+                    details["selected_region_id"] = int(winner.id)
+                    winner = chosen
+                    share = geo[winner.id] if geo is not None else share
+            elif winner is not None:
                 tgt, how = target_from_region(self.ctx.means, self.ctx.opacities, winner.gaussian_ids, T, K, W, H)
             else:
                 tgt, how = self._gaze_point(dense_sr, patches, T), "gaze_point"
@@ -661,7 +686,15 @@ class GauScoreMapLocalizer(Localizer):
                                         (W, H))
         details.update(pinfo)
         with timer.stage("target"):
-            if best.kind == "semantic":
+            same = [c for c in cands if c.kind == "semantic" and c.category == cat]
+            centred = self._centred_target(T, K, W, H, pinfo.get("pnp_inliers"), [c.region for c in same])
+            if centred is not None:
+                (tgt, chosen), how = centred, "image_centre"
+                if chosen is not None and chosen.id != winner.id:
+                    details["selected_region_id"] = int(winner.id)
+                    best = next(c for c in same if c.region.id == chosen.id)
+                    winner = best.region
+            elif best.kind == "semantic":
                 tgt, how = target_from_region(self.ctx.means, self.ctx.opacities, winner.gaussian_ids, T, K, W, H)
             else:  # a peak region is a ball around the object, walls and floor included: where the image looks
                 tgt, how = self._gaze_point(dense_sr, patches, T), "gaze_point"

@@ -287,6 +287,21 @@ def target_from_region(means: np.ndarray, weights: np.ndarray | None, region_ids
     return np.average(P, axis=0, weights=w + 1e-12), "region"
 
 
+def nearest_region(point: np.ndarray, means: np.ndarray, id_lists, max_dist_m: float) -> int | None:
+    """Index into ``id_lists`` (Gaussian ids of each region) of the region with a Gaussian centre
+    (world ``means [N, 3]``) nearest to ``point`` ``[3]``, if that is within ``max_dist_m``; else None."""
+    best, best_d = None, float(max_dist_m)
+    p = np.asarray(point, np.float64)
+    for i, ids in enumerate(id_lists):
+        ids = np.asarray(ids, np.int64)
+        if ids.size == 0:
+            continue
+        d = float(np.sqrt(np.min(np.sum((np.asarray(means, np.float64)[ids] - p) ** 2, axis=1))))
+        if d <= best_d:
+            best, best_d = i, d
+    return best
+
+
 #: minimal solvers of the PnP-RANSAC (OpenCV flags): EPnP samples 5 correspondences, AP3P 4
 RANSAC_SOLVERS = ("epnp", "ap3p")
 RANSAC_KINDS = ("usac", "classic")

@@ -133,6 +133,33 @@ def frustum_subset(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: in
     return np.flatnonzero(ok)
 
 
+def centre_surface_point(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: int, height: int,
+                         window: float = 0.1, px: int = 16) -> np.ndarray | None:
+    """The map's surface at the centre of the image of ``world_from_camera`` (optical frame,
+    intrinsics ``K`` for ``width`` x ``height`` pixels): world ``[3]`` metres, or None when the
+    central window shows nothing of the map.
+
+    Only the central ``window`` x ``window`` share of the image is rendered, at ``px`` x ``px``
+    pixels, from the Gaussians in (and around) that narrow frustum; the point is the median of its
+    opaque pixels' (alpha >= 0.5) expected depths, back-projected at the median of their pixels
+    (about 10 ms on a 240k-Gaussian map)."""
+    from shared.render.api import render_numpy
+
+    T = np.asarray(world_from_camera, np.float64)
+    s_x, s_y = px / (window * width), px / (window * height)
+    Kc = np.array([[K[0, 0] * s_x, 0.0, (px - 1) / 2.0], [0.0, K[1, 1] * s_y, (px - 1) / 2.0], [0.0, 0.0, 1.0]])
+    ids = frustum_subset(gmap, T, Kc, px, px, margin=0.5)
+    if ids.size == 0:
+        return None
+    _, depth, alpha = render_numpy(gmap.subset(ids), T, Kc, px, px)
+    v, u = np.nonzero((alpha >= 0.5) & (depth > 0))
+    if v.size == 0:
+        return None
+    z = float(np.median(depth[v, u]))
+    pc = np.array([(np.median(u) - Kc[0, 2]) / Kc[0, 0] * z, (np.median(v) - Kc[1, 2]) / Kc[1, 1] * z, z])
+    return T[:3, :3] @ pc + T[:3, 3]
+
+
 def _correct(T: np.ndarray, pg: np.ndarray, pr: np.ndarray, depth_r: np.ndarray, Ks: np.ndarray,
              cfg: RefineConfig) -> tuple[np.ndarray | None, dict]:
     """One correction of the world_from_camera ``T`` from pixel correspondences goal ``pg [M, 2]`` ->

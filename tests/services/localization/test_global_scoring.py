@@ -6,7 +6,7 @@ import pytest
 from services.localization.config import GlobalScoringConfig
 from services.localization.errors import InvalidInputError
 from services.localization.global_scoring import (
-    appearance_vectors, build_knn_graph, cosine_scores, global_scoring, otsu_threshold, relevancy_scores,
+    appearance_vectors, build_knn_graph, cosine_scores, global_scoring, on_floor, otsu_threshold, relevancy_scores,
 )
 
 
@@ -101,3 +101,25 @@ def test_default_threshold_seeds_only_the_top_of_a_weak_field():
     res = global_scoring(s, graph, cfg)
     assert res.seeds.mean() <= 0.031
     assert res.seeds[-300:].mean() > 0.8
+
+
+def test_regions_lying_on_the_floor_are_dropped():
+    """A rug-like patch of floor that picked up the category's score is no candidate once the floor
+    height is known; the objects standing on the floor stay; without a floor estimate it stays too."""
+    P, col, score, lab, _ = _scene(1)
+    rug = (lab == 0) & (np.abs(P[:, 0] + 0.5) < 0.25) & (np.abs(P[:, 1]) < 0.25)
+    score = score.copy()
+    score[rug] = 0.8
+    cfg = GlobalScoringConfig(threshold="fixed", fixed_threshold=0.5, diffusion=False, min_top_above_floor_m=0.1)
+    graph = build_knn_graph(P, appearance_vectors(None, col), cfg)
+    owners = lambda res: {int(lab[r.gaussian_ids[0]]) for r in res.regions}  # noqa: E731
+    assert owners(global_scoring(score, graph, cfg)) == {0, 1, 2, 3}  # no floor given
+    assert owners(global_scoring(score, graph, cfg, floor_z=0.0)) == {1, 2, 3}
+    assert owners(global_scoring(score, graph, cfg.model_copy(update={"min_top_above_floor_m": None}), floor_z=0.0)) \
+        == {0, 1, 2, 3}
+    # the rule itself: the 90th height percentile against floor + min_top
+    flat = np.c_[np.zeros((50, 2)), np.full(50, 0.02)]
+    assert on_floor(flat, 0.0, 0.1) and not on_floor(flat, None, 0.1) and not on_floor(flat, -0.2, 0.1)
+    stray = flat.copy()
+    stray[0, 2] = 0.8  # one stray Gaussian high above does not lift a floor patch
+    assert on_floor(stray, 0.0, 0.1)

@@ -144,6 +144,39 @@ def test_target_position_rule(ctx, oracle, backbone, goal_views, room_map):
         assert seen.sum() >= 10
 
 
+def test_a_well_supported_camera_takes_the_target_from_its_image_centre(ctx, oracle, backbone, goal_views, room_map):
+    """With enough PnP inliers the target is the map's surface at the estimated camera's image centre
+    (an image goal is taken of its object) and the region the chair candidate there; a weakly
+    supported camera, or the setting off, leaves the selected region's rule."""
+    from services.localization.localizer import global_regions, goal_intrinsics
+
+    room = room_map.room
+    loc = make_localizer("gauscoremap", ctx, oracle, backbone)
+    reach = room_map.settings.model_copy(deep=True)
+    reach.rays.target_centre_snap_m = 0.3  # the chair regions hold the boxes' tops, the centre may see a side
+    far = make_localizer("gauscoremap", ctx, oracle, backbone, reach)
+    regions = global_regions(ctx, oracle, "chair", room_map.settings.global_scoring)[1].regions
+    need = room_map.settings.rays.target_centre_min_inliers
+    for label in (1, 2):
+        rgb, T_true = goal_views[label][0]
+        K = goal_intrinsics(rgb, HFOV)
+        p, region = loc._centred_target(T_true, K, rgb.shape[1], rgb.shape[0], need, regions)
+        assert _inside(p, _box(room, label, 0.1))
+        assert region is None or _inside(region.centroid, _box(room, label, 0.2))
+        p2, region = far._centred_target(T_true, K, rgb.shape[1], rgb.shape[0], need, regions)
+        assert np.allclose(p2, p) and region is not None and _inside(region.centroid, _box(room, label, 0.2))
+        assert loc._centred_target(T_true, K, rgb.shape[1], rgb.shape[0], need - 1, regions) is None
+        assert loc._centred_target(T_true, K, rgb.shape[1], rgb.shape[0], None, regions) is None
+        # through the pipeline: the rule follows the pose's support
+        e = loc.localize(rgb, "chair", hfov_deg=HFOV)
+        assert e.details["target_rule"] == ("image_centre" if e.details.get("pnp_inliers", 0) >= need
+                                            else "region_in_view")
+    off = room_map.settings.model_copy(deep=True)
+    off.rays.target_centre_min_inliers = None
+    e = make_localizer("gauscoremap", ctx, oracle, backbone, off).localize(goal_views[1][0][0], "chair", hfov_deg=HFOV)
+    assert e.details["target_rule"] in ("region_in_view", "region")
+
+
 def test_estimate_serialises_with_xyzw_quaternion(ctx, oracle, backbone, goal_views):
     from shared.geometry import quat_xyzw_to_rotmat
 

@@ -162,9 +162,13 @@ def test_default_open_selection_with_peak_regions(room_map, wrong, backbone, goa
     assert _on(est.target_position, _box(room, 2, 0.25))
     # the goal's category: the winning region's, else (a peak won) the classifier's
     assert est.category == ("chair" if est.details["winner_kind"] == "semantic" else "table")
-    # a peak region's target is where the image looks, a semantic region's the visible part of the region
-    assert est.details["target_rule"] in ({"gaze_point"} if est.details["winner_kind"] == "peak"
-                                          else {"region_in_view", "region"})
+    # a well-supported camera's target is its image centre's surface; else a peak region's is where the
+    # image looks, a semantic region's the visible part of the region
+    if est.details.get("pnp_inliers", 0) >= room_map.settings.rays.target_centre_min_inliers:
+        assert est.details["target_rule"] == "image_centre"
+    else:
+        assert est.details["target_rule"] in ({"gaze_point"} if est.details["winner_kind"] == "peak"
+                                              else {"region_in_view", "region"})
     assert est.to_dict()["candidates"][0]["kind"] in ("semantic", "peak")
 
 

@@ -120,6 +120,14 @@ def test_target_is_the_part_of_the_region_the_goal_camera_sees():
     assert how == "region"
 
 
+def test_nearest_region_within_reach():
+    means = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.2, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    ids = [np.array([0]), np.array([1, 2]), np.array([], np.int64), np.array([3])]
+    assert P.nearest_region([1.15, 0.05, 0.0], means, ids, 0.15) == 1
+    assert P.nearest_region([0.1, 0.0, 0.0], means, ids, 0.15) == 0
+    assert P.nearest_region([2.0, 0.0, 0.0], means, ids, 0.15) is None
+
+
 def test_region_scores_prefer_the_region_the_image_shows():
     rng = np.random.default_rng(3)
     n = 400

@@ -9,7 +9,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from services.localization.config import RefineConfig  # noqa: E402
-from services.localization.refine import frustum_subset, refine_pose  # noqa: E402
+from services.localization.refine import centre_surface_point, frustum_subset, refine_pose  # noqa: E402
 from shared.geometry import look_at, make_se3, rotation_angle_deg  # noqa: E402
 
 
@@ -100,3 +100,21 @@ def test_render_similarity_ranks_the_true_view_first_and_refuses_an_empty_one():
     assert render_similarity(room.gmap, goal, K, T) > 0.8 > render_similarity(room.gmap, goal, K, elsewhere)
     outside = look_at([20.0, 20.0, 1.3], [30.0, 30.0, 1.3])  # looking away from the whole map
     assert render_similarity(room.gmap, goal, K, outside) == -1.0
+
+
+def test_centre_surface_point_is_what_the_image_centre_shows():
+    """Looking at box A's front face (y = 1.5) past nothing: the point is on that face, at the image
+    centre's ray; looking into the open sky above the walls: None."""
+    import synthroom as sr
+
+    room = sr.make_room(seed=0, step=0.05)
+    K = np.array([[200.0, 0, 159.5], [0, 200.0, 119.5], [0, 0, 1]])
+    T = look_at([1.45, 3.5, 0.5], [1.45, 1.25, 0.5])
+    p = centre_surface_point(room.gmap, T, K, 320, 240)
+    assert p is not None and np.allclose(p, [1.45, 1.5, 0.5], atol=0.05), p
+    # a camera turned a little: the point stays on the centre ray, a little off the face's centre
+    T2 = look_at([1.45, 3.5, 0.5], [1.6, 1.25, 0.5])
+    p2 = centre_surface_point(room.gmap, T2, K, 320, 240)
+    ray = (p2 - T2[:3, 3]) / np.linalg.norm(p2 - T2[:3, 3])
+    assert abs(p2[1] - 1.5) < 0.05 and float(ray @ T2[:3, 2]) > 0.999
+    assert centre_surface_point(room.gmap, look_at([3.0, 2.0, 1.3], [3.2, 2.0, 9.0]), K, 320, 240) is None
