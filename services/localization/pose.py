@@ -292,11 +292,13 @@ def nearest_region(point: np.ndarray, means: np.ndarray, id_lists, max_dist_m: f
     (world ``means [N, 3]``) nearest to ``point`` ``[3]``, if that is within ``max_dist_m``; else None."""
     best, best_d = None, float(max_dist_m)
     p = np.asarray(point, np.float64)
+    M = np.asarray(means)
     for i, ids in enumerate(id_lists):
         ids = np.asarray(ids, np.int64)
         if ids.size == 0:
             continue
-        d = float(np.sqrt(np.min(np.sum((np.asarray(means, np.float64)[ids] - p) ** 2, axis=1))))
+        # gather the region's rows before the cast: a float32 map is not copied whole once per region
+        d = float(np.sqrt(np.min(np.sum((M[ids].astype(np.float64) - p) ** 2, axis=1))))
         if d <= best_d:
             best, best_d = i, d
     return best
