@@ -100,10 +100,17 @@ class RayConfig(_Section):
     pose_solver: Literal["pnp", "rays"] = Field(
         "pnp", description="pnp: PnP-RANSAC on the patch -> attended-origin correspondences (beyond the paper); "
                            "rays: 6DGS least-squares intersection of the top rays plus orientation")
-    pnp_threshold_cells: tuple[float, ...] = Field((1.0, 1.5, 2.5), min_length=1,
+    pnp_threshold_cells: tuple[float, ...] = Field((1.5,), min_length=1,
                                                    description="RANSAC reprojection thresholds (patch cells), one "
                                                                "hypothesis each; the one with most inliers that sees "
-                                                               "the winning region wins")
+                                                               "the winning region wins. (1.0, 1.5, 2.5) with 3000 "
+                                                               "iterations was the default before the view pass; with "
+                                                               "it, one threshold and 300 iterations were as good at a "
+                                                               "third of the PnP's CPU (see view_passes)")
+    pnp_retry_threshold_cells: tuple[float, ...] = Field(
+        (1.0, 2.5), description="when PnP at pnp_threshold_cells finds no pose (too few inliers, or none that sees the "
+                                "winning region), these thresholds are tried, one hypothesis each, before the ray "
+                                "intersection takes over (not for verification poses); empty: no retry")
     pnp_min_inliers: int = Field(8, ge=4)
     pnp_ransac: Literal["usac", "classic"] = Field(
         "usac", description="the PnP-RANSAC (pose._ransac): OpenCV's USAC with PROSAC sampling over the patches "
@@ -118,9 +125,10 @@ class RayConfig(_Section):
     pnp_ransac_solver: Literal["epnp", "ap3p"] = Field("epnp", description="minimal solver inside the classic "
                                                                          "PnP-RANSAC (OpenCV): EPnP on 5 "
                                                                          "correspondences or AP3P on 4")
-    pnp_ransac_iterations: int = Field(3000, ge=10, description="RANSAC iterations per threshold hypothesis (at "
-                                                                "most: usac stops at 99.9 % confidence; 3000 and "
-                                                                "10000 gave the same poses on bench homes 0 and 1)")
+    pnp_ransac_iterations: int = Field(300, ge=10, description="RANSAC iterations per threshold hypothesis (at "
+                                                               "most: usac stops at 99.9 % confidence; without the "
+                                                               "view pass 3000 and 10000 gave the same poses on bench "
+                                                               "homes 0 and 1)")
     pnp_upright: bool = Field(True, description="also solve each PnP hypothesis with zero roll (image goals are level "
                                                 "photos) and keep the level pose by the two rules below "
                                                 "(services.localization.upright). Bench home 0 (category given): "
@@ -153,7 +161,7 @@ class RayConfig(_Section):
                                 "top is nearly planar; the mirror, below the floor looking up, won 6 of 24 bench "
                                 "goals); None: off")
 
-    @field_validator("pnp_threshold_cells", mode="before")
+    @field_validator("pnp_threshold_cells", "pnp_retry_threshold_cells", mode="before")
     @classmethod
     def _thresholds_tuple(cls, v):
         # one number (e.g. GSM_LOCALIZATION_RAYS__PNP_THRESHOLD_CELLS=1.5) is a one-hypothesis tuple
@@ -174,14 +182,31 @@ class RayConfig(_Section):
                                                 "0.38 m on home 1 (1-4); rotation 9.8 / 9.5 / 14.8 / 11.9 / 11.7 deg "
                                                 "and 12.0 / 13.0 / 16.4 / 15.5 deg; a one-off replay of the bench "
                                                 "goals' PnP inputs, not the bench)")
+    view_passes: int = Field(1, ge=0, description="after the PnP pose (not the verification poses), this many rounds "
+                                                  "of re-posing on the Gaussians that pose sees (beyond the paper; "
+                                                  "GauScoreMapLocalizer._view_passes): view_rays rays from them, PnP "
+                                                  "again (the winning region must stay in view); the new pose replaces "
+                                                  "the old unless its PnP fails. Why: the region's pool covers the "
+                                                  "object and its surroundings only, so the patches that show the rest "
+                                                  "of the room attend to wrong surfaces. Bench homes 0 / 1 / 3, two "
+                                                  "training seeds, with and without the category: ray-stage medians "
+                                                  "0.14-0.36 m -> 0.10-0.23 m, correct instance unchanged (142 of "
+                                                  "144), CPU per goal no higher (with dense_rays 8192 and one PnP "
+                                                  "threshold); 0: off")
+    view_rays: int = Field(12288, ge=64, description="rays of each view pass")
+    view_max_depth_m: float = Field(8.0, gt=0, description="a view pass casts from Gaussians nearer than this (m) ...")
+    view_render_px: int = Field(64, ge=16, description="... and not hidden behind the surface of a depth render of this "
+                                                       "long side (px)")
+    view_depth_tol_m: float = Field(0.15, ge=0, description="... by more than this (m, + 3 % of the depth)")
     sparse_rays_per_region: int = Field(1024, ge=16, description="rays per candidate region in the selection pass")
     cache_gaussian_keys: bool = Field(True, description="keep each Gaussian's ray key per map version when the "
                                                         "scorer's keys depend on the ray's Gaussian only (the default "
                                                         "scorer on a degree-0 map, pose.GaussianKeys; filled for the "
                                                         "whole map when the regions are prepared; 184 MB at 240k "
                                                         "Gaussians, the lifted features beside the keys): the dense "
-                                                        "pass gathers its 24576 keys instead of encoding them, ~0.1 s "
-                                                        "less CPU per goal")
+                                                        "and view passes gather their keys instead of encoding them "
+                                                        "(measured with a 24576-ray dense pass: ~0.1 s less CPU per "
+                                                        "goal)")
     cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and encoded keys per map "
                                                       "version and category (they do not depend on the goal image; "
                                                       "~13 MB each at 16 x 1024 rays): the same result, ~20 % less "
@@ -218,7 +243,8 @@ class RayConfig(_Section):
     target_centre_snap_m: float = Field(0.15, gt=0, description="the region reported with an image-centre target: "
                                                                 "the candidate of the goal's category with a Gaussian "
                                                                 "this close to it (else the selected one)")
-    dense_rays: int = Field(24576, ge=64, description="rays inside the winning region for the pose")
+    dense_rays: int = Field(8192, ge=64, description="rays inside the winning region for the pose (24576 before the "
+                                                     "view pass, which now refines that pose: see view_passes)")
     dense_margin: float = Field(0.75, ge=0, description="the dense pass also casts from Gaussians this close (m) "
                                                         "to the winning region's box (its surroundings in the goal image)")
     top_k: int = Field(100, ge=2, description="best rays that are triangulated (6DGS: ~100)")

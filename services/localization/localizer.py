@@ -419,9 +419,11 @@ class GauScoreMapLocalizer(Localizer):
     def _pose(self, timer: Timer, net, q, patches, pool: np.ndarray, rng: np.random.Generator, compute: dict,
               must_see: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
               n_rays: int | None = None, quick: bool = False):
-        """Dense rays from ``pool`` (``n_rays``, default ``RayConfig.dense_rays``) -> camera centre
-        (+ re-cast rounds) -> rotation. ``quick``: PnP with one RANSAC threshold (the middle one) and
-        ``RayConfig.verify_pnp_iterations`` (a verification pose). Returns (T, sr, info)."""
+        """Dense rays from ``pool`` (``n_rays``, default ``RayConfig.dense_rays``) -> PnP on their
+        attention, then the view passes (:meth:`_view_passes`, when ``image_size`` is given); or, for the
+        ``rays`` solver or when PnP finds no pose, camera centre (+ re-cast rounds) -> rotation.
+        ``quick``: PnP with one RANSAC threshold (the middle one) and ``RayConfig.verify_pnp_iterations``,
+        no view passes (a verification pose). Returns (T, sr, info)."""
         import torch
 
         from services.localization.pose import (
@@ -439,27 +441,17 @@ class GauScoreMapLocalizer(Localizer):
             sr = score_rays(net, q, rays, gf, keep_attention=True, keys=self._keys(net, rays))
             compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
         if rc.pose_solver == "pnp":
-            from services.localization.pose import pnp_from_attention
-
             with timer.stage("pnp"):
-                cell = float(np.median(np.diff(patches.xs))) if len(patches.xs) > 1 else 16.0
                 try:
-                    thr = rc.pnp_threshold_cells
-                    thr = (sorted(thr)[len(thr) // 2],) if quick else thr
-                    T, info = pnp_from_attention(sr, patches.pixels, patches.K, cell_px=cell,
-                                                 threshold_cells=thr, min_inliers=rc.pnp_min_inliers,
-                                                 top_m=rc.pnp_top_m, seed=self.settings.localizer.seed,
-                                                 min_conf_quantile=rc.pnp_min_conf_quantile,
-                                                 must_see=must_see, image_size=image_size, upright=self._upright_rule(),
-                                                 iterations=rc.verify_pnp_iterations if quick else rc.pnp_ransac_iterations,
-                                                 solver=rc.pnp_ransac_solver, ransac=rc.pnp_ransac,
-                                                 height_band=self._height_band())
-                    return T, sr, {"pose_solver": "pnp", "pnp_inliers": info["inliers"],
-                                   "pnp_threshold_cells": info["threshold_cells"],
-                                   "pnp_in_height_band": info["in_height_band"]}
+                    T, out = self._pnp(sr, patches, must_see, image_size, quick)
                 except DegenerateRaysError as exc:
                     compute["pnp_fallback"] = 1
                     fallback_reason = str(exc)
+                    out = None
+            if out is not None:
+                if quick or image_size is None:
+                    return T, sr, out
+                return self._view_passes(timer, net, q, patches, T, sr, out, compute, must_see, image_size)
         with timer.stage("triangulate"):
             centre, idx = camera_centre(sr, rc.top_k, rc.robust_iters)
         for _ in range(rc.recast_rounds):
@@ -496,6 +488,78 @@ class GauScoreMapLocalizer(Localizer):
         if rc.pose_solver == "pnp":
             info["pnp_fallback"] = fallback_reason
         return pose_matrix(R, centre), sr, info
+
+    def _pnp(self, sr, patches, must_see, image_size, quick: bool = False) -> tuple[np.ndarray, dict]:
+        """The goal camera by PnP on ``sr``'s attention (``pose.pnp_from_attention`` with ``RayConfig``'s
+        settings: ``pnp_threshold_cells``, then ``pnp_retry_threshold_cells`` if those find no pose);
+        ``quick``: one RANSAC threshold (the middle one), ``verify_pnp_iterations``, no retry.
+        Returns (T, info for ``details``); :class:`DegenerateRaysError` when PnP finds no pose."""
+        from services.localization.pose import pnp_from_attention
+
+        rc = self.settings.rays
+        cell = float(np.median(np.diff(patches.xs))) if len(patches.xs) > 1 else 16.0
+        thr = rc.pnp_threshold_cells
+        tries = [(sorted(thr)[len(thr) // 2],)] if quick else [thr] + ([rc.pnp_retry_threshold_cells]
+                                                                       if rc.pnp_retry_threshold_cells else [])
+        for k, t in enumerate(tries):
+            try:
+                T, info = pnp_from_attention(sr, patches.pixels, patches.K, cell_px=cell, threshold_cells=t,
+                                             min_inliers=rc.pnp_min_inliers, top_m=rc.pnp_top_m,
+                                             seed=self.settings.localizer.seed,
+                                             min_conf_quantile=rc.pnp_min_conf_quantile, must_see=must_see,
+                                             image_size=image_size, upright=self._upright_rule(),
+                                             iterations=rc.verify_pnp_iterations if quick else rc.pnp_ransac_iterations,
+                                             solver=rc.pnp_ransac_solver, ransac=rc.pnp_ransac,
+                                             height_band=self._height_band())
+                break
+            except DegenerateRaysError:
+                if k == len(tries) - 1:
+                    raise
+        return T, {"pose_solver": "pnp", "pnp_inliers": info["inliers"], "pnp_threshold_cells": info["threshold_cells"],
+                   "pnp_in_height_band": info["in_height_band"]}
+
+    def _view_passes(self, timer: Timer, net, q, patches, T: np.ndarray, sr, info: dict, compute: dict,
+                     must_see, image_size):
+        """``RayConfig.view_passes`` rounds of re-posing (beyond the paper): rays from the Gaussians the
+        current pose ``T`` sees (``refine.visible_gaussians``), scored, PnP again with the same rules;
+        the new pose replaces the old unless the PnP fails (then the rounds stop). Returns (T, sr, info)
+        of the last pose; ``info["view_passes"]`` lists each round's Gaussians in view, inliers and
+        camera move (m).
+
+        Why: the dense pool is the winning region and its surroundings, so the goal image's patches
+        that show the rest of the room attend to wrong surfaces and PnP has its inliers on a small
+        part of the image. On the bench homes (two training seeds, with and without the category) one
+        round took the ray-stage medians from 0.14-0.36 m to 0.10-0.23 m at no more CPU per goal (with
+        fewer region rays and one RANSAC threshold, see the README); posing from the true camera's
+        view gave 0.06-0.14 m."""
+        from services.localization.pose import score_rays
+        from services.localization.refine import visible_gaussians
+
+        rc = self.settings.rays
+        src = self.ctx.ray_source()
+        W, H = image_size
+        rounds, first = [], info["pnp_inliers"]
+        for _ in range(rc.view_passes):
+            with timer.stage("view_pass"):
+                seen = visible_gaussians(self.ctx.gmap, T, patches.K, W, H, max_depth=rc.view_max_depth_m,
+                                         long_side=rc.view_render_px, depth_tol=rc.view_depth_tol_m)
+                row = {"gaussians": int(seen.size)}
+                rounds.append(row)
+                rays = self._sample(src, seen, rc.view_rays, self._dense_rng(seen))
+                if len(rays) < rc.pnp_min_inliers:
+                    row["result"] = "too few Gaussians in view"
+                    break
+                sr2 = score_rays(net, q, rays, self.ctx.trained.gaussian_features, keep_attention=True,
+                                 keys=self._keys(net, rays))
+                compute["rays_scored"] = compute.get("rays_scored", 0) + len(rays)
+                try:
+                    T2, info2 = self._pnp(sr2, patches, must_see, image_size)
+                except DegenerateRaysError as exc:
+                    row["result"] = f"kept the previous pose: {exc}"
+                    break
+            row.update(inliers=info2["pnp_inliers"], moved_m=round(float(np.linalg.norm(T2[:3, 3] - T[:3, 3])), 3))
+            T, sr, info = T2, sr2, info2
+        return T, sr, ({**info, "view_passes": rounds, "pnp_inliers_region": first} if rounds else info)
 
     def _height_band(self) -> tuple[float, float] | None:
         """World z range of plausible goal cameras: ``RayConfig.camera_height_range_m`` above the map's

@@ -56,8 +56,8 @@ class GaussianKeys:
     A ray's key reads its origin and direction only with ``ScorerConfig.ray_origin`` /
     ``ray_direction`` (off by default) and its colour, which depends on the direction only through
     view-dependent SH (none in a degree-0 map); otherwise every ray of a Gaussian has that Gaussian's
-    key (its colour and lifted feature), and encoding each drawn ray again -- 24576 of them in the
-    dense pass, ~0.1 s of CPU per goal -- recomputes the same numbers. :meth:`applies` says whether
+    key (its colour and lifted feature), and encoding each drawn ray again -- ~0.1 s of CPU per goal
+    for a 24576-ray dense pass -- recomputes the same numbers. :meth:`applies` says whether
     that holds; :meth:`keys` encodes the Gaussians not seen before and gathers. ``[N, dim]`` float32 at
     most (123 MB for 240k Gaussians at dim 128), filled only where asked (:meth:`fill` for all); a scorer
     that reads the lifted features keeps them beside the keys, ``[N, dim + feature_dim]`` (184 MB at

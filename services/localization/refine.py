@@ -19,7 +19,7 @@ import numpy as np
 
 from services.localization.config import RefineConfig
 from services.localization.errors import InvalidInputError
-from services.localization.rays import project_to_camera
+from services.localization.rays import CameraView, project_to_camera, visible_mask
 from shared.geometry import make_se3, rotation_angle_deg
 
 
@@ -113,6 +113,12 @@ def _render_frame(goal_rgb: np.ndarray, K: np.ndarray, long_side: int) -> tuple[
     """(w, h, K) of renders compared with the goal image (intrinsics ``K``): its size scaled to
     ``long_side`` pixels on the longer side (16 at least), pixel centres kept."""
     H, W = goal_rgb.shape[:2]
+    return _scaled_frame(W, H, K, long_side)
+
+
+def _scaled_frame(W: int, H: int, K: np.ndarray, long_side: int) -> tuple[int, int, np.ndarray]:
+    """(w, h, K) of a ``W`` x ``H`` camera with intrinsics ``K`` scaled to ``long_side`` pixels on
+    its longer side (16 at least), pixel centres kept."""
     s = long_side / max(H, W)
     w, h = max(16, int(round(W * s))), max(16, int(round(H * s)))
     Ks = np.asarray(K, np.float64).copy()
@@ -128,9 +134,38 @@ def frustum_subset(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: in
     """Indices of the Gaussians whose centres project within the image widened by ``margin`` (a
     fraction of its size on each side), in front of the camera and nearer than ``max_depth``."""
     uv, z, _ = project_to_camera(gmap.means, world_from_camera, K, width, height, min_depth=0.02)
+    return np.flatnonzero(_in_frustum(uv, z, width, height, margin, max_depth))
+
+
+def _in_frustum(uv: np.ndarray, z: np.ndarray, width: int, height: int, margin: float, max_depth: float) -> np.ndarray:
+    """Mask of projected points (pixels ``uv[N, 2]``, depths ``z[N]`` m) inside the image widened by
+    ``margin`` (a fraction of its size on each side), in front of the camera and nearer than ``max_depth``."""
     mw, mh = margin * width, margin * height
-    ok = (z > 0.02) & (z < max_depth) & (uv[:, 0] > -mw) & (uv[:, 0] < width + mw) & (uv[:, 1] > -mh) & (uv[:, 1] < height + mh)
-    return np.flatnonzero(ok)
+    return (z > 0.02) & (z < max_depth) & (uv[:, 0] > -mw) & (uv[:, 0] < width + mw) & (uv[:, 1] > -mh) & \
+        (uv[:, 1] < height + mh)
+
+
+def visible_gaussians(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: int, height: int, *,
+                      max_depth: float = 8.0, long_side: int = 64, depth_tol: float = 0.15) -> np.ndarray:
+    """Sorted indices of the Gaussians that the camera ``world_from_camera`` (optical frame,
+    intrinsics ``K`` for ``width`` x ``height`` pixels) sees: centres inside its image, nearer than
+    ``max_depth`` (m) and not hidden behind the map's surface, by a depth render at ``long_side``
+    pixels on the longer side (a centre more than ``depth_tol`` m (+3 %) behind the rendered depth is
+    hidden; pixels the render leaves empty hide nothing)."""
+    from shared.render.api import render_numpy
+
+    T = np.asarray(world_from_camera, np.float64)
+    # one projection for both sets: the rendered ones (image widened by 10 %) and those tested
+    uv, z, _ = project_to_camera(gmap.means, T, K, width, height, min_depth=0.02)
+    near = np.flatnonzero(_in_frustum(uv, z, width, height, 0.1, max_depth))
+    ids = near[_in_frustum(uv[near], z[near], width, height, 0.0, max_depth)]
+    if ids.size == 0:
+        return ids
+    w, h, Ks = _scaled_frame(int(width), int(height), np.asarray(K, np.float64), long_side)
+    _, depth, alpha = render_numpy(gmap.subset(near), T, Ks, w, h)
+    depth = np.where(alpha >= 0.5, depth, 0.0).astype(np.float32)
+    seen = visible_mask(gmap.means[ids], CameraView(T, Ks, w, h, depth), depth_tol=depth_tol)
+    return ids[seen]
 
 
 def centre_surface_point(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: int, height: int,

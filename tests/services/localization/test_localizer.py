@@ -177,6 +177,50 @@ def test_a_well_supported_camera_takes_the_target_from_its_image_centre(ctx, ora
     assert e.details["target_rule"] in ("region_in_view", "region")
 
 
+def test_the_view_pass_reposes_on_what_the_region_pose_sees(ctx, oracle, backbone, goal_views, room_map):
+    """After the region's PnP pose, one round of PnP on rays from the Gaussians that pose sees replaces
+    it (RayConfig.view_passes); off, the region's pose stands and is the round's starting point."""
+    from services.localization.localizer import goal_intrinsics
+    from services.localization.refine import visible_gaussians
+
+    rgb, _ = goal_views[1][0]
+    on = make_localizer("gauscoremap", ctx, oracle, backbone).localize(rgb, "chair", hfov_deg=HFOV)
+    off_s = room_map.settings.model_copy(deep=True)
+    off_s.rays.view_passes = 0
+    off = make_localizer("gauscoremap", ctx, oracle, backbone, off_s).localize(rgb, "chair", hfov_deg=HFOV)
+    assert off.details["pose_solver"] == on.details["pose_solver"] == "pnp"
+    assert "view_passes" not in off.details and "view_pass" not in off.timings_ms
+    (row,) = on.details["view_passes"]
+    assert "view_pass" in on.timings_ms and on.details["pnp_inliers_region"] == off.details["pnp_inliers"]
+    K = goal_intrinsics(rgb, HFOV)
+    rc = room_map.settings.rays
+    assert row["gaussians"] == len(visible_gaussians(ctx.gmap, off.world_from_camera, K, rgb.shape[1], rgb.shape[0],
+                                                     max_depth=rc.view_max_depth_m, long_side=rc.view_render_px,
+                                                     depth_tol=rc.view_depth_tol_m))
+    if "inliers" in row:  # the round's PnP found a pose: it replaced the region's
+        assert on.details["pnp_inliers"] == row["inliers"]
+        moved = np.linalg.norm(on.world_from_camera[:3, 3] - off.world_from_camera[:3, 3])
+        assert moved == pytest.approx(row["moved_m"], abs=1e-3)
+    else:
+        assert row["result"].startswith(("kept", "too few")) and np.array_equal(on.world_from_camera,
+                                                                                  off.world_from_camera)
+
+
+def test_pnp_retries_other_thresholds_before_the_ray_intersection(ctx, oracle, backbone, goal_views, room_map):
+    """A RANSAC threshold too tight for any consensus: the retry thresholds give the PnP pose; without
+    them the ray intersection takes over and says why."""
+    rgb, _ = goal_views[1][0]
+    s = room_map.settings.model_copy(deep=True)
+    s.rays.pnp_threshold_cells = (0.001,)
+    s.rays.pnp_retry_threshold_cells = (1.5,)
+    s.rays.view_passes = 0
+    e = make_localizer("gauscoremap", ctx, oracle, backbone, s).localize(rgb, "chair", hfov_deg=HFOV)
+    assert e.details["pose_solver"] == "pnp" and e.details["pnp_threshold_cells"] == 1.5
+    s.rays.pnp_retry_threshold_cells = ()
+    e = make_localizer("gauscoremap", ctx, oracle, backbone, s).localize(rgb, "chair", hfov_deg=HFOV)
+    assert e.details["pose_solver"] == "rays" and "inliers" in e.details["pnp_fallback"]
+
+
 def test_estimate_serialises_with_xyzw_quaternion(ctx, oracle, backbone, goal_views):
     from shared.geometry import quat_xyzw_to_rotmat
 

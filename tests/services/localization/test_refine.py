@@ -9,7 +9,9 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from services.localization.config import RefineConfig  # noqa: E402
-from services.localization.refine import centre_surface_point, frustum_subset, refine_pose  # noqa: E402
+from services.localization.refine import (  # noqa: E402
+    centre_surface_point, frustum_subset, refine_pose, visible_gaussians,
+)
 from shared.geometry import look_at, make_se3, rotation_angle_deg  # noqa: E402
 
 
@@ -118,3 +120,26 @@ def test_centre_surface_point_is_what_the_image_centre_shows():
     ray = (p2 - T2[:3, 3]) / np.linalg.norm(p2 - T2[:3, 3])
     assert abs(p2[1] - 1.5) < 0.05 and float(ray @ T2[:3, 2]) > 0.999
     assert centre_surface_point(room.gmap, look_at([3.0, 2.0, 1.3], [3.2, 2.0, 9.0]), K, 320, 240) is None
+
+
+def test_visible_gaussians_are_in_view_near_enough_and_not_hidden():
+    """Facing box A's front face (y = 1.5) from 2 m: that face is seen, its back face (y = 1.0) is
+    hidden behind it, nothing outside the image or beyond ``max_depth`` comes back."""
+    import synthroom as sr
+
+    room = sr.make_room(seed=0, step=0.05)
+    P = room.gmap.means
+    K = np.array([[200.0, 0, 159.5], [0, 200.0, 119.5], [0, 0, 1]])
+    T = look_at([1.45, 3.5, 0.5], [1.45, 1.25, 0.5])
+    ids = visible_gaussians(room.gmap, T, K, 320, 240)
+    seen = np.zeros(len(P), bool)
+    seen[ids] = True
+    box = room.labels == 1
+    front, back = box & (np.abs(P[:, 1] - 1.5) < 1e-3), box & (np.abs(P[:, 1] - 1.0) < 1e-3)
+    assert front.sum() > 50 and back.sum() > 50
+    assert seen[front].mean() > 0.9 and seen[back].mean() < 0.05
+    assert np.all(np.isin(ids, frustum_subset(room.gmap, T, K, 320, 240, margin=0.0)))
+    near = visible_gaussians(room.gmap, T, K, 320, 240, max_depth=2.5)
+    depth = (P[near] - T[:3, 3]) @ T[:3, 2]
+    assert 0 < len(near) < len(ids) and np.all(depth < 2.5)
+    assert len(visible_gaussians(room.gmap, look_at([3.0, 2.0, 1.3], [3.2, 2.0, 9.0]), K, 320, 240)) == 0
