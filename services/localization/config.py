@@ -236,7 +236,9 @@ class RayConfig(_Section):
                               "supported one is the selected region's pose, often off while the region is right. "
                               "A one-off replay (bench homes 0 / 1 / 3 with two training seeds, and the maps of two "
                               "full evaluations; with and without the category; 528 goals): 21 goals gained, 4 "
-                              "lost; 20 was as good as or better than 15, 30 and 40 on each set. None: the "
+                              "lost; 20 was as good as or better than 15, 30 and 40 on each set (with the view "
+                              "pass, which the inliers now count, 384 goals: 20 as good as 10-100 but for one "
+                              "goal at 15). None: the "
                               "selected region always (the paper)")
     target_centre_window: float = Field(0.1, gt=0, le=1, description="side of the central window (share of the "
                                                                      "image) whose first surface is the image centre's")
