@@ -15,6 +15,9 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from typing_extensions import Annotated
 
 
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
 def _default_data_dir() -> Path:
     base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
     return Path(base) / "gauscoremap"
@@ -35,8 +38,9 @@ class CommonSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="GSM_", extra="ignore")
 
-    zenoh_mode: Literal["peer", "client"] = Field(
-        "peer", description="peer: talk peer-to-peer; client: go through the routers in zenoh_connect"
+    zenoh_mode: Literal["peer", "client", "router"] = Field(
+        "peer", description="peer: talk peer-to-peer; client: go through the routers in zenoh_connect; "
+        "router: route for clients (gsm router)"
     )
     zenoh_connect: Annotated[list[str], NoDecode] = Field(default_factory=list, description="endpoints to connect to")
     zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list, description="endpoints to listen on")
@@ -82,4 +86,7 @@ def zenoh_config(settings: CommonSettings):
     elif settings.zenoh_mode == "peer":
         # A peer that listens nowhere can still connect out; don't grab the default port 7447.
         conf.insert_json5("listen/endpoints", json.dumps([]))
+    elif settings.zenoh_mode == "router" and settings.zenoh_config_file is None:
+        # Zenoh's own default is every interface; a router is exposed only when told so.
+        conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_ROUTER_ENDPOINT]))
     return conf

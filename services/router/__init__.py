@@ -1,0 +1,1 @@
+"""The project's own Zenoh router (``gsm router``), for deployments where the official image cannot be had."""
