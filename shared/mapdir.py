@@ -547,8 +547,8 @@ class MapDir:
         if self._meta.get("gaussians"):
             link = self.path / self.PLY
             want = f"{self._meta['gaussians']['dir']}/{self.PLY}"
-            if not (link.is_symlink() and os.readlink(link) == want) and not link.is_file():
-                out.append(link)
+            if not (link.is_symlink() and os.readlink(link) == want):
+                out.append(link)  # missing, stale, or a copy that followed the link
         return out
 
     def _recover_store(self) -> list[str]:

@@ -197,7 +197,8 @@ def lift_map(
     md = _open(mapdir)
     if not md.has_gaussians():
         raise LiftInputError(f"map {md.path} has no Gaussians yet (build it first: gsm map build)")
-    gmap = md.load_gaussians()
+    version = md.version  # the field is of these Gaussians, whatever the map commits meanwhile
+    gmap = md.load_gaussians(version)
     G = len(gmap)
     if G == 0:
         raise LiftInputError(f"map {md.path} has 0 Gaussians")
@@ -233,7 +234,7 @@ def lift_map(
             prev.encoder.require_same(ident, what=f"the lifting state of map {md.map_id}")
         except EncoderMismatchError as exc:
             raise FieldMismatchError(f"{exc}. Re-lift with --rebuild to switch encoders.") from None
-        if final and final_version != md.version:
+        if final and final_version != version:
             # Incremental sums are a live preview: keyframes were lifted against earlier Gaussians, and
             # Gaussians seeded later never saw them. A finished map gets one pass over every keyframe
             # with its final Gaussians (eq. f_g over all views), which also makes the field independent
@@ -242,7 +243,7 @@ def lift_map(
         elif ids is not None and np.all(prev.ids >= 0):
             acc, kept = prev.remap(ids)
             reason = f"incremental: kept the sums of {kept}/{G} Gaussians"
-        elif ids is None and np.all(prev.ids < 0) and len(prev) == G and prev_version == md.version:
+        elif ids is None and np.all(prev.ids < 0) and len(prev) == G and prev_version == version:
             acc = prev
             reason = "incremental: same Gaussians"
         else:
@@ -307,16 +308,16 @@ def lift_map(
             n_contrib += st["contributions"]
             if progress:
                 progress(n + 1, total, f"keyframe {k}: {st['gaussians']} Gaussians")
-        field_ = acc.to_field(cfg.min_weight, md.version)
+        field_ = acc.to_field(cfg.min_weight, version)
         if cfg.keep_state:
-            fv = md.version if (final and full and keyframe_ids is None) else (-1 if full else final_version)
-            md.write_artifact_npz(STATE_ARTIFACT, **acc.state_arrays(), map_version=np.array(md.version),
+            fv = version if (final and full and keyframe_ids is None) else (-1 if full else final_version)
+            md.write_artifact_npz(STATE_ARTIFACT, **acc.state_arrays(), map_version=np.array(version),
                                   final_version=np.array(fv))
         save_field(md, field_)
         report = LiftReport(
             map_id=md.map_id,
             encoder=ident.describe(),
-            map_version=md.version,
+            map_version=version,
             gaussians=G,
             valid_gaussians=int(field_.valid.sum()),
             keyframes_total=len(set(acc.keyframes)),
@@ -334,7 +335,7 @@ def lift_map(
         )
         md.set_status(
             "lifting", "done", encoder=ident.describe(), encoder_identity=ident.to_dict(),
-            features=FIELD_ARTIFACT, map_version=md.version, keyframes=len(set(acc.keyframes)),
+            features=FIELD_ARTIFACT, map_version=version, keyframes=len(set(acc.keyframes)),
             valid_gaussians=report.valid_gaussians,
         )
     except BaseException as exc:

@@ -64,6 +64,7 @@ def _localize(args: argparse.Namespace) -> int:
     from services.localization.errors import LocalizationError
     from services.localization.service import LocalizationService, error_code
     from shared.encoders import EncoderError
+    from shared.mapdir import MapDirError
 
     if args.map is None or args.goal is None:
         print("gsm localize: --map and --goal are required (or: gsm localize bench)", file=sys.stderr)
@@ -76,8 +77,9 @@ def _localize(args: argparse.Namespace) -> int:
         oracle = None if args.oracle_position is None else parse_floats(args.oracle_position, 3, "--oracle-position")
         est = svc.localize(mid, rgb, args.category, robot, args.hfov, args.method, oracle_position=oracle)
         files = svc.write_score_files(mid, args.scores_out) if args.scores_out else {}
-    except (LocalizationError, EncoderError, argparse.ArgumentTypeError) as exc:
-        code = error_code(exc) if isinstance(exc, LocalizationError) else "bad_request"
+    except (LocalizationError, EncoderError, MapDirError, argparse.ArgumentTypeError) as exc:
+        code = error_code(exc) if isinstance(exc, LocalizationError) else \
+            "map_unreadable" if isinstance(exc, MapDirError) else "bad_request"
         if args.json:
             print(json.dumps({"error": {"code": code, "reason": str(exc)}}))
         print(f"gsm localize: {code}: {exc}", file=sys.stderr)

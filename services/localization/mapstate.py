@@ -232,6 +232,9 @@ def load_trained(md: MapDir, n_gaussians: int) -> TrainedScorer:
     ft = build_scorer(cfg, int(ck["token_dim"]), ck["finetuned"]).eval()
     pre = build_scorer(cfg, int(ck["token_dim"]), ck["pretrained"]).eval()
     rays = md.read_artifact_npz(RAYS_ARTIFACT)
+    if (int(rays["map_version"]) if "map_version" in rays else -1) != md.version:
+        raise NotTrainedError(f"the ray artifact of map {md.map_id!r} is of version {rays.get('map_version')}, "
+                              f"the map is at version {md.version}: retrain")
     if rays["normals"].shape[0] != n_gaussians:
         raise NotTrainedError(f"the ray artifact of map {md.map_id!r} has {rays['normals'].shape[0]} Gaussians, "
                               f"the map {n_gaussians}: retrain")
@@ -281,7 +284,13 @@ class MapContext:
     # -- map
     @property
     def gmap(self):
-        return self._get("gmap", self.md.load_gaussians)
+        def make():
+            try:
+                return self.md.load_gaussians(self.version)  # the handle's version, not a newer commit
+            except MapDirError as exc:
+                raise NoMapError(f"map {self.map_id!r} cannot be read: {exc}") from None
+
+        return self._get("gmap", make)
 
     @property
     def means(self) -> np.ndarray:
@@ -329,6 +338,9 @@ class MapContext:
                 raise NotLiftedError(str(exc)) from None
             except FieldFormatError as exc:
                 raise NotLiftedError(f"the lifted field of map {self.map_id!r} is unreadable: {exc}") from None
+            if f.map_version != self.version:
+                raise NotLiftedError(f"the lifted field of map {self.map_id!r} is of version {f.map_version}, the "
+                                     f"map is at version {self.version}: lifting is behind the map (wait, or gsm map lift)")
             if len(f) != len(self.gmap):
                 raise NotLiftedError(f"the lifted field of map {self.map_id!r} has {len(f)} Gaussians, the map "
                                      f"{len(self.gmap)}: lifting is behind the map (wait, or gsm map lift)")
@@ -449,7 +461,7 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         # cfg.train.torch_threads for the optimisation itself)
         if callback:
             callback(0.0, "loading keyframes")
-        gmap = md.load_gaussians()
+        gmap = md.load_gaussians(version)  # (set_status re-read meta.json: md.version may be newer now)
         kfs = [md.keyframe(i) for i in _even(kf_ids, cfg.train.max_keyframes)]
         cams = [CameraView(k.world_from_camera, k.K, k.width, k.height, k.depth) for k in kfs]
         src = ray_source_from_map(gmap, cams, cfg.rays)

@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from shared.mapdir import MapDir
+from shared.mapdir import MapDir, MapDirError
 from shared.render import render_numpy
 
 from .config import MappingConfig
@@ -129,24 +129,33 @@ def preview_png(shown, path: Path, max_rows: int = 4) -> None:
 
 def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = None, *, holdout_every: int = 0,
               frame_step: int = 1, max_frames: int | None = None, map_id: str | None = None, resume: bool = False,
-              progress: bool = True, source: str = "", snapshot_min_interval_s: float = 60.0) -> BuildReport:
+              progress: bool = True, source: str = "", snapshot_min_interval_s: float = 60.0,
+              heartbeat_s: float = 10.0) -> BuildReport:
     """Fuse ``dataset`` (random-access frames) into the map directory ``out``. Snapshots (for
     ``resume``) follow ``cfg.snapshot_every_keyframes`` but at most one per
     ``snapshot_min_interval_s``: each rewrites the whole map, and keyframes after the last one are
-    on disk and re-fused on resume anyway."""
+    on disk and re-fused on resume anyway. ``resume`` continues a build that was interrupted (or
+    failed); it refuses a map whose build is still running elsewhere (:class:`MapDirError`)."""
     cfg = cfg or MappingConfig()
     out = Path(out)
+    writing = contextlib.ExitStack()
     t0 = time.perf_counter()
     c0 = time.process_time()
     load0 = _load1()
     if resume and (out / MapDir.META).exists():
         md = MapDir.open(out)
+        st = md.stage_status("mapping")
+        if st["state"] == "running":  # a dead writer reads "interrupted"
+            w = st.get("writer", {})
+            raise MapDirError(f"map {out} is being built by pid {w.get('pid')} on {w.get('host')}: not resuming it")
+        md.recover()  # what the interrupted build left half-written
         mapper = Mapper.restore(md, cfg)
     else:
         md = MapDir.create(out, map_id=map_id, settings={"mapping": json.loads(cfg.model_dump_json()), "source": source})
         mapper = Mapper(cfg, md)
+    # pid, host and a heartbeat: a build killed now reads "interrupted", and --resume finishes it
+    writing.enter_context(md.running("mapping", heartbeat_s=heartbeat_s))
     mapper.set_async_io(True)
-    md.set_status("mapping", "running")
     n = len(dataset)
     idx = list(range(0, n, max(1, frame_step)))
     if max_frames is not None:
@@ -192,6 +201,7 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
     finally:
         with contextlib.suppress(Exception):
             mapper.set_async_io(False)
+        writing.close()
         if bar:
             bar.close()
     build_s = time.perf_counter() - t0

@@ -26,6 +26,7 @@ def _config(args):
 
 def _build(args) -> int:
     from shared.datasets import DatasetError, open_dataset
+    from shared.mapdir import MapDirError
 
     from .build import build_map
 
@@ -41,9 +42,13 @@ def _build(args) -> int:
     if out.exists() and any(out.iterdir()) and not args.resume:
         print(f"gsm map build: {out} exists and is not empty (use --resume to continue a build)", file=sys.stderr)
         return 2
-    rep = build_map(ds, out, _config(args), holdout_every=args.holdout_every, frame_step=args.step,
-                    max_frames=args.max_frames, map_id=args.map_id, resume=args.resume, progress=not args.quiet,
-                    source=f"{args.format}:{args.input}")
+    try:
+        rep = build_map(ds, out, _config(args), holdout_every=args.holdout_every, frame_step=args.step,
+                        max_frames=args.max_frames, map_id=args.map_id, resume=args.resume, progress=not args.quiet,
+                        source=f"{args.format}:{args.input}")
+    except MapDirError as e:
+        print(f"gsm map build: {e}", file=sys.stderr)
+        return 2
     for line in rep.lines():
         print(line)
     return 0

@@ -49,7 +49,7 @@ from .live import LiveEvent, LiveMapper
 log = logging.getLogger("gsm.mapping")
 
 _STAGE = {"absent": MapStage.empty, "running": MapStage.running, "done": MapStage.ready,
-          "failed": MapStage.failed, "stale": MapStage.empty}
+          "failed": MapStage.failed, "stale": MapStage.empty, "interrupted": MapStage.failed}
 
 
 class MappingNode:

@@ -2,8 +2,9 @@
 
 :func:`load_occupancy` builds an :class:`~services.planning.occupancy.OccupancyMap` from a map's
 Gaussians (``gaussians.ply``: obstacles and floor height) and keyframes (depth + pose: observed free
-space), and keeps it as the artifact ``artifacts/planning/occupancy.npz`` with a small JSON beside it
-(``planning/occupancy.json``: the map version, the keyframe ids integrated, the occupancy settings).
+space), and keeps it as the artifact ``artifacts/planning/occupancy.npz`` with its description inside
+(``cache_meta``: the map version, the keyframe ids integrated, the occupancy settings; one file, so
+that a crash cannot pair one write's grid with another's description).
 The next call reuses it: keyframes added since are integrated on top, and when the Gaussians changed
 (a new map version) only the Gaussian layer is rebuilt. Different settings rebuild everything.
 """
@@ -24,8 +25,7 @@ from services.planning.occupancy import OccupancyError, OccupancyMap
 __all__ = ["load_occupancy", "OCCUPANCY_ARTIFACT", "read_depth"]
 
 OCCUPANCY_ARTIFACT = "planning/occupancy.npz"
-OCCUPANCY_META = "planning/occupancy.json"
-CACHE_FORMAT = 2  # 2: the keyframes' path (driven corridor) is part of the state
+CACHE_FORMAT = 3  # 2: the keyframes' path (driven corridor) is part of the state; 3: the description inside
 
 
 def read_depth(info: Any) -> np.ndarray:
@@ -39,12 +39,15 @@ def read_depth(info: Any) -> np.ndarray:
     return (d16.astype(np.float32) / np.float32(info.depth_scale)).astype(np.float32)
 
 
-def _set_gaussians(om: OccupancyMap, md: Any, cams: np.ndarray) -> None:
-    g = md.load_gaussians()
+def _set_gaussians(om: OccupancyMap, md: Any, cams: np.ndarray) -> int:
+    """Put the Gaussians into ``om``; returns the map version used: the handle's, or the newest older
+    stored one when its files do not verify (obstacles of an older version beat no obstacles)."""
+    version, g = md.load_verified(fallback=True)
     if len(g) == 0:
-        return
+        return version
     om.set_gaussians(g.means.astype(np.float64), g.scales().astype(np.float64), g.opacities().astype(np.float64),
                      quats_xyzw=g.quats_xyzw.astype(np.float64), camera_positions=cams)
+    return version
 
 
 def load_occupancy(
@@ -77,11 +80,12 @@ def load_occupancy(
     om: OccupancyMap | None = None
     done_ids: set[int] = set()
     cached_version = None
-    if use_cache and md.has_artifact(OCCUPANCY_ARTIFACT) and md.has_artifact(OCCUPANCY_META):
+    if use_cache and md.has_artifact(OCCUPANCY_ARTIFACT):
         try:
-            meta = md.read_artifact_json(OCCUPANCY_META)
+            state = md.read_artifact_npz(OCCUPANCY_ARTIFACT)
+            meta = json.loads(str(state.pop("cache_meta"))) if "cache_meta" in state else {}
             if meta.get("config") == cfg_json:
-                om = OccupancyMap.from_state_dict(md.read_artifact_npz(OCCUPANCY_ARTIFACT), cfg)
+                om = OccupancyMap.from_state_dict(state, cfg)
                 done_ids = {int(i) for i in meta.get("keyframe_ids", [])}
                 cached_version = int(meta.get("map_version", -1))
                 if not done_ids.issubset(ids) or meta.get("format") != CACHE_FORMAT:  # removed / old: rebuild
@@ -91,8 +95,9 @@ def load_occupancy(
     if om is None:
         om = OccupancyMap(cfg)
     changed = False
+    gaussians_version = md.version if cached_version is None else cached_version
     if md.has_gaussians() and cached_version != md.version:
-        _set_gaussians(om, md, cams)
+        gaussians_version = _set_gaussians(om, md, cams)
         changed = True
     todo = [i for i in infos if int(i.id) not in done_ids]
     it = todo
@@ -109,8 +114,7 @@ def load_occupancy(
     if om.grid is None:
         raise OccupancyError(f"map {md.path} has neither Gaussians nor keyframes to build an occupancy map from")
     if write_cache and (changed or not md.has_artifact(OCCUPANCY_ARTIFACT)):
-        md.write_artifact_npz(OCCUPANCY_ARTIFACT, **om.state_dict())
-        md.write_artifact_json(OCCUPANCY_META, {"map_version": md.version, "keyframe_ids": sorted(ids),
-                                                "config": cfg_json, "format": CACHE_FORMAT,
-                                                "written_ns": time.time_ns()})
+        meta = {"map_version": gaussians_version, "keyframe_ids": sorted(ids), "config": cfg_json, "format": CACHE_FORMAT,
+                "written_ns": time.time_ns()}
+        md.write_artifact_npz(OCCUPANCY_ARTIFACT, **om.state_dict(), cache_meta=np.array(json.dumps(meta)))
     return om
