@@ -1,5 +1,6 @@
 """The mapping node on loopback Zenoh: stream in, queries out, SIGTERM and restart."""
 
+import json
 import os
 import signal
 import subprocess
@@ -177,7 +178,9 @@ def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
     md = MapDir.open(tmp_path / "maps" / "home")
     g_disk = md.load_gaussians()
     np.testing.assert_array_equal(g_disk.means, gs.means)
-    assert md.meta["status"]["mapping"]["state"] == "running"
+    # a live map, not final: stored as running, and read as interrupted once its writer has exited
+    assert json.loads((md.path / "meta.json").read_text())["status"]["mapping"]["state"] == "running"
+    assert md.meta["status"]["mapping"]["state"] == "interrupted" and f"pid {p.pid}" in md.meta["status"]["mapping"]["reason"]
     p2 = start()
     try:
         with Service("client2", CommonSettings(zenoh_connect=[ep])) as cli:
