@@ -179,8 +179,11 @@ def writer_gone(w: dict, now_ns: int | None = None) -> str | None:
 def effective_status(st: dict) -> dict:
     """A stage's status as readers see it: ``running`` with a dead writer becomes ``interrupted``
     (``reason`` says why)."""
-    if st.get("state") == "running" and isinstance(st.get("writer"), dict):
-        why = writer_gone(st["writer"])
+    w = st.get("writer")
+    if not isinstance(w, dict) and isinstance(st.get("pid"), int) and st.get("host"):
+        w = {"pid": st["pid"], "host": st["host"]}  # recorded before writers were (pid / host of the stage)
+    if st.get("state") == "running" and isinstance(w, dict):
+        why = writer_gone(w)
         if why:
             return {**st, "state": "interrupted", "reason": f"{why} while it was running"}
     return st

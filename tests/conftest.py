@@ -54,3 +54,57 @@ def spawn():
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def _seeded_gmap(seed: int):
+    """The Gaussians of test map version ``seed``: 20 + 10 seed of them (a sidecar of another version
+    cannot pass), ids from 1000 seed, an extra field."""
+    import numpy as np
+
+    from shared.gaussians import GaussianMap
+
+    n = 20 + 10 * seed
+    rng = np.random.default_rng(seed)
+    return GaussianMap(rng.normal(size=(n, 3)), rng.normal(size=(n, 4)), rng.normal(-3, 1, (n, 3)),
+                       rng.normal(size=n), rng.normal(size=(n, 3)), ids=np.arange(n) + 1000 * seed,
+                       extra={"source": np.arange(n, dtype=np.int32) % 3})
+
+
+# a fresh interpreter commits seeded_gmap(seed) to the map, then an artifact naming the version, and
+# os._exit(86)s right after file operation k of that (shared.mapdir.STEP_HOOK; k = 0: no crash, the
+# step names are printed one a line)
+_COMMIT = """
+import os, sys
+import numpy as np
+sys.path.insert(0, sys.argv[4])
+import shared.mapdir as m
+from conftest import _seeded_gmap as seeded_gmap
+path, k, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+steps = []
+def hook(name):
+    steps.append(name)
+    if len(steps) == k:
+        os._exit(86)
+m.STEP_HOOK = hook
+md = m.MapDir.open(path)
+g = seeded_gmap(seed)
+md.save_gaussians(g)
+md.write_artifact_npz("test/derived.npz", n=np.array(len(g)), map_version=np.array(md.version))
+print("\\n".join(steps))
+"""
+
+
+@pytest.fixture(scope="session")
+def seeded_gmap():
+    """``seeded_gmap(seed)``: the Gaussians of test map version ``seed`` (see :func:`_seeded_gmap`)."""
+    return _seeded_gmap
+
+
+@pytest.fixture(scope="session")
+def crashing_commit():
+    """``run(map_path, k, seed)``: commit seeded_gmap(seed) in a subprocess that dies after step k."""
+    def run(path: Path, k: int, seed: int) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", _COMMIT, str(path), str(k), str(seed), str(REPO / "tests")],
+                              env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
+
+    return run

@@ -86,16 +86,6 @@ def load_text_encoder(encoder_settings=None):
 
 
 # ---------------------------------------------------------------------------------------------- status
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OSError, ValueError):
-        return True
-    return True
-
-
 @dataclass
 class Readiness:
     """A map's state as localization sees it (from its ``meta.json``)."""
@@ -144,11 +134,8 @@ def readiness(path: str | os.PathLike) -> Readiness:
     tr = st.get("training", {})
     tstate = str(tr.get("state", "absent"))
     elsewhere = False
-    if tstate == "running":
-        elsewhere = (tr.get("host") == socket.gethostname() and _pid_alive(tr.get("pid", -1))) or \
-                    (tr.get("host") not in (None, socket.gethostname()))
-        if tr.get("pid") == os.getpid():
-            elsewhere = False
+    if tstate == "running":  # (a trainer that is gone reads "interrupted": shared.mapdir.effective_status)
+        elsewhere = not (tr.get("pid") == os.getpid() and tr.get("host") in (None, socket.gethostname()))
     tver = None if tr.get("map_version") is None else int(tr["map_version"])
     return Readiness(True, md.version, str(st.get("mapping", {}).get("state", "absent")), str(lift.get("state", "absent")),
                      None if lift.get("map_version") is None else int(lift["map_version"]), tstate, tver, elsewhere,

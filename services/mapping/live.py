@@ -53,6 +53,7 @@ class LiveMapper:
         path = Path(map_dir)
         if (path / MapDir.META).exists():
             self.mapdir = MapDir.open(path)
+            self.mapdir.recover()  # what a crashed run left half-written (orphan keyframe files, temp files)
             restored = True
         else:
             self.mapdir = MapDir.create(path, map_id=map_id)

@@ -6,62 +6,21 @@ import os
 import shutil
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from shared.gaussians import GaussianMap
 from shared.mapdir import KEEP_VERSIONS, MapDir, MapDirError, effective_status, writer_gone
 
 ROOT = Path(__file__).resolve().parents[2]
 CRASH = 86
 
 
-def gmap(seed: int) -> GaussianMap:
-    n = 20 + 10 * seed  # a different count per version: a sidecar of another version cannot pass
-    rng = np.random.default_rng(seed)
-    return GaussianMap(rng.normal(size=(n, 3)), rng.normal(size=(n, 4)), rng.normal(-3, 1, (n, 3)),
-                       rng.normal(size=n), rng.normal(size=(n, 3)), ids=np.arange(n) + 1000 * seed,
-                       extra={"source": np.arange(n, dtype=np.int32) % 3})
-
-
-# runs in a fresh interpreter: commit version seed (its Gaussians: gmap(seed)) and os._exit at step k
-# (k = 0: no crash; the step names are printed, one a line)
-SAVE = textwrap.dedent("""
-    import os, sys
-    import numpy as np
-    import shared.mapdir as m
-    from shared.gaussians import GaussianMap
-    path, k, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-    n = 20 + 10 * seed
-    rng = np.random.default_rng(seed)
-    g = GaussianMap(rng.normal(size=(n, 3)), rng.normal(size=(n, 4)), rng.normal(-3, 1, (n, 3)),
-                    rng.normal(size=n), rng.normal(size=(n, 3)), ids=np.arange(n) + 1000 * seed,
-                    extra={"source": np.arange(n, dtype=np.int32) % 3})
-    steps = []
-    def hook(name):
-        steps.append(name)
-        if len(steps) == k:
-            os._exit(86)
-    m.STEP_HOOK = hook
-    md = m.MapDir.open(path)
-    md.save_gaussians(g)
-    md.write_artifact_npz("test/derived.npz", n=np.array(len(g)), map_version=np.array(md.version))
-    print("\\n".join(steps))
-""")
-
-
-def run_save(path: Path, k: int, seed: int) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-c", SAVE, str(path), str(k), str(seed)], env=env, capture_output=True,
-                          text=True, timeout=120)
-
-
 @pytest.fixture(scope="module")
-def template(tmp_path_factory) -> Path:
+def template(tmp_path_factory, seeded_gmap) -> Path:
     """A map at version 3 (all KEEP_VERSIONS slots used) with a derived artifact of version 3."""
+    gmap = seeded_gmap
     p = tmp_path_factory.mktemp("tpl") / "m"
     md = MapDir.create(p, map_id="home")
     for seed in (1, 2, 3):
@@ -76,7 +35,7 @@ def leftovers(p: Path) -> list[str]:
     return out + [x.name for x in (p / "versions").iterdir() if x.name not in named]
 
 
-def check_consistent(p: Path, allowed: set[int]) -> int:
+def check_consistent(p: Path, allowed: set[int], gmap) -> int:
     md = MapDir.open(p)  # open-time recovery runs here
     assert md.version in allowed
     assert leftovers(p) == []
@@ -99,44 +58,47 @@ def check_consistent(p: Path, allowed: set[int]) -> int:
     return md.version
 
 
-def test_the_commit_steps_are_what_the_crash_test_walks(tmp_path, template):
+def test_the_commit_steps_are_what_the_crash_test_walks(tmp_path, template, seeded_gmap, crashing_commit):
+    gmap = seeded_gmap
     p = tmp_path / "m"
     shutil.copytree(template, p, symlinks=True)
-    r = run_save(p, 0, 4)
+    r = crashing_commit(p, 0, 4)
     assert r.returncode == 0, r.stderr
     steps = r.stdout.strip().split("\n")
     # the staging files, the rename of the version folder, the pointer switch, the link, the gc of v1
     assert steps[:3] == ["version: staging folder made", "version: gaussians.ply written",
                          "version: gaussians.attrs.npz written"]
     assert "meta: renamed" in steps and steps[-1] == "gc: removed 000001"
-    assert check_consistent(p, {4}) == 4 and MapDir.open(p).stored_versions() == [4, 3, 2]
+    assert check_consistent(p, {4}, gmap) == 4 and MapDir.open(p).stored_versions() == [4, 3, 2]
     assert len(MapDir.open(p).stored_versions()) == KEEP_VERSIONS
 
 
-def test_a_crash_after_every_file_operation_leaves_a_complete_version(tmp_path, template):
+def test_a_crash_after_every_file_operation_leaves_a_complete_version(tmp_path, template, seeded_gmap, crashing_commit):
+    gmap = seeded_gmap
     probe = tmp_path / "probe"
     shutil.copytree(template, probe, symlinks=True)
-    steps = run_save(probe, 0, 4).stdout.strip().split("\n")
+    steps = crashing_commit(probe, 0, 4).stdout.strip().split("\n")
     committed = steps.index("meta: renamed") + 1  # from this step on the new version exists
     seen = set()
     for k in range(1, len(steps) + 1):
         p = tmp_path / f"m{k}"
         shutil.copytree(template, p, symlinks=True)
-        r = run_save(p, k, 4)
+        r = crashing_commit(p, k, 4)
         assert r.returncode == CRASH, (k, r.stderr)
-        v = check_consistent(p, {3} if k < committed else {4})
+        v = check_consistent(p, {3} if k < committed else {4}, gmap)
         seen.add(v)
         # the map goes on: the next commit works and is complete
         md = MapDir.open(p)
         assert md.save_gaussians(gmap(v + 1)) == v + 1
-        check_consistent(p, {v + 1})
+        check_consistent(p, {v + 1}, gmap)
     assert seen == {3, 4}
 
 
-def test_a_crash_during_recovery_is_recovered_too(tmp_path, template):
+def test_a_crash_during_recovery_is_recovered_too(tmp_path, template, seeded_gmap, crashing_commit):
+    gmap = seeded_gmap
     p = tmp_path / "m"
     shutil.copytree(template, p)  # (follows the viewers' link: open re-makes it)
-    assert run_save(p, 4, 4).returncode == CRASH  # a staged, uncommitted version 4 is left behind
+    assert crashing_commit(p, 4, 4).returncode == CRASH  # a staged, uncommitted version 4 is left behind
     assert (p / "versions" / "000004").is_dir() or any(x.name.startswith(".") for x in (p / "versions").iterdir())
     script = ("import os, sys, shared.mapdir as m\n"
               "m.STEP_HOOK = lambda name: os._exit(86) if name.startswith('recover') else None\n"
@@ -144,10 +106,11 @@ def test_a_crash_during_recovery_is_recovered_too(tmp_path, template):
     r = subprocess.run([sys.executable, "-c", script, str(p)], env=dict(os.environ, PYTHONPATH=str(ROOT)),
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == CRASH, r.stderr
-    assert check_consistent(p, {3}) == 3
+    assert check_consistent(p, {3}, gmap) == 3
 
 
-def test_damaged_files_are_typed_errors_and_fallback_is_explicit(tmp_path, template):
+def test_damaged_files_are_typed_errors_and_fallback_is_explicit(tmp_path, template, seeded_gmap):
+    gmap = seeded_gmap
     p = tmp_path / "m"
     shutil.copytree(template, p, symlinks=True)
     md = MapDir.open(p)
@@ -173,7 +136,8 @@ def test_damaged_files_are_typed_errors_and_fallback_is_explicit(tmp_path, templ
         MapDir.open(p)
 
 
-def test_a_reader_keeps_its_version_while_a_newer_one_is_committed(tmp_path, template):
+def test_a_reader_keeps_its_version_while_a_newer_one_is_committed(tmp_path, template, seeded_gmap):
+    gmap = seeded_gmap
     p = tmp_path / "m"
     shutil.copytree(template, p, symlinks=True)
     reader = MapDir.open(p)
@@ -182,7 +146,8 @@ def test_a_reader_keeps_its_version_while_a_newer_one_is_committed(tmp_path, tem
     assert reader.reload().version == 4 and reader.load_gaussians().allclose(gmap(4))
 
 
-def test_open_migrates_a_format_1_map(tmp_path, template):
+def test_open_migrates_a_format_1_map(tmp_path, template, seeded_gmap):
+    gmap = seeded_gmap
     from shared.gaussians import attrs_bytes, ply_bytes
 
     p = tmp_path / "old"

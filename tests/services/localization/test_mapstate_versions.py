@@ -1,11 +1,7 @@
 """Localization reads one map version: a crash at any step of a commit, or a commit while it reads,
 never pairs the lifted field of one version with the Gaussians of another; damaged files are typed."""
 
-import os
 import shutil
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -15,39 +11,9 @@ from services.lifting.field import FeatureField, Projection, save_field
 from services.localization.errors import NoMapError, NotLiftedError
 from services.localization.mapstate import MapContext, readiness
 from shared.encoders.base import EncoderIdentity
-from shared.gaussians import GaussianMap
 from shared.mapdir import MapDir
 
-ROOT = Path(__file__).resolve().parents[3]
 ENC = EncoderIdentity("test", "1", 4, {})
-
-# a fresh interpreter commits the Gaussians of `seed` and os._exit(86)s after file operation k (0: none)
-SAVE = textwrap.dedent("""
-    import os, sys
-    import numpy as np
-    import shared.mapdir as m
-    from shared.gaussians import GaussianMap
-    path, k, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-    n = 20 + 10 * seed
-    rng = np.random.default_rng(seed)
-    g = GaussianMap(rng.normal(size=(n, 3)), rng.normal(size=(n, 4)), rng.normal(-3, 1, (n, 3)),
-                    rng.normal(size=n), rng.normal(size=(n, 3)), ids=np.arange(n) + 1000 * seed)
-    steps = []
-    def hook(name):
-        steps.append(name)
-        if len(steps) == k:
-            os._exit(86)
-    m.STEP_HOOK = hook
-    m.MapDir.open(path).save_gaussians(g)
-    print(len(steps))
-""")
-
-
-def gmap(seed: int) -> GaussianMap:
-    n = 20 + 10 * seed
-    rng = np.random.default_rng(seed)
-    return GaussianMap(rng.normal(size=(n, 3)), rng.normal(size=(n, 4)), rng.normal(-3, 1, (n, 3)),
-                       rng.normal(size=n), rng.normal(size=(n, 3)), ids=np.arange(n) + 1000 * seed)
 
 
 def lift(md: MapDir) -> None:
@@ -59,31 +25,27 @@ def lift(md: MapDir) -> None:
     md.set_status("lifting", "done", map_version=md.version)
 
 
-def run_save(path: Path, k: int, seed: int) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", SAVE, str(path), str(k), str(seed)],
-                          env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=120)
-
-
 @pytest.fixture(scope="module")
-def template(tmp_path_factory) -> Path:
+def template(tmp_path_factory, seeded_gmap) -> Path:
     p = tmp_path_factory.mktemp("tpl") / "m"
     md = MapDir.create(p, map_id="m")
     for seed in (1, 2, 3):
-        md.save_gaussians(gmap(seed))
+        md.save_gaussians(seeded_gmap(seed))
     md.set_status("mapping", "done")
     lift(md)
     return p
 
 
-def test_after_a_crash_at_any_step_the_readers_see_one_version(tmp_path, template):
+def test_after_a_crash_at_any_step_the_readers_see_one_version(tmp_path, template, seeded_gmap, crashing_commit):
+    gmap = seeded_gmap
     probe = tmp_path / "probe"
     shutil.copytree(template, probe, symlinks=True)
-    n_steps = int(run_save(probe, 0, 4).stdout)
+    n_steps = len(crashing_commit(probe, 0, 4).stdout.strip().split("\n"))
     seen = set()
     for k in range(1, n_steps + 1):
         p = tmp_path / f"m{k}"
         shutil.copytree(template, p, symlinks=True)
-        assert run_save(p, k, 4).returncode == 86
+        assert crashing_commit(p, k, 4).returncode == 86
         ctx = MapContext(p)
         v = ctx.version
         seen.add(v)
@@ -101,7 +63,8 @@ def test_after_a_crash_at_any_step_the_readers_see_one_version(tmp_path, templat
     assert seen == {3, 4}
 
 
-def test_a_reader_never_pairs_versions_while_the_map_moves(tmp_path, template):
+def test_a_reader_never_pairs_versions_while_the_map_moves(tmp_path, template, seeded_gmap):
+    gmap = seeded_gmap
     p = tmp_path / "m"
     shutil.copytree(template, p, symlinks=True)
     ctx = MapContext(p)  # opened at version 3
