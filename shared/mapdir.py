@@ -425,7 +425,7 @@ class MapDir:
 
         def f(meta):
             st = meta.setdefault("status", {})
-            if state == "running" and "writer" not in info:
+            if state == "running" and "writer" not in info and "pid" not in info:  # (pid / host given: that's the writer)
                 w = st.get(stage, {}).get("writer")
                 if isinstance(w, dict) and _is_me(w) and st.get(stage, {}).get("state") == "running":
                     info["writer"] = {**w, "heartbeat_ns": time.time_ns()}
