@@ -338,9 +338,12 @@ class MapDir:
             raise MapDirError(f"no map at {path} (missing {cls.META})")
         md = cls(path, cls._read_meta(mp))
         if md._store_leftovers():
-            with md._locked(blocking=False) as got:
-                if got:
-                    md._recover_store()
+            try:
+                with md._locked(blocking=False) as got:
+                    if got:
+                        md._recover_store()
+            except OSError:
+                pass  # a read-only mount: read what the manifest names, leave the rest
         return md
 
     @staticmethod
