@@ -13,7 +13,8 @@ global map already occupies (seams, revisits) are dropped.
 Persistence (``snapshot`` / ``Mapper.restore``) writes into a :class:`~shared.mapdir.MapDir`:
 keyframes as they come (``keyframes/``; offline builds write them on a background thread,
 :meth:`Mapper.set_async_io`, and every snapshot waits for those writes first), and on each
-snapshot ``gaussians.ply`` (the global view) plus ``artifacts/mapping/state.json`` pointing at one
+snapshot a new map version (the global view, one atomic commit: :meth:`MapDir.save_gaussians`) plus
+``artifacts/mapping/state.json`` (naming that version) pointing at one
 immutable snapshot folder
 ``artifacts/mapping/snap-<n>/`` (``frozen.npz`` closed submaps, ``current.npz`` the open one).
 state.json is written last, so a crash mid-snapshot leaves the previous snapshot valid.
