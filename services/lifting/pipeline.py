@@ -198,7 +198,12 @@ def lift_map(
     if not md.has_gaussians():
         raise LiftInputError(f"map {md.path} has no Gaussians yet (build it first: gsm map build)")
     version = md.version  # the field is of these Gaussians, whatever the map commits meanwhile
-    gmap = md.load_gaussians(version)
+    from shared.mapdir import MapDirError
+
+    try:
+        gmap = md.load_gaussians(version)
+    except MapDirError as exc:  # a file that does not match the version's manifest
+        raise LiftInputError(str(exc)) from None
     G = len(gmap)
     if G == 0:
         raise LiftInputError(f"map {md.path} has 0 Gaussians")

@@ -177,6 +177,9 @@ def test_errors(tmp_path, oracle, map_kit):
     with pytest.raises(LiftInputError, match="no keyframes"):
         lift_map(md, oracle, CFG)
     assert md.reload().status("lifting") == "failed"
+    md.gaussians_path().write_bytes(md.gaussians_path().read_bytes()[:-4])  # damaged after its commit
+    with pytest.raises(LiftInputError, match="manifest"):
+        lift_map(md, oracle, CFG)
 
 
 def test_render_geometry_helpers():
