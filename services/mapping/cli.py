@@ -1,8 +1,9 @@
-"""``gsm map build`` (offline map from a recording / dataset) and ``gsm map bench``."""
+"""``gsm map build`` (offline map from a recording / dataset), ``gsm map check`` and ``gsm map bench``."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -54,6 +55,36 @@ def _build(args) -> int:
     return 0
 
 
+def _check(args) -> int:
+    """``gsm map check``: each stored version against its manifest, each stage's status (a dead writer
+    reads interrupted), and with ``--repair`` the writer's start-up sweep. Exit 1 when the current
+    version does not verify."""
+    from shared.mapdir import STAGES, MapDir, MapDirError
+
+    try:
+        md = MapDir.open(args.map)  # (clears what a crashed commit left when no writer holds the lock)
+    except MapDirError as e:
+        print(f"gsm map check: {e}", file=sys.stderr)
+        return 2
+    removed = md.recover() if args.repair else []
+    versions = {v: md.verify(v) for v in md.stored_versions()}
+    status = {s: md.meta["status"].get(s, {"state": "absent"}) for s in STAGES}
+    if args.json:
+        print(json.dumps({"map_id": md.map_id, "version": md.version, "versions": versions,
+                          "status": {s: {"state": st.get("state"), "reason": st.get("reason")} for s, st in status.items()},
+                          "removed": removed}, indent=2))
+    else:
+        print(f"map {md.map_id}: version {md.version}, {md.meta.get('num_gaussians', 0)} Gaussians, "
+              f"{len(md.keyframe_ids())} keyframes")
+        for v, problem in versions.items():
+            print(f"  version {v}: {problem or 'verified'}")
+        for s, st in status.items():
+            print(f"  {s}: {st.get('state')}" + (f" ({st['reason']})" if st.get("reason") else ""))
+        for r in removed:
+            print(f"  removed {r}")
+    return 1 if md.has_gaussians() and versions.get(md.version) else 0
+
+
 def _bench(args) -> int:
     from .bench import main
 
@@ -81,6 +112,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_budget(q)
     q.set_defaults(func=_build)
+
+    q = sub.add_parser("check", help="verify a map directory's versions, show its stages (interrupted writers), repair")
+    q.add_argument("--map", type=Path, required=True, help="the map directory")
+    q.add_argument("--repair", action="store_true", help="also remove what crashed writers left (orphan files)")
+    q.add_argument("--json", action="store_true", help="print JSON")
+    q.set_defaults(func=_check)
 
     q = sub.add_parser("bench", help="renderer speed and map quality numbers (printed)")
     q.add_argument("--input", type=Path, action="append", default=[], help="also build these recordings (repeatable)")

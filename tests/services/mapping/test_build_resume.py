@@ -62,6 +62,9 @@ def test_a_killed_build_is_interrupted_and_resume_finishes_it(tmp_path, small_fr
     assert f"pid {proc.pid}" in md.meta["status"]["mapping"]["reason"]
     before = {i: (out / "keyframes" / f"{i:06d}.json").read_bytes() for i in md.keyframe_ids()}
     assert len(before) >= 2
+    capsys.readouterr()
+    assert main(["map", "check", "--map", str(out)]) == 0
+    assert f"mapping: interrupted (its writer (pid {proc.pid}" in capsys.readouterr().out
 
     assert main(args + ["--resume", "--iters-per-keyframe", "2", "--iters-new-submap", "3"]) == 0
     md = MapDir.open(out)
@@ -73,3 +76,8 @@ def test_a_killed_build_is_interrupted_and_resume_finishes_it(tmp_path, small_fr
     for i, data in before.items():
         assert (out / "keyframes" / f"{i:06d}.json").read_bytes() == data
     assert "writer" not in md.meta["status"]["mapping"]
+    # a version damaged after its commit: check says which file and how
+    capsys.readouterr()
+    md.gaussians_path().write_bytes(b"ply\n")
+    assert main(["map", "check", "--map", str(out), "--json"]) == 1
+    assert "gaussians.ply has 4 bytes" in capsys.readouterr().out
