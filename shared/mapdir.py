@@ -181,7 +181,7 @@ def effective_status(st: dict) -> dict:
     (``reason`` says why)."""
     w = st.get("writer")
     if not isinstance(w, dict) and isinstance(st.get("pid"), int) and st.get("host"):
-        w = {"pid": st["pid"], "host": st["host"]}  # recorded before writers were (pid / host of the stage)
+        w = {"pid": st["pid"], "host": st["host"]}  # a stage that names its own pid / host (training)
     if st.get("state") == "running" and isinstance(w, dict):
         why = writer_gone(w)
         if why:
