@@ -321,7 +321,10 @@ class GoalQuery(Message):
     category: str | None = Field(None, max_length=64)
     robot_pose: Pose | None = None
     method: str = Field("gauscoremap", max_length=64)
-    hfov_deg: float | None = Field(None, gt=0, lt=180)
+    hfov_deg: float | None = Field(None, gt=0, lt=180, description="the goal camera's horizontal field of view; "
+                                                                  "None: unknown, estimated with the pose")
+    hfov_source: Literal["caller", "exif"] | None = Field(None, description="where hfov_deg came from (caller "
+                                                                             "when None)")
     oracle_position: Vec3 | None = Field(
         None, description="evaluation only (simulator ground truth): the goal object's position, read by the "
                           "gt_region ablation and ignored by every other method")

@@ -31,6 +31,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from services.gateway.bus import Bus
 from services.gateway.config import GatewaySettings
 from shared import codec, geometry, keys
+from shared.exif import exif_hfov_deg
 from shared.fsutil import atomic_write_bytes
 from shared.messages import (
     Empty, ErrorCode, ExploreCommand, ExploreStatus, GaussianSet, GoalQuery, ImageReply, ImageRequest, MapInfo,
@@ -240,10 +241,15 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         robot_x: Annotated[float | None, Form(ge=-1e4, le=1e4, description="robot base x (world, m)")] = None,
         robot_y: Annotated[float | None, Form(ge=-1e4, le=1e4, description="robot base y (world, m)")] = None,
         robot_yaw: Annotated[float | None, Form(ge=-10, le=10, description="robot heading (rad)")] = None,
-        hfov_deg: Annotated[float | None, Form(gt=0, lt=180, description="goal camera field of view")] = None,
+        hfov_deg: Annotated[float | None, Form(gt=0, lt=180, description="goal camera horizontal field of view (deg); "
+                                                          "without it: the EXIF focal length, else estimated with the pose")] = None,
     ) -> GoalResponse:
         t0 = time.perf_counter()
-        rgb = _read_image(image, settings)
+        rgb, data = _read_image(image, settings)
+        hfov_source = "caller" if hfov_deg is not None else None
+        if hfov_deg is None:  # the photo's EXIF focal length, else the localizer estimates it with the pose
+            ex = exif_hfov_deg(data, rgb.shape[1], rgb.shape[0])
+            hfov_deg, hfov_source = (None, None) if ex is None else (ex.hfov_deg, "exif")
         t_dec = time.perf_counter()
         robot_pose = None
         if (robot_x is None) != (robot_y is None):
@@ -256,7 +262,7 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
             robot_pose = state.world_from_base if state is not None else None
         request_id = uuid.uuid4().hex[:16]
         goal = GoalQuery(request_id=request_id, map_id=map_id, image=rgb, category=category or None,
-                         robot_pose=robot_pose, method=method, hfov_deg=hfov_deg)
+                         robot_pose=robot_pose, method=method, hfov_deg=hfov_deg, hfov_source=hfov_source)
         est: TargetEstimate = call(keys.key("map.localize", map_id=map_id), goal, TargetEstimate,
                                    settings.localize_timeout_s, "localization", idempotent=True)
         t_loc = time.perf_counter()
@@ -310,8 +316,9 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
 _MAGIC = {b"\xff\xd8\xff": "image/jpeg", b"\x89PNG\r\n\x1a\n": "image/png"}
 
 
-def _read_image(upload: UploadFile, settings: GatewaySettings) -> np.ndarray:
-    """RGB uint8 HxWx3 of an uploaded JPEG/PNG, or an ApiError that says what is wrong with it."""
+def _read_image(upload: UploadFile, settings: GatewaySettings) -> tuple[np.ndarray, bytes]:
+    """(RGB uint8 HxWx3, the encoded bytes) of an uploaded JPEG/PNG, or an ApiError that says what is wrong
+    with it."""
     ctype = (upload.content_type or "").split(";")[0].strip().lower()
     if ctype not in ("image/jpeg", "image/png", "image/jpg"):
         raise ApiError(415, "unsupported_media_type", f"goal image must be image/jpeg or image/png, got {ctype or 'none'}")
@@ -328,7 +335,7 @@ def _read_image(upload: UploadFile, settings: GatewaySettings) -> np.ndarray:
         raise ApiError(413, "too_large", f"goal image has {w}x{h} pixels, more than {settings.max_image_pixels}")
     if min(h, w) < 16:
         raise ApiError(422, "unreadable_image", f"goal image of {w}x{h} pixels is too small (16 at least)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), data
 
 
 def schema_files() -> dict[str, object]:

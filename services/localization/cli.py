@@ -60,8 +60,7 @@ def _train(args: argparse.Namespace) -> int:
 def _localize(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from services.localization.backbone import read_image
-    from services.localization.errors import LocalizationError
+    from services.localization.errors import LocalizationError, UnreadableImageError
     from services.localization.service import LocalizationService, error_code
     from shared.encoders import EncoderError
     from shared.mapdir import MapDirError
@@ -72,7 +71,10 @@ def _localize(args: argparse.Namespace) -> int:
     svc, mid = LocalizationService.for_map_dir(args.map, _settings(args), encoder_settings=encoder_settings(args),
                                                auto_train=False)
     try:
-        rgb = read_image(args.goal)
+        try:  # the encoded bytes: the service reads the EXIF focal length when --hfov is not given
+            rgb = Path(args.goal).read_bytes()
+        except OSError as exc:
+            raise UnreadableImageError(f"cannot read an image from {args.goal}: {exc.strerror}") from None
         robot = None if args.robot_pose is None else np.asarray(parse_floats(args.robot_pose, (2, 3), "--robot-pose"))
         oracle = None if args.oracle_position is None else parse_floats(args.oracle_position, 3, "--oracle-position")
         est = svc.localize(mid, rgb, args.category, robot, args.hfov, args.method, oracle_position=oracle)
@@ -169,7 +171,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lp.add_argument("--category", default=None, help="goal category (default: the encoder classifies the image)")
     lp.add_argument("--method", choices=list(METHODS) + [m + REFINE_SUFFIX for m in METHODS], default="gauscoremap",
                     help=f"one of {', '.join(METHODS)}; '<method>{REFINE_SUFFIX}' adds the render-and-match refinement")
-    lp.add_argument("--hfov", type=float, default=None, help="goal image horizontal field of view (deg; default 90)")
+    lp.add_argument("--hfov", type=float, default=None, help="goal image horizontal field of view (deg); without it: the photo's EXIF focal length, else estimated with the pose")
     lp.add_argument("--robot-pose", default=None, help="x,y[,yaw] of the robot (the no_local camera faces it)")
     lp.add_argument("--oracle-position", default=None, help="x,y,z of the goal object (gt_region only)")
     lp.add_argument("--scores-out", type=Path, default=None, help="write score PLYs and the top-down PNG here")

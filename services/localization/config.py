@@ -513,3 +513,27 @@ class LocalizationSettings(BaseSettings):
     refine: RefineConfig = Field(default_factory=RefineConfig)
     gaussnav: GaussNavConfig = Field(default_factory=GaussNavConfig)
     maps_root: str = Field("maps", description="where the node looks for map directories")
+    # sections defined at the end of this module (LocalizationSettings.model_rebuild() there)
+    focal: FocalConfig = Field(default_factory=lambda: FocalConfig())
+
+
+# ------------------------------------------------------------------ sections beyond the paper (appended)
+class FocalConfig(_Section):
+    """Goal images of unknown field of view (``services.localization.focal``): with no ``hfov_deg`` from
+    the caller and none in the photo's EXIF, the scorer methods localize at ``prior_hfov_deg``, estimate
+    the focal length from that pose's correspondences and localize again with it."""
+
+    enabled: bool = Field(True, description="estimate the focal length with the pose; False: localize at "
+                                            "prior_hfov_deg")
+    prior_hfov_deg: float = Field(60.0, gt=0, lt=180, description="the first pass's field of view (deg)")
+    hfov_range_deg: tuple[float, float] = Field((30.0, 120.0), description="the focal search's range (deg)")
+    steps: int = Field(16, ge=2, description="fields of view tried, evenly in log focal")
+    threshold_cells: float = Field(1.0, gt=0, description="PnP inlier threshold (goal patch cells)")
+    min_inliers: int = Field(12, ge=6, description="fewer inliers: the prior stands")
+    min_conf_quantile: float = Field(0.2, ge=0, lt=1, description="leave out the least confident patches")
+    max_passes: int = Field(2, ge=1, le=4, description="localizations at most after the first one: another "
+                                                       "when the estimate moved by more than rerun_change")
+    rerun_change: float = Field(0.05, gt=0, description="relative focal change that asks for another pass")
+
+
+LocalizationSettings.model_rebuild()  # its fields of the sections above

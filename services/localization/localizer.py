@@ -120,6 +120,9 @@ class Estimate:
     # per-Gaussian scores of this goal (for the score pictures); not serialised
     semantic_scores: np.ndarray | None = None
     geometric_scores: np.ndarray | None = None
+    # what the pose came from (pixels [P, 2] of the goal image, world points [P, 3], confidence [P]); not
+    # serialised: the focal search (services.localization.focal) and the confidence model read it
+    correspondences: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def position(self) -> np.ndarray:
@@ -698,7 +701,8 @@ class GauScoreMapLocalizer(Localizer):
             np.clip(self._gaze_confidence(dense_sr), 0.0, 1.0))
         geo_g = self._geometric_per_gaussian(len(self.ctx.means), dense_sr)
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, None if winner is None else int(winner.id),
-                        candidate_list(regions, geo), timer.total(), compute, details, sem, geo_g)
+                        candidate_list(regions, geo), timer.total(), compute, details, sem, geo_g,
+                        self._correspondences(dense_sr, patches))
 
     def _localize_open(self, timer: Timer, rng, rgb, K, cls, compute: dict, details: dict) -> Estimate:
         """No category from the caller (``OpenCategoryConfig``): the candidates are every category's
@@ -769,7 +773,7 @@ class GauScoreMapLocalizer(Localizer):
         cl = [CandidateScore(c.region.id, c.region.centroid, c.region.extent, c.region.size, c.region.mean_score,
                              float(scores[c.region.id]), c.category, c.kind) for c in cands]
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, int(winner.id), cl, timer.total(),
-                        compute, details, sem, geo_g)
+                        compute, details, sem, geo_g, self._correspondences(dense_sr, patches))
 
     def _semantic_candidates(self, timer: Timer, cats, probs: dict, cap: int | None):
         """The best ``cap`` (None: all) global regions of every category (cached per map version and category),
@@ -885,6 +889,14 @@ class GauScoreMapLocalizer(Localizer):
         b = int(np.argmax(comb))
         return cands[b], {c.region.id: float(v) for c, v in zip(cands, comb)}, \
             {c.region.id: float(v) for c, v in zip(cands, shares)}
+
+    def _correspondences(self, sr, patches):
+        """(goal pixels [P, 2], attended world points [P, 3], attention mass [P]) of the pose's pass, as
+        its PnP reads them (``pose.patch_points`` with ``RayConfig.pnp_top_m``)."""
+        from services.localization.pose import patch_points
+
+        X, conf = patch_points(sr, top_m=self.settings.rays.pnp_top_m)
+        return np.asarray(patches.pixels, np.float64), X, np.asarray(conf, np.float64)
 
     def _gaze_confidence(self, sr) -> float:
         """Without regions: how concentrated the top rays are (share of the score in the top 1 %)."""
@@ -1078,9 +1090,13 @@ class RefinedLocalizer(Localizer):
         self.method = method or f"{base.method}{REFINE_SUFFIX}"
 
     def localize(self, goal_rgb, category=None, robot_pose=None, hfov_deg=None, *, oracle_position=None) -> Estimate:
+        est = self.base.localize(goal_rgb, category, robot_pose, hfov_deg, oracle_position=oracle_position)
+        return self.refine_estimate(est, goal_rgb, hfov_deg)
+
+    def refine_estimate(self, est: Estimate, goal_rgb, hfov_deg=None) -> Estimate:
+        """``est`` (the base method's estimate of ``goal_rgb``) refined in place."""
         from services.localization.refine import refine_pose
 
-        est = self.base.localize(goal_rgb, category, robot_pose, hfov_deg, oracle_position=oracle_position)
         rgb = check_goal_rgb(goal_rgb)
         K = goal_intrinsics(rgb, hfov_deg)
         t = time.perf_counter()

@@ -208,18 +208,30 @@ class LocalizationService:
 
     # ------------------------------------------------------------------------------------ localize
     def localize(self, map_id: str, image, category: str | None = None, robot_pose=None, hfov_deg: float | None = None,
-                 method: str | None = None, oracle_position=None) -> Estimate:
-        """Localize a goal image (RGB uint8 array or encoded PNG/JPEG bytes) in map ``map_id``."""
+                 method: str | None = None, oracle_position=None, hfov_source: str | None = None) -> Estimate:
+        """Localize a goal image (RGB uint8 array or encoded PNG/JPEG bytes) in map ``map_id``. Its field
+        of view: ``hfov_deg`` (``hfov_source`` says whose: ``caller`` by default, ``exif``), else the
+        EXIF focal length of encoded bytes, else estimated with the pose
+        (:func:`services.localization.focal.localize_with_fov`)."""
+        from services.localization.focal import localize_with_fov
+
         method = method or self.settings.localizer.method
         methods_needing(method)  # unknown method -> typed error before any work
         if isinstance(image, (bytes, bytearray, memoryview)):
-            image = decode_image(bytes(image))
+            data = bytes(image)
+            image = decode_image(data)
+            if hfov_deg is None:
+                from shared.exif import exif_hfov_deg
+
+                ex = exif_hfov_deg(data, image.shape[1], image.shape[0])
+                hfov_deg, hfov_source = (None, None) if ex is None else (ex.hfov_deg, "exif")
         self._check_ready(map_id, method)
         ctx = self.context(map_id)
         needs_backbone = split_method(method)[0] != "no_local"
         loc = make_localizer(method, ctx, self.text_encoder, self.backbone if needs_backbone else None, self.settings)
         with _inference_threads():
-            est = loc.localize(image, category, robot_pose, hfov_deg, oracle_position=oracle_position)
+            est = localize_with_fov(loc, image, category, robot_pose, hfov_deg, hfov_source, self.settings.focal,
+                                    oracle_position=oracle_position)
         with self._guard:
             self._last[map_id] = est
             self.localizations += 1
@@ -232,7 +244,7 @@ class LocalizationService:
         robot = None if req.robot_pose is None else req.robot_pose.matrix()
         oracle = req.oracle_position if req.method == "gt_region" else None
         return self.localize(req.map_id, req.image, req.category, robot, req.hfov_deg, req.method,
-                             oracle_position=oracle)
+                             oracle_position=oracle, hfov_source=req.hfov_source)
 
     def last_estimate(self, map_id: str) -> Estimate | None:
         return self._last.get(map_id)

@@ -1,0 +1,254 @@
+"""Goal images of unknown field of view (beyond the paper): the focal length estimated with the pose.
+
+A caller who gives no ``hfov_deg`` and whose photo carries no EXIF focal length (``shared.exif``, read at
+the edges: CLI, gateway, encoded bytes) still gets the goal camera: :class:`FocalSearchLocalizer` runs
+the localizer once at ``FocalConfig.prior_hfov_deg``, takes the 2-D/3-D correspondences its pose came from
+(each goal patch's pixel and the attended surface point, ``Estimate.correspondences``), estimates the
+focal length from them (:func:`estimate_focal`: PnP-RANSAC over a grid of fields of view, the best by
+support, then Levenberg-Marquardt of pose and focal together on its inliers) and localizes again with
+it. ``details["focal"]`` says where the field of view came from (``caller``, ``exif``, ``pose`` or
+``prior`` when the search found too little support) and what it is.
+
+Why two passes: the goal patches' bearings, which the scorer reads, and the PnP both depend on the
+intrinsics, so the pose with a wrong focal length is wrong at both places; the correspondences are
+mostly right all the same (a patch attends to the surface it shows, which does not depend on the
+focal length), so they pin the focal length.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.localization.errors import InvalidInputError
+
+#: where a goal image's field of view came from
+FOV_SOURCES = ("caller", "exif", "pose", "prior")
+
+
+@dataclass(frozen=True)
+class FocalEstimate:
+    """A focal length found with the pose: ``focal_px`` (fx = fy, pixels of the goal image), its
+    ``hfov_deg``, the PnP ``inliers`` of the ``n`` correspondences, their median reprojection error
+    ``reproj_px`` and the world_from_camera ``T`` (4x4) it came with."""
+
+    focal_px: float
+    hfov_deg: float
+    inliers: int
+    n: int
+    reproj_px: float
+    T: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"focal_px": round(self.focal_px, 2), "hfov_deg": round(self.hfov_deg, 3), "inliers": int(self.inliers),
+                "correspondences": int(self.n), "reproj_px": round(self.reproj_px, 3)}
+
+
+def focal_of_hfov(width: int, hfov_deg: float) -> float:
+    """fx (px) of a ``width``-pixel image with horizontal field of view ``hfov_deg``."""
+    return (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+
+
+def hfov_of_focal(width: int, focal_px: float) -> float:
+    return math.degrees(2.0 * math.atan(width / (2.0 * focal_px)))
+
+
+def _K(f: float, width: int, height: int) -> np.ndarray:
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def _ransac_at(X: np.ndarray, px: np.ndarray, K: np.ndarray, thr_px: float, iterations: int, seed: int):
+    """(rvec, tvec, inlier indices) of one PnP-RANSAC (OpenCV, AP3P minimal solver: ~1 ms at 250
+    correspondences, where USAC with local optimisation took 16; OpenCV's generator seeded with
+    ``seed``), or None."""
+    import cv2
+
+    cv2.setRNGSeed(int(seed))
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, px, K, None, reprojectionError=float(thr_px),
+                                                 iterationsCount=int(iterations), confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_AP3P)
+    except cv2.error:
+        return None
+    if not ok or inl is None:
+        return None
+    return rvec, tvec, inl.ravel()
+
+
+def _residuals(params: np.ndarray, X: np.ndarray, px: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Reprojection residuals ``[2N]`` (px) of pose (rvec, tvec) and log focal ``params[6]``."""
+    import cv2
+
+    f = math.exp(params[6])
+    K = np.array([[f, 0.0, c[0]], [0.0, f, c[1]], [0.0, 0.0, 1.0]])
+    proj, _ = cv2.projectPoints(X, params[:3], params[3:6], K, None)
+    return (proj.reshape(-1, 2) - px).ravel()
+
+
+def estimate_focal(X: np.ndarray, px: np.ndarray, width: int, height: int, *, hfov_range=(30.0, 120.0),
+                   steps: int = 16, threshold_px: float = 8.0, iterations: int = 300,
+                   min_inliers: int = 12, conf: np.ndarray | None = None,
+                   min_conf_quantile: float = 0.0, seed: int = 0) -> FocalEstimate | None:
+    """The focal length of a pinhole camera (principal point at the image centre, square pixels) from
+    2-D/3-D correspondences with outliers: world points ``X [N, 3]`` seen at pixels ``px [N, 2]`` of a
+    ``width`` x ``height`` image.
+
+    PnP-RANSAC (``threshold_px``) at ``steps`` fields of view spread evenly in log focal over
+    ``hfov_range`` (deg); the one with the most inliers (ties: the smaller median reprojection error)
+    starts a robust Levenberg-Marquardt of pose and log focal on its inliers, whose inliers are
+    re-selected at the threshold and solved again. ``conf [N]`` with ``min_conf_quantile``: the least
+    confident correspondences are left out first; ``seed``: the RANSAC's. None with fewer than ``min_inliers`` inliers."""
+    from scipy.optimize import least_squares
+
+    X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
+    px = np.ascontiguousarray(px, np.float64).reshape(-1, 2)
+    if X.shape[0] != px.shape[0]:
+        raise InvalidInputError(f"{X.shape[0]} points for {px.shape[0]} pixels")
+    if not (0.0 < hfov_range[0] < hfov_range[1] < 180.0):
+        raise InvalidInputError(f"hfov_range must lie in (0, 180) and increase, got {hfov_range}")
+    ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(px), axis=1)
+    if conf is not None and min_conf_quantile > 0 and ok.any():
+        c = np.asarray(conf, np.float64).reshape(-1)
+        ok &= c >= np.quantile(c[ok], min_conf_quantile)
+    X, px = X[ok], px[ok]
+    n = int(X.shape[0])
+    if n < max(6, min_inliers):
+        return None
+    f_lo, f_hi = focal_of_hfov(width, hfov_range[1]), focal_of_hfov(width, hfov_range[0])
+    best = None
+    for f in np.exp(np.linspace(math.log(f_lo), math.log(f_hi), int(steps))):
+        K = _K(float(f), width, height)
+        got = _ransac_at(X, px, K, threshold_px, iterations, seed)
+        if got is None:
+            continue
+        rvec, tvec, inl = got
+        err = _reproj(X[inl], px[inl], K, rvec, tvec)
+        key = (len(inl), -float(np.median(err)))
+        if best is None or key > best[0]:
+            best = (key, float(f), rvec, tvec, inl)
+    if best is None or best[0][0] < min_inliers:
+        return None
+    _, f, rvec, tvec, inl = best
+    c = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+    p = np.concatenate([np.ravel(rvec), np.ravel(tvec), [math.log(f)]])
+    for _ in range(2):  # solve on the inliers, re-select them at the threshold, solve again
+        r = least_squares(_residuals, p, args=(X[inl], px[inl], c), loss="soft_l1", f_scale=threshold_px / 2.0,
+                          method="trf", max_nfev=200)
+        p = r.x
+        e = np.linalg.norm(_residuals(p, X, px, c).reshape(-1, 2), axis=1)
+        new = np.flatnonzero(e < threshold_px)
+        if new.size < min_inliers:
+            break
+        inl = new
+    f = math.exp(p[6])
+    if not (f_lo / 1.5 <= f <= f_hi * 1.5):  # the least squares ran off: keep the grid's focal
+        f = best[1]
+        p = np.concatenate([np.ravel(best[2]), np.ravel(best[3]), [math.log(f)]])
+    e = np.linalg.norm(_residuals(p, X, px, c).reshape(-1, 2), axis=1)
+    inl = np.flatnonzero(e < threshold_px)
+    return FocalEstimate(f, hfov_of_focal(width, f), int(inl.size), n, float(np.median(e[inl])) if inl.size else math.inf,
+                         _world_from_camera(p[:3], p[3:6]))
+
+
+def _reproj(X, px, K, rvec, tvec) -> np.ndarray:
+    import cv2
+
+    proj, _ = cv2.projectPoints(X, rvec, tvec, K, None)
+    return np.linalg.norm(proj.reshape(-1, 2) - px, axis=1)
+
+
+def _world_from_camera(rvec, tvec) -> np.ndarray:
+    import cv2
+
+    Rcw, _ = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))
+    T = np.eye(4)
+    T[:3, :3] = Rcw.T
+    T[:3, 3] = -Rcw.T @ np.asarray(tvec, np.float64).ravel()
+    return T
+
+
+
+
+# ------------------------------------------------------------------------------------ the localizer
+def _cell_px(pixels: np.ndarray) -> float:
+    """The goal patches' grid spacing (px) from their pixel centres ``[P, 2]``."""
+    xs = np.unique(np.round(np.asarray(pixels, np.float64)[:, 0], 3))
+    return float(np.median(np.diff(xs))) if xs.size > 1 else 16.0
+
+
+def focal_from_estimate(est, width: int, height: int, cfg, seed: int = 0) -> FocalEstimate | None:
+    """:func:`estimate_focal` on the correspondences ``est`` (an ``Estimate``) was posed from, with the
+    settings of ``cfg`` (``FocalConfig``); None without correspondences or support."""
+    if est.correspondences is None:
+        return None
+    px, X, conf = est.correspondences
+    return estimate_focal(X, px, width, height, hfov_range=tuple(cfg.hfov_range_deg), steps=cfg.steps,
+                          threshold_px=cfg.threshold_cells * _cell_px(px), min_inliers=cfg.min_inliers, conf=conf,
+                          min_conf_quantile=cfg.min_conf_quantile, seed=seed)
+
+
+def localize_with_fov(loc, goal_rgb, category=None, robot_pose=None, hfov_deg: float | None = None,
+                      hfov_source: str | None = None, cfg=None, *, oracle_position=None):
+    """``loc.localize`` (any ``Localizer``) of a goal image whose field of view may be unknown.
+
+    ``hfov_deg`` given: it is used (``hfov_source``: ``caller`` by default, or ``exif``). Unknown
+    (``None``) and ``cfg.enabled`` (``FocalConfig``) with a localizer that reports its correspondences
+    (the scorer methods): the first pass at ``cfg.prior_hfov_deg`` without the refinement, the focal
+    length estimated from its correspondences (:func:`focal_from_estimate`), another pass with it,
+    and, while the estimate moves by more than ``cfg.rerun_change``, up to ``cfg.max_passes`` passes;
+    the refinement (``+refine``) runs once, on the last. Otherwise the prior stands. Returns the
+    estimate with ``details["focal"]``: ``source`` (one of :data:`FOV_SOURCES`), ``hfov_deg`` used and,
+    for a search, each pass's estimate."""
+    from services.localization.backbone import check_goal_rgb
+    from services.localization.config import FocalConfig
+    from services.localization.localizer import RefinedLocalizer
+
+    cfg = cfg or FocalConfig()
+    if hfov_deg is not None:
+        est = loc.localize(goal_rgb, category, robot_pose, hfov_deg, oracle_position=oracle_position)
+        est.details["focal"] = {"source": hfov_source or "caller", "hfov_deg": float(hfov_deg)}
+        return est
+    rgb = check_goal_rgb(goal_rgb)
+    H, W = rgb.shape[:2]
+    inner = loc.base if isinstance(loc, RefinedLocalizer) else loc
+    hf = float(cfg.prior_hfov_deg)
+    est = inner.localize(rgb, category, robot_pose, hf, oracle_position=oracle_position)
+    info: dict = {"source": "prior", "prior_hfov_deg": hf, "passes": []}
+    earlier_ms, search_ms, passes = 0.0, 0.0, 1
+    if not cfg.enabled:
+        info["why"] = "the focal search is off (FocalConfig.enabled)"
+    elif est.correspondences is None:
+        info["why"] = f"method {est.method} reports no correspondences to estimate the focal length from"
+    else:
+        f_cur = focal_of_hfov(W, hf)
+        for k in range(cfg.max_passes):
+            t = time.perf_counter()
+            fe = focal_from_estimate(est, W, H, cfg, seed=k)
+            search_ms += (time.perf_counter() - t) * 1e3
+            if fe is None:
+                info.setdefault("why", "too little support for a focal length (FocalConfig.min_inliers)")
+                break
+            info["passes"].append(fe.to_dict())
+            if k > 0 and abs(fe.focal_px - f_cur) / f_cur < cfg.rerun_change:
+                break
+            earlier_ms += est.timings_ms.get("total", 0.0)
+            est = inner.localize(rgb, category, robot_pose, fe.hfov_deg, oracle_position=oracle_position)
+            hf, f_cur, passes = fe.hfov_deg, fe.focal_px, passes + 1
+            info["source"] = "pose"
+    # every pass's work counts
+    est.timings_ms["focal_search"] = search_ms
+    est.timings_ms["earlier_passes"] = earlier_ms
+    est.timings_ms["total"] = est.timings_ms.get("total", 0.0) + earlier_ms + search_ms
+    est.compute["localize_passes"] = passes
+    info["hfov_deg"] = float(hf)
+    est.details["focal"] = info
+    if inner is not loc:
+        est = loc.refine_estimate(est, rgb, hf)
+    return est
+
+
+__all__ = ["FocalEstimate", "FOV_SOURCES", "estimate_focal", "focal_from_estimate", "focal_of_hfov", "hfov_of_focal",
+           "localize_with_fov"]
