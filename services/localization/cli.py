@@ -4,6 +4,7 @@
 ``gsm localize --map MAPDIR --goal IMAGE [--category C] [--method M] --json``   localize a goal image
 ``gsm localize bench``                                          gauscoremap / gaussnav / retrieval side by side on
                                                                 a small generated home
+``gsm localize calibrate [--seeds 21,22] [--work W]``               fit the confidence model on generated homes
 ``gsm localize pretrain [--seeds 11,12] [--map DIR] [--out PT]``  pre-train one scorer on generated homes (and/or
                                                                 maps); fine-tuning starts from it (``--pretrained``)
 """
@@ -99,6 +100,12 @@ def _localize(args: argparse.Namespace) -> int:
         for k, v in files.items():
             print(f"  {k}: {v}")
     return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from services.localization import calibrate
+
+    return calibrate.main(args)
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -205,6 +212,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="generated homes: do not give the goal's category (Instance ImageNav): the localizer decides")
     b.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     b.set_defaults(func=_bench)
+
+    c = lsub.add_parser("calibrate", help="fit the confidence model on generated homes (or check it on a real map)")
+    c.add_argument("--seeds", default="21,22", help="generated home seeds, comma-separated, two at least (not the bench "
+                                                   "homes 0, 1, 3, the pre-training's 11-16 nor the evaluation's 100-109)")
+    c.add_argument("--work", type=Path, default=Path("out/calibrate"), help="keep the homes here (home<seed>/; reused)")
+    c.add_argument("--episodes", type=int, default=12, help="distinct goal images per home")
+    c.add_argument("--train-budget", type=float, default=90.0, help="fine-tuning seconds per home")
+    c.add_argument("--rooms", type=int, default=2)
+    c.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
+    c.add_argument("--max-frames", type=int, default=120, help="survey frames at most per home")
+    c.add_argument("--l2", type=float, default=1.0, help="L2 penalty of the logistic regression")
+    c.add_argument("--out", type=Path, default=None, help="model JSON (default: the package's confidence_model.json)")
+    c.add_argument("--check-map", type=Path, default=None, help="instead of fitting: check the model on this map")
+    c.add_argument("--check-recording", type=Path, default=None, help="--check-map's recording (goal frames)")
+    c.add_argument("--check-every", type=int, default=5, help="every N-th frame of it is a goal")
+    c.add_argument("--out-of-map", type=Path, default=None, help="another recording: its frames are out-of-map goals")
+    c.add_argument("--json", type=Path, default=None, help="also write the rows and the report here")
+    c.set_defaults(func=_calibrate)
 
     pp = lsub.add_parser("pretrain", help="pre-train one scorer on generated homes (and/or maps): the start of every "
                                           "map's fine-tuning")

@@ -515,6 +515,7 @@ class LocalizationSettings(BaseSettings):
     maps_root: str = Field("maps", description="where the node looks for map directories")
     # sections defined at the end of this module (LocalizationSettings.model_rebuild() there)
     focal: FocalConfig = Field(default_factory=lambda: FocalConfig())
+    confidence: ConfidenceConfig = Field(default_factory=lambda: ConfidenceConfig())
 
 
 # ------------------------------------------------------------------ sections beyond the paper (appended)
@@ -534,6 +535,26 @@ class FocalConfig(_Section):
     max_passes: int = Field(2, ge=1, le=4, description="localizations at most after the first one: another "
                                                        "when the estimate moved by more than rerun_change")
     rerun_change: float = Field(0.05, gt=0, description="relative focal change that asks for another pass")
+    render_refine: bool = Field(True, description="sharpen each estimate on the map rendered at it (dense flow "
+                                                  "goal -> render, focal.focal_by_render)")
+    render_long_side: int = Field(320, ge=32, description="that render's size (px)")
+    render_range: float = Field(1.25, gt=1, description="its focal search: within this factor of the estimate")
+    render_threshold_px: float = Field(2.0, gt=0, description="its PnP inlier threshold (render px)")
+    render_min_inliers: int = Field(30, ge=6, description="fewer flow inliers: the ray stage's estimate stands")
+    render_min_share: float = Field(0.5, ge=0, le=1, description="a smaller inlier share of the flow's "
+                                                                 "correspondences: the ray stage's estimate stands "
+                                                                 "(7-Scenes frame 40: 38 %, 13 % off; the accepted "
+                                                                 "ones 57-97 %)")
+
+
+class ConfidenceConfig(_Section):
+    """The estimate's ``confidence`` (``services.localization.confidence``): the calibrated probability
+    that the goal camera is within 0.5 m and the target on the goal instance."""
+
+    enabled: bool = Field(True, description="False: the selection's heuristic (share x semantic score) stands")
+    model_path: str | None = Field(None, description="a fitted model (gsm localize calibrate --out); None: the "
+                                                     "one shipped with the package")
+    render_long_side: int = Field(160, ge=32, description="the render_ncc feature's render size (px)")
 
 
 LocalizationSettings.model_rebuild()  # its fields of the sections above

@@ -172,6 +172,57 @@ def _world_from_camera(rvec, tvec) -> np.ndarray:
 
 
 
+def render_correspondences(gmap, goal_rgb: np.ndarray, K: np.ndarray, T: np.ndarray, long_side: int = 320,
+                           flow_step_px: int = 6, blur_sigma_px: float = 2.0):
+    """Pixel-accurate 2-D/3-D correspondences of a goal image near a pose: the map rendered at
+    world_from_camera ``T`` with intrinsics ``K`` (at ``long_side`` px), dense flow goal -> render
+    (``refine.flow_matches``), the render's pixels lifted with its depth. Returns (goal pixels
+    ``[M, 2]`` of the full-size image, world points ``[M, 3]``), or None when the pose sees almost
+    nothing of the map."""
+    import cv2
+
+    from services.localization.refine import _gray, _render, _render_frame, flow_matches, frustum_subset
+
+    Hg, Wg = goal_rgb.shape[:2]
+    w, h, Ks = _render_frame(goal_rgb, K, long_side)
+    ids = frustum_subset(gmap, T, Ks, w, h)
+    if ids.size < 50:
+        return None
+    rgb_r, depth_r = _render(gmap.subset(ids), np.asarray(T, np.float64), Ks, w, h)
+    goal_g = _gray(cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA))
+    pg, pr = flow_matches(goal_g, _gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8)), flow_step_px,
+                          blur_sigma_px=blur_sigma_px)
+    ui = np.clip(np.rint(pr[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.rint(pr[:, 1]).astype(int), 0, h - 1)
+    z = depth_r[vi, ui].astype(np.float64)
+    ok = z > 0.05
+    pg, pr, z = pg[ok], pr[ok], z[ok]
+    pc = np.stack([(pr[:, 0] - Ks[0, 2]) / Ks[0, 0] * z, (pr[:, 1] - Ks[1, 2]) / Ks[1, 1] * z, z], 1)
+    Xw = pc @ np.asarray(T, np.float64)[:3, :3].T + np.asarray(T, np.float64)[:3, 3]
+    # render pixel centres -> the goal image's (the inverse of _render_frame's scaling)
+    px = np.stack([(pg[:, 0] + 0.5) * Wg / w - 0.5, (pg[:, 1] + 0.5) * Hg / h - 0.5], 1)
+    return px, Xw
+
+
+def focal_by_render(gmap, goal_rgb: np.ndarray, fe: FocalEstimate, cfg) -> FocalEstimate | None:
+    """The focal estimate ``fe`` (its focal and pose) sharpened on :func:`render_correspondences` at it:
+    :func:`estimate_focal` within ``FocalConfig.render_range`` of it, threshold ``render_threshold_px``
+    (render pixels). None without support (fewer than ``FocalConfig.render_min_inliers`` inliers or a
+    share below ``render_min_share``: the flow followed a wrong render)."""
+    Hg, Wg = goal_rgb.shape[:2]
+    K = _K(fe.focal_px, Wg, Hg)
+    got = render_correspondences(gmap, goal_rgb, K, fe.T, cfg.render_long_side)
+    if got is None:
+        return None
+    px, X = got
+    scale = max(Wg, Hg) / float(cfg.render_long_side)
+    lo, hi = fe.focal_px / cfg.render_range, fe.focal_px * cfg.render_range
+    rng = (hfov_of_focal(Wg, hi), hfov_of_focal(Wg, lo))
+    fr = estimate_focal(X, px, Wg, Hg, hfov_range=rng, steps=7, threshold_px=cfg.render_threshold_px * scale,
+                        min_inliers=cfg.render_min_inliers)
+    return fr if fr is not None and fr.inliers >= cfg.render_min_share * fr.n else None
+
+
 # ------------------------------------------------------------------------------------ the localizer
 def _cell_px(pixels: np.ndarray) -> float:
     """The goal patches' grid spacing (px) from their pixel centres ``[P, 2]``."""
@@ -191,13 +242,15 @@ def focal_from_estimate(est, width: int, height: int, cfg, seed: int = 0) -> Foc
 
 
 def localize_with_fov(loc, goal_rgb, category=None, robot_pose=None, hfov_deg: float | None = None,
-                      hfov_source: str | None = None, cfg=None, *, oracle_position=None):
+                      hfov_source: str | None = None, cfg=None, *, oracle_position=None, gmap=None):
     """``loc.localize`` (any ``Localizer``) of a goal image whose field of view may be unknown.
 
     ``hfov_deg`` given: it is used (``hfov_source``: ``caller`` by default, or ``exif``). Unknown
     (``None``) and ``cfg.enabled`` (``FocalConfig``) with a localizer that reports its correspondences
     (the scorer methods): the first pass at ``cfg.prior_hfov_deg`` without the refinement, the focal
-    length estimated from its correspondences (:func:`focal_from_estimate`), another pass with it,
+    length estimated from its correspondences (:func:`focal_from_estimate`) and, with the map ``gmap``
+    and ``cfg.render_refine``, sharpened on the map rendered there (:func:`focal_by_render`), another
+    pass with it,
     and, while the estimate moves by more than ``cfg.rerun_change``, up to ``cfg.max_passes`` passes;
     the refinement (``+refine``) runs once, on the last. Otherwise the prior stands. Returns the
     estimate with ``details["focal"]``: ``source`` (one of :data:`FOV_SOURCES`), ``hfov_deg`` used and,
@@ -231,7 +284,15 @@ def localize_with_fov(loc, goal_rgb, category=None, robot_pose=None, hfov_deg: f
             if fe is None:
                 info.setdefault("why", "too little support for a focal length (FocalConfig.min_inliers)")
                 break
-            info["passes"].append(fe.to_dict())
+            row = fe.to_dict()
+            if cfg.render_refine and gmap is not None:
+                t = time.perf_counter()
+                fr = focal_by_render(gmap, rgb, fe, cfg)
+                search_ms += (time.perf_counter() - t) * 1e3
+                row["render"] = None if fr is None else fr.to_dict()
+                if fr is not None:
+                    fe = fr
+            info["passes"].append(row)
             if k > 0 and abs(fe.focal_px - f_cur) / f_cur < cfg.rerun_change:
                 break
             earlier_ms += est.timings_ms.get("total", 0.0)

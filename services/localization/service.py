@@ -121,6 +121,7 @@ class LocalizationService:
         self.last_train_reports: dict[str, TrainReport] = {}
         self.train_errors: dict[str, str] = {}
         self._paths: dict[str, Path] = {}
+        self._conf_model: tuple | None = None  # (the confidence model or None,), loaded on the first goal
 
     @classmethod
     def for_map_dir(cls, path: str | Path, settings: LocalizationSettings | None = None, **kw) -> tuple["LocalizationService", str]:
@@ -231,11 +232,29 @@ class LocalizationService:
         loc = make_localizer(method, ctx, self.text_encoder, self.backbone if needs_backbone else None, self.settings)
         with _inference_threads():
             est = localize_with_fov(loc, image, category, robot_pose, hfov_deg, hfov_source, self.settings.focal,
-                                    oracle_position=oracle_position)
+                                    oracle_position=oracle_position, gmap=ctx.gmap)
+            self._confidence(est, image, ctx)
         with self._guard:
             self._last[map_id] = est
             self.localizations += 1
         return est
+
+    def _confidence(self, est: Estimate, rgb, ctx) -> None:
+        """The calibrated confidence of ``est`` (``ConfidenceConfig``; ``confidence.apply_confidence``)."""
+        from services.localization.confidence import ConfidenceModel, apply_confidence
+        from shared.geometry import intrinsics_from_hfov
+
+        cc = self.settings.confidence
+        if not cc.enabled:
+            return
+        with self._guard:
+            if self._conf_model is None:
+                self._conf_model = (ConfidenceModel.load(Path(cc.model_path)) if cc.model_path else
+                                    ConfidenceModel.shipped(),)
+        rgb = np.asarray(rgb)
+        H, W = rgb.shape[:2]
+        K = intrinsics_from_hfov(W, H, float(est.details["focal"]["hfov_deg"]))
+        apply_confidence(est, K, rgb, ctx.gmap, self._conf_model[0], cc.render_long_side)
 
     def localize_query(self, req) -> Estimate:
         """Localize a :class:`~shared.messages.GoalQuery` as it arrives over the bus: its robot pose (a
