@@ -359,7 +359,13 @@ class TargetEstimate(Message):
     category: str
     goal_camera: Pose
     target_position: Vec3
-    confidence: float = Field(ge=0.0, le=1.0)
+    confidence: float = Field(ge=0.0, le=1.0, description="estimated probability that the goal camera is within "
+                                                         "0.5 m and the target on the goal instance")
+    confidence_reason: str | None = Field(None, max_length=400, description="why the confidence is low (e.g. the "
+                                                                            "goal may not be in this map: keep exploring)")
+    hfov_deg: float | None = Field(None, description="the goal image's field of view the estimate used (deg)")
+    hfov_source: Literal["caller", "exif", "pose", "prior"] | None = Field(
+        None, description="where it came from: given, the photo's EXIF, estimated with the pose, or the prior")
     region_id: int | None = None
     candidates: list[Candidate] = Field(default_factory=list)
     timings_ms: dict[str, float] = Field(default_factory=dict)

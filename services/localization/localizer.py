@@ -41,8 +41,11 @@ of it), i.e. the part of the object the goal image shows; the whole region's cen
 sees fewer than 10 of them (``pose.target_from_region``). Without regions (``no_global``): the
 attention-weighted point the goal image's central patches look at.
 
-Confidence: the share of the goal image's attention that the winning region gets in the sparse pass
-(1 with a single candidate) times the region's mean semantic score clipped to [0, 1].
+Confidence here: the share of the goal image's attention that the winning region gets in the sparse pass
+(1 with a single candidate) times the region's mean semantic score clipped to [0, 1]; the service
+replaces it with a calibrated probability (:mod:`services.localization.confidence`) and keeps it as
+``details["confidence"]["heuristic"]``. A goal image of unknown field of view: ``hfov_deg=None`` is
+``DEFAULT_HFOV_DEG`` here; the service estimates it instead (:mod:`services.localization.focal`).
 """
 
 from __future__ import annotations

@@ -40,6 +40,8 @@ def estimate_message(req: GoalQuery, est) -> TargetEstimate:
         request_id=req.request_id, map_id=req.map_id, method=est.method, category=est.category,
         goal_camera=Pose.from_matrix(est.world_from_camera), target_position=[float(v) for v in est.target_position],
         confidence=float(min(max(est.confidence, 0.0), 1.0)), region_id=est.region_id,
+        confidence_reason=(est.details.get("confidence") or {}).get("reason"),
+        hfov_deg=(est.details.get("focal") or {}).get("hfov_deg"), hfov_source=(est.details.get("focal") or {}).get("source"),
         candidates=[Candidate(region_id=int(c.region_id), centroid=[float(v) for v in c.centroid],
                               extent=[float(v) for v in c.extent], n_gaussians=int(c.n_gaussians),
                               semantic_score=float(c.semantic_score),
