@@ -4,7 +4,8 @@
 ``gsm localize --map MAPDIR --goal IMAGE [--category C] [--method M] --json``   localize a goal image
 ``gsm localize bench``                                          gauscoremap / gaussnav / retrieval side by side on
                                                                 a small generated home
-``gsm localize calibrate [--seeds 21,22] [--work W]``               fit the confidence model on generated homes
+``gsm localize calibrate [--seeds 21,22] [--work W]``             fit the confidence model on generated homes
+``gsm localize fovbench --map MAP --recording REC``               goals with and without their field of view
 ``gsm localize pretrain [--seeds 11,12] [--map DIR] [--out PT]``  pre-train one scorer on generated homes (and/or
                                                                 maps); fine-tuning starts from it (``--pretrained``)
 """
@@ -106,6 +107,12 @@ def _calibrate(args: argparse.Namespace) -> int:
     from services.localization import calibrate
 
     return calibrate.main(args)
+
+
+def _fovbench(args: argparse.Namespace) -> int:
+    from services.localization import fovbench
+
+    return fovbench.main(args)
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -230,6 +237,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--out-of-map", type=Path, default=None, help="another recording: its frames are out-of-map goals")
     c.add_argument("--json", type=Path, default=None, help="also write the rows and the report here")
     c.set_defaults(func=_calibrate)
+
+    fb = lsub.add_parser("fovbench", help="goal frames of a real recording with and without their field of view")
+    fb.add_argument("--map", type=Path, required=True, help="the recording's map (lifted and trained)")
+    fb.add_argument("--recording", type=Path, required=True, help="the recording (goal frames)")
+    fb.add_argument("--every", type=int, default=5, help="every N-th frame is a goal")
+    fb.add_argument("--method", default="gauscoremap")
+    fb.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    fb.set_defaults(func=_fovbench)
 
     pp = lsub.add_parser("pretrain", help="pre-train one scorer on generated homes (and/or maps): the start of every "
                                           "map's fine-tuning")
