@@ -71,61 +71,94 @@ def _row(svc, mid: str, est, rgb: np.ndarray, label: int, **meta) -> dict:
     return {**meta, "label": int(label), "features": f, "heuristic": float(est.confidence)}
 
 
-def collect_homes(work: Path, seeds: Sequence[int], episodes: int, train_budget: float, *, rooms: int = 2,
-                  area: float = 35.0, max_frames: int | None = 120, method: str = "gauscoremap",
-                  out_of_map_per_home: int | None = None) -> list[dict]:
-    """Feature rows (``{"home", "episode", "kind", "label", "features", ...}``) of the goals of the
-    generated homes ``seeds`` (see the module docstring); ``out_of_map_per_home``: the other homes'
-    goal images localized in each home (default: as many as its own goals)."""
+def _goals(work: Path, seed: int, rooms: int, area: float, episodes: int):
+    """(scene, [(episode, image goal, rgb)]) of generated home ``seed``: the scene reused from
+    ``work/home<seed>/scene`` (as ``bench.prepare_home`` keeps it), else generated there; the bench's goals."""
+    from services.localization.bench import bench_episodes
+    from services.sim import HomeConfig, Scene, generate_home
+
+    sdir = Path(work) / f"home{seed}" / "scene"
+    if (sdir / "scene.json").is_file():
+        scene = Scene.load(sdir)
+    else:
+        scene = generate_home(int(seed), HomeConfig(rooms=rooms, area_m2=area))
+        scene.save(sdir)
+    eps, picked = bench_episodes(scene, episodes, int(seed))
+    return scene, [(ep, eps.image_goal_of(ep), eps.image_goal_of(ep).render(scene).rgb) for ep in picked]
+
+
+def collect_home(work: Path, seed: int, others: dict, episodes: int, train_budget: float, *, rooms: int = 2,
+                 area: float = 35.0, max_frames: int | None = 120, method: str = "gauscoremap") -> list[dict]:
+    """Feature rows (``{"home", "episode", "kind", "label", "features", ...}``) of generated home ``seed``:
+    its own goals with and without their category, and the goal images of ``others`` (seed -> goals,
+    :func:`_goals`) as out-of-map goals, as many as its own."""
     import torch
 
-    from services.localization.bench import _prepare, bench_episodes, prepare_home
+    from services.localization.bench import _prepare, prepare_home
     from services.localization.mapstate import readiness
     from services.localization.service import LocalizationService
     from services.sim.metrics import target_on_goal_object
 
     torch.set_num_threads(2)
-    homes = {}
-    for s in seeds:
-        scene, mdir, _ = prepare_home(Path(work) / f"home{s}", int(s), rooms, area, 320, 240, max_frames, None,
-                                      train_budget)
-        settings = _settings(train_budget)
-        svc, mid = LocalizationService.for_map_dir(mdir, settings, auto_train=False)
-        if not readiness(mdir).trained:
-            _log(f"home {s}: fine-tuning the scorer ({train_budget:.0f} s)")
-            svc.train(mid, progress_bar=False)
-        _prepare(svc, mid, settings)
-        eps, picked = bench_episodes(scene, episodes, int(s))
-        goals = []
-        for ep in picked:
-            ig = eps.image_goal_of(ep)
-            goals.append((ep, ig, ig.render(scene).rgb))
-        homes[s] = (scene, svc, mid, goals)
+    scene, mdir, _ = prepare_home(Path(work) / f"home{seed}", int(seed), rooms, area, 320, 240, max_frames, None,
+                                  train_budget)
+    settings = _settings(train_budget)
+    svc, mid = LocalizationService.for_map_dir(mdir, settings, auto_train=False)
+    if not readiness(mdir).trained:
+        _log(f"home {seed}: fine-tuning the scorer ({train_budget:.0f} s)")
+        svc.train(mid, progress_bar=False)
+    _prepare(svc, mid, settings)
+    _, goals = _goals(work, seed, rooms, area, episodes)
     rows = []
-    for s, (scene, svc, mid, goals) in homes.items():
-        t = time.perf_counter()
-        for ep, ig, rgb in goals:
-            T_true = ig.world_from_camera()
-            for cat in (ep.object_category, None):
-                try:
-                    est = svc.localize(mid, rgb, cat, np.array(ep.start_position[:2]), ig.hfov, method)
-                except Exception as exc:  # noqa: BLE001 - a failed goal is no estimate to calibrate
-                    _log(f"home {s} episode {ep.episode_id}: {type(exc).__name__}: {exc}")
-                    continue
-                err = float(np.linalg.norm(est.world_from_camera[:3, 3] - T_true[:3, 3]))
-                right = bool(target_on_goal_object(scene, ep, est.target_position)) and err < RIGHT_WITHIN_M
-                rows.append(_row(svc, mid, est, rgb, right, home=int(s), episode=str(ep.episode_id),
-                                 kind="in_map" if cat else "in_map_no_category", position_error_m=err))
-        others = [(o, g) for o, h in homes.items() if o != s for g in h[3]]
-        n_out = len(goals) if out_of_map_per_home is None else int(out_of_map_per_home)
-        for o, (ep, ig, rgb) in others[:n_out]:
+    t = time.perf_counter()
+    for ep, ig, rgb in goals:
+        T_true = ig.world_from_camera()
+        for cat in (ep.object_category, None):
             try:
-                est = svc.localize(mid, rgb, None, None, ig.hfov, method)
-            except Exception as exc:  # noqa: BLE001
-                _log(f"home {s}, goal of home {o}: {type(exc).__name__}: {exc}")
+                est = svc.localize(mid, rgb, cat, np.array(ep.start_position[:2]), ig.hfov, method)
+            except Exception as exc:  # noqa: BLE001 - a failed goal is no estimate to calibrate
+                _log(f"home {seed} episode {ep.episode_id}: {type(exc).__name__}: {exc}")
                 continue
-            rows.append(_row(svc, mid, est, rgb, 0, home=int(s), episode=f"home{o}:{ep.episode_id}", kind="out_of_map"))
-        _log(f"home {s}: {sum(r['home'] == s for r in rows)} estimates in {time.perf_counter() - t:.0f} s")
+            err = float(np.linalg.norm(est.world_from_camera[:3, 3] - T_true[:3, 3]))
+            right = bool(target_on_goal_object(scene, ep, est.target_position)) and err < RIGHT_WITHIN_M
+            rows.append(_row(svc, mid, est, rgb, right, home=int(seed), episode=str(ep.episode_id),
+                             kind="in_map" if cat else "in_map_no_category", position_error_m=err))
+    away = [(o, g) for o, gs in others.items() if o != seed for g in gs]
+    for o, (ep, ig, rgb) in away[: len(goals)]:
+        try:
+            est = svc.localize(mid, rgb, None, None, ig.hfov, method)
+        except Exception as exc:  # noqa: BLE001
+            _log(f"home {seed}, goal of home {o}: {type(exc).__name__}: {exc}")
+            continue
+        rows.append(_row(svc, mid, est, rgb, 0, home=int(seed), episode=f"home{o}:{ep.episode_id}", kind="out_of_map"))
+    _log(f"home {seed}: {len(rows)} estimates in {time.perf_counter() - t:.0f} s")
+    return rows
+
+
+def collect_homes(work: Path, seeds: Sequence[int], episodes: int, train_budget: float, *, rooms: int = 2,
+                  area: float = 35.0, max_frames: int | None = 120, method: str = "gauscoremap",
+                  reuse: bool = True) -> list[dict]:
+    """:func:`collect_home` of every home of ``seeds`` (each the others' goals as out-of-map goals); a
+    home's rows are kept in ``work/home<seed>/calibration_rows.json`` with the seeds and settings they
+    came from and reused while those hold (``reuse``; after a code change: ``--fresh``)."""
+    from services.localization.config import LocalizationSettings
+
+    others = {int(s): _goals(work, int(s), rooms, area, episodes)[1] for s in seeds}
+    stamp = {"seeds": [int(s) for s in seeds], "episodes": episodes, "method": method,
+             "settings": LocalizationSettings().model_dump(mode="json", exclude={"confidence"})}
+    rows = []
+    for s in seeds:
+        cache = Path(work) / f"home{s}" / "calibration_rows.json"
+        if reuse and cache.is_file():
+            got = json.loads(cache.read_text())
+            if got.get("stamp") == json.loads(json.dumps(stamp)):
+                _log(f"home {s}: {len(got['rows'])} rows reused from {cache}")
+                rows += got["rows"]
+                continue
+        rs = collect_home(work, int(s), others, episodes, train_budget, rooms=rooms, area=area, max_frames=max_frames,
+                          method=method)
+        cache.write_text(json.dumps({"stamp": stamp, "rows": rs}, default=float) + "\n")
+        rows += rs
     return rows
 
 
@@ -168,7 +201,7 @@ def calibrate(args) -> int:
         return 2
     t0 = time.perf_counter()
     rows = collect_homes(Path(args.work), seeds, args.episodes, args.train_budget, rooms=args.rooms, area=args.area,
-                         max_frames=args.max_frames)
+                         max_frames=args.max_frames, reuse=not args.fresh)
     model, rep = fit_rows(rows, args.l2)
     commit = git_commit()
     model.meta = {"label": LABEL, "fitted_at_commit": commit, "fitted_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

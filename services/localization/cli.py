@@ -230,6 +230,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
     c.add_argument("--max-frames", type=int, default=120, help="survey frames at most per home")
     c.add_argument("--l2", type=float, default=1.0, help="L2 penalty of the logistic regression")
+    c.add_argument("--fresh", action="store_true", help="localize every goal again (after a code change), not the "
+                                                        "rows kept in the work folder")
     c.add_argument("--out", type=Path, default=None, help="model JSON (default: the package's confidence_model.json)")
     c.add_argument("--check-map", type=Path, default=None, help="instead of fitting: check the model on this map")
     c.add_argument("--check-recording", type=Path, default=None, help="--check-map's recording (goal frames)")

@@ -127,3 +127,28 @@ def test_goal_method_reaches_localization_and_bad_names_are_refused(client, bus)
     for bad in ("GausScoreMap", "gauscoremap+", "gauscoremap+refine+refine", "a b"):
         r = goal(client, data={"method": bad})
         assert r.status_code == 422, (bad, r.text)
+
+
+def test_goal_field_of_view_from_the_caller_the_exif_or_unknown(client, bus):
+    import io
+
+    from PIL import Image
+
+    def localize_query():
+        return next(req for key, req in reversed(bus.calls) if key.endswith("localize"))
+
+    im = Image.fromarray(np.random.default_rng(1).integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    ex = Image.Exif()
+    ex.get_ifd(0x8769)[0xA405] = 28  # 35 mm equivalent focal length
+    buf = io.BytesIO()
+    im.save(buf, "JPEG", exif=ex)
+    jpg = {"image": ("g.jpg", buf.getvalue(), "image/jpeg")}
+    assert goal(client, files=jpg).status_code == 200
+    q = localize_query()
+    assert q.hfov_source == "exif" and 50 < q.hfov_deg < 70
+    assert goal(client, files=jpg, data={"hfov_deg": "42"}).status_code == 200  # the caller's wins
+    q = localize_query()
+    assert q.hfov_source == "caller" and q.hfov_deg == 42.0
+    assert goal(client).status_code == 200  # a PNG without EXIF: unknown, the localizer estimates it
+    q = localize_query()
+    assert q.hfov_deg is None and q.hfov_source is None
