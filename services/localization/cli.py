@@ -185,7 +185,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lp.add_argument("--category", default=None, help="goal category (default: the encoder classifies the image)")
     lp.add_argument("--method", choices=list(METHODS) + [m + REFINE_SUFFIX for m in METHODS], default="gauscoremap",
                     help=f"one of {', '.join(METHODS)}; '<method>{REFINE_SUFFIX}' adds the render-and-match refinement")
-    lp.add_argument("--hfov", type=float, default=None, help="goal image horizontal field of view (deg); without it: the photo's EXIF focal length, else estimated with the pose")
+    lp.add_argument("--hfov", type=float, default=None, help="goal image horizontal field of view (deg); without it: "
+                                                             "the photo's EXIF focal length, else estimated with the pose")
     lp.add_argument("--robot-pose", default=None, help="x,y[,yaw] of the robot (the no_local camera faces it)")
     lp.add_argument("--oracle-position", default=None, help="x,y,z of the goal object (gt_region only)")
     lp.add_argument("--scores-out", type=Path, default=None, help="write score PLYs and the top-down PNG here")
