@@ -170,8 +170,6 @@ def _world_from_camera(rvec, tvec) -> np.ndarray:
     return T
 
 
-
-
 def render_correspondences(gmap, goal_rgb: np.ndarray, K: np.ndarray, T: np.ndarray, long_side: int = 320,
                            flow_step_px: int = 6, blur_sigma_px: float = 2.0):
     """Pixel-accurate 2-D/3-D correspondences of a goal image near a pose: the map rendered at
@@ -250,9 +248,8 @@ def localize_with_fov(loc, goal_rgb, category=None, robot_pose=None, hfov_deg: f
     (the scorer methods): the first pass at ``cfg.prior_hfov_deg`` without the refinement, the focal
     length estimated from its correspondences (:func:`focal_from_estimate`) and, with the map ``gmap``
     and ``cfg.render_refine``, sharpened on the map rendered there (:func:`focal_by_render`), another
-    pass with it,
-    and, while the estimate moves by more than ``cfg.rerun_change``, up to ``cfg.max_passes`` passes;
-    the refinement (``+refine``) runs once, on the last. Otherwise the prior stands. Returns the
+    pass with it and, while the estimate moves by more than ``cfg.rerun_change``, more, up to
+    ``cfg.max_passes`` after the first; the refinement (``+refine``) runs once, on the last. Otherwise the prior stands. Returns the
     estimate with ``details["focal"]``: ``source`` (one of :data:`FOV_SOURCES`), ``hfov_deg`` used and,
     for a search, each pass's estimate."""
     from services.localization.backbone import check_goal_rgb
