@@ -48,6 +48,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dir", type=Path, default=None)
     p.set_defaults(func=lambda a: __import__("shared.schemas", fromlist=["main"]).main(a))
 
+    sec = sub.add_parser("security", help="credentials and configs of a secured bus (see docs/security.md)")
+    ssub = sec.add_subparsers(dest="security_command", required=True, metavar="WHAT")
+    p = ssub.add_parser("init", help="make a CA, certificates, passwords, the router's access control and "
+                        "one client config per service and robot")
+    p.add_argument("--out", type=Path, required=True, help="folder to write (never commit it)")
+    p.add_argument("--robots", default="robot0", help="comma-separated robot ids that get credentials")
+    p.add_argument("--hosts", default="localhost,127.0.0.1,router", help="names and addresses of the router "
+                   "that its certificate holds (clients verify them)")
+    p.add_argument("--listen", default="tls/0.0.0.0:7447", help="the router's endpoints")
+    p.add_argument("--connect", default="tls/router:7447", help="the endpoints clients connect to "
+                   "(GSM_ZENOH_CONNECT overrides)")
+    p.add_argument("--uid", type=int, default=None, help="owner of the files (the containers' user, e.g. 10001)")
+    p.set_defaults(func=lambda a: __import__("shared.security", fromlist=["main"]).main(a))
+
     bench = sub.add_parser("bench", help="benchmarks (printed, never asserted)")
     bsub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
     p = bsub.add_parser("bus", help="RGB-D frames between two processes: our codec vs raw zenoh puts")

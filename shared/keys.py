@@ -94,10 +94,11 @@ def key(name: str, **fields: str) -> str:
 
 
 def replica_key(key_expr: str, instance: str) -> str:
-    """One instance's own copy of a queryable's key: ``<key_expr>/@<instance>``. A chunk that starts
-    with ``@`` is verbatim in Zenoh (no wildcard matches it), so only a caller naming the replica
-    reaches it, and subscribers or queries on ``.../**`` never see it."""
-    return f"{key_expr}/@{check_chunk(instance, 'instance')}"
+    """One instance's own copy of a queryable's key: ``<key_expr>/replica/<instance>``. Two chunks
+    more than the key, so a query on the key (or on ``*`` in its chunks) never reaches it and only a
+    caller naming the replica does. Not a verbatim ``@`` chunk: access-control rules must be able to
+    cover every replica with ``<key_expr>/**`` (no wildcard matches a verbatim chunk)."""
+    return f"{key_expr}/replica/{check_chunk(instance, 'instance')}"
 
 
 def wildcard(name: str) -> str:

@@ -73,20 +73,42 @@ def zenoh_config(settings: CommonSettings):
     """The Zenoh config of these settings (the only place one is built)."""
     import zenoh
 
+    given = settings.model_fields_set
     if settings.zenoh_config_file is not None:
         conf = zenoh.Config.from_file(str(settings.zenoh_config_file))
+        _resolve_paths(conf, Path(settings.zenoh_config_file).resolve().parent)
     else:
         conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
+        given = given | {"zenoh_mode", "zenoh_multicast"}
+    # A config file's mode and scouting stand unless a setting names them (GSM_ZENOH_MODE, ...).
+    if "zenoh_mode" in given:
+        conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
+    if "zenoh_multicast" in given:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
     if settings.zenoh_connect:
         conf.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
     if settings.zenoh_listen:
         conf.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
-    elif settings.zenoh_mode == "peer":
+    elif settings.zenoh_mode == "peer" and "zenoh_mode" in given:
         # A peer that listens nowhere can still connect out; don't grab the default port 7447.
         conf.insert_json5("listen/endpoints", json.dumps([]))
     elif settings.zenoh_mode == "router" and settings.zenoh_config_file is None:
         # Zenoh's own default is every interface; a router is exposed only when told so.
         conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_ROUTER_ENDPOINT]))
     return conf
+
+
+# Config entries that name files: relative ones are relative to the config file's folder, so that a
+# folder of credentials (gsm security init) works wherever it is mounted.
+CONFIG_PATH_ENTRIES = (
+    "transport/link/tls/root_ca_certificate", "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate", "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate", "transport/auth/usrpwd/dictionary_file",
+)
+
+
+def _resolve_paths(conf, folder: Path) -> None:
+    for entry in CONFIG_PATH_ENTRIES:
+        value = json.loads(conf.get_json(entry))
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            conf.insert_json5(entry, json.dumps(str(folder / value)))
