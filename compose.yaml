@@ -3,16 +3,19 @@
 #   docker compose --profile sim up -d        (also the simulated robot, for a demo without hardware)
 #   docker compose up -d --scale localization=3
 # Settings come from the environment (GSM_* = shared, GSM_<SERVICE>_* = one service); see README.
+# The bus is secured (TLS with mutual TLS, passwords, access control; docs/security.md): first
+#   gsm security init --out bus-credentials --uid 10001 --robots robot0 && export GSM_BUS_CREDENTIALS=./bus-credentials
+# Each container mounts only its own folder of it, read-only; nothing of it is committed.
 
 x-service: &service
   image: gauscoremap:cpu
   build: { context: ., dockerfile: docker/Dockerfile }
   restart: unless-stopped
   depends_on: [router]
-  volumes: ["maps:/data"]
   environment: &env
     GSM_ZENOH_MODE: client
-    GSM_ZENOH_CONNECT: tcp/router:7447
+    GSM_ZENOH_CONNECT: tls/router:7447
+    GSM_ZENOH_CONFIG_FILE: /run/gsm/bus/bus.json5
     GSM_DATA_DIR: /data
     GSM_LOG_FORMAT: json
     GSM_ROBOT_ID: robot0
@@ -28,32 +31,41 @@ services:
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
     command: ["-c", "/etc/zenoh/zenohd.json5"]
-    volumes: ["./docker/zenohd.json5:/etc/zenoh/zenohd.json5:ro"]
+    working_dir: /etc/zenoh  # the config names its certificates relative to its folder
+    environment:  # for `gsm router` in its place (docker/compose.gsm-router.yaml): its health check's client
+      GSM_ZENOH_CONFIG_FILE: /etc/zenoh/bus.json5
+      GSM_ZENOH_CONNECT: tls/127.0.0.1:7447
+    volumes: ["${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/router:/etc/zenoh:ro"]
     ports: ["7447:7447"]
 
   mapping:
     <<: *service
+    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/mapping:/run/gsm/bus:ro"]
     command: ["node", "mapping"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "mapping"] }
 
   lifting:
     <<: *service
+    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/lifting:/run/gsm/bus:ro"]
     command: ["node", "lifting"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "lifting"] }
 
   localization:
     <<: *service
+    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/localization:/run/gsm/bus:ro"]
     command: ["node", "localization"]
     deploy: { replicas: 2 }
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "localization"] }
 
   planning:
     <<: *service
+    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/planning:/run/gsm/bus:ro"]
     command: ["node", "planning"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "planning"] }
 
   gateway:
     <<: *service
+    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/gateway:/run/gsm/bus:ro"]
     command: ["node", "gateway"]
     ports: ["8080:8080"]
     environment:
@@ -65,6 +77,7 @@ services:
 
   sim:
     <<: *service
+    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/sim:/run/gsm/bus:ro"]
     profiles: ["sim"]
     command: ["node", "sim"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "sim"] }

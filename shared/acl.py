@@ -66,6 +66,8 @@ ROLES: dict[str, Role] = {
     "planning": Role(publish=("robot.cmd_vel", "map.progress"), subscribe=("robot.state", "robot.rgbd", "map.updated"),
                      serve=("map.plan", ("map.image", {"kind": "topdown"}), ("map.image", {"kind": "occupancy"}),
                             "robot.explore", "robot.navigate")),
+    # the router's own client identity: its health check (the router's session itself is not filtered)
+    "router": Role(),
     "gateway": Role(subscribe=("robot.state",),
                     query=("maps.list", "map.info", "map.finalize", "map.gaussians", "map.image", "map.localize",
                            "map.plan", "robot.explore", "robot.navigate")),

@@ -4,9 +4,9 @@ One folder per principal (:mod:`shared.acl`), each self-contained so that a depl
 folder a process needs::
 
     OUT/ca/ca.pem, ca.key          the bus's certificate authority (keep ca.key offline)
-    OUT/router/router.json5        the router: TLS listener with mutual TLS, user/password dictionary,
+    OUT/router/zenohd.json5        the router: TLS listener with mutual TLS, user/password dictionary,
                                    the access-control rules of every principal
-    OUT/router/users.txt, cert.pem, key.pem, ca.pem
+    OUT/router/users.txt, cert.pem, key.pem, ca.pem, bus.json5 (its own health check's client)
     OUT/<name>/bus.json5           a client (mode client, TLS to the router, its certificate and password)
     OUT/<name>/cert.pem, key.pem, ca.pem
 
@@ -37,7 +37,7 @@ DEFAULT_LISTEN = ("tls/0.0.0.0:7447",)
 DEFAULT_CONNECT = "tls/router:7447"
 # The ROS 2 key space of domain 0 (rmw_zenoh data keys and discovery tokens) that the ros adapter uses.
 DEFAULT_ROS_KEYS = ("0/**", "@ros2_lv/0/**")
-ROUTER_CONFIG = "router.json5"
+ROUTER_CONFIG = "zenohd.json5"  # the name the router images look for
 CLIENT_CONFIG = "bus.json5"
 
 
@@ -122,7 +122,8 @@ def client_config(principal: acl.Principal, password: str, connect: list[str]) -
 
 
 def default_principals(robot_ids: list[str], ros_keys: tuple[str, ...] = DEFAULT_ROS_KEYS) -> list[acl.Principal]:
-    """Every service role once (sim and ros drive ``robot_ids``), and one principal per robot."""
+    """Every service role once (sim and ros drive ``robot_ids``; ``router`` is the router's own
+    client), and one principal per robot."""
     out = []
     for role in acl.SERVICE_ROLES:
         scoped = acl.ROLES[role].robot_scoped
@@ -165,18 +166,19 @@ def init(out: Path, robot_ids: list[str], hosts: tuple[str, ...] = DEFAULT_HOSTS
     ca = _private_dir(out / "ca")
     if not (ca / "ca.pem").exists() or not (ca / "ca.key").exists():
         make_ca(ca)
-    router = _private_dir(out / "router")
-    make_leaf(router, ca, "router", tuple(hosts), server=True)
     passwords = {p.name: secrets.token_urlsafe(24) for p in principals}
-    _write_private(router / "users.txt", "".join(f"{n}:{pw}\n" for n, pw in passwords.items()))
-    _write_private(router / ROUTER_CONFIG, json.dumps(router_config(principals, listen), indent=2) + "\n")
     clients = {}
     for p in principals:
         d = _private_dir(out / p.name)
-        make_leaf(d, ca, p.name, (p.name,), server=False)
+        # the router's certificate serves its listener and its own health check's client session
+        is_router = p.role == "router"
+        make_leaf(d, ca, p.name, tuple(hosts) if is_router else (p.name,), server=is_router)
         clients[p.name] = d / CLIENT_CONFIG
         _write_private(clients[p.name], json.dumps(client_config(p, passwords[p.name], connect), indent=2) + "\n")
-    for d in [ca, router, *(out / p.name for p in principals)]:
+    router = out / "router"
+    _write_private(router / "users.txt", "".join(f"{n}:{pw}\n" for n, pw in passwords.items()))
+    _write_private(router / ROUTER_CONFIG, json.dumps(router_config(principals, listen), indent=2) + "\n")
+    for d in [ca, *(out / p.name for p in principals)]:
         for f in d.iterdir():
             os.chmod(f, 0o600)
         if uid is not None and d != ca:
@@ -191,10 +193,10 @@ def main(args: argparse.Namespace) -> int:
         g = init(args.out, robots, tuple(h.strip() for h in args.hosts.split(",") if h.strip()),
                  [e.strip() for e in args.listen.split(",") if e.strip()],
                  [e.strip() for e in args.connect.split(",") if e.strip()], uid=args.uid)
-    except (SecurityError, ValueError) as exc:
+    except (SecurityError, ValueError, OSError) as exc:
         print(f"gsm security init: {exc}", file=sys.stderr)
         return 2
-    print(f"router:  GSM_ZENOH_CONFIG_FILE={g.router_config} gsm router")
+    print(f"{'router':14s} gsm router --config {g.router_config}")
     for name, path in g.client_configs.items():
         print(f"{name:14s} GSM_ZENOH_CONFIG_FILE={path}")
     print(f"keep {g.out / 'ca' / 'ca.key'} offline; never commit {g.out}")

@@ -51,7 +51,7 @@ def test_images_environment_and_volumes_consistent():
         env = svc["environment"]
         for k in env:
             assert k in known, f"{name}: {k} is no setting"
-        assert env["GSM_ZENOH_MODE"] == "client" and env["GSM_ZENOH_CONNECT"] == "tcp/router:7447"
+        assert env["GSM_ZENOH_MODE"] == "client" and env["GSM_ZENOH_CONNECT"] == "tls/router:7447"
         CommonSettings(**{k[4:].lower(): v for k, v in env.items() if k[4:].lower() in CommonSettings.model_fields})
         assert "maps:/data" in svc["volumes"] and env["GSM_DATA_DIR"] == "/data"
         assert "healthcheck" in svc and svc["healthcheck"]["test"][0] == "CMD"
@@ -70,7 +70,7 @@ def test_healthcheck_commands_exist():
 
 def test_router_config_and_dockerfiles():
     conf = json.loads(re.sub(r"//.*", "", (REPO / "docker" / "zenohd.json5").read_text()))
-    assert conf["mode"] == "router" and conf["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"]
+    assert conf["mode"] == "router" and conf["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
     boot = (REPO / "scripts" / "bootstrap.sh").read_text()
     pin = re.search(r"torch==([\d.]+)", boot).group(1)
     for df in ("Dockerfile", "Dockerfile.cuda"):

@@ -35,7 +35,7 @@ def bus(tmp_path_factory):
         t_end = time.monotonic() + 30
         while True:
             h = subprocess.run([sys.executable, "-m", "services.cli", "health", "router", "--timeout", "2"], cwd=REPO,
-                               env={**env, "GSM_ZENOH_CONFIG_FILE": str(gen.client_configs["gateway"])},
+                               env={**env, "GSM_ZENOH_CONFIG_FILE": str(gen.client_configs["router"])},
                                capture_output=True, text=True, timeout=30)
             if h.returncode == 0:
                 break
