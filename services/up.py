@@ -154,6 +154,8 @@ def main(args: argparse.Namespace) -> int:
         print("gsm up: no service has a node yet", file=sys.stderr)
         return 2
     topo = launch(services, args.base_port)
+    print(f"gsm up: warning: the bus is open (no TLS, no passwords, no access control) on loopback ports "
+          f"{args.base_port}-{args.base_port + len(services)}; deployments secure it (docs/security.md)", flush=True)
     stop = {"now": False}
 
     def on_signal(*_: object) -> None:

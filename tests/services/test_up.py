@@ -23,6 +23,7 @@ def test_up_starts_shows_alive_and_stops_on_ctrl_c(spawn, ports, tmp_path):
         if line.startswith("alive:") and "gateway" in line:
             break
     assert any("alive: gateway" in l for l in lines), "".join(lines)
+    assert sum("warning: the bus is open" in l for l in lines) == 1, "".join(lines)
     # alive = on the bus (its liveliness token); uvicorn binds the HTTP port a moment later
     end = time.monotonic() + 30
     while True:
