@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(GSM_ZENOH_CONNECT overrides)")
     p.add_argument("--uid", type=int, default=None, help="owner of the files (the containers' user, e.g. 10001)")
     p.set_defaults(func=lambda a: __import__("shared.security", fromlist=["main"]).main(a))
+    p = ssub.add_parser("roles", help="what each principal may do on the bus (from the key table)")
+    p.add_argument("--robots", default="robot0")
+    p.set_defaults(func=lambda a: __import__("shared.security", fromlist=["print_roles"]).print_roles(a))
 
     bench = sub.add_parser("bench", help="benchmarks (printed, never asserted)")
     bsub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
@@ -71,6 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     p.set_defaults(func=lambda a: __import__("shared.busbench", fromlist=["main"]).main(a))
+
+    p = bsub.add_parser("chaos", help="the demo's stack under load while each service in turn is SIGKILLed and "
+                        "restarted: answers correct / 503 / wrong / lost, keyframes kept (docs/chaos.md)")
+    p.add_argument("--minutes", type=float, default=10.0, help="length of the soak after the setup")
+    p.add_argument("--kill-period", type=float, default=40.0, help="seconds between two kills")
+    p.add_argument("--explore-steps", type=int, default=300, help="exploration of the setup's home")
+    p.add_argument("--out", type=Path, default=Path("out/chaos"), help="logs, maps and chaos.json")
+    p.set_defaults(func=lambda a: __import__("services.eval.chaos", fromlist=["main"]).main(a))
 
     for name in service_names():
         if _has_module(name, "cli"):

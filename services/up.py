@@ -116,18 +116,22 @@ def launch(
     base = dict(os.environ)
     base.update(extra_env or {})
     for i, name in enumerate(services):
-        env = peer_env(i + 1, ports, base)
-        out = None
-        if log_dir is not None:
-            log_dir.mkdir(parents=True, exist_ok=True)
-            out = open(log_dir / f"{name}.log", "ab")
-        topo.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "node", name], env=env, stdout=out, stderr=out,
-            start_new_session=True,  # Ctrl-C reaches the launcher only; it forwards SIGTERM
-            preexec_fn=_die_with_parent,
-        )
+        topo.procs[name] = start_node(name, peer_env(i + 1, ports, base), log_dir)
         topo.ports[name] = ports[i + 1]
     return topo
+
+
+def start_node(name: str, env: dict[str, str], log_dir: Path | None = None) -> subprocess.Popen:
+    """``gsm node <name>`` as a child process with ``env``; output appended to ``log_dir/<name>.log``."""
+    out = None
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        out = open(log_dir / f"{name}.log", "ab")
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "node", name], env=env, stdout=out, stderr=out,
+        start_new_session=True,  # Ctrl-C reaches the launcher only; it forwards SIGTERM
+        preexec_fn=_die_with_parent,
+    )
 
 
 def observer_settings(topo: Topology, ports: list[int]):

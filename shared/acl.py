@@ -7,8 +7,8 @@ both its name): a robot (``robot.<robot_id>``), a service (``mapping``, ``liftin
 principals into the router's ``access_control`` section (default deny), so the key expressions come
 from the table only. What follows:
 
-* a robot puts only ``robot/<its id>/rgbd`` and ``robot/<its id>/state`` and subscribes only to its own
-  ``cmd_vel``; it serves and queries nothing;
+* a robot puts only ``robot/<its id>/rgbd`` and ``robot/<its id>/state``, subscribes only to its own
+  ``cmd_vel`` and holds only its own ``robot/<its id>/alive/*`` token; it serves and queries nothing;
 * only ``planning`` puts ``cmd_vel``; only the gateway and the services that need them query maps;
 * a queryable is served at its key and at its replicas' keys below it (:func:`shared.keys.replica_key`);
 * every service holds its ``alive/<service>/*`` token, serves its own health and may ask anyone's.
@@ -48,17 +48,21 @@ class Role:
     subscribe: tuple = ()
     serve: tuple = ()
     query: tuple = ()
+    token: tuple = ()  # liveliness tokens it holds
+    watch: tuple = ()  # liveliness tokens it subscribes to or asks for
     robot_scoped: bool = False  # robot_id fields are the principal's own robot ids, not "*"
     service: bool = True  # a shared.runtime.Service: alive token, own health, health of others
 
 
 _ROBOT_OUT = ("robot.rgbd", "robot.state")
+_CLAIM = {"token": ("robot.alive",), "watch": ("robot.alive",)}  # shared.robotid.claim
 ROLES: dict[str, Role] = {
-    "robot": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel",), robot_scoped=True, service=False),
-    "sim": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel",), serve=("sim.reset",), robot_scoped=True),
+    "robot": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel",), **_CLAIM, robot_scoped=True, service=False),
+    "sim": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel",), serve=("sim.reset",), **_CLAIM, robot_scoped=True),
+    "replay": Role(publish=("robot.rgbd",), **_CLAIM, robot_scoped=True),
     "ros": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel", "map.updated"),
-                query=("map.localize", "map.plan", "map.gaussians"), robot_scoped=True),
-    "mapping": Role(publish=("map.updated", "map.progress"), subscribe=("robot.rgbd",),
+                query=("map.localize", "map.plan", "map.gaussians"), **_CLAIM, robot_scoped=True),
+    "mapping": Role(publish=("map.updated", "map.progress"), subscribe=("robot.rgbd",), watch=("robot.alive",),
                     serve=("maps.list", "map.info", "map.finalize", "map.gaussians", "map.render")),
     "lifting": Role(publish=("map.progress",), subscribe=("map.updated",), serve=("map.score",)),
     "localization": Role(publish=("map.progress",), subscribe=("map.updated", "map.progress"),
@@ -118,7 +122,7 @@ def capabilities(principal: Principal) -> dict[str, list[str]]:
     """Capability -> key expressions of ``principal`` (served and queried keys include their replicas)."""
     role = ROLES[principal.role]
     out: dict[str, list[str]] = {c: [] for c in CAPABILITIES}
-    for cap in ("publish", "subscribe", "serve", "query"):
+    for cap in ("publish", "subscribe", "serve", "query", "token", "watch"):
         for use in getattr(role, cap):
             for k in expand(use, principal):
                 out[cap] += [k, f"{k}/**"] if cap in ("serve", "query") else [k]

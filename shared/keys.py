@@ -36,6 +36,9 @@ KEYS: dict[str, KeySpec] = {
                 "RGB-D frames with the camera pose, stamped at acquisition"),
         KeySpec("robot.state", "robot/{robot_id}/state", "publish", "RobotState", None, "robot / sim",
                 "the base pose and camera pitch after every step"),
+        KeySpec("robot.alive", "robot/{robot_id}/alive/{instance}", "liveliness", "", None,
+                "robot / sim / replay / ros", "liveliness token of the one session that speaks for a robot id "
+                "(instance: its Zenoh id); a second claim is refused (shared.robotid)"),
         KeySpec("robot.cmd_vel", "robot/{robot_id}/cmd_vel", "publish", "VelocityCommand", None, "planning",
                 "velocity commands the robot obeys"),
         KeySpec("sim.reset", "robot/{robot_id}/sim/reset", "query", "Pose", "RobotState", "sim",

@@ -201,3 +201,16 @@ def main(args: argparse.Namespace) -> int:
         print(f"{name:14s} GSM_ZENOH_CONFIG_FILE={path}")
     print(f"keep {g.out / 'ca' / 'ca.key'} offline; never commit {g.out}")
     return 0
+
+
+def print_roles(args: argparse.Namespace) -> int:
+    """``gsm security roles``: every principal's capabilities, keys relative to the prefix."""
+    robots = [r.strip() for r in args.robots.split(",") if r.strip()]
+    for p in default_principals(robots):
+        print(f"{p.name} ({p.role})")
+        for cap, kexprs in acl.capabilities(p).items():
+            shown = [k.removeprefix(keys.PREFIX + "/") for k in kexprs if not k.endswith("/**")]
+            print(f"  {cap:9s} {', '.join(shown)}")
+        if p.extra_keys:
+            print(f"  {'all':9s} {', '.join(p.extra_keys)}")
+    return 0

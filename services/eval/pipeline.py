@@ -122,6 +122,7 @@ class Deployment:
             "GSM_MAPPING_QUEUE_SIZE": "256", "GSM_MAPPING_FUSION_QUEUE_SIZE": "4096",
             **(extra_env or {}),
         }
+        self.env = env  # the services' environment beyond the launcher's (a restart reuses it)
         self.topology: Topology = launch(SERVICES, base_port=base, extra_env=env, log_dir=out / "logs")
         self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.http_port}", timeout=180.0,
                                  headers={"X-API-Key": self.api_key})

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from shared import keys
+from shared import keys, robotid
 from shared.log import setup_logging
 from shared.messages import (
     Empty,
@@ -64,6 +64,7 @@ class MappingNode:
         self.live: LiveMapper | None = None
         self._pub_updated = None
         self._pub_progress = None
+        self._claims: robotid.RobotClaims | None = None
         # finalize keeps the frames received before the request (they may still wait in the
         # subscription's queue while fusion is busy): the map freezes once that many were handled
         self._fin_lock = threading.Lock()
@@ -77,6 +78,8 @@ class MappingNode:
         svc = self.service.open()
         self._pub_updated = svc.publisher(keys.key("map.updated", map_id=self.map_id), MapUpdated)
         self._pub_progress = svc.publisher(keys.key("map.progress", map_id=self.map_id), Progress, block=False)
+        # two sessions claiming this robot id: refuse its frames rather than merge two robots (shared.robotid)
+        self._claims = robotid.RobotClaims.watch(svc.session, self.robot_id)
         svc.subscribe(keys.key("robot.rgbd", robot_id=self.robot_id), RgbdFrame, self._on_frame,
                       queue_size=self.cfg.queue_size, name="rgbd")
         svc.queryable(keys.key("map.info", map_id=self.map_id), MapRequest, self._on_info, name="info")
@@ -84,7 +87,8 @@ class MappingNode:
         svc.queryable(keys.key("map.render", map_id=self.map_id), RenderRequest, self._on_render, name="render")
         svc.queryable(keys.key("map.gaussians", map_id=self.map_id), MapRequest, self._on_gaussians, name="gaussians")
         svc.queryable(keys.key("map.finalize", map_id=self.map_id), MapRequest, self._on_finalize, name="finalize")
-        svc.add_health_detail(lambda: {"mapping": self.live.stats() if self.live else {}})
+        svc.add_health_detail(lambda: {"mapping": self.live.stats() if self.live else {},
+                                       "robot_conflict": self._claims.conflict(self.robot_id)})
         svc.on_stop(self._stop)
         svc.ready()
         return self
@@ -94,12 +98,20 @@ class MappingNode:
         return self.service.run()
 
     def _stop(self) -> None:
+        if self._claims is not None:
+            self._claims.close()
         if self.live is not None:
             self.live.stop(drain_s=min(2.0, self.common.shutdown_grace_s / 2))
 
     # ---- handlers -----------------------------------------------------------------------------
     def _on_frame(self, msg: RgbdFrame) -> None:
         try:
+            conflict = self._claims.conflict(self.robot_id) if self._claims is not None else None
+            if conflict:
+                self.service.counters.inc("frames.refused_robot_conflict")
+                (log.warning if self.service.counters.get("frames.refused_robot_conflict") == 1 else log.debug)(
+                    "frame refused", extra={"reason": conflict, "seq": msg.seq})
+                return
             f = MapFrame(msg.rgb, msg.depth_m(), msg.intrinsics.K_matrix(), msg.world_from_camera.matrix(),
                          msg.stamp_ns, msg.seq)
             res = self.live.submit(f)

@@ -23,7 +23,7 @@ import threading
 import time
 
 from services.sim.config import ReplaySettings, SimSettings
-from shared import keys
+from shared import keys, robotid
 from shared.log import setup_logging
 from services.sim.robot import RobotError
 from shared.messages import CameraIntrinsics, ErrorCode, Pose, RgbdFrame, RobotState, VelocityCommand
@@ -130,6 +130,11 @@ class SimNode:
     # ------------------------------------------------------------------------------ lifecycle
     def open(self) -> "SimNode":
         svc = self.service.open()
+        try:  # one session per robot id: a second simulator of this robot is refused here
+            self._claim = robotid.claim(svc.session, self.robot_id)
+        except robotid.RobotIdTaken:
+            svc.shutdown()
+            raise
         self.pub_rgbd = svc.publisher(keys.key("robot.rgbd", robot_id=self.robot_id), RgbdFrame)
         self.pub_state = svc.publisher(keys.key("robot.state", robot_id=self.robot_id), RobotState)
         svc.subscribe(keys.key("robot.cmd_vel", robot_id=self.robot_id), VelocityCommand, self.on_command, queue_size=8)
@@ -198,7 +203,11 @@ def main(settings: SimSettings | None = None, common: CommonSettings | None = No
     """``gsm node sim`` / ``gsm sim run``: the simulated robot until SIGTERM / SIGINT."""
     common = common or CommonSettings()
     setup_logging(common.log_level, common.log_format, service="sim")
-    return SimNode(settings or SimSettings(), common).run()
+    try:
+        return SimNode(settings or SimSettings(), common).run()
+    except robotid.RobotIdTaken as exc:
+        print(f"gsm sim: refused: {exc}", file=sys.stderr)
+        return 3
 
 
 def replay_main(settings: ReplaySettings | None = None, common: CommonSettings | None = None) -> int:

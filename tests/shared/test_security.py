@@ -15,7 +15,7 @@ import time
 import pytest
 import zenoh
 
-from shared import acl, keys, security
+from shared import acl, keys, robotid, security
 from shared.settings import CommonSettings, zenoh_config
 from tests.conftest import REPO, free_port
 
@@ -149,6 +149,19 @@ def test_a_robot_cannot_serve_a_service_key(bus):
         q.undeclare()
 
 
+def test_a_robot_claims_only_its_own_id(bus):
+    gen, _ = bus
+    with session(gen, "mapping") as mapping, session(gen, "robot.robot0") as robot:
+        claims = robotid.RobotClaims.watch(mapping)
+        token = robotid.claim(robot, "robot0", wait_s=0.5)
+        forged = robot.liveliness().declare_token(keys.key("robot.alive", robot_id="robot1", instance="f00d"))
+        wait_for(lambda: claims.snapshot().get("robot0"))
+        assert claims.snapshot() == {"robot0": [str(robot.info.zid())]}
+        for d in (token, forged):
+            d.undeclare()
+        claims.close()
+
+
 # ------------------------------------------------------------------------------------- allowed
 def test_service_credentials_work_for_what_each_service_does(bus):
     gen, _ = bus
@@ -183,6 +196,9 @@ def test_every_key_has_a_producer_named_in_the_key_table():
             served.setdefault(name, set()).add(role_name)
     served.setdefault("service.health", set()).update(acl.SERVICE_ROLES)
     served.setdefault("service.alive", set()).update(acl.SERVICE_ROLES)
+    for role_name, role in acl.ROLES.items():
+        for name in role.token:
+            served.setdefault(name, set()).add(role_name)
     assert set(served) == set(keys.KEYS), "a key without a role that produces it is unusable on a secured bus"
     for name, roles in served.items():
         producer = keys.KEYS[name].producer
@@ -204,7 +220,7 @@ def test_only_planning_may_publish_cmd_vel_and_robots_only_their_own_keys():
             rid = p.robot_ids[0]
             everything = [k for ks in caps.values() for k in ks]
             assert everything and all(k.startswith(f"{keys.PREFIX}/robot/{rid}/") for k in everything), caps
-            assert set(caps) == {"publish", "subscribe"}
+            assert set(caps) == {"publish", "subscribe", "token", "watch"}
         if "query" in caps:
             map_queries = [k for k in caps["query"] if k.startswith(f"{keys.PREFIX}/map")]
             assert not map_queries or p.role in ("gateway", "ros"), p
