@@ -134,3 +134,20 @@ def test_sim_reset_puts_the_robot_at_an_episode_start(port):
             assert ei.value.reply.code == ErrorCode.bad_request and "not free" in ei.value.reply.reason
     finally:
         node.close()
+
+
+def test_a_second_simulator_of_one_robot_id_is_refused_with_the_reason(port):
+    from shared.robotid import RobotIdTaken
+
+    ep = f"tcp/127.0.0.1:{port}"
+    sim = SimSettings(width=32, height=24, idle_rate_hz=0.0, start_x=0.0, start_y=0.0)
+    first = SimNode(sim, CommonSettings(zenoh_listen=[ep]), scene=_room()).open()
+    try:
+        second = SimNode(sim, CommonSettings(zenoh_connect=[ep]), scene=_room())
+        with pytest.raises(RobotIdTaken, match="robot0.*already claimed"):
+            second.open()
+        assert second.service.session is None  # it shut down without publishing
+        other = SimNode(sim, CommonSettings(zenoh_connect=[ep], robot_id="robot9"), scene=_room()).open()
+        other.close()
+    finally:
+        first.close()
