@@ -175,6 +175,11 @@ class ReplayNode:
         if install_signals and threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, svc.request_stop)
             signal.signal(signal.SIGINT, svc.request_stop)
+        try:  # a recording speaks for its robot id like a robot (shared.robotid)
+            self._claim = robotid.claim(svc.session, self.robot_id)
+        except robotid.RobotIdTaken:
+            svc.shutdown()
+            raise
         pub = svc.publisher(keys.key("robot.rgbd", robot_id=self.robot_id), RgbdFrame)
         svc.add_health_detail(lambda: {"dataset": str(self.dataset.root), "sent": self.sent, "frames": len(self.dataset)})
         svc.ready()
@@ -221,4 +226,8 @@ def replay_main(settings: ReplaySettings | None = None, common: CommonSettings |
     except DatasetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    return node.run()
+    try:
+        return node.run()
+    except robotid.RobotIdTaken as exc:
+        print(f"gsm replay: refused: {exc}", file=sys.stderr)
+        return 3
