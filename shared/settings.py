@@ -73,26 +73,24 @@ def zenoh_config(settings: CommonSettings):
     """The Zenoh config of these settings (the only place one is built)."""
     import zenoh
 
-    given = settings.model_fields_set
-    if settings.zenoh_config_file is not None:
+    from_file = settings.zenoh_config_file is not None
+    if from_file:
         conf = zenoh.Config.from_file(str(settings.zenoh_config_file))
         _resolve_paths(conf, Path(settings.zenoh_config_file).resolve().parent)
     else:
         conf = zenoh.Config()
-        given = given | {"zenoh_mode", "zenoh_multicast"}
-    # A config file's mode and scouting stand unless a setting names them (GSM_ZENOH_MODE, ...).
-    if "zenoh_mode" in given:
+    # A config file's mode (a client's of gsm security init) stands unless GSM_ZENOH_MODE names one.
+    if not from_file or "zenoh_mode" in settings.model_fields_set:
         conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
-    if "zenoh_multicast" in given:
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
     if settings.zenoh_connect:
         conf.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
     if settings.zenoh_listen:
         conf.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
-    elif settings.zenoh_mode == "peer" and "zenoh_mode" in given:
+    elif not from_file and settings.zenoh_mode == "peer":
         # A peer that listens nowhere can still connect out; don't grab the default port 7447.
         conf.insert_json5("listen/endpoints", json.dumps([]))
-    elif settings.zenoh_mode == "router" and settings.zenoh_config_file is None:
+    elif not from_file and settings.zenoh_mode == "router":
         # Zenoh's own default is every interface; a router is exposed only when told so.
         conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_ROUTER_ENDPOINT]))
     return conf
