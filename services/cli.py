@@ -80,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minutes", type=float, default=10.0, help="length of the soak after the setup")
     p.add_argument("--kill-period", type=float, default=40.0, help="seconds between two kills")
     p.add_argument("--explore-steps", type=int, default=300, help="exploration of the setup's home")
+    p.add_argument("--real", type=Path, default=None, help="real RGB-D recording (7-Scenes layout) replayed at "
+                   "10 Hz into a live map (default ../shared/data/7scenes-redkitchen-50)")
     p.add_argument("--out", type=Path, default=Path("out/chaos"), help="logs, maps and chaos.json")
     p.set_defaults(func=lambda a: __import__("services.eval.chaos", fromlist=["main"]).main(a))
 

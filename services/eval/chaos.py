@@ -45,7 +45,7 @@ from shared.runtime import Service
 from shared.settings import CommonSettings
 
 ROTATION = ["sim", "mapping", "lifting", "localization", "planning", "gateway", "mapping-live"]
-REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "7scenes-redkitchen-400"
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "7scenes-redkitchen-50"  # ../shared/data
 
 
 @dataclass
@@ -75,6 +75,7 @@ class ChaosConfig:
     goal_tolerance_m: float = 1.0
     explore_steps: int = 300
     recovery_timeout_s: float = 180.0
+    real: Path = REAL  # a real RGB-D recording (7-Scenes layout) replayed into the live map
 
 
 def classify(r, check) -> tuple[str, str]:
@@ -109,9 +110,10 @@ def request(tally: Tally, fn, check) -> None:
 class LiveMap:
     """The live map: one mapping process and a replay of real frames into it, on their own mesh."""
 
-    def __init__(self, out: Path, robot_id: str = "robot1", map_id: str = "chaos-live", rate_hz: float = 10.0):
-        if not REAL.exists():
-            raise FileNotFoundError(f"{REAL} (real RGB-D frames for the live map) is not there")
+    def __init__(self, out: Path, real: Path, real_format: str = "7scenes", robot_id: str = "robot1",
+                 map_id: str = "chaos-live", rate_hz: float = 10.0):
+        if not real.exists():
+            raise FileNotFoundError(f"{real} (real RGB-D frames for the live map) is not there")
         self.map_id = map_id
         self.data = out / "live-data"
         self.env = {"GSM_DATA_DIR": str(self.data), "GSM_MAP_ID": map_id, "GSM_ROBOT_ID": robot_id,
@@ -123,13 +125,19 @@ class LiveMap:
         port = self.topology.ports["mapping"]
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.replay = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "replay", "--rate", str(rate_hz), "--loop", str(REAL)],
+            [sys.executable, "-m", "services.cli", "replay", "--format", real_format, "--rate", str(rate_hz), "--loop",
+             str(real)],
             env={**os.environ, **self.env, "GSM_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"},
             stdout=open(self.log_dir / "replay.log", "ab"), stderr=subprocess.STDOUT, start_new_session=True)
         self.bus = Service("chaos-live", CommonSettings(zenoh_listen=[self.topology.launcher_endpoint],
                                                          zenoh_connect=[f"tcp/127.0.0.1:{port}"]))
         self.bus.open()
         self.counters: dict[str, dict[str, int]] = {}  # instance -> last counters seen (they reset on restart)
+        t_end = time.monotonic() + 120.0
+        while self.sample("replay", timeout=2.0) is None:
+            if self.replay.poll() is not None or time.monotonic() > t_end:
+                self.close()
+                raise RuntimeError(f"the replay did not start (see {self.log_dir / 'replay.log'})")
 
     def restart(self) -> None:
         ports = [int(self.topology.launcher_endpoint.rsplit(":", 1)[1]), self.topology.ports["mapping"]]
@@ -207,18 +215,21 @@ def run(out: Path, cfg: ChaosConfig, log=print) -> dict:
     demo = DemoConfig.quick()
     scene, eps, ep, ig, goal_png = prepare(out, demo)
     start = (float(ep.start_position[0]), float(ep.start_position[1]), float(ep.start_yaw))
-    result: dict = {"config": cfg.__dict__, "kills": []}
+    result: dict = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in cfg.__dict__.items()},
+                    "kills": []}
     t_setup = time.monotonic()
     dep = Deployment(out, out / "scene", "chaos", start, sim_size=demo.sim_size, extra_env=demo.service_env())
     live = None
     try:
         dep.wait_ready()
+        log(f"[chaos] services ready after {time.monotonic() - t_setup:.0f} s; exploring {cfg.explore_steps} steps")
         dep.explore(cfg.explore_steps)
+        log(f"[chaos] explored after {time.monotonic() - t_setup:.0f} s; finalizing, lifting, training")
         info = dep.finalize_and_wait()
         ref = dep.localize(goal_png, robot_xyyaw=start)
         ref_target = np.asarray(ref["estimate"]["target_position"])
         counts = {k: info[k] for k in ("n_gaussians", "n_keyframes")}
-        live = LiveMap(out, rate_hz=cfg.frame_rate_hz)
+        live = LiveMap(out, cfg.real, rate_hz=cfg.frame_rate_hz)
         result["setup_s"] = time.monotonic() - t_setup
         result["reference"] = {"target_position": ref_target.tolist(), **counts}
         log(f"[chaos] setup done in {result['setup_s']:.0f} s: map {counts}, reference target "
@@ -352,7 +363,8 @@ def print_summary(r: dict) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    cfg = ChaosConfig(minutes=args.minutes, kill_period_s=args.kill_period, explore_steps=args.explore_steps)
+    cfg = ChaosConfig(minutes=args.minutes, kill_period_s=args.kill_period, explore_steps=args.explore_steps,
+                      real=args.real or REAL)
     r = run(args.out, cfg, log=lambda m: print(m, file=sys.stderr, flush=True))
     print_summary(r)
     return 0
