@@ -36,6 +36,9 @@ KEYS: dict[str, KeySpec] = {
                 "RGB-D frames with the camera pose, stamped at acquisition"),
         KeySpec("robot.state", "robot/{robot_id}/state", "publish", "RobotState", None, "robot / sim",
                 "the base pose and camera pitch after every step"),
+        KeySpec("robot.alive", "robot/{robot_id}/alive/{instance}", "liveliness", "", None,
+                "robot / sim / replay / ros", "liveliness token of the one session that speaks for a robot id "
+                "(instance: its Zenoh id); a second claim is refused (shared.robotid)"),
         KeySpec("robot.cmd_vel", "robot/{robot_id}/cmd_vel", "publish", "VelocityCommand", None, "planning",
                 "velocity commands the robot obeys"),
         KeySpec("sim.reset", "robot/{robot_id}/sim/reset", "query", "Pose", "RobotState", "sim",
@@ -94,10 +97,11 @@ def key(name: str, **fields: str) -> str:
 
 
 def replica_key(key_expr: str, instance: str) -> str:
-    """One instance's own copy of a queryable's key: ``<key_expr>/@<instance>``. A chunk that starts
-    with ``@`` is verbatim in Zenoh (no wildcard matches it), so only a caller naming the replica
-    reaches it, and subscribers or queries on ``.../**`` never see it."""
-    return f"{key_expr}/@{check_chunk(instance, 'instance')}"
+    """One instance's own copy of a queryable's key: ``<key_expr>/replica/<instance>``. Two chunks
+    more than the key, so a query on the key (or on ``*`` in its chunks) never reaches it and only a
+    caller naming the replica does. Not a verbatim ``@`` chunk: access-control rules must be able to
+    cover every replica with ``<key_expr>/**`` (no wildcard matches a verbatim chunk)."""
+    return f"{key_expr}/replica/{check_chunk(instance, 'instance')}"
 
 
 def wildcard(name: str) -> str:

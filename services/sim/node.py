@@ -23,7 +23,7 @@ import threading
 import time
 
 from services.sim.config import ReplaySettings, SimSettings
-from shared import keys
+from shared import keys, robotid
 from shared.log import setup_logging
 from services.sim.robot import RobotError
 from shared.messages import CameraIntrinsics, ErrorCode, Pose, RgbdFrame, RobotState, VelocityCommand
@@ -130,6 +130,11 @@ class SimNode:
     # ------------------------------------------------------------------------------ lifecycle
     def open(self) -> "SimNode":
         svc = self.service.open()
+        try:  # one session per robot id: a second simulator of this robot is refused here
+            self._claim = robotid.claim(svc.session, self.robot_id)
+        except robotid.RobotIdTaken:
+            svc.shutdown()
+            raise
         self.pub_rgbd = svc.publisher(keys.key("robot.rgbd", robot_id=self.robot_id), RgbdFrame)
         self.pub_state = svc.publisher(keys.key("robot.state", robot_id=self.robot_id), RobotState)
         svc.subscribe(keys.key("robot.cmd_vel", robot_id=self.robot_id), VelocityCommand, self.on_command, queue_size=8)
@@ -170,6 +175,11 @@ class ReplayNode:
         if install_signals and threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, svc.request_stop)
             signal.signal(signal.SIGINT, svc.request_stop)
+        try:  # a recording speaks for its robot id like a robot (shared.robotid)
+            self._claim = robotid.claim(svc.session, self.robot_id)
+        except robotid.RobotIdTaken:
+            svc.shutdown()
+            raise
         pub = svc.publisher(keys.key("robot.rgbd", robot_id=self.robot_id), RgbdFrame)
         svc.add_health_detail(lambda: {"dataset": str(self.dataset.root), "sent": self.sent, "frames": len(self.dataset)})
         svc.ready()
@@ -198,7 +208,11 @@ def main(settings: SimSettings | None = None, common: CommonSettings | None = No
     """``gsm node sim`` / ``gsm sim run``: the simulated robot until SIGTERM / SIGINT."""
     common = common or CommonSettings()
     setup_logging(common.log_level, common.log_format, service="sim")
-    return SimNode(settings or SimSettings(), common).run()
+    try:
+        return SimNode(settings or SimSettings(), common).run()
+    except robotid.RobotIdTaken as exc:
+        print(f"gsm sim: refused: {exc}", file=sys.stderr)
+        return 3
 
 
 def replay_main(settings: ReplaySettings | None = None, common: CommonSettings | None = None) -> int:
@@ -212,4 +226,8 @@ def replay_main(settings: ReplaySettings | None = None, common: CommonSettings |
     except DatasetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    return node.run()
+    try:
+        return node.run()
+    except robotid.RobotIdTaken as exc:
+        print(f"gsm replay: refused: {exc}", file=sys.stderr)
+        return 3
