@@ -21,7 +21,7 @@ test: setup
 	$(VENV)/bin/python -m pytest
 
 # Pre-trains the scorer by the measured recipe into the builtin weights' path
-# (services/localization/weights/scorer_pretrained.pt; none ship, see the README), where fine-tuning starts.
+# (services/localization/weights/scorer_pretrained.pt; none ship, see docs/benchmarks.md), where fine-tuning starts.
 pretrain: setup
 	$(GSM) localize pretrain --work out/pretrain
 

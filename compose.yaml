@@ -2,7 +2,7 @@
 #   docker compose up -d                      (CPU image)
 #   docker compose --profile sim up -d        (also the simulated robot, for a demo without hardware)
 #   docker compose up -d --scale localization=3
-# Settings come from the environment (GSM_* = shared, GSM_<SERVICE>_* = one service); see README.
+# Settings come from the environment (GSM_* = shared, GSM_<SERVICE>_* = one service); see docs/configuration.md.
 
 x-service: &service
   image: gauscoremap:cpu

@@ -26,7 +26,7 @@ every 0.4 m / 30 deg) keeps
 >= 10 homes, 100 episodes and every method on every episode, trading smaller homes (shorter
 episodes), coarser maps (fewer Gaussians from smaller images) and a shorter per-map fine-tuning
 (a weaker scorer: ``gauscoremap`` vs ``no_finetune`` narrows) for time. The numbers measured are in
-the README.
+docs/benchmarks.md.
 """
 
 from __future__ import annotations

@@ -46,7 +46,7 @@ MAP_ID = "bench"
 class HomeSpec:
     """The small home the bench (and the end-to-end test) maps: ``gsm demo --quick``'s home (seed, rooms,
     area, camera), with its own budgets pinned here rather than read from ``DemoConfig.quick()`` -- the
-    cached map (keyed by these fields) and the README's load numbers stay comparable when the demo's
+    cached map (keyed by these fields) and the load numbers of docs/benchmarks.md stay comparable when the demo's
     budgets change (they did: 30 s training and sparser keyframes there since)."""
 
     seed: int = 7

@@ -105,7 +105,7 @@ def _bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
-#: the measured pre-training recipe (README, Localization), ``gsm localize pretrain`` without arguments:
+#: the measured pre-training recipe (docs/benchmarks.md, Localization), ``gsm localize pretrain`` without arguments:
 #: generated homes (not the bench homes 0, 1, 3 nor the evaluation's 100-109) and survey frames per
 #: home; the 4000 steps end it inside the time budget, so the weights do not depend on the machine's speed
 DEFAULT_PRETRAIN_SEEDS = "11,12,13,14,15,16"

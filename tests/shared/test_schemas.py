@@ -16,9 +16,11 @@ def test_every_message_has_a_schema_with_array_layout():
 
 
 def test_check_detects_drift(tmp_path):
-    schemas.write(tmp_path)
-    assert schemas.check(tmp_path) == []
-    (tmp_path / "bus" / "Pose.v1.json").write_text("{}")
-    (tmp_path / "bus" / "Old.v1.json").write_text("{}")
-    problems = schemas.check(tmp_path)
+    schemas.write(tmp_path / "api", tmp_path)
+    assert schemas.check(tmp_path / "api", tmp_path) == []
+    (tmp_path / "api" / "bus" / "Pose.v1.json").write_text("{}")
+    (tmp_path / "api" / "bus" / "Old.v1.json").write_text("{}")
+    (tmp_path / "docs" / "configuration.md").write_text("# hand-edited\n")
+    problems = schemas.check(tmp_path / "api", tmp_path)
     assert "differs: bus/Pose.v1.json" in problems and "stale (no longer generated): bus/Old.v1.json" in problems
+    assert "differs: docs/configuration.md" in problems
