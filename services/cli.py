@@ -8,20 +8,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import pkgutil
 import sys
 from pathlib import Path
 
-import services
-
-
-def service_names() -> list[str]:
-    """Service folders under ``services/`` (each a package)."""
-    return sorted(m.name for m in pkgutil.iter_modules(services.__path__) if m.ispkg)
-
-
-def _has_module(service: str, module: str) -> bool:
-    return (Path(services.__path__[0]) / service / f"{module}.py").exists()
+from services import has_module, service_names
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=lambda a: __import__("services.up", fromlist=["main"]).main(a))
 
     p = sub.add_parser("node", help="run one service node in the foreground (settings from GSM_* env)")
-    p.add_argument("service", choices=[s for s in service_names() if _has_module(s, "node")] or ["none"])
+    p.add_argument("service", choices=[s for s in service_names() if has_module(s, "node")] or ["none"])
     p.set_defaults(func=lambda a: importlib.import_module(f"services.{a.service}.node").main())
 
     p = sub.add_parser("health", help="ask a service over the bus how it is (exit 0 when ready)")
@@ -59,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=lambda a: __import__("shared.busbench", fromlist=["main"]).main(a))
 
     for name in service_names():
-        if _has_module(name, "cli"):
+        if has_module(name, "cli"):
             importlib.import_module(f"services.{name}.cli").register(sub)
     return parser
 
@@ -84,6 +74,13 @@ def _health(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from services.configuration import UnknownSettingError, check_environment
+
+    try:
+        check_environment()  # a mistyped GSM_ variable would otherwise be ignored
+    except UnknownSettingError as exc:
+        print(f"gsm: {exc}", file=sys.stderr)
+        return 2
     rc = args.func(args)
     return int(rc or 0)
 

@@ -9,6 +9,8 @@ settings model therefore shows up in ``docs/configuration.md`` (generated, check
 * :func:`env_variables` - ``{GSM_NAME: (model, dotted field path, FieldInfo)}`` for every leaf;
 * :func:`unknown_variables` - the ``GSM_*`` names in an environment that no model declares;
 * :func:`check_environment` - raises :class:`UnknownSettingError` naming them (``gsm node``/``gsm up``);
+* :func:`env_name` / :func:`settings_env` - variable names and values built from a model's fields (a
+  renamed field fails where its variable is written);
 * :func:`markdown` - the text of ``docs/configuration.md``.
 """
 
@@ -28,6 +30,13 @@ REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("shared", "services")
 #: Variables the processes read that no settings model owns (the test suite's own knobs).
 RESERVED_PREFIXES = ("GSM_TEST_",)
+#: Variables that were renamed: the start-up check names the new one.
+RENAMED = {
+    "GSM_MAPPING_MAPS_DIR": "GSM_MAPS_DIR",
+    "GSM_LIFTING_MAPS_DIR": "GSM_MAPS_DIR",
+    "GSM_PLANNING_MAPS_DIR": "GSM_MAPS_DIR",
+    "GSM_GATEWAY_QUERY_TIMEOUT_S": "GSM_GATEWAY_INFO_TIMEOUT_S",
+}
 
 
 class UnknownSettingError(ValueError):
@@ -61,7 +70,7 @@ def settings_models() -> list[type[BaseSettings]]:
     return sorted(found, key=lambda c: (c.model_config["env_prefix"], c.__name__))
 
 
-def _section(info: FieldInfo) -> type[BaseModel] | None:
+def section_model(info: FieldInfo) -> type[BaseModel] | None:
     t = info.annotation
     return t if isinstance(t, type) and issubclass(t, BaseModel) else None
 
@@ -69,7 +78,7 @@ def _section(info: FieldInfo) -> type[BaseModel] | None:
 def _leaves(model: type[BaseModel], prefix: str, delim: str | None, path: str):
     for name, info in model.model_fields.items():
         env = prefix + name.upper()
-        sub = _section(info) if delim else None
+        sub = section_model(info) if delim else None
         if sub is not None:
             yield env, f"{path}{name}", info, True  # the whole section as JSON
             yield from _leaves(sub, env + delim, delim, f"{path}{name}.")
@@ -99,11 +108,25 @@ def env_name(model: type[BaseSettings], path: str) -> str:
         if part not in node.model_fields:
             raise KeyError(f"{model.__name__} has no field {'.'.join(parts[:i + 1])!r}")
         if i < len(parts) - 1:
-            sub = _section(node.model_fields[part])
+            sub = section_model(node.model_fields[part])
             if sub is None or not cfg.get("env_nested_delimiter"):
                 raise KeyError(f"{model.__name__}.{'.'.join(parts[:i + 1])} is not a section")
             node = sub
     return str(cfg["env_prefix"]).upper() + str(cfg.get("env_nested_delimiter") or "").join(p.upper() for p in parts)
+
+
+def _env_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return ",".join(map(str, v))
+    return "null" if v is None else str(v)
+
+
+def settings_env(model: type[BaseSettings], values: Mapping[str, object]) -> dict[str, str]:
+    """``{variable: text}`` that sets ``model``'s fields ``values`` (dotted paths: ``{"train.iterations": 5}``)
+    in a child process's environment. Raises ``KeyError`` on a field the model lacks."""
+    return {env_name(model, path): _env_value(v) for path, v in values.items()}
 
 
 def unknown_variables(environ: Mapping[str, str] | None = None) -> list[str]:
@@ -124,6 +147,9 @@ def check_environment(environ: Mapping[str, str] | None = None) -> None:
     known = list(env_variables())
     parts = []
     for name in bad:
+        if name.upper() in RENAMED:
+            parts.append(f"{name} (renamed: {RENAMED[name.upper()]})")
+            continue
         near = difflib.get_close_matches(name.upper(), known, n=1)
         parts.append(f"{name} (did you mean {near[0]}?)" if near else name)
     raise UnknownSettingError("unknown GSM_ environment variable(s): " + ", ".join(parts)

@@ -17,14 +17,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.cli import _has_module, service_names
+from services import has_module, service_names
 
 # Start order: producers of data before consumers (all of them retry connections anyway).
 ORDER = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
 
 
 def default_services() -> list[str]:
-    have = [s for s in service_names() if _has_module(s, "node")]
+    have = [s for s in service_names() if has_module(s, "node")]
     return sorted(have, key=lambda s: (ORDER.index(s) if s in ORDER else len(ORDER), s))
 
 
@@ -146,7 +146,7 @@ def main(args: argparse.Namespace) -> int:
     from shared.settings import zenoh_config
 
     services = args.services.split(",") if args.services else default_services()
-    unknown = [s for s in services if not _has_module(s, "node")]
+    unknown = [s for s in services if not has_module(s, "node")]
     if unknown:
         print(f"gsm up: no node for {', '.join(unknown)} (have: {', '.join(default_services())})", file=sys.stderr)
         return 2

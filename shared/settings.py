@@ -1,6 +1,9 @@
 """Settings shared by every process (environment prefix ``GSM_``), and the one Zenoh config builder.
 
-Each service adds its own typed config in ``services/<name>/config.py`` (prefix ``GSM_<NAME>_``).
+Each service adds its own typed config in ``services/<name>/config.py`` (prefix ``GSM_<NAME>_``), in one
+convention: :data:`NESTED` between a section and its field, ``extra="forbid"`` (the shared model alone
+ignores the services' variables, which share its prefix), lists as :data:`EnvList`. Every ``GSM_``
+variable must belong to a model: ``services/configuration.py`` finds them all and rejects the rest.
 """
 
 from __future__ import annotations
@@ -10,9 +13,12 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import BeforeValidator, Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from typing_extensions import Annotated
+
+#: between a settings section and its field: ``GSM_MAPPING_OPTIM__MAX_SCALE_M``
+NESTED = "__"
 
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -23,8 +29,8 @@ def _default_data_dir() -> Path:
     return Path(base) / "gauscoremap"
 
 
-def _split_list(v: object) -> object:
-    # "tcp/127.0.0.1:7447,tcp/10.0.0.2:7447" or a JSON list, from the environment.
+def split_list(v: object) -> object:
+    """A list from the environment: ``"a,b"`` (blanks dropped) or a JSON list; anything else as it is."""
     if isinstance(v, str):
         s = v.strip()
         if s.startswith("["):
@@ -33,32 +39,41 @@ def _split_list(v: object) -> object:
     return v
 
 
+#: the one list parser of every settings model: ``Annotated[list[str], NoDecode, EnvList]``
+EnvList = BeforeValidator(split_list)
+
+
 class CommonSettings(BaseSettings):
     """Bus, storage and limits for every service. ``GSM_ZENOH_CONNECT=tcp/host:7447`` etc."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix="GSM_", env_nested_delimiter=NESTED, extra="ignore")
 
     zenoh_mode: Literal["peer", "client", "router"] = Field(
         "peer", description="peer: talk peer-to-peer; client: go through the routers in zenoh_connect; "
         "router: route for clients (gsm router)"
     )
-    zenoh_connect: Annotated[list[str], NoDecode] = Field(default_factory=list, description="endpoints to connect to")
-    zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list, description="endpoints to listen on")
+    zenoh_connect: Annotated[list[str], NoDecode, EnvList] = Field(default_factory=list,
+                                                                   description="endpoints to connect to")
+    zenoh_listen: Annotated[list[str], NoDecode, EnvList] = Field(default_factory=list,
+                                                                  description="endpoints to listen on")
     zenoh_multicast: bool = Field(False, description="multicast scouting (off: explicit endpoints only)")
     zenoh_config_file: Path | None = Field(None, description="a Zenoh JSON5 config file, applied first")
     robot_id: str = "robot0"
     map_id: str = "default"
     data_dir: Path = Field(default_factory=_default_data_dir, description="maps and service state live here")
+    maps_dir: Path | None = Field(None, description="one directory per map id, for every service (default: "
+                                                    "<data_dir>/maps)")
     max_message_bytes: int = Field(64 * 1024 * 1024, gt=0, description="larger payloads are rejected")
-    query_timeout_s: float = Field(10.0, gt=0)
+    query_timeout_s: float = Field(10.0, gt=0, description="a query between services without its own timeout "
+                                                           "gives up after this")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     log_format: Literal["json", "text"] = "json"
     shutdown_grace_s: float = Field(4.0, gt=0, description="time SIGTERM leaves in-flight work to finish")
 
-    @field_validator("zenoh_connect", "zenoh_listen", mode="before")
-    @classmethod
-    def _lists(cls, v: object) -> object:
-        return _split_list(v)
+    @property
+    def maps_path(self) -> Path:
+        """Where every service keeps its maps: ``maps_dir``, else ``<data_dir>/maps``."""
+        return self.maps_dir if self.maps_dir is not None else self.data_dir / "maps"
 
     @field_validator("zenoh_connect", "zenoh_listen")
     @classmethod

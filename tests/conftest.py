@@ -33,9 +33,27 @@ def ports():
 
 @pytest.fixture(scope="session")
 def shelf_data() -> Path:
-    if not DATA.exists():
-        pytest.skip("../shared/data is not beside the repo")
+    """The real recordings beside the repository (``../shared/data``).
+
+    Fails, never skips, when they are absent: a checkout without the data must not pass the suite by
+    leaving the real-data tests out."""
+    if not DATA.is_dir():
+        pytest.fail(f"the real test data is missing: {DATA} (../shared/data beside the repository; "
+                    "see docs/testing.md)", pytrace=False)
     return DATA
+
+
+@pytest.fixture(scope="session")
+def shelf(shelf_data):
+    """``shelf("nyu-dining-5")`` -> that path under ``../shared/data``; fails when it is missing."""
+
+    def _get(rel: str) -> Path:
+        p = shelf_data / rel
+        if not p.exists():
+            pytest.fail(f"the real test data is missing: ../shared/data/{rel} (see docs/testing.md)", pytrace=False)
+        return p
+
+    return _get
 
 
 @pytest.fixture

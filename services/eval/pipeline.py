@@ -19,6 +19,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from services.configuration import settings_env
+from services.gateway.config import GatewaySettings
+from services.localization.config import LocalizationSettings
+from services.mapping.config import MappingConfig
+from services.sim.config import SimSettings
 from services.up import Topology, free_base_port, launch
 from shared import geometry, keys
 from shared.messages import Pose, RobotState
@@ -37,22 +42,15 @@ def service_env(train_budget_s: float | None = None, keyframe_translation_m: flo
     default. ``machine_independent``: no wall-clock cap in the live mapper and no frame dropped for a busy
     mapper either, so that the map and the scorer do not depend on how fast or busy the machine is
     (tests; a robot wants the caps, and bounded queues)."""
-    env = {}
-    if train_budget_s is not None:
-        env["GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S"] = str(train_budget_s)
-    if train_steps is not None:
-        env["GSM_LOCALIZATION_TRAIN__ITERATIONS"] = str(train_steps)
-    if keyframe_translation_m is not None:
-        env["GSM_MAPPING_KEYFRAMES__MIN_TRANSLATION_M"] = str(keyframe_translation_m)
-    if keyframe_rotation_deg is not None:
-        env["GSM_MAPPING_KEYFRAMES__MIN_ROTATION_DEG"] = str(keyframe_rotation_deg)
+    loc = {"train.time_budget_s": train_budget_s, "train.iterations": train_steps}
+    mapping = {"keyframes.min_translation_m": keyframe_translation_m,
+               "keyframes.min_rotation_deg": keyframe_rotation_deg}
     if machine_independent:
         # fusion may lag the stream (a cold numba cache compiles for seconds): no wall-clock cap on its
         # steps and no frame dropped for a full queue, so that it catches up with the same map
-        env["GSM_MAPPING_OPTIM__LIVE_BACKLOG_KEYFRAMES"] = str(10**9)
-        env["GSM_MAPPING_FUSION_QUEUE_SIZE"] = str(10**6)
-        env["GSM_MAPPING_QUEUE_SIZE"] = str(10**6)
-    return env
+        mapping.update({"optim.live_backlog_keyframes": 10**9, "fusion_queue_size": 10**6, "queue_size": 10**6})
+    return {**settings_env(LocalizationSettings, {k: v for k, v in loc.items() if v is not None}),
+            **settings_env(MappingConfig, {k: v for k, v in mapping.items() if v is not None})}
 
 
 class PipelineError(RuntimeError):
@@ -111,15 +109,16 @@ class Deployment:
         (self.http_port,) = free_ports(1)
         base = free_base_port(len(SERVICES), avoid=(self.http_port,))
         env = {
-            "GSM_DATA_DIR": str(out / "data"), "GSM_MAP_ID": map_id, "GSM_ROBOT_ID": "robot0",
-            "GSM_LOG_FORMAT": "json", "GSM_SIM_SCENE": str(scene_dir),
-            "GSM_SIM_START_X": str(start_xyyaw[0]), "GSM_SIM_START_Y": str(start_xyyaw[1]),
-            "GSM_SIM_START_YAW": str(start_xyyaw[2]), "GSM_SIM_WIDTH": str(sim_size[0]),
-            "GSM_SIM_HEIGHT": str(sim_size[1]), "GSM_SIM_HFOV_DEG": str(sim_hfov),
-            "GSM_GATEWAY_PORT": str(self.http_port), "GSM_GATEWAY_API_KEYS": self.api_key,
-            "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "120", "OMP_WAIT_POLICY": "PASSIVE",
+            **settings_env(CommonSettings, {"data_dir": out / "data", "map_id": map_id, "robot_id": "robot0",
+                                            "log_format": "json"}),
+            **settings_env(SimSettings, {"scene": scene_dir, "start_x": start_xyyaw[0], "start_y": start_xyyaw[1],
+                                         "start_yaw": start_xyyaw[2], "width": sim_size[0], "height": sim_size[1],
+                                         "hfov_deg": sim_hfov}),
+            **settings_env(GatewaySettings, {"port": self.http_port, "api_keys": [self.api_key],
+                                             "localize_timeout_s": 120}),
             # The simulated robot moves faster than real time; let fusion lag instead of dropping keyframes.
-            "GSM_MAPPING_QUEUE_SIZE": "256", "GSM_MAPPING_FUSION_QUEUE_SIZE": "4096",
+            **settings_env(MappingConfig, {"queue_size": 256, "fusion_queue_size": 4096}),
+            "OMP_WAIT_POLICY": "PASSIVE",
             **(extra_env or {}),
         }
         self.topology: Topology = launch(SERVICES, base_port=base, extra_env=env, log_dir=out / "logs")

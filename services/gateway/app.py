@@ -188,12 +188,12 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
     # ------------------------------------------------------------------------------------ maps
     @app.get("/v1/maps", response_model=MapList, tags=["maps"], dependencies=auth, responses=ERRORS)
     def list_maps() -> MapList:
-        return call(keys.key("maps.list"), Empty(), MapList, settings.query_timeout_s, "mapping")
+        return call(keys.key("maps.list"), Empty(), MapList, settings.info_timeout_s, "mapping")
 
     @app.get("/v1/maps/{map_id}", response_model=MapInfo, tags=["maps"], dependencies=auth, responses=ERRORS)
     def get_map(map_id: MapIdPath) -> MapInfo:
         return call(keys.key("map.info", map_id=map_id), MapRequest(map_id=map_id), MapInfo,
-                    settings.query_timeout_s, "mapping")
+                    settings.info_timeout_s, "mapping")
 
     @app.post("/v1/maps/{map_id}/finalize", response_model=MapInfo, tags=["maps"], dependencies=auth,
               responses=ERRORS)
@@ -223,7 +223,7 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
     )
     def map_image(map_id: MapIdPath, kind: Annotated[str, PathParam(pattern="^(topdown|scores|occupancy)$")]) -> Response:
         img: ImageReply = call(keys.key("map.image", map_id=map_id, kind=kind), ImageRequest(map_id=map_id, kind=kind),
-                               ImageReply, settings.query_timeout_s, "localization" if kind == "scores" else "planning")
+                               ImageReply, settings.info_timeout_s, "localization" if kind == "scores" else "planning")
         return Response(img.png, media_type="image/png")
 
     # ----------------------------------------------------------------------------------- goals
@@ -293,7 +293,7 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         if command.robot_id != robot_id:
             raise ApiError(422, "bad_request", f"command is for {command.robot_id}, path names {robot_id}")
         return call(keys.key("robot.explore", robot_id=robot_id), command, ExploreStatus,
-                    settings.query_timeout_s, "planning")
+                    settings.info_timeout_s, "planning")
 
     @app.post("/v1/robots/{robot_id}/navigate", response_model=NavigateStatus, tags=["robots"], dependencies=auth,
               responses=ERRORS)
@@ -302,7 +302,7 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         if command.robot_id != robot_id:
             raise ApiError(422, "bad_request", f"command is for {command.robot_id}, path names {robot_id}")
         return call(keys.key("robot.navigate", robot_id=robot_id), command, NavigateStatus,
-                    settings.query_timeout_s, "planning")
+                    settings.info_timeout_s, "planning")
 
     return app
 

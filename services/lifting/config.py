@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from shared.settings import NESTED
+
 
 class LiftingSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="GSM_LIFTING_", extra="forbid")
+    """Lifting keyframe features onto a map's Gaussians (the renderer's contributions, the stored field)."""
+
+    model_config = SettingsConfigDict(env_prefix="GSM_LIFTING_", env_nested_delimiter=NESTED, extra="forbid")
 
     render_long_side: int = Field(
         160, ge=16, le=4096,
@@ -31,4 +33,3 @@ class LiftingSettings(BaseSettings):
     numba_threads: int | None = Field(None, ge=1, description="numba threads of the renderer (default: numba's)")
     torch_threads: int = Field(1, ge=1, description="torch threads while lifting (numba renders beside it)")
     seed: int = Field(0, description="seed of the PCA cell sampling")
-    maps_dir: Path | None = Field(None, description="the node's map directories (default: <GSM_DATA_DIR>/maps)")

@@ -9,7 +9,7 @@
   encoder; typed errors: ``not_ready`` (map not lifted yet), ``unknown_category``, ``bad_request``
   (ids not in the map, a field lifted with another encoder).
 
-Maps live in ``GSM_LIFTING_MAPS_DIR`` (default ``<GSM_DATA_DIR>/maps``), one directory per map id.
+Maps live in ``GSM_MAPS_DIR`` (default ``<GSM_DATA_DIR>/maps``), one directory per map id.
 """
 
 from __future__ import annotations
@@ -35,11 +35,10 @@ class LiftingNode:
                  encoder_settings: EncoderSettings | None = None, encoder=None):
         self.settings = settings or LiftingSettings()
         self.common = common or CommonSettings()
-        maps_dir = self.settings.maps_dir or (self.common.data_dir / "maps")
         self.service = Service("lifting", self.common)
         self._pubs: dict[str, object] = {}
         self._plock = threading.Lock()
-        self.worker = LiftingWorker(maps_dir, encoder=encoder, encoder_settings=encoder_settings,
+        self.worker = LiftingWorker(self.common.maps_path, encoder=encoder, encoder_settings=encoder_settings,
                                     settings=self.settings, progress=self._progress)
 
     def _progress(self, map_id: str, fraction: float, message: str) -> None:

@@ -22,11 +22,12 @@ on how busy the machine is; ``cpu_budget_per_keyframe_s`` is a safety cap on pro
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared.settings import NESTED
 
 
 class _Section(BaseModel):
@@ -166,7 +167,7 @@ class MergeConfig(_Section):
 class MappingConfig(BaseSettings):
     """Everything the mapper needs; ``MappingConfig()`` gives the reference defaults."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_MAPPING_", env_nested_delimiter="__", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix="GSM_MAPPING_", env_nested_delimiter=NESTED, extra="forbid")
 
     input: InputConfig = Field(default_factory=InputConfig)
     keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)
@@ -175,8 +176,6 @@ class MappingConfig(BaseSettings):
     optim: OptimConfig = Field(default_factory=OptimConfig)
     merge: MergeConfig = Field(default_factory=MergeConfig)
     carve: CarveConfig = Field(default_factory=CarveConfig)
-    maps_dir: Path | None = Field(None, description="node: where maps live (default: <GSM_DATA_DIR>/maps); "
-                                                    "the node's map is <maps_dir>/<GSM_MAP_ID>")
     queue_size: int = Field(16, ge=1, description="node: incoming frames buffered (oldest dropped and counted)")
     fusion_queue_size: int = Field(32, ge=1, description="node: keyframes waiting for fusion; when full, new "
                                                          "frames are dropped and counted")

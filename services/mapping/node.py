@@ -10,7 +10,7 @@
   ``map.finalize`` (the robot is done exploring: close the last submap, snapshot with mapping status
   ``done``; the map freezes once the frames received before the request are handled, later frames
   are counted, not fused);
-* the map lives in ``<maps_dir>/<GSM_MAP_ID>``; on start it restarts from the last snapshot (and
+* the map lives in ``<GSM_MAPS_DIR>/<GSM_MAP_ID>``; on start it restarts from the last snapshot (and
   fuses keyframes stored after it); on SIGTERM it drains briefly, then snapshots.
 """
 
@@ -58,8 +58,7 @@ class MappingNode:
         self.common = common or CommonSettings()
         self.map_id = keys.check_chunk(self.common.map_id, "map_id")
         self.robot_id = keys.check_chunk(self.common.robot_id, "robot_id")
-        maps_dir = self.cfg.maps_dir or (self.common.data_dir / "maps")
-        self.map_dir = maps_dir / self.map_id
+        self.map_dir = self.common.maps_path / self.map_id
         self.service = Service("mapping", self.common)
         self.live: LiveMapper | None = None
         self._pub_updated = None

@@ -19,6 +19,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from shared.settings import NESTED
+
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
@@ -143,15 +145,13 @@ class ExplorationConfig(_Section):
 class PlanningSettings(BaseSettings):
     """Everything the planning node reads (``GSM_PLANNING_*``)."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_PLANNING_", env_nested_delimiter="__", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix="GSM_PLANNING_", env_nested_delimiter=NESTED, extra="forbid")
 
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     navigation: NavigationConfig = Field(default_factory=NavigationConfig)
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
-    maps_dir: str | None = Field(None, description="folder with one map directory per map id (default: "
-                                                   "<GSM_DATA_DIR>/maps)")
     image_max_px: int = Field(1200, ge=64, description="longest side of a top-down PNG")
     step_timeout_s: float = Field(3.0, gt=0, description="driving loops wait this long for the robot's next "
                                                          "state after a command, then go on with the latest one "

@@ -3,7 +3,7 @@
 Service ``planning`` (``shared.runtime.Service``), keys from ``shared.keys``:
 
 * answers ``map/<id>/plan`` (:class:`~shared.messages.PlanRequest` -> :class:`~shared.messages.PlannedPath`)
-  for any map in ``GSM_PLANNING_MAPS_DIR`` (default ``<GSM_DATA_DIR>/maps``): occupancy from the map
+  for any map in ``GSM_MAPS_DIR`` (default ``<GSM_DATA_DIR>/maps``): occupancy from the map
   directory (cached, incremental: ``services.planning.maps``), Fast Marching path, 3-D line of sight
   for object goals. No path is a *typed answer*, not an error: ``reachable=false`` with
   ``reason="<code>: <why>"`` (codes: ``services.planning.planner.FAILURE_CODES``). Errors:
@@ -32,7 +32,6 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -88,7 +87,7 @@ class PlanningNode:
     def __init__(self, settings: PlanningSettings | None = None, common: CommonSettings | None = None):
         self.settings = settings or PlanningSettings()
         self.common = common or CommonSettings()
-        self.maps_dir = Path(self.settings.maps_dir) if self.settings.maps_dir else self.common.data_dir / "maps"
+        self.maps_dir = self.common.maps_path
         self.robot_id = keys.check_chunk(self.common.robot_id, "robot_id")
         self.service = Service("planning", self.common)
         self._maps: dict[str, _MapEntry] = collections.defaultdict(_MapEntry)

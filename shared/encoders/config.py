@@ -17,6 +17,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from shared.encoders.imagenet_vocab import IIN_CATEGORIES, canonical_category
+from shared.settings import NESTED, EnvList
 
 EncoderName = Literal["efficientnet-lite0", "clip", "siglip", "dinov2", "oracle"]
 
@@ -25,7 +26,9 @@ CANONICAL_NEGATIVES: tuple[str, ...] = ("object", "things", "stuff", "texture")
 
 
 class EncoderSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="GSM_ENCODER_", extra="forbid")
+    """The image encoders: the lifted field's, the patch tokens', the goal classifier's."""
+
+    model_config = SettingsConfigDict(env_prefix="GSM_ENCODER_", env_nested_delimiter=NESTED, extra="forbid")
 
     name: EncoderName = Field("efficientnet-lite0", description="encoder of the lifted feature field")
     patch_encoder: EncoderName | None = Field(
@@ -33,7 +36,7 @@ class EncoderSettings(BaseSettings):
         "is set, else name)"
     )
     classifier: EncoderName | None = Field(None, description="goal-image category encoder (default: name)")
-    vocabulary: Annotated[tuple[str, ...], NoDecode] = Field(
+    vocabulary: Annotated[tuple[str, ...], NoDecode, EnvList] = Field(
         IIN_CATEGORIES, description="categories a goal image is classified into (zero-shot / ImageNet map)"
     )
     device: str = Field("cpu", description="torch device")
@@ -61,7 +64,7 @@ class EncoderSettings(BaseSettings):
     hf_long_side: int = Field(448, ge=28, le=2048, description="dense-feature input, longer side (pixels)")
     hf_patch_long_side: int = Field(224, ge=28, le=2048, description="patch-token input, longer side")
     prompt_template: str = Field("a photo of a {}.", description="zero-shot prompt; {} = category")
-    negatives: Annotated[tuple[str, ...], NoDecode] = Field(CANONICAL_NEGATIVES, description="open-vocabulary relevancy negatives")
+    negatives: Annotated[tuple[str, ...], NoDecode, EnvList] = Field(CANONICAL_NEGATIVES, description="open-vocabulary relevancy negatives")
     relevancy_temperature: float = Field(10.0, gt=0, description="cosine -> logit scale for relevancy")
 
     # oracle (ground truth from the simulator's semantic channel; evaluation only)
@@ -75,13 +78,6 @@ class EncoderSettings(BaseSettings):
         # an environment variable arrives as text, which a Literal of ints does not take as it is
         return int(v) if isinstance(v, str) and v.strip().isdigit() else v
 
-    @field_validator("vocabulary", mode="before")
-    @classmethod
-    def _split_vocab(cls, v):
-        if isinstance(v, str):
-            v = [s for s in (p.strip() for p in v.split(",")) if s]
-        return v
-
     @field_validator("vocabulary")
     @classmethod
     def _canonical_vocab(cls, v: tuple[str, ...]) -> tuple[str, ...]:
@@ -89,13 +85,6 @@ class EncoderSettings(BaseSettings):
             raise ValueError("vocabulary must name at least one category")
         out = tuple(dict.fromkeys(canonical_category(c) for c in v))
         return out
-
-    @field_validator("negatives", mode="before")
-    @classmethod
-    def _split_negs(cls, v):
-        if isinstance(v, str):
-            v = [s for s in (p.strip() for p in v.split(",")) if s]
-        return v
 
     @field_validator("prompt_template")
     @classmethod

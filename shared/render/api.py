@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -11,6 +10,7 @@ import torch
 
 from ._project import ALPHA_MAX, ALPHA_MIN, T_MIN, Projected, project
 from ._torch_ref import rasterize_torch
+from .config import render_settings
 
 Backend = Literal["auto", "numba", "torch", "gsplat"]
 
@@ -148,7 +148,7 @@ def resolve_backend(backend: Backend, device: torch.device) -> str:
 def _project_fn(backend: str, device: torch.device):
     """The projection the numba rasteriser uses: the numba kernels on CPU tensors (unless
     ``GSM_RENDER_PROJECTION=torch``), else the torch one (also the reference backend's)."""
-    if backend == "numba" and device.type == "cpu" and os.environ.get("GSM_RENDER_PROJECTION", "numba") != "torch":
+    if backend == "numba" and device.type == "cpu" and render_settings().projection == "numba":
         from ._numba_project import project_numba
 
         return project_numba

@@ -6,20 +6,21 @@ from pathlib import Path
 
 import yaml
 
-from services.cli import _has_module, build_parser, service_names
+from services import has_module, service_names
+from services.cli import build_parser
 from services.gateway.config import GatewaySettings
 from shared.settings import CommonSettings
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = yaml.safe_load((REPO / "compose.yaml").read_text())
-NODES = [s for s in service_names() if _has_module(s, "node")]
+NODES = [s for s in service_names() if has_module(s, "node")]
 
 
 def settings_env_names() -> set[str]:
     names = {f"GSM_{f.upper()}" for f in CommonSettings.model_fields}
     names |= {f"GSM_GATEWAY_{f.upper()}" for f in GatewaySettings.model_fields}
     for svc in service_names():
-        if _has_module(svc, "config"):
+        if has_module(svc, "config"):
             import importlib
             from pydantic_settings import BaseSettings
             mod = importlib.import_module(f"services.{svc}.config")

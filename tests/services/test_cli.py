@@ -1,6 +1,7 @@
 import subprocess
 import sys
 
+import services
 from services import cli
 
 
@@ -9,7 +10,7 @@ def test_parser_has_core_and_service_commands():
     choices = parser._subparsers._group_actions[0].choices  # noqa: SLF001 - argparse has no public accessor
     for name in ("up", "node", "schemas", "bench"):
         assert name in choices
-    for svc in cli.service_names():
+    for svc in services.service_names():
         assert svc.isidentifier()
 
 
@@ -22,3 +23,13 @@ def test_gsm_schemas_check_runs_as_a_command():
 def test_unknown_command_is_an_error():
     r = subprocess.run([sys.executable, "-m", "services.cli", "fly"], capture_output=True, text=True)
     assert r.returncode == 2 and "invalid choice" in r.stderr
+
+
+def test_an_unknown_gsm_variable_stops_a_command_with_its_name():
+    import os
+
+    env = {**os.environ, "GSM_MAPPING_QUEUE_SIZ": "4"}
+    r = subprocess.run([sys.executable, "-m", "services.cli", "schemas", "--check"], capture_output=True, text=True,
+                       env=env)
+    assert r.returncode == 2
+    assert "GSM_MAPPING_QUEUE_SIZ (did you mean GSM_MAPPING_QUEUE_SIZE?)" in r.stderr

@@ -19,7 +19,7 @@ def test_services_down_answer_503_within_timeout(port, tmp_path):
     common = CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{port}"])
     with Service("gateway", common) as svc:
         bus = ZenohBus(svc)
-        app = create_app(GatewaySettings(api_keys=["k"], localize_timeout_s=1.0, query_timeout_s=0.5), bus, tmp_path)
+        app = create_app(GatewaySettings(api_keys=["k"], localize_timeout_s=1.0, info_timeout_s=0.5), bus, tmp_path)
         c = TestClient(app, headers={"X-API-Key": "k"})
         ready = c.get("/readyz")
         assert ready.status_code == 503

@@ -1,7 +1,6 @@
 """The benchmark's measuring functions (their numbers are printed by ``gsm lift bench``, not asserted)."""
 
 import numpy as np
-import pytest
 
 from services.lifting.bench import auroc, home_auroc, lifting_timing
 
@@ -15,7 +14,6 @@ def test_auroc():
 
 def test_oracle_field_separates_the_categories_of_a_generated_home(tmp_path):
     """Ground truth in, ground truth out: the chain views -> Gaussians -> lifting -> scores loses nothing."""
-    pytest.importorskip("services.sim.home")
     from services.lifting.config import LiftingSettings
     from shared.encoders import EncoderSettings, load_encoder
 

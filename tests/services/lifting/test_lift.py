@@ -138,7 +138,7 @@ def test_bad_contributions_are_rejected():
 
 def test_agrees_with_the_renderers_own_accumulate():
     """shared.render.Contributions.accumulate on per-pixel features = our cell-space accumulation."""
-    render = pytest.importorskip("shared.render")
+    from shared import render
     from shared.gaussians import GaussianMap
     from shared.geometry import intrinsics_from_hfov, look_at
 

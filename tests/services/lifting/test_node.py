@@ -36,7 +36,8 @@ def test_worker_lifts_scores_and_coalesces(tmp_path, oracle, map_kit):
 
 
 def test_node_answers_score_and_lifts_on_update(tmp_path, oracle, map_kit, port):
-    zenoh = pytest.importorskip("zenoh")
+    import zenoh
+
     from services.lifting.node import LiftingNode
     from shared import keys
     from shared.messages import ErrorCode, MapUpdated, Progress, ScoreReply, ScoreRequest
@@ -44,8 +45,8 @@ def test_node_answers_score_and_lifts_on_update(tmp_path, oracle, map_kit, port)
     from shared.settings import CommonSettings
 
     ep = f"tcp/127.0.0.1:{port}"
-    node = LiftingNode(LiftingSettings(render_long_side=32, min_weight=0.02, maps_dir=tmp_path / "maps"),
-                       CommonSettings(zenoh_listen=[ep]), encoder=oracle)
+    node = LiftingNode(LiftingSettings(render_long_side=32, min_weight=0.02),
+                       CommonSettings(zenoh_listen=[ep], maps_dir=tmp_path / "maps"), encoder=oracle)
     node.start()
     node.catch_up.join(30)  # a map made after the start-up catch-up waits for its map.updated event
     md, g, _ = map_kit.make_map(tmp_path / "maps" / "home2", n_keyframes=2)
@@ -86,7 +87,6 @@ def test_node_answers_score_and_lifts_on_update(tmp_path, oracle, map_kit, port)
 
 
 def test_node_catches_up_on_maps_left_unlifted_or_stale_while_it_was_down(tmp_path, oracle, map_kit, port):
-    pytest.importorskip("zenoh")
     from services.lifting.node import LiftingNode
     from shared.mapdir import MapDir
     from shared.settings import CommonSettings
@@ -101,8 +101,9 @@ def test_node_catches_up_on_maps_left_unlifted_or_stale_while_it_was_down(tmp_pa
     assert MapDir.open(md2.path).status("lifting") == "stale"
     assert w.maps_needing_lift() == ["never", "stale"]
 
-    node = LiftingNode(LiftingSettings(render_long_side=32, min_weight=0.02, maps_dir=tmp_path / "maps"),
-                       CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{port}"]), encoder=oracle)
+    node = LiftingNode(LiftingSettings(render_long_side=32, min_weight=0.02),
+                       CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{port}"], maps_dir=tmp_path / "maps"),
+                       encoder=oracle)
     node.start()
     try:
         deadline = time.monotonic() + 60

@@ -1,13 +1,18 @@
-"""A small synthetic Gaussian room for localization tests (test helper, not product code).
+"""A small synthetic Gaussian room for localization tests (test helper, not product code; the tests get
+it as the ``sr`` fixture of conftest.py).
 
 A 6 m x 4 m room (floor z = 0, walls 2.4 m) made of flat Gaussians with procedural textures, and two
 boxes of the same "class" that differ in colour pattern, plus a table. Keyframes and goal views are
-rendered from the map with the mapping renderer, so images, depth and poses agree exactly.
+rendered from the map with the mapping renderer, so images, depth and poses agree exactly. Below the
+room: a small map directory of it (keyframes rendered with the mapping renderer), a lifted field made
+from the room's ground-truth labels in the oracle encoder's feature space (the lifting stage's output,
+built directly: lifting has its own tests), and tiny training settings.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -147,3 +152,76 @@ def render_view(gmap: GaussianMap, T: np.ndarray, width: int = 160, height: int 
     K = intrinsics_from_hfov(width, height, hfov)
     rgb, depth, _ = render_numpy(gmap, T, K, width, height, background=(0.0, 0.0, 0.0))
     return (np.clip(rgb, 0, 1) * 255).astype(np.uint8), depth, K
+
+def _classes():
+    from services.sim.categories import SEMANTIC_CLASSES
+
+    return SEMANTIC_CLASSES
+
+
+CLASSES = _classes()
+# synthroom labels: 0 background (a wall), 1 / 2 the two "chairs", 3 the table
+LABEL_TO_CLASS = np.array([CLASSES.index("wall"), CLASSES.index("chair"), CLASSES.index("chair"), CLASSES.index("table")])
+W, H, HFOV = 160, 120, 75.0
+
+
+def lifted_field_from_labels(md, room, encoder, noise: float = 0.05, seed: int = 0, blur: float = 0.8):
+    """One-hot class features of the room's labels, blurred toward "wall" away from each object's top
+    centre (as a lifted field blends an object's edges with its surroundings), plus noise."""
+    from services.lifting.field import FeatureField, Projection, save_field
+
+    labels = room.labels
+    P = room.gmap.means.astype(np.float64)
+    rng = np.random.default_rng(seed)
+    C = encoder.feature_dim
+    F = np.zeros((len(labels), C), np.float32)
+    F[np.arange(len(labels)), LABEL_TO_CLASS[labels]] = 1.0
+    for lab, (lo, hi) in room.objects.items():
+        m = labels == lab
+        core = (np.asarray(lo, float) + np.asarray(hi, float)) / 2
+        core[2] = hi[2]
+        d = np.linalg.norm(P[m] - core, axis=1)
+        F[m, CLASSES.index("wall")] += blur * d / max(d.max(), 1e-9)
+    F += rng.uniform(0, noise, F.shape).astype(np.float32)
+    f = FeatureField(encoder.identity, Projection.identity(C), F.astype(np.float16), np.ones(len(labels), np.float32),
+                     np.full(len(labels), -1, np.int64), np.arange(3), 0.05, md.version)
+    save_field(md, f)
+    md.set_status("lifting", "done", map_version=md.version, encoder=encoder.identity.describe())
+    return f
+
+
+def build_room_map(path, n_keyframes: int = 20, lifted: bool = True, encoder=None):
+    from shared.mapdir import MapDir
+
+    room = make_room(seed=0, step=0.07)
+    md = MapDir.create(path, map_id=Path(path).name)
+    md.save_gaussians(room.gmap)
+    for i, T in enumerate(keyframe_poses(n_keyframes)):
+        rgb, depth, K = render_view(room.gmap, T, W, H, HFOV)
+        md.add_keyframe(rgb, depth, K, T, stamp_ns=1000 + i, kf_id=i)
+    md.set_status("mapping", "done", version=md.version)
+    if lifted:
+        lifted_field_from_labels(md, room, encoder)
+    return MapDir.open(path), room
+
+
+def tiny_settings(**train):
+    from services.localization.config import LocalizationSettings
+
+    s = LocalizationSettings()
+    s.train.iterations = train.get("iterations", 40)
+    s.train.time_budget_s = train.get("time_budget_s", 20.0)
+    s.train.rays_per_step = 2048
+    s.train.images_per_step = 2
+    s.train.pretrained = None
+    s.rays.dense_rays = 4096
+    s.rays.recast_rays = 2048
+    s.rays.sparse_rays_per_region = 768
+    s.gaussnav.views_per_instance = 4
+    # a caller's category takes the paper's path here (its regions only, the sparse pass, the dense pass),
+    # which these tests take apart; the default open selection with a category is tested in
+    # test_selection.py and runs in the end-to-end test
+    s.open_category.with_category = False
+    return s
+
+

@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 
 from services.localization.bench import heldout_indices, hfov_of, resolve_recording, run_real_bench
 
@@ -19,15 +18,13 @@ def test_heldout_rule_and_hfov():
     assert abs(hfov_of(K, 640) - 57.36) < 0.05
 
 
-def test_real_bench_on_a_tiny_slice(shelf_data, tmp_path):
+def test_real_bench_on_a_tiny_slice(shelf, tmp_path):
     from services.localization.config import LocalizationSettings
     from services.mapping.config import MappingConfig
     from shared.datasets import open_dataset
     from shared.mapdir import MapDir
 
-    rec = shelf_data / "nyu-dining-5"
-    if not rec.is_dir():
-        pytest.skip("nyu-dining-5 is not on the shelf")
+    rec = shelf("nyu-dining-5")
     fmt, root = resolve_recording(rec)
     assert fmt == "nyu"
     mc = MappingConfig()

@@ -9,7 +9,6 @@ import time
 import numpy as np
 import pytest
 
-from lochelpers import tiny_settings
 
 HFOV = 75.0
 
@@ -21,8 +20,7 @@ def _wait_alive(cli, name, timeout=10.0):
     assert cli.alive(name), f"{name} did not come up"
 
 
-def test_node_localizes_draws_and_trains_over_zenoh(room_map, oracle, backbone, goal_views, tmp_path, port):
-    pytest.importorskip("zenoh")
+def test_node_localizes_draws_and_trains_over_zenoh(sr, room_map, oracle, backbone, goal_views, tmp_path, port):
     from services.localization.node import LocalizationNode
     from shared import keys
     from shared.mapdir import MapDir
@@ -42,7 +40,7 @@ def test_node_localizes_draws_and_trains_over_zenoh(room_map, oracle, backbone, 
     md.set_status("training", "absent")
     md.set_status("mapping", "running")  # not done yet: the start-up scan leaves it alone
     ep = f"tcp/127.0.0.1:{port}"
-    node = LocalizationNode(tiny_settings(iterations=3), CommonSettings(zenoh_listen=[ep]), text_encoder=oracle,
+    node = LocalizationNode(sr.tiny_settings(iterations=3), CommonSettings(zenoh_listen=[ep]), text_encoder=oracle,
                             backbone=backbone, maps_dir=maps)
     node.start()
     try:

@@ -22,9 +22,7 @@ def _inside(p, lo, hi, m=0.2):
     return bool(np.all(p >= np.asarray(lo) - m) and np.all(p <= np.asarray(hi) + m))
 
 
-def test_feature_matching_and_pnp_recover_a_nearby_pose(room_map):
-    import synthroom as sr
-
+def test_feature_matching_and_pnp_recover_a_nearby_pose(sr, room_map):
     g = room_map.room.gmap
     T_view = look_at([2.0, 2.0, 1.3], [4.5, 2.8, 0.6])
     T_goal = look_at([2.3, 1.7, 1.2], [4.5, 2.8, 0.5])
@@ -63,9 +61,7 @@ def test_gaussnav_picks_the_matching_instance_with_a_sane_pose(ctx, oracle, goal
     assert correct >= 3, f"GaussNav matched the right chair for {correct} of 4 novel goal views"
 
 
-def test_retrieval_returns_the_nearest_keyframe_pose(ctx, oracle, backbone, room_map):
-    import synthroom as sr
-
+def test_retrieval_returns_the_nearest_keyframe_pose(sr, ctx, oracle, backbone, room_map):
     loc = make_localizer("retrieval", ctx, oracle, backbone)
     infos = ctx.keyframe_infos
     hits = 0

@@ -9,24 +9,19 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from lochelpers import HFOV, H, W  # noqa: E402
-
-from services.cli import build_parser  # noqa: E402
-from services.localization.config import LocalizationSettings  # noqa: E402
-from services.localization.errors import InvalidInputError, NoMapError  # noqa: E402
-from services.localization.mapstate import SCORER_ARTIFACT, TRAINING_ARTIFACT, _resolve_pretrained, train_map  # noqa: E402
-from services.localization.pretrain import pretrain_on_maps  # noqa: E402
-from services.localization.scorer import build_scorer  # noqa: E402
-from shared.mapdir import MapDir  # noqa: E402
+from services.cli import build_parser
+from services.localization.config import LocalizationSettings
+from services.localization.errors import InvalidInputError, NoMapError
+from services.localization.mapstate import SCORER_ARTIFACT, TRAINING_ARTIFACT, _resolve_pretrained, train_map
+from services.localization.pretrain import pretrain_on_maps
+from services.localization.scorer import build_scorer
+from shared.mapdir import MapDir
 
 TRAIN_ENV = {"RAYS_PER_STEP": "1024", "IMAGES_PER_STEP": "2", "MAX_KEYFRAMES": "5", "CROPS_PER_KEYFRAME": "1"}
 PER_MAP = {"scene_centre", "scene_scale"}  # set by the fine-tuning for its own map
@@ -41,23 +36,21 @@ def _settings() -> LocalizationSettings:
     return s
 
 
-def _room_map(path: Path, seed: int, n_keyframes: int) -> Path:
-    import synthroom as sr
-
+def _room_map(sr, path: Path, seed: int, n_keyframes: int) -> Path:
     room = sr.make_room(seed=seed, step=0.08)
     md = MapDir.create(path, map_id=path.name)
     md.save_gaussians(room.gmap)
     for i, T in enumerate(sr.keyframe_poses(n_keyframes, seed=seed)):
-        rgb, depth, K = sr.render_view(room.gmap, T, W, H, HFOV)
+        rgb, depth, K = sr.render_view(room.gmap, T, sr.W, sr.H, sr.HFOV)
         md.add_keyframe(rgb, depth, K, T, stamp_ns=1000 + i, kf_id=i)
     md.set_status("mapping", "done", version=md.version)
     return path
 
 
 @pytest.fixture(scope="module")
-def two_maps(tmp_path_factory):
+def two_maps(sr, tmp_path_factory):
     root = tmp_path_factory.mktemp("pretrain")
-    return [_room_map(root / "roomA", 0, 5), _room_map(root / "roomB", 1, 5)]
+    return [_room_map(sr, root / "roomA", 0, 5), _room_map(sr, root / "roomB", 1, 5)]
 
 
 @pytest.fixture(scope="module")

@@ -1,18 +1,14 @@
 """Pose refinement by render-and-match: a perturbed pose comes back to the true one."""
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from services.localization.config import RefineConfig  # noqa: E402
-from services.localization.refine import (  # noqa: E402
+from services.localization.config import RefineConfig
+from services.localization.refine import (
     centre_surface_point, frustum_subset, refine_pose, visible_gaussians,
 )
-from shared.geometry import look_at, make_se3, rotation_angle_deg  # noqa: E402
+from shared.geometry import look_at, make_se3, rotation_angle_deg
 
 
 def _rot_z(deg):
@@ -21,9 +17,7 @@ def _rot_z(deg):
 
 
 @pytest.mark.parametrize("features", ["flow", "sift"])
-def test_refinement_corrects_a_perturbed_pose(features):
-    import synthroom as sr
-
+def test_refinement_corrects_a_perturbed_pose(sr, features):
     room = sr.make_room(seed=0, step=0.05)
     T = look_at([3.0, 1.2, 1.3], [1.45, 1.25, 0.5])  # looking at the striped box
     goal, _, K = sr.render_view(room.gmap, T, 320, 240, 70.0)
@@ -37,9 +31,7 @@ def test_refinement_corrects_a_perturbed_pose(features):
 
 
 @pytest.mark.parametrize("features", ["flow", "sift", "sift+flow"])
-def test_refinement_keeps_the_pose_when_nothing_matches(features):
-    import synthroom as sr
-
+def test_refinement_keeps_the_pose_when_nothing_matches(sr, features):
     room = sr.make_room(seed=0, step=0.1)
     T = look_at([3.0, 2.0, 1.3], [1.0, 2.0, 1.0])
     blank = np.full((120, 160, 3), 127, np.uint8)  # a featureless "goal image"
@@ -48,9 +40,7 @@ def test_refinement_keeps_the_pose_when_nothing_matches(features):
     assert np.array_equal(Tr, T) and info["accepted"] == 0
 
 
-def test_frustum_subset_keeps_what_the_camera_can_see():
-    import synthroom as sr
-
+def test_frustum_subset_keeps_what_the_camera_can_see(sr):
     room = sr.make_room(seed=0, step=0.1)
     K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
     T = look_at([3.0, 2.0, 1.3], [0.0, 2.0, 1.0])  # toward the x = 0 wall
@@ -60,9 +50,7 @@ def test_frustum_subset_keeps_what_the_camera_can_see():
 
 
 @pytest.mark.parametrize("features", ["flow", "sift"])
-def test_refinement_leaves_a_right_pose_where_it_is(features):
-    import synthroom as sr
-
+def test_refinement_leaves_a_right_pose_where_it_is(sr, features):
     room = sr.make_room(seed=0, step=0.05)
     T = look_at([3.0, 1.2, 1.3], [1.45, 1.25, 0.5])
     goal, _, K = sr.render_view(room.gmap, T, 320, 240, 70.0)
@@ -90,9 +78,7 @@ def test_flow_matches_follow_a_shift_and_skip_flat_areas():
     assert np.allclose(np.median(pr - pg, axis=0), [5.0, 3.0], atol=0.3)
 
 
-def test_render_similarity_ranks_the_true_view_first_and_refuses_an_empty_one():
-    import synthroom as sr
-
+def test_render_similarity_ranks_the_true_view_first_and_refuses_an_empty_one(sr):
     from services.localization.refine import render_similarity
 
     room = sr.make_room(seed=0, step=0.05)
@@ -104,11 +90,9 @@ def test_render_similarity_ranks_the_true_view_first_and_refuses_an_empty_one():
     assert render_similarity(room.gmap, goal, K, outside) == -1.0
 
 
-def test_centre_surface_point_is_what_the_image_centre_shows():
+def test_centre_surface_point_is_what_the_image_centre_shows(sr):
     """Looking at box A's front face (y = 1.5) past nothing: the point is on that face, at the image
     centre's ray; looking into the open sky above the walls: None."""
-    import synthroom as sr
-
     room = sr.make_room(seed=0, step=0.05)
     K = np.array([[200.0, 0, 159.5], [0, 200.0, 119.5], [0, 0, 1]])
     T = look_at([1.45, 3.5, 0.5], [1.45, 1.25, 0.5])
@@ -122,11 +106,9 @@ def test_centre_surface_point_is_what_the_image_centre_shows():
     assert centre_surface_point(room.gmap, look_at([3.0, 2.0, 1.3], [3.2, 2.0, 9.0]), K, 320, 240) is None
 
 
-def test_visible_gaussians_are_in_view_near_enough_and_not_hidden():
+def test_visible_gaussians_are_in_view_near_enough_and_not_hidden(sr):
     """Facing box A's front face (y = 1.5) from 2 m: that face is seen, its back face (y = 1.0) is
     hidden behind it, nothing outside the image or beyond ``max_depth`` comes back."""
-    import synthroom as sr
-
     room = sr.make_room(seed=0, step=0.05)
     P = room.gmap.means
     K = np.array([[200.0, 0, 159.5], [0, 200.0, 119.5], [0, 0, 1]])

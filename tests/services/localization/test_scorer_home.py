@@ -11,19 +11,15 @@ Training is capped at 150 steps (about a minute on 2 free cores).
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def trained_home():
+def trained_home(simhome):
     import torch
 
     from services.localization.backbone import image_patches, make_patch_backbone
@@ -34,11 +30,10 @@ def trained_home():
     from services.localization.train import build_training_data, train_scorer
     from shared.encoders.config import EncoderSettings
     from shared.encoders.factory import load_encoder
-    from simhome import build_sim_home, same_class_pair
 
     torch.set_num_threads(2)
-    home = build_sim_home(seed=int(__import__("os").environ.get("GSM_TEST_HOME_SEED", "6")), every=3)
-    pair = same_class_pair(home, "chair")
+    home = simhome.build_sim_home(seed=int(__import__("os").environ.get("GSM_TEST_HOME_SEED", "6")), every=3)
+    pair = simhome.same_class_pair(home, "chair")
     assert len(pair) == 2, pair
     scfg = ScorerConfig()
     bb, _ = make_patch_backbone(load_encoder(EncoderSettings(), "patch"), scfg.patch_blocks)
@@ -64,11 +59,10 @@ def _queries(net, bb, rgb, K, long_side):
     return p, net.encode_image(f, torch.from_numpy(p.bearings)[None], torch.from_numpy(p.colours)[None])
 
 
-def test_trained_scorer_picks_the_right_chair_and_poses_the_goal(trained_home):
+def test_trained_scorer_picks_the_right_chair_and_poses_the_goal(simhome, trained_home):
     from services.localization import pose as P
     from services.localization.config import RayConfig, ScorerConfig
     from services.localization.rays import sample_rays
-    from simhome import goal_images
 
     home, pair, src, data, net, bb, stats = trained_home
     assert stats.steps >= 20
@@ -77,7 +71,7 @@ def test_trained_scorer_picks_the_right_chair_and_poses_the_goal(trained_home):
     rng = np.random.default_rng(0)
     picks, pos_err = [], []
     for k, oid in enumerate(pair):
-        for rgb, K, T in goal_images(home, oid, 4, seed=k, size=512):
+        for rgb, K, T in simhome.goal_images(home, oid, 4, seed=k, size=512):
             p, q = _queries(net, bb, rgb, K, side)
             w = P.centre_weights(p.bearings, RayConfig().region_centre_sigma)
             scores, shares = P.region_scores(net, q, src, regions, RayConfig().sparse_rays_per_region, rng,

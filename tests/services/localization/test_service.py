@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 import pytest
 
-from lochelpers import build_room_map, lifted_field_from_labels, tiny_settings
 from services.localization.errors import (
     InvalidInputError, NoMapError, NotLiftedError, NotTrainedError, UnknownCategoryError, UnreadableImageError,
 )
@@ -45,12 +44,12 @@ def test_typed_errors_name_their_wire_codes(svc, room_map, goal_views, tmp_path)
     assert e.method == "gauscoremap" and np.all(np.isfinite(e.world_from_camera))
 
 
-def test_readiness_gates_each_method(room_map, oracle, backbone, goal_views, tmp_path):
+def test_readiness_gates_each_method(sr, room_map, oracle, backbone, goal_views, tmp_path):
     """Not lifted -> not_ready for every method that needs the field; lifted but not trained ->
     not_ready for the scorer methods while the peers already answer."""
     root = tmp_path / "maps"
-    md, room = build_room_map(root / "fresh", n_keyframes=8, lifted=False)
-    s = LocalizationService(root, tiny_settings(), text_encoder=oracle, backbone=backbone, auto_train=False)
+    md, room = sr.build_room_map(root / "fresh", n_keyframes=8, lifted=False)
+    s = LocalizationService(root, sr.tiny_settings(), text_encoder=oracle, backbone=backbone, auto_train=False)
     rgb, _ = goal_views[2][0]
     with pytest.raises(NotLiftedError) as ei:
         s.localize("fresh", rgb, "chair", hfov_deg=HFOV)
@@ -59,7 +58,7 @@ def test_readiness_gates_each_method(room_map, oracle, backbone, goal_views, tmp
         s.localize("fresh", rgb, "chair", hfov_deg=HFOV, method="gaussnav")
     e = s.localize("fresh", rgb, "chair", hfov_deg=HFOV, method="retrieval")  # needs neither
     assert e.details["target_rule"] == "keyframe_centre_depth"
-    lifted_field_from_labels(md, room, oracle)
+    sr.lifted_field_from_labels(md, room, oracle)
     with pytest.raises(NotTrainedError) as ei:
         s.localize("fresh", rgb, "chair", hfov_deg=HFOV)
     assert error_code(ei.value) == "not_ready"
@@ -72,7 +71,7 @@ def test_readiness_gates_each_method(room_map, oracle, backbone, goal_views, tmp
     assert "stale" in str(ei.value) and "version 1" in str(ei.value)
 
 
-def test_training_runs_once_in_the_background_when_mapping_and_lifting_are_done(room_map, oracle, backbone,
+def test_training_runs_once_in_the_background_when_mapping_and_lifting_are_done(sr, room_map, oracle, backbone,
                                                                                goal_views, tmp_path):
     root = tmp_path / "maps"
     shutil.copytree(room_map.path, root / "copy")
@@ -82,7 +81,7 @@ def test_training_runs_once_in_the_background_when_mapping_and_lifting_are_done(
         md.artifact_path(a).unlink()
     md.set_status("training", "absent")
     events = []
-    s = LocalizationService(root, tiny_settings(iterations=3), text_encoder=oracle, backbone=backbone,
+    s = LocalizationService(root, sr.tiny_settings(iterations=3), text_encoder=oracle, backbone=backbone,
                             progress=lambda m, f, msg: events.append((m, f, msg)))
     md.set_status("mapping", "running")
     assert s.on_map_event("copy") is False  # mapping still running: not yet
@@ -103,11 +102,11 @@ def test_training_runs_once_in_the_background_when_mapping_and_lifting_are_done(
     assert "global_cached" in e.timings_ms and "semantic_scores" not in e.timings_ms
 
 
-def test_a_restarted_service_prepares_a_trained_maps_regions_in_the_background(room_map, oracle, backbone,
+def test_a_restarted_service_prepares_a_trained_maps_regions_in_the_background(sr, room_map, oracle, backbone,
                                                                               goal_views, tmp_path):
     root = tmp_path / "maps"
     shutil.copytree(room_map.path, root / "copy")
-    md, _ = build_room_map(root / "raw", n_keyframes=8, lifted=False)
+    md, _ = sr.build_room_map(root / "raw", n_keyframes=8, lifted=False)
     s = LocalizationService(root, room_map.settings, text_encoder=oracle, backbone=backbone)
     with pytest.raises(NotLiftedError):
         s.prepare("raw")

@@ -4,24 +4,20 @@ The backbone here is a stand-in (per-cell colour statistics): these tests check 
 that optimisation lowers the loss, not the quality of a real backbone (see test_scorer_home.py).
 """
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from services.localization.backbone import image_patches  # noqa: E402
-from services.localization.config import RayConfig, ScorerConfig, TrainConfig  # noqa: E402
-from services.localization.mapdata import ray_source_from_map  # noqa: E402
-from services.localization.rays import CameraView  # noqa: E402
-from services.localization.scorer import build_scorer  # noqa: E402
-from services.localization.train import (  # noqa: E402
+from services.localization.backbone import image_patches
+from services.localization.config import RayConfig, ScorerConfig, TrainConfig
+from services.localization.mapdata import ray_source_from_map
+from services.localization.rays import CameraView
+from services.localization.scorer import build_scorer
+from services.localization.train import (
     batch_loss, build_training_data, make_batch, train_scorer, zoom_crop,
 )
-from shared.encoders.base import PatchFeatures  # noqa: E402
+from shared.encoders.base import PatchFeatures
 
 
 class ColourCells:
@@ -41,9 +37,7 @@ class ColourCells:
 
 
 @pytest.fixture(scope="module")
-def tiny():
-    import synthroom as sr
-
+def tiny(sr):
     room = sr.make_room(seed=0, step=0.1)
     frames = []
     for i, T in enumerate(sr.keyframe_poses(6)):

@@ -16,7 +16,7 @@ from shared.mapdir import MapDir
 
 
 def _cfg(tmp_path):
-    cfg = MappingConfig(maps_dir=tmp_path / "maps")
+    cfg = MappingConfig()
     cfg.optim.iters_new_submap = 4
     cfg.optim.iters_per_keyframe = 2
     cfg.optim.final_iters_per_keyframe = 0
@@ -62,7 +62,6 @@ def _wait_frozen(cli, timeout: float = 120.0) -> bool:
 
 
 def test_node_streams_answers_and_restarts_with_the_same_gaussians(tmp_path, small_frames, port):
-    pytest.importorskip("zenoh")
     from services.mapping.node import MappingNode
     from shared import keys
     from shared.messages import (ErrorCode, GaussianSet, MapInfo, MapRequest, MapUpdated, Pose, RenderReply,
@@ -72,7 +71,7 @@ def test_node_streams_answers_and_restarts_with_the_same_gaussians(tmp_path, sma
 
     ep = f"tcp/127.0.0.1:{port}"
     cfg = _cfg(tmp_path)
-    common = CommonSettings(zenoh_listen=[ep], map_id="home", shutdown_grace_s=6.0)
+    common = CommonSettings(zenoh_listen=[ep], map_id="home", shutdown_grace_s=6.0, maps_dir=tmp_path / "maps")
     node = MappingNode(cfg, common).start()
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
@@ -115,7 +114,8 @@ def test_node_streams_answers_and_restarts_with_the_same_gaussians(tmp_path, sma
     assert len(g_disk) == len(gs.means)
     np.testing.assert_array_equal(g_disk.means, gs.means)
     # a new process resumes with the same Gaussians
-    node2 = MappingNode(cfg, CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{port}"], map_id="home")).start()
+    node2 = MappingNode(cfg, CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{port}"], map_id="home",
+                                                      maps_dir=tmp_path / "maps")).start()
     try:
         assert node2.live.view.allclose(g_disk) and np.array_equal(node2.live.view.ids, g_disk.ids)
         assert node2.live.stats()["keyframes"] == info.n_keyframes
@@ -132,7 +132,6 @@ def RgbdFrame_cls():
 
 def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
     """A real process: frames in, SIGTERM, exit 0, restart from the snapshot with the same Gaussians."""
-    pytest.importorskip("zenoh")
     from shared import keys
     from shared.messages import GaussianSet, MapInfo, MapRequest
     from shared.runtime import Service
@@ -207,7 +206,7 @@ def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, po
 
     ep = f"tcp/127.0.0.1:{port}"
     cfg = _cfg(tmp_path)
-    node = MappingNode(cfg, CommonSettings(zenoh_listen=[ep], map_id="home")).start()
+    node = MappingNode(cfg, CommonSettings(zenoh_listen=[ep], map_id="home", maps_dir=tmp_path / "maps")).start()
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
             assert _wait(lambda: cli.alive("mapping"), 10)
@@ -260,7 +259,8 @@ def test_finalize_keeps_the_frames_received_before_it(tmp_path, small_frames, po
     offline = Mapper(_cfg(tmp_path))
     expected = sum(offline.select(f)[1] is not None for f in frames)
     ep = f"tcp/127.0.0.1:{port}"
-    node = MappingNode(_cfg(tmp_path), CommonSettings(zenoh_listen=[ep], map_id="home")).start()
+    node = MappingNode(_cfg(tmp_path),
+                       CommonSettings(zenoh_listen=[ep], map_id="home", maps_dir=tmp_path / "maps")).start()
     _lag_handler(node)
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
@@ -291,7 +291,7 @@ def test_finalize_does_not_wait_forever_for_a_malformed_sample(tmp_path, small_f
     ep = f"tcp/127.0.0.1:{port}"
     cfg = _cfg(tmp_path)
     cfg.finalize_drain_s = 2.0
-    node = MappingNode(cfg, CommonSettings(zenoh_listen=[ep], map_id="home")).start()
+    node = MappingNode(cfg, CommonSettings(zenoh_listen=[ep], map_id="home", maps_dir=tmp_path / "maps")).start()
     _lag_handler(node)  # the malformed sample is still queued at finalize
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:

@@ -88,7 +88,6 @@ def test_budget_stops_exploration():
 
 @pytest.mark.slow
 def test_exploration_of_a_small_generated_home_reaches_coverage_target(tmp_path):
-    pytest.importorskip("services.sim.home")
     from services.planning.simexplore import explore_sim_home
     from services.sim.home import HomeConfig
 

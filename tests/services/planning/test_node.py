@@ -18,7 +18,6 @@ def _wait_alive(cli, name, timeout=10.0):
 
 
 def test_node_plans_draws_and_answers_typed_errors(tmp_path, box_map_factory, port):
-    pytest.importorskip("zenoh")
     from services.planning.node import PlanningNode
     from shared import keys
     from shared.messages import ErrorCode, ImageReply, ImageRequest, MapUpdated, PlannedPath, PlanRequest
@@ -27,7 +26,7 @@ def test_node_plans_draws_and_answers_typed_errors(tmp_path, box_map_factory, po
 
     box_map_factory(tmp_path / "maps" / "home")
     ep = f"tcp/127.0.0.1:{port}"
-    node = PlanningNode(PlanningSettings(maps_dir=str(tmp_path / "maps")), CommonSettings(zenoh_listen=[ep]))
+    node = PlanningNode(PlanningSettings(), CommonSettings(zenoh_listen=[ep], maps_dir=tmp_path / "maps"))
     node.start()
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
@@ -75,8 +74,6 @@ def test_node_plans_draws_and_answers_typed_errors(tmp_path, box_map_factory, po
 
 @pytest.mark.slow
 def test_node_explores_the_simulated_robot_over_zenoh(tmp_path, ports):
-    pytest.importorskip("zenoh")
-    pytest.importorskip("services.sim.node")
     from services.planning.node import PlanningNode
     from services.sim.config import SimSettings
     from services.sim.home import HomeConfig, generate_home
@@ -91,8 +88,8 @@ def test_node_explores_the_simulated_robot_over_zenoh(tmp_path, ports):
     scene = generate_home(0, HomeConfig(rooms=2, area_m2=35.0))
     sim = SimNode(SimSettings(width=160, height=90, idle_rate_hz=1.0), CommonSettings(zenoh_listen=[ep_sim]),
                   scene=scene)
-    planner = PlanningNode(PlanningSettings(maps_dir=str(tmp_path / "maps")),
-                           CommonSettings(zenoh_listen=[ep_plan], zenoh_connect=[ep_sim]))
+    planner = PlanningNode(PlanningSettings(),
+                           CommonSettings(zenoh_listen=[ep_plan], zenoh_connect=[ep_sim], maps_dir=tmp_path / "maps"))
     sim.open()
     planner.start()
     try:
@@ -139,8 +136,8 @@ def test_navigate_drives_a_robot_to_the_object_over_the_bus(tmp_path, box_map_fa
 
     box_map_factory(tmp_path / "maps" / "home")
     p_plan, p_bot = ports(2)
-    node = PlanningNode(PlanningSettings(maps_dir=str(tmp_path / "maps")),
-                        CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{p_plan}"]))
+    node = PlanningNode(PlanningSettings(),
+                        CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{p_plan}"], maps_dir=tmp_path / "maps"))
     node.start()
     robot = Service("robot", CommonSettings(zenoh_listen=[f"tcp/127.0.0.1:{p_bot}"],
                                             zenoh_connect=[f"tcp/127.0.0.1:{p_plan}"])).open()
@@ -201,7 +198,7 @@ def test_a_state_that_arrives_before_its_frame_waits_for_it(tmp_path):
     from shared.messages import Pose, RobotState
     from shared.settings import CommonSettings
 
-    node = PlanningNode(PlanningSettings(maps_dir=str(tmp_path / "maps"), frame_wait_s=5.0), CommonSettings())
+    node = PlanningNode(PlanningSettings(frame_wait_s=5.0), CommonSettings(maps_dir=tmp_path / "maps"))
     K = np.array([[10.0, 0, 4], [0, 10.0, 3], [0, 0, 1]])
 
     def frame(stamp):

@@ -8,10 +8,6 @@ import pytest
 
 from services.sim.home import HomeConfig, generate_home
 
-REPO = Path(__file__).resolve().parents[3]
-DATA = REPO.parent / "shared" / "data"
-
-
 @pytest.fixture(scope="session")
 def small_home():
     """A 3-room home of ~45 m^2 (seconds to make)."""
@@ -26,8 +22,5 @@ def small_episodes(small_home):
 
 
 @pytest.fixture(scope="session")
-def replica_dir() -> Path:
-    d = DATA / "replica-office0"
-    if not (d / "office0_mesh.ply").is_file():
-        pytest.skip("../shared/data/replica-office0 is not beside the repo")
-    return d
+def replica_dir(shelf) -> Path:
+    return shelf("replica-office0/office0_mesh.ply").parent

@@ -18,7 +18,6 @@ from shared.messages import RgbdFrame, RobotState, VelocityCommand
 from shared.runtime import Service
 from shared.settings import CommonSettings
 
-DATA_NYU = __import__("pathlib").Path(__file__).resolve().parents[3].parent / "shared" / "data" / "nyu-dining-5"
 
 
 def _room() -> Scene:
@@ -86,15 +85,15 @@ def test_sim_robot_publishes_frames_and_obeys_velocity_commands(port):
         node.close()
 
 
-@pytest.mark.skipif(not DATA_NYU.exists(), reason="../shared/data is not beside the repo")
-def test_replay_publishes_the_recorded_frames_with_their_poses(port):
+def test_replay_publishes_the_recorded_frames_with_their_poses(port, shelf):
+    nyu = shelf("nyu-dining-5")
     from shared.datasets import open_dataset
 
     ep = f"tcp/127.0.0.1:{port}"
     got: list[RgbdFrame] = []
     with Service("listener", CommonSettings(zenoh_listen=[ep])) as cli:
         cli.subscribe(keys.key("robot.rgbd", robot_id="*"), RgbdFrame, got.append, queue_size=64)
-        node = ReplayNode(ReplaySettings(path=DATA_NYU, format="nyu", rate_hz=20.0, loop=True), CommonSettings(zenoh_connect=[ep]))
+        node = ReplayNode(ReplaySettings(path=nyu, format="nyu", rate_hz=20.0, loop=True), CommonSettings(zenoh_connect=[ep]))
         t = threading.Thread(target=node.run, kwargs={"install_signals": False}, daemon=True)
         t.start()
         try:
@@ -103,7 +102,7 @@ def test_replay_publishes_the_recorded_frames_with_their_poses(port):
             node.service.request_stop()
             t.join(timeout=10)
     assert not t.is_alive()
-    ds = open_dataset(DATA_NYU, "nyu")
+    ds = open_dataset(nyu, "nyu")
     for f in got[:7]:
         k = f.seq % len(ds)
         assert np.allclose(f.world_from_camera.matrix(), ds.poses[k], atol=1e-6)

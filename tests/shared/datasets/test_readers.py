@@ -10,16 +10,6 @@ import pytest
 from shared.datasets import DEFAULT_WORLD, WORLD_FROM_SOURCE, DatasetError, detect_format, open_dataset
 from shared.geometry import backproject_depth, quat_xyzw_to_rotmat
 
-DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-
-
-def need(sub: str) -> Path:
-    p = DATA / sub
-    if not p.exists():
-        pytest.skip(f"../shared/data/{sub} is not beside the repo")
-    return p
-
-
 def world(fmt: str) -> np.ndarray:
     W = np.eye(4)
     W[:3, :3] = WORLD_FROM_SOURCE[DEFAULT_WORLD[fmt]]
@@ -48,8 +38,8 @@ def _scaled(K, s):
     return K
 
 
-def test_sun3d_studyroom():
-    root = need("sun3d-studyroom")
+def test_sun3d_studyroom(shelf):
+    root = shelf("sun3d-studyroom")
     ds = open_dataset(root, "sun3d")
     assert len(ds) == 5 and ds.names == ["frame-000000", "frame-000001", "frame-000002", "frame-000116", "frame-000422"]
     assert np.allclose(ds.K, [[570.342205, 0, 320], [0, 570.342205, 240], [0, 0, 1]])
@@ -67,8 +57,8 @@ def test_sun3d_studyroom():
     assert reprojection_error(ds[0], ds[1]) < 0.03
 
 
-def test_7scenes_redkitchen():
-    root = need("7scenes-redkitchen-50")
+def test_7scenes_redkitchen(shelf):
+    root = shelf("7scenes-redkitchen-50")
     ds = open_dataset(root, "7scenes")
     assert len(ds) == 50 and ds.names[0] == "frame-000150" and ds.names[-1] == "frame-000199"
     assert np.allclose(ds.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
@@ -83,8 +73,8 @@ def test_7scenes_redkitchen():
     assert reprojection_error(ds[0], ds[25]) < 0.03
 
 
-def test_replica_office0():
-    root = need("replica-office0")
+def test_replica_office0(shelf):
+    root = shelf("replica-office0")
     ds = open_dataset(root / "office0", "replica")
     assert len(ds) == 4 and (ds.width, ds.height) == (1200, 680)
     assert np.allclose(ds.K, [[600, 0, 599.5], [0, 600, 339.5], [0, 0, 1]])
@@ -96,8 +86,8 @@ def test_replica_office0():
     assert reprojection_error(ds[0], ds[3]) < 0.01
 
 
-def test_nyu_dining():
-    root = need("nyu-dining-5")
+def test_nyu_dining(shelf):
+    root = shelf("nyu-dining-5")
     ds = open_dataset(root)  # auto
     assert ds.fmt == "nyu" and len(ds) == 5
     row = np.loadtxt(root / "pose.txt")[1]
@@ -114,8 +104,8 @@ def test_nyu_dining():
     assert (ds.poses[:, :3, 1] @ [0, 0, 1] < -0.8).all()
 
 
-def test_format_detection_and_errors(tmp_path):
-    root = need("sun3d-studyroom")
+def test_format_detection_and_errors(shelf, tmp_path):
+    root = shelf("sun3d-studyroom")
     with pytest.raises(DatasetError, match="pass the format"):
         open_dataset(root)
     with pytest.raises(DatasetError):
@@ -126,7 +116,7 @@ def test_format_detection_and_errors(tmp_path):
         open_dataset(root, "kitti")
     with pytest.raises(DatasetError):
         detect_format(tmp_path)
-    assert detect_format(need("replica-office0") / "office0") == "replica"
+    assert detect_format(shelf("replica-office0") / "office0") == "replica"
 
 
 def _write_tum(root: Path, n: int = 6):
@@ -184,8 +174,8 @@ def test_tum_reader_associates_and_interpolates(tmp_path):
     assert len(open_dataset(root, "tum")) == 5
 
 
-def test_world_override(tmp_path):
-    root = need("nyu-dining-5")
+def test_world_override(shelf, tmp_path):
+    root = shelf("nyu-dining-5")
     raw = open_dataset(root, "nyu", world="z-up")
     conv = open_dataset(root, "nyu")
     assert np.allclose(conv.poses, np.einsum("ij,njk->nik", world("nyu"), raw.poses))

@@ -8,8 +8,6 @@ import cv2
 import numpy as np
 import pytest
 
-DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-
 WORDS = [
     "<pad>", "<unk>", "<s>", "a", "photo", "of", "chair", "couch", "potted", "plant", "bed", "toilet", "tv",
     "object", "things", "stuff", "texture", ".", "table", "x", "lamp", "</s>",
@@ -29,14 +27,14 @@ def effnet():
 def _read_rgb(path: Path) -> np.ndarray:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
-        pytest.skip(f"real frame {path} is not on the shelf")
+        pytest.fail(f"unreadable real frame {path}", pytrace=False)
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
 @pytest.fixture(scope="session")
-def real_frame():
+def real_frame(shelf):
     """``real_frame("sun3d-studyroom/seq-01/frame-000000.color.png")`` -> RGB uint8 from ../shared/data."""
-    return lambda rel: _read_rgb(DATA / rel)
+    return lambda rel: _read_rgb(shelf(rel))
 
 
 def _save_tokenizer(d: Path) -> None:

@@ -88,7 +88,6 @@ def test_env_settings(monkeypatch):
 
 
 def test_oracle_from_settings_uses_the_simulator_classes():
-    pytest.importorskip("services.sim.categories")
     from services.sim.categories import SEMANTIC_CLASSES
 
     enc = load_encoder(EncoderSettings(name="oracle", oracle_allowed=True), cache=False)
