@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("schemas", help="write api_schemas/ from the code, or --check for drift")
     p.add_argument("--check", action="store_true", help="fail if the committed schemas differ")
     p.add_argument("--dir", type=Path, default=None)
-    p.set_defaults(func=lambda a: __import__("shared.schemas", fromlist=["main"]).main(a))
+    p.set_defaults(func=lambda a: __import__("services.schemas", fromlist=["main"]).main(a))
 
     bench = sub.add_parser("bench", help="benchmarks (printed, never asserted)")
     bsub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")

@@ -91,7 +91,7 @@ def _box_room(n: int, rng: np.random.Generator):
 
 def lifting_timing(n_gaussians: int = 100_000, n_keyframes: int = 100, dim: int = 128,
                    render_long_side: int = 160, encoder=None) -> dict:
-    from services.lifting.field import Projection
+    from shared.field import Projection
     from services.lifting.lift import LiftAccumulator, PixelContributions, pixel_cell_weights
     from services.lifting.pipeline import default_contributions_fn, render_size
     from shared.encoders.base import DenseFeatures, EncoderIdentity
@@ -199,9 +199,9 @@ def _seed(views, K, stride: int, voxel: float):
 
 def home_auroc(encoder, seed: int = 0, n_keyframes: int = 12, workdir: str | Path | None = None,
                settings: LiftingSettings | None = None, log=print) -> dict:
-    from services.lifting.field import load_field, score_gaussians
+    from shared.field import load_field, score_gaussians
     from services.lifting.pipeline import lift_map
-    from services.sim.categories import GOAL_CATEGORIES, SEMANTIC_ID
+    from shared.categories import GOAL_CATEGORIES, SEMANTIC_ID
     from services.sim.home import generate_home
     from shared.geometry import intrinsics_from_hfov
     from shared.mapdir import MapDir

@@ -59,7 +59,7 @@ def _score(args: argparse.Namespace) -> int:
     import numpy as np
 
     from services.lifting.errors import LiftingError
-    from services.lifting.field import load_field, score_gaussians
+    from shared.field import load_field, score_gaussians
     from shared.encoders import EncoderError, load_encoder
     from shared.mapdir import MapDir, MapDirError
 

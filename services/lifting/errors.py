@@ -1,28 +1,17 @@
-"""Typed errors of the lifting service."""
+"""Typed errors of the lifting service. The lifted field's own errors live with its format
+(``shared.field``), which localization reads too; lifting raises and catches them under these names."""
 
 from __future__ import annotations
 
-from shared.encoders.errors import EncoderMismatchError
+from shared.field import FieldError, FieldFormatError, FieldInputError, FieldMismatchError, FieldNotFoundError
 
+__all__ = ["FieldFormatError", "FieldMismatchError", "FieldNotFoundError", "LiftInputError", "LiftingError",
+           "RendererUnavailableError"]
 
-class LiftingError(RuntimeError):
-    """Base class of the lifting errors."""
-
-
-class LiftInputError(LiftingError, ValueError):
-    """Contributions, features or Gaussian ids that do not fit together (the message says how)."""
-
-
-class FieldNotFoundError(LiftingError, FileNotFoundError):
-    """The map has no lifted feature field yet (run ``gsm map lift --map MAPDIR``)."""
-
-
-class FieldFormatError(LiftingError, ValueError):
-    """A stored feature field that cannot be read (wrong format version, missing arrays)."""
-
-
-class FieldMismatchError(LiftingError, EncoderMismatchError):
-    """A field lifted with one encoder queried with another, or a field that no longer fits the map."""
+#: every lifting error, the field's included
+LiftingError = FieldError
+#: contributions, features or Gaussian ids that do not fit together (the message says how)
+LiftInputError = FieldInputError
 
 
 class RendererUnavailableError(LiftingError):

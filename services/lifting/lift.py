@@ -10,7 +10,7 @@ with ``F_i(p)`` the 2-D feature of keyframe ``i`` at pixel ``p``. The encoder's 
 grid of cells; ``F_i(p)`` is the bilinear interpolation of the 4 cells around ``p``, so each
 contribution spreads its weight over 4 cells and a keyframe reduces to one sparse product
 ``S[G, cells] @ F[cells, d]`` (exact: interpolation is linear). Features are projected (PCA basis,
-:class:`~services.lifting.field.Projection`) *before* the product, which is exact too.
+:class:`~shared.field.Projection`) *before* the product, which is exact too.
 
 The accumulator keeps the running sums (``sums[G, d]`` float64 and ``weight[G]``), so lifting more
 keyframes later (incremental lifting) just adds to them; :meth:`LiftAccumulator.remap` carries them
@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from services.lifting.errors import LiftInputError
-from services.lifting.field import FeatureField, Projection
+from shared.field import FeatureField, Projection
 from shared.encoders.base import DenseFeatures, EncoderIdentity, cell_bilinear
 
 __all__ = ["PixelContributions", "LiftAccumulator", "pixel_cell_weights"]

@@ -25,7 +25,7 @@ import numpy as np
 
 from services.lifting.config import LiftingSettings
 from services.lifting.errors import FieldMismatchError, LiftInputError, RendererUnavailableError
-from services.lifting.field import FIELD_ARTIFACT, FeatureField, Projection, save_field
+from shared.field import FIELD_ARTIFACT, FeatureField, Projection, save_field
 from services.lifting.lift import LiftAccumulator, PixelContributions, pixel_cell_weights
 from shared.encoders.base import DenseFeatures, ImageEncoder
 from shared.encoders.errors import EncoderMismatchError

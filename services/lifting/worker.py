@@ -20,7 +20,7 @@ import numpy as np
 
 from services.lifting.config import LiftingSettings
 from services.lifting.errors import FieldNotFoundError, LiftInputError
-from services.lifting.field import FIELD_ARTIFACT, FeatureField, load_field, score_gaussians
+from shared.field import FIELD_ARTIFACT, FeatureField, load_field, score_gaussians
 from services.lifting.pipeline import FeatureCache, LiftReport, lift_map
 from shared.encoders import EncoderSettings, ImageEncoder, load_encoder
 

@@ -228,8 +228,8 @@ def goal_category(encoder, rgb: np.ndarray, category: str | None) -> tuple[str, 
 
 def category_scores(ctx, encoder, category: str, method: str) -> np.ndarray:
     """Per-Gaussian semantic score ``[N]`` of ``category`` (through the field's projection)."""
-    from services.lifting.errors import FieldMismatchError
-    from services.lifting.field import score_gaussians
+    from shared.field import FieldMismatchError
+    from shared.field import score_gaussians
     from shared.encoders.errors import UnknownCategoryError as EncUnknown
 
     try:

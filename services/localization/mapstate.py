@@ -316,8 +316,8 @@ class MapContext:
     @property
     def field(self):
         def make():
-            from services.lifting.field import load_field
-            from services.lifting.errors import FieldFormatError, FieldNotFoundError
+            from shared.field import load_field
+            from shared.field import FieldFormatError, FieldNotFoundError
 
             try:
                 f = load_field(self.md)

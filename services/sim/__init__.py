@@ -18,7 +18,7 @@ geodesics, coverage), :mod:`.robot`, :mod:`.episodes`, :mod:`.metrics`, :mod:`.s
 :mod:`.categories`, :mod:`.env` (a Habitat-like episode runner); ``cli.py`` and ``node.py`` are the command line and the Zenoh wiring.
 """
 
-from services.sim.categories import GOAL_CATEGORIES, SEMANTIC_CLASSES, SEMANTIC_ID, semantic_id
+from shared.categories import GOAL_CATEGORIES, SEMANTIC_CLASSES, SEMANTIC_ID, semantic_id
 from services.sim.episodes import (
     Episode,
     EpisodeConfig,

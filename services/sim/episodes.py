@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from services.sim.categories import GOAL_CATEGORIES
+from shared.categories import GOAL_CATEGORIES
 from services.sim.navigation import FreeSpace, GeodesicField
 from services.sim.scene import Scene, SceneObject
 from shared.geometry import (

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from services.sim import furniture as F
-from services.sim.categories import semantic_id
+from shared.categories import semantic_id
 from services.sim.mesh import MaterialTable, MeshBuilder, rot_z
 from services.sim.scene import Door, Room, Scene, SceneObject
 from services.sim.textures import (

@@ -29,7 +29,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from services.sim.categories import GOAL_CATEGORIES, SEMANTIC_CLASSES, SEMANTIC_ID
+from shared.categories import GOAL_CATEGORIES, SEMANTIC_CLASSES, SEMANTIC_ID
 from services.sim.textures import LIGHTS, Material, lambert, shade_material
 
 FORMAT_NAME = "gsm-scene"
@@ -47,7 +47,7 @@ class SceneObject:
 
     Attributes:
         id: instance id (>= 1), the value of its pixels in instance renders.
-        category: semantic class name (``services.sim.categories``).
+        category: semantic class name (``shared.categories``).
         semantic_id: class id of its pixels in semantic renders.
         center: world centre of its axis-aligned bounding box, metres.
         bbox_min, bbox_max: world axis-aligned bounding box, metres.

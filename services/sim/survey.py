@@ -128,7 +128,7 @@ def record_survey(scene: Scene, out: str | Path, robot_config: RobotConfig | Non
     cfg = cfg or SurveyConfig()
     robot = Robot(scene, rc)
     meta = {"scene": scene.name, "scene_dir": scene_dir, "robot": _jsonable(asdict(rc)), "survey": _jsonable(asdict(cfg)),
-            "semantic_classes": list(__import__("services.sim.categories", fromlist=["SEMANTIC_CLASSES"]).SEMANTIC_CLASSES)}
+            "semantic_classes": list(__import__("shared.categories", fromlist=["SEMANTIC_CLASSES"]).SEMANTIC_CLASSES)}
     bar = None
     if progress:
         from tqdm import tqdm

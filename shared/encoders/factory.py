@@ -66,13 +66,7 @@ def _build(name: str, s: EncoderSettings) -> ImageEncoder:
                 "the oracle encoder reads the simulator's ground-truth semantics and is for evaluation only",
                 "GSM_ENCODER_ORACLE_ALLOWED=true",
             )
-        try:
-            from services.sim.categories import SEMANTIC_CLASSES
-        except ImportError as exc:
-            raise EncoderUnavailableError(
-                f"the oracle encoder needs the simulator's class table (services.sim.categories): {exc}",
-                "GSM_ENCODER_NAME",
-            ) from exc
+        from shared.categories import SEMANTIC_CLASSES
         from shared.encoders.oracle import OracleEncoder
 
         vocab = [c for c in s.vocabulary if c in SEMANTIC_CLASSES] or None

@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 
 from services.gateway.app import create_app
 from services.gateway.config import GatewaySettings
-from shared.schemas import ROOT
+from services.schemas import ROOT
 
 
 def operations():

@@ -6,7 +6,7 @@ from fastapi.testclient import TestClient
 
 from services.gateway.app import create_app, schema_files
 from services.gateway.config import GatewaySettings
-from shared.schemas import ROOT
+from services.schemas import ROOT
 
 
 

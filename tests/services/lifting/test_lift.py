@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from services.lifting.errors import LiftInputError
-from services.lifting.field import Projection
+from shared.field import Projection
 from services.lifting.lift import LiftAccumulator, PixelContributions
 from shared.encoders.base import DenseFeatures, EncoderIdentity
 

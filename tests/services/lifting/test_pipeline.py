@@ -5,7 +5,7 @@ import pytest
 
 from services.lifting.config import LiftingSettings
 from services.lifting.errors import FieldMismatchError, LiftInputError
-from services.lifting.field import load_field, score_gaussians
+from shared.field import load_field, score_gaussians
 from services.lifting.pipeline import STATE_ARTIFACT, lift_map, render_size
 from shared.geometry import scaled_K
 from shared.encoders.oracle import OracleEncoder

@@ -154,7 +154,7 @@ def render_view(gmap: GaussianMap, T: np.ndarray, width: int = 160, height: int 
     return (np.clip(rgb, 0, 1) * 255).astype(np.uint8), depth, K
 
 def _classes():
-    from services.sim.categories import SEMANTIC_CLASSES
+    from shared.categories import SEMANTIC_CLASSES
 
     return SEMANTIC_CLASSES
 
@@ -168,7 +168,7 @@ W, H, HFOV = 160, 120, 75.0
 def lifted_field_from_labels(md, room, encoder, noise: float = 0.05, seed: int = 0, blur: float = 0.8):
     """One-hot class features of the room's labels, blurred toward "wall" away from each object's top
     centre (as a lifted field blends an object's edges with its surroundings), plus noise."""
-    from services.lifting.field import FeatureField, Projection, save_field
+    from shared.field import FeatureField, Projection, save_field
 
     labels = room.labels
     P = room.gmap.means.astype(np.float64)

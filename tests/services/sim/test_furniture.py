@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial import ConvexHull
 
 from services.sim import furniture as F
-from services.sim.categories import semantic_id
+from shared.categories import semantic_id
 from services.sim.home import generate_home
 from services.sim.mesh import MeshBuilder, rot_z
 from services.sim.scene import Scene

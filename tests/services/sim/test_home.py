@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.sim import furniture as F
-from services.sim.categories import GOAL_CATEGORIES, semantic_id
+from shared.categories import GOAL_CATEGORIES, semantic_id
 from services.sim.home import HomeConfig, HomeError, generate_home
 
 

@@ -88,7 +88,7 @@ def test_env_settings(monkeypatch):
 
 
 def test_oracle_from_settings_uses_the_simulator_classes():
-    from services.sim.categories import SEMANTIC_CLASSES
+    from shared.categories import SEMANTIC_CLASSES
 
     enc = load_encoder(EncoderSettings(name="oracle", oracle_allowed=True), cache=False)
     assert enc.class_names == SEMANTIC_CLASSES

@@ -20,7 +20,10 @@ array          shape / dtype        meaning
 A query (``shared.encoders.base.Query``) goes through the same projection: a read-out row ``w``
 scores ``w . f = w . mean + (w @ components.T) . coords``; :func:`score_gaussians` does this for
 cosine and relevancy scores without ever expanding the field to C dimensions. A query of another
-encoder identity raises :class:`~services.lifting.errors.FieldMismatchError`.
+encoder identity raises :class:`FieldMismatchError`.
+
+The format lives in ``shared/`` because two services read it: lifting writes it, localization scores
+its Gaussians with it.
 """
 
 from __future__ import annotations
@@ -32,9 +35,28 @@ from typing import Literal
 
 import numpy as np
 
-from services.lifting.errors import FieldFormatError, FieldMismatchError, FieldNotFoundError, LiftInputError
 from shared.encoders.base import EncoderIdentity, Query, relevancy_from_logits
 from shared.encoders.errors import EncoderMismatchError
+
+
+class FieldError(RuntimeError):
+    """Base class of the lifted field's errors (and of the lifting service's)."""
+
+
+class FieldInputError(FieldError, ValueError):
+    """Features, coordinates, Gaussian ids or a query that do not fit the field (the message says how)."""
+
+
+class FieldNotFoundError(FieldError, FileNotFoundError):
+    """The map has no lifted feature field yet (run ``gsm map lift --map MAPDIR``)."""
+
+
+class FieldFormatError(FieldError, ValueError):
+    """A stored feature field that cannot be read (wrong format version, missing arrays)."""
+
+
+class FieldMismatchError(FieldError, EncoderMismatchError):
+    """A field lifted with one encoder queried with another, or a field that no longer fits the map."""
 
 __all__ = [
     "FIELD_ARTIFACT",
@@ -62,7 +84,7 @@ class Projection:
         m = np.asarray(self.mean, dtype=np.float32)
         c = np.asarray(self.components, dtype=np.float32)
         if m.ndim != 1 or c.ndim != 2 or c.shape[1] != m.shape[0] or c.shape[0] > c.shape[1]:
-            raise LiftInputError(f"projection mean {m.shape} / components {c.shape} do not fit")
+            raise FieldInputError(f"projection mean {m.shape} / components {c.shape} do not fit")
         object.__setattr__(self, "mean", m)
         object.__setattr__(self, "components", c)
         ident = c.shape[0] == c.shape[1] and not np.any(m) and np.array_equal(c, np.eye(c.shape[0], dtype=np.float32))
@@ -89,7 +111,7 @@ class Projection:
         """PCA of ``samples[n, C]`` keeping ``dim`` components (identity if ``dim <= 0`` or ``>= C``)."""
         X = np.asarray(samples, dtype=np.float64)
         if X.ndim != 2 or X.shape[0] < 2:
-            raise LiftInputError(f"PCA needs at least 2 samples [n, C], got {X.shape}")
+            raise FieldInputError(f"PCA needs at least 2 samples [n, C], got {X.shape}")
         C = X.shape[1]
         if dim <= 0 or dim >= C:
             return cls.identity(C)
@@ -107,7 +129,7 @@ class Projection:
     def apply(self, features: np.ndarray) -> np.ndarray:
         f = np.asarray(features, dtype=np.float32)
         if f.shape[-1] != self.in_dim:
-            raise LiftInputError(f"features have dim {f.shape[-1]}, the projection expects {self.in_dim}")
+            raise FieldInputError(f"features have dim {f.shape[-1]}, the projection expects {self.in_dim}")
         if self.is_identity:
             return f
         return ((f - self.mean) @ self.components.T).astype(np.float32)
@@ -156,11 +178,11 @@ class FeatureField:
     def __post_init__(self) -> None:
         G = self.coords.shape[0]
         if self.coords.ndim != 2 or self.coords.shape[1] != self.projection.out_dim:
-            raise LiftInputError(f"coords {self.coords.shape} do not match projection dim {self.projection.out_dim}")
+            raise FieldInputError(f"coords {self.coords.shape} do not match projection dim {self.projection.out_dim}")
         if self.weight.shape != (G,) or self.ids.shape != (G,):
-            raise LiftInputError("coords, weight and ids of a feature field must have the same length")
+            raise FieldInputError("coords, weight and ids of a feature field must have the same length")
         if self.encoder.feature_dim != self.projection.in_dim:
-            raise LiftInputError(
+            raise FieldInputError(
                 f"encoder dim {self.encoder.feature_dim} != projection input dim {self.projection.in_dim}"
             )
         self.coords = np.asarray(self.coords, dtype=np.float16)
@@ -216,19 +238,19 @@ class FeatureField:
             raise FieldMismatchError(str(exc)) from None
 
     def index_of_ids(self, gaussian_ids: np.ndarray) -> np.ndarray:
-        """Row indices of stable Gaussian ids (:class:`LiftInputError` for an unknown id)."""
+        """Row indices of stable Gaussian ids (:class:`FieldInputError` for an unknown id)."""
         want = np.asarray(gaussian_ids, dtype=np.int64)
         if np.all(self.ids < 0):
             idx = want
             if np.any((idx < 0) | (idx >= len(self))):
-                raise LiftInputError(f"Gaussian indices out of range 0..{len(self) - 1}")
+                raise FieldInputError(f"Gaussian indices out of range 0..{len(self) - 1}")
             return idx
         order = np.argsort(self.ids)
         pos = np.searchsorted(self.ids, want, sorter=order)
         pos = np.clip(pos, 0, len(self) - 1)
         found = self.ids[order[pos]] == want
         if not np.all(found):
-            raise LiftInputError(f"{int((~found).sum())} Gaussian ids are not in the field, e.g. {want[~found][:3].tolist()}")
+            raise FieldInputError(f"{int((~found).sum())} Gaussian ids are not in the field, e.g. {want[~found][:3].tolist()}")
         return order[pos]
 
 
@@ -251,13 +273,13 @@ def score_gaussians(
     P = field.projection
     rows = np.arange(len(field)) if index is None else np.asarray(index, dtype=np.int64)
     if rows.size and (rows.min() < 0 or rows.max() >= len(field)):
-        raise LiftInputError(f"Gaussian rows out of range 0..{len(field) - 1}")
+        raise FieldInputError(f"Gaussian rows out of range 0..{len(field) - 1}")
     out = np.empty(rows.shape[0], dtype=np.float32)
     if method == "cosine":
         q = np.asarray(query.embedding, dtype=np.float64)
         qn = np.linalg.norm(q)
         if qn == 0:
-            raise LiftInputError("query embedding is zero")
+            raise FieldInputError("query embedding is zero")
         A = (P.components.astype(np.float64) @ q)[None, :]  # [1, d]
         c = np.array([float(P.mean.astype(np.float64) @ q)])
         normalize, bias, temp = True, None, 1.0
@@ -270,7 +292,7 @@ def score_gaussians(
         normalize, bias, temp = r.normalize, r.bias.astype(np.float64), float(r.temperature)
         scale = 1.0
     else:
-        raise LiftInputError(f"unknown scoring method {method!r} (relevancy | cosine)")
+        raise FieldInputError(f"unknown scoring method {method!r} (relevancy | cosine)")
     # float32 from here on: the products are over the field's few PCA dimensions, and float64 made a
     # category's first query take ~4 s on a 200k-Gaussian map
     A, c = A.astype(np.float32), c.astype(np.float32)
@@ -345,7 +367,7 @@ def field_from_arrays(arrs: dict[str, np.ndarray], where: str = "feature field")
             map_version=int(meta.get("map_version", -1)),
             norms=arrs["norms"].astype(np.float32),
         )
-    except (LiftInputError, EncoderMismatchError, KeyError) as exc:
+    except (FieldInputError, EncoderMismatchError, KeyError) as exc:
         raise FieldFormatError(f"{where} is inconsistent: {exc}") from exc
 
 

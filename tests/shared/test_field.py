@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from services.lifting.errors import FieldFormatError, FieldMismatchError, FieldNotFoundError, LiftInputError
-from services.lifting.field import FeatureField, Projection, load_field, save_field, score_gaussians
 from shared.encoders.base import EncoderIdentity, Query, Readout, normalize_rows
+from shared.field import (FeatureField, FieldFormatError, FieldInputError, FieldMismatchError, FieldNotFoundError,
+                          Projection, load_field, save_field, score_gaussians)
 
 C = 12
 ENC = EncoderIdentity("test", "1", C, {"s": 1})
@@ -36,9 +36,9 @@ def test_pca_projection():
     z = p.apply(X[:10])
     assert np.allclose(p.norms(z), np.linalg.norm(p.reconstruct(z), axis=1), atol=1e-3)
     assert Projection.fit_pca(X, 0).is_identity and Projection.fit_pca(X, C).is_identity
-    with pytest.raises(LiftInputError):
+    with pytest.raises(FieldInputError):
         Projection.fit_pca(X[:1], 2)
-    with pytest.raises(LiftInputError):
+    with pytest.raises(FieldInputError):
         p.apply(np.zeros((2, C + 1)))
 
 
@@ -68,7 +68,7 @@ def test_query_of_another_encoder_is_refused():
     other = EncoderIdentity("test", "2", C, {"s": 1})
     with pytest.raises(FieldMismatchError, match="version"):
         score_gaussians(field, _query(rng, False, "softmax", enc=other), "relevancy")
-    with pytest.raises(LiftInputError):
+    with pytest.raises(FieldInputError):
         score_gaussians(field, _query(rng, False, "softmax"), "bogus")
 
 
@@ -111,5 +111,5 @@ def test_index_of_ids():
     rng = np.random.default_rng(5)
     field, _ = _field(rng, G=10)
     assert list(field.index_of_ids(np.array([1009, 1000]))) == [9, 0]
-    with pytest.raises(LiftInputError, match="not in the field"):
+    with pytest.raises(FieldInputError, match="not in the field"):
         field.index_of_ids(np.array([5]))

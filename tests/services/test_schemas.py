@@ -1,4 +1,4 @@
-from shared import schemas
+from services import schemas
 from shared.messages import REGISTRY
 
 

@@ -1,4 +1,5 @@
-"""Semantic classes of simulated scenes (the ids in semantic renders and ``objects.json``).
+"""The semantic class table: the ids in the simulator's semantic renders and ``objects.json``, and the
+classes of the oracle encoder that reads them (so both ends share it here, not through a service).
 
 Id 0 is "void" (no hit, or unlabelled geometry of a scanned mesh). Ids 1-6 are the six Instance
 ImageNav goal categories in the order Habitat's HM3D IIN benchmark lists them; 7-10 are the
