@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name in service_names():
         if has_module(name, "cli"):
             importlib.import_module(f"services.{name}.cli").register(sub)
+    # after every service's own commands: the benches and harnesses that need the simulator
+    importlib.import_module("services.eval.cli").register_service_benches(sub)
     return parser
 
 

@@ -30,12 +30,14 @@ REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("shared", "services")
 #: Variables the processes read that no settings model owns (the test suite's own knobs).
 RESERVED_PREFIXES = ("GSM_TEST_",)
-#: Variables that were renamed: the start-up check names the new one.
-RENAMED = {
-    "GSM_MAPPING_MAPS_DIR": "GSM_MAPS_DIR",
-    "GSM_LIFTING_MAPS_DIR": "GSM_MAPS_DIR",
-    "GSM_PLANNING_MAPS_DIR": "GSM_MAPS_DIR",
-    "GSM_GATEWAY_QUERY_TIMEOUT_S": "GSM_GATEWAY_INFO_TIMEOUT_S",
+#: Variables that were renamed or removed: the start-up check says what took their place.
+RETIRED = {
+    "GSM_MAPPING_MAPS_DIR": "renamed: GSM_MAPS_DIR",
+    "GSM_LIFTING_MAPS_DIR": "renamed: GSM_MAPS_DIR",
+    "GSM_PLANNING_MAPS_DIR": "renamed: GSM_MAPS_DIR",
+    "GSM_GATEWAY_QUERY_TIMEOUT_S": "renamed: GSM_GATEWAY_INFO_TIMEOUT_S",
+    "GSM_PLANNING_DRIVE_ON_PLAN": "removed: a plan never drives; send robot/{robot_id}/navigate "
+                                  "(POST /v1/robots/{robot_id}/navigate)",
 }
 
 
@@ -147,8 +149,8 @@ def check_environment(environ: Mapping[str, str] | None = None) -> None:
     known = list(env_variables())
     parts = []
     for name in bad:
-        if name.upper() in RENAMED:
-            parts.append(f"{name} (renamed: {RENAMED[name.upper()]})")
+        if name.upper() in RETIRED:
+            parts.append(f"{name} ({RETIRED[name.upper()]})")
             continue
         near = difflib.get_close_matches(name.upper(), known, n=1)
         parts.append(f"{name} (did you mean {near[0]}?)" if near else name)

@@ -3,20 +3,37 @@
 from __future__ import annotations
 
 import argparse
+import json
 
-_MAP_ATTR = "_gsm_map_subparsers"
+_COMMANDS_ATTR = "_gsm_commands"
+
+
+def command_subparsers(subparsers: argparse._SubParsersAction, name: str, help: str | None = None, *,
+                       parser: argparse.ArgumentParser | None = None, required: bool = True
+                       ) -> argparse._SubParsersAction:
+    """The sub-commands of ``gsm <name>``, made once and shared: the services add theirs, and the
+    evaluation adds the commands that need the simulator (``gsm lift bench``, ``gsm plan explore``, ...).
+    ``parser``: a ``gsm <name>`` parser the caller made itself (with arguments of its own)."""
+    made = subparsers.__dict__.setdefault(_COMMANDS_ATTR, {})
+    if name not in made:
+        p = parser if parser is not None else subparsers.add_parser(name, help=help)
+        made[name] = p.add_subparsers(dest=f"{name}_command", required=required, metavar="COMMAND")
+    return made[name]
 
 
 def map_subparsers(subparsers: argparse._SubParsersAction) -> argparse._SubParsersAction:
-    """The sub-subparsers of ``gsm map`` (created once), where mapping, lifting and localization add
-    ``build``, ``lift`` and ``train``."""
-    existing = getattr(subparsers, _MAP_ATTR, None)
-    if existing is not None:
-        return existing
-    p = subparsers.add_parser("map", help="build, lift and train maps offline")
-    sub = p.add_subparsers(dest="map_command", required=True, metavar="COMMAND")
-    setattr(subparsers, _MAP_ATTR, sub)
-    return sub
+    """The sub-subparsers of ``gsm map``, where mapping, lifting and localization add ``build``, ``lift``
+    and ``train`` (and the evaluation ``bench``)."""
+    return command_subparsers(subparsers, "map", "build, lift and train maps offline")
+
+
+def print_report(info: dict, as_json: bool) -> None:
+    """A command's result: indented JSON, or one ``key: value`` line per entry."""
+    if as_json:
+        print(json.dumps(info, indent=2))
+    else:
+        for k, v in info.items():
+            print(f"{k}: {v}")
 
 
 def parse_floats(text: str, n: int | tuple[int, ...], what: str) -> list[float]:

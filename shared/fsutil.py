@@ -25,7 +25,8 @@ def _read_umask() -> int:
 _UMASK = _read_umask()
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
+    """fsync a directory, so that a rename inside it survives a crash (a no-op where it cannot be opened)."""
     try:
         fd = os.open(str(path), os.O_RDONLY)
     except OSError:
@@ -56,7 +57,7 @@ def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterato
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
     finally:
         if tmp.exists():
             with contextlib.suppress(OSError):

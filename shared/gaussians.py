@@ -458,7 +458,7 @@ def ply_bytes(gmap: GaussianMap) -> bytes:
 
 def save_ply(path: str | os.PathLike, gmap: GaussianMap) -> Path:
     """Write ``gmap`` atomically (temp file + fsync + rename) as a standard 3DGS PLY."""
-    from shared.mapdir import atomic_write_bytes
+    from shared.fsutil import atomic_write_bytes
 
     path = Path(path)
     atomic_write_bytes(path, ply_bytes(gmap))
@@ -580,7 +580,7 @@ def attrs_bytes(gmap: GaussianMap) -> bytes:
 
 def save_attrs(path: str | os.PathLike, gmap: GaussianMap) -> Path:
     """Write ``ids`` and ``extra`` of ``gmap`` atomically to an ``.npz`` sidecar."""
-    from shared.mapdir import atomic_write_bytes
+    from shared.fsutil import atomic_write_bytes
 
     path = Path(path)
     atomic_write_bytes(path, attrs_bytes(gmap))

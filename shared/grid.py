@@ -41,15 +41,12 @@ free), which always exists in a Fast Marching field, so extraction terminates.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "gauscoremap", "numba"))
-
-import numba  # noqa: E402  (NUMBA_CACHE_DIR must be set before numba is imported)
+from shared.jit import numba
 
 __all__ = [
     "Grid2D",

@@ -190,7 +190,9 @@ def effective_status(st: dict) -> dict:
 
 
 # atomic file writes live in shared.fsutil (re-exported here for the map's users)
-from shared.fsutil import _fsync_dir, atomic_output, atomic_write_bytes, atomic_write_json, atomic_write_npz, json_default  # noqa: E402,F401
+from shared.datasets.frame import RgbSized  # noqa: E402
+from shared.fsutil import atomic_output, atomic_write_bytes, atomic_write_json, atomic_write_npz, json_default  # noqa: E402,F401
+from shared.fsutil import fsync_dir as _fsync_dir  # noqa: E402
 
 
 # ----------------------------------------------------------------------------------------------
@@ -198,7 +200,7 @@ from shared.fsutil import _fsync_dir, atomic_output, atomic_write_bytes, atomic_
 
 
 @dataclass
-class Keyframe:
+class Keyframe(RgbSized):
     """One stored keyframe. ``depth`` float32 metres (0 = invalid), ``rgb`` uint8 HxWx3 RGB,
     ``world_from_camera`` 4x4 float64 (optical camera), ``K`` 3x3 float64."""
 
@@ -210,14 +212,6 @@ class Keyframe:
     world_from_camera: np.ndarray
     submap: int = -1
     extra: dict = field(default_factory=dict)
-
-    @property
-    def width(self) -> int:
-        return int(self.rgb.shape[1])
-
-    @property
-    def height(self) -> int:
-        return int(self.rgb.shape[0])
 
 
 @dataclass

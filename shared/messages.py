@@ -323,8 +323,9 @@ class GoalQuery(Message):
     method: str = Field("gauscoremap", max_length=64)
     hfov_deg: float | None = Field(None, gt=0, lt=180)
     oracle_position: Vec3 | None = Field(
-        None, description="evaluation only (simulator ground truth): the goal object's position, read by the "
-                          "gt_region ablation and ignored by every other method")
+        None, description="EVALUATION ONLY (simulator ground truth): the goal object's position, read by the "
+                          "gt_region ablation; a deployment that is not an evaluation (GSM_EVALUATION) refuses a "
+                          "query that carries it (bad_request)")
 
     @field_validator("image")
     @classmethod

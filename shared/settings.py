@@ -69,6 +69,9 @@ class CommonSettings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     log_format: Literal["json", "text"] = "json"
     shutdown_grace_s: float = Field(4.0, gt=0, description="time SIGTERM leaves in-flight work to finish")
+    evaluation: bool = Field(False, description="an evaluation deployment (gsm eval, gsm demo): requests may carry "
+                                                "the simulator's ground truth (GoalQuery.oracle_position), which "
+                                                "every other deployment refuses")
 
     @property
     def maps_path(self) -> Path:

@@ -1,9 +1,17 @@
-"""``gsm demo`` and ``gsm eval``: the main job and the Instance ImageNav benchmark."""
+"""``gsm demo`` and ``gsm eval``: the main job and the Instance ImageNav benchmark; and the commands of
+other services that need the simulator or the whole system (``gsm map bench``, ``gsm lift bench``,
+``gsm plan explore``, ``gsm plan bench``, ``gsm gateway bench``), added to those services' commands by
+:func:`register_service_benches` after every service has registered its own.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 from pathlib import Path
+
+from shared.cli_util import add_encoder_args, command_subparsers, map_subparsers, print_report
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -35,3 +43,115 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("out/eval-iin"),
                    help="results folder; a rerun with the same folder skips the homes already finished")
     p.set_defaults(func=lambda a: __import__("services.eval.iin", fromlist=["main"]).main(a))
+
+
+def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
+    """``gsm map bench``, ``gsm lift bench``, ``gsm plan explore|bench``, ``gsm gateway bench``."""
+    from services.mapping.cli import add_budget_args
+
+    maps = map_subparsers(subparsers)
+    q = maps.add_parser("bench", help="renderer speed and map quality numbers (printed)")
+    q.add_argument("--input", type=Path, action="append", default=[], help="also build these recordings (repeatable)")
+    q.add_argument("--format", default="auto")
+    q.add_argument("--real-data", type=Path, default=None,
+                   help="folder with the small real sets (default: ../shared/data beside the repo, if present)")
+    q.add_argument("--skip-render", action="store_true")
+    q.add_argument("--skip-build", action="store_true")
+    q.add_argument("--quick", action="store_true", help="fewer iterations and frames")
+    q.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    q.add_argument("--work", type=Path, default=None, help="where bench maps are written (default: a temp dir)")
+    add_budget_args(q)
+    q.set_defaults(func=_map_bench)
+
+    lift = command_subparsers(subparsers, "lift", "feature lifting: scores, relevancy images, benchmark")
+    p = lift.add_parser("bench", help="encoder ms/keyframe, lifting time, field memory, per-category AUROC")
+    p.add_argument("--keyframes", type=int, default=100, help="keyframes of the synthetic lifting run")
+    p.add_argument("--gaussians", type=int, default=100_000, help="Gaussians of the synthetic lifting run")
+    p.add_argument("--encoder-frames", type=int, default=5, help="real frames timed through the encoder")
+    p.add_argument("--scene", default=None, help="simulator scene seed/name for the AUROC (default: a generated home)")
+    p.add_argument("--auroc-keyframes", type=int, default=12, help="keyframes rendered in the home for AUROC")
+    add_encoder_args(p, "permit the oracle (ground-truth AUROC check)")
+    p.add_argument("--skip-auroc", action="store_true")
+    p.add_argument("--json", type=Path, default=None)
+    p.set_defaults(func=_lift_bench)
+
+    plans = command_subparsers(subparsers, "plan", "plan a collision-free path on a map; explore; bench",
+                               required=False)
+    e = plans.add_parser("explore", help="frontier exploration of a simulated home; coverage vs its free space")
+    e.add_argument("--seed", type=int, default=0, help="generated home seed")
+    e.add_argument("--scene", type=Path, default=None, help="a saved scene folder instead of a generated home")
+    e.add_argument("--budget", type=int, default=1500, help="step budget")
+    e.add_argument("--image", default="160x90", help="camera WIDTHxHEIGHT (the IIN embodiment's is 640x360)")
+    e.add_argument("--hfov", type=float, default=42.0, help="camera horizontal field of view (deg)")
+    e.add_argument("--png", type=Path, default=None, dest="exp_png")
+    e.add_argument("--json", action="store_true", dest="exp_json")
+    e.set_defaults(func=_plan_explore)
+
+    b = plans.add_parser("bench", help="planning / occupancy / exploration / path-quality benchmark (printed)")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions and one small home")
+    b.add_argument("--json", type=Path, default=None, dest="bench_json", help="also write the results here")
+    b.set_defaults(func=_plan_bench)
+
+    gw = command_subparsers(subparsers, "gateway", "REST gateway tools: load benchmark")
+    b = gw.add_parser("bench", help="goal requests under load (1/4/16 clients) against a ready map")
+    from services.eval.gateway_bench import add_arguments
+
+    add_arguments(b)
+    b.set_defaults(func=_gateway_bench)
+
+
+def _map_bench(args: argparse.Namespace) -> int:
+    from services.eval.mapping_bench import main
+
+    return main(args)
+
+
+def _lift_bench(args: argparse.Namespace) -> int:
+    from services.eval.lifting_bench import main
+
+    return main(args)
+
+
+def _gateway_bench(args: argparse.Namespace) -> int:
+    from services.eval.gateway_bench import main
+
+    return main(args)
+
+
+def _plan_fail(msg: str) -> int:
+    print(f"gsm plan: error: {msg}", file=sys.stderr)
+    return 1
+
+
+def _plan_explore(args: argparse.Namespace) -> int:
+    from services.eval.simexplore import SimUnavailable, explore_sim_home
+
+    try:
+        w, h = (int(v) for v in args.image.lower().split("x"))
+    except ValueError:
+        return _plan_fail(f"--image must look like 160x90, got {args.image!r}")
+    if args.budget < 1:
+        return _plan_fail("--budget must be >= 1")
+    try:
+        from services.sim.robot import RobotConfig, RobotError
+
+        try:
+            rc = RobotConfig(image_width=w, image_height=h, hfov_deg=args.hfov)
+        except RobotError as exc:
+            return _plan_fail(str(exc))
+        res = explore_sim_home(seed=args.seed, scene_dir=args.scene, budget=args.budget, progress=True,
+                               png=args.exp_png, robot_config=rc)
+    except SimUnavailable as exc:
+        return _plan_fail(str(exc))
+    print_report(res, args.exp_json)
+    return 0
+
+
+def _plan_bench(args: argparse.Namespace) -> int:
+    from services.eval.planning_bench import run_bench
+
+    res = run_bench(quick=args.quick)
+    if args.bench_json is not None:
+        args.bench_json.parent.mkdir(parents=True, exist_ok=True)
+        args.bench_json.write_text(json.dumps(res, indent=2))
+    return 0

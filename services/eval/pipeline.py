@@ -110,7 +110,7 @@ class Deployment:
         base = free_base_port(len(SERVICES), avoid=(self.http_port,))
         env = {
             **settings_env(CommonSettings, {"data_dir": out / "data", "map_id": map_id, "robot_id": "robot0",
-                                            "log_format": "json"}),
+                                            "log_format": "json", "evaluation": True}),
             **settings_env(SimSettings, {"scene": scene_dir, "start_x": start_xyyaw[0], "start_y": start_xyyaw[1],
                                          "start_yaw": start_xyyaw[2], "width": sim_size[0], "height": sim_size[1],
                                          "hfov_deg": sim_hfov}),

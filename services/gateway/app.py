@@ -166,6 +166,12 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
             except codec.CodecError as exc:
                 raise ApiError(502, "bad_gateway", f"{what} sent an unreadable reply: {exc}") from None
 
+    def robot_command(key: str, robot_id: str, command: Any, reply_type: type) -> Any:
+        """A robot's command (explore, navigate) to the planning service: the body must name the path's robot."""
+        if command.robot_id != robot_id:
+            raise ApiError(422, "bad_request", f"command is for {command.robot_id}, path names {robot_id}")
+        return call(keys.key(key, robot_id=robot_id), command, reply_type, settings.info_timeout_s, "planning")
+
     MapIdPath = Annotated[str, PathParam(pattern=MAP_ID, description="map id: lowercase letters, digits, _ . -")]
 
     # ---------------------------------------------------------------------------------- health
@@ -290,19 +296,13 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
     @app.post("/v1/robots/{robot_id}/explore", response_model=ExploreStatus, tags=["robots"], dependencies=auth,
               responses=ERRORS)
     def explore(robot_id: Annotated[str, PathParam(pattern=MAP_ID)], command: ExploreCommand) -> ExploreStatus:
-        if command.robot_id != robot_id:
-            raise ApiError(422, "bad_request", f"command is for {command.robot_id}, path names {robot_id}")
-        return call(keys.key("robot.explore", robot_id=robot_id), command, ExploreStatus,
-                    settings.info_timeout_s, "planning")
+        return robot_command("robot.explore", robot_id, command, ExploreStatus)
 
     @app.post("/v1/robots/{robot_id}/navigate", response_model=NavigateStatus, tags=["robots"], dependencies=auth,
               responses=ERRORS)
     def navigate(robot_id: Annotated[str, PathParam(pattern=MAP_ID)], command: NavigateCommand) -> NavigateStatus:
         """Drive the robot to a goal (e.g. a goal request's target), cancel, or ask how it goes."""
-        if command.robot_id != robot_id:
-            raise ApiError(422, "bad_request", f"command is for {command.robot_id}, path names {robot_id}")
-        return call(keys.key("robot.navigate", robot_id=robot_id), command, NavigateStatus,
-                    settings.info_timeout_s, "planning")
+        return robot_command("robot.navigate", robot_id, command, NavigateStatus)
 
     return app
 

@@ -3,7 +3,8 @@
 ``gsm map lift --map MAPDIR``          lift (incrementally) a map's keyframe features onto its Gaussians
 ``gsm lift score --map MAPDIR --query couch``   score the lifted Gaussians against a category
 ``gsm lift relevancy --image F --category C``   save relevancy images of frames (PNG + JSON)
-``gsm lift bench``                      encoder / lifting timings, field memory, per-category AUROC
+(``gsm lift bench`` generates homes with the simulator, so it lives with the evaluation:
+``services/eval/lifting_bench.py``.)
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from shared.cli_util import add_encoder_args, encoder_settings, map_subparsers
+from shared.cli_util import add_encoder_args, command_subparsers, encoder_settings, map_subparsers
 
 
 def _lift(args: argparse.Namespace) -> int:
@@ -102,12 +103,6 @@ def _relevancy(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bench(args: argparse.Namespace) -> int:
-    from services.lifting.bench import main
-
-    return main(args)
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     msub = map_subparsers(subparsers)
     p = msub.add_parser("lift", help="lift keyframe features onto the map's Gaussians (incremental)")
@@ -119,8 +114,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, default=None, help="write the report here")
     p.set_defaults(func=_lift)
 
-    lp = subparsers.add_parser("lift", help="feature lifting: scores, relevancy images, benchmark")
-    lsub = lp.add_subparsers(dest="lift_command", required=True, metavar="COMMAND")
+    lsub = command_subparsers(subparsers, "lift", "feature lifting: scores, relevancy images, benchmark")
     p = lsub.add_parser("score", help="score a lifted map's Gaussians against a category")
     p.add_argument("--map", required=True, type=Path)
     p.add_argument("--query", required=True, help="category, e.g. couch")
@@ -137,14 +131,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scale", type=float, default=0.25, help="relevancy computed at this fraction of the size")
     add_encoder_args(p)
     p.set_defaults(func=_relevancy)
-
-    p = lsub.add_parser("bench", help="encoder ms/keyframe, lifting time, field memory, per-category AUROC")
-    p.add_argument("--keyframes", type=int, default=100, help="keyframes of the synthetic lifting run")
-    p.add_argument("--gaussians", type=int, default=100_000, help="Gaussians of the synthetic lifting run")
-    p.add_argument("--encoder-frames", type=int, default=5, help="real frames timed through the encoder")
-    p.add_argument("--scene", default=None, help="simulator scene seed/name for the AUROC (default: a generated home)")
-    p.add_argument("--auroc-keyframes", type=int, default=12, help="keyframes rendered in the home for AUROC")
-    add_encoder_args(p, "permit the oracle (ground-truth AUROC check)")
-    p.add_argument("--skip-auroc", action="store_true")
-    p.add_argument("--json", type=Path, default=None)
-    p.set_defaults(func=_bench)

@@ -101,6 +101,10 @@ class LocalizationNode:
 
     def _on_localize(self, req: GoalQuery, ctx) -> TargetEstimate:
         self._check_key(req.map_id, ctx)
+        if req.oracle_position is not None and not self.common.evaluation:
+            # ground truth has no place in a robot's request: only an evaluation deployment takes it
+            raise ServiceError(ErrorCode.bad_request, "oracle_position is evaluation ground truth and this "
+                                                      "deployment is not an evaluation (GSM_EVALUATION=false)")
         try:
             est = self.core.localize_query(req)  # oracle_position is read by gt_region only (evaluation)
         except LocalizationError as exc:

@@ -107,7 +107,7 @@ def evaluate(gmap, frames: Sequence, max_frames: int = 40) -> tuple[float | None
 def preview_png(shown, path: Path, max_rows: int = 4) -> None:
     import cv2
 
-    from shared.mapdir import atomic_write_bytes
+    from shared.fsutil import atomic_write_bytes
 
     rows = []
     for fr, rgb, d in shown[:max_rows]:

@@ -1,4 +1,5 @@
-"""``gsm map build`` (offline map from a recording / dataset), ``gsm map check`` and ``gsm map bench``."""
+"""``gsm map build`` (offline map from a recording / dataset) and ``gsm map check`` (``gsm map bench``
+lives in ``services/eval/mapping_bench.py``)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from pathlib import Path
 from shared.cli_util import map_subparsers
 
 
-def _config(args):
+def config_from_args(args):
+    """The :class:`MappingConfig` of the budget options (:func:`add_budget_args`) over the defaults."""
     from .config import MappingConfig
 
     cfg = MappingConfig()
@@ -44,7 +46,7 @@ def _build(args) -> int:
         print(f"gsm map build: {out} exists and is not empty (use --resume to continue a build)", file=sys.stderr)
         return 2
     try:
-        rep = build_map(ds, out, _config(args), holdout_every=args.holdout_every, frame_step=args.step,
+        rep = build_map(ds, out, config_from_args(args), holdout_every=args.holdout_every, frame_step=args.step,
                         max_frames=args.max_frames, map_id=args.map_id, resume=args.resume, progress=not args.quiet,
                         source=f"{args.format}:{args.input}")
     except MapDirError as e:
@@ -85,13 +87,8 @@ def _check(args) -> int:
     return 1 if md.has_gaussians() and versions.get(md.version) else 0
 
 
-def _bench(args) -> int:
-    from .bench import main
-
-    return main(args)
-
-
-def _add_budget(q):
+def add_budget_args(q):
+    """The optimisation budget's options (``gsm map build``, ``gsm map bench``)."""
     q.add_argument("--iters-per-keyframe", type=int, default=None, help="optimisation steps per keyframe")
     q.add_argument("--iters-new-submap", type=int, default=None, help="optimisation steps on a submap's first keyframe")
     q.add_argument("--max-opt-width", type=int, default=None, help="keyframes are optimised at most this wide")
@@ -110,7 +107,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--max-frames", type=int, default=None)
     q.add_argument("--resume", action="store_true", help="continue an interrupted build from its last snapshot")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_budget(q)
+    add_budget_args(q)
     q.set_defaults(func=_build)
 
     q = sub.add_parser("check", help="verify a map directory's versions, show its stages (interrupted writers), repair")
@@ -118,16 +115,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--repair", action="store_true", help="also remove what crashed writers left (orphan files)")
     q.add_argument("--json", action="store_true", help="print JSON")
     q.set_defaults(func=_check)
-
-    q = sub.add_parser("bench", help="renderer speed and map quality numbers (printed)")
-    q.add_argument("--input", type=Path, action="append", default=[], help="also build these recordings (repeatable)")
-    q.add_argument("--format", default="auto")
-    q.add_argument("--real-data", type=Path, default=None,
-                   help="folder with the small real sets (default: ../shared/data beside the repo, if present)")
-    q.add_argument("--skip-render", action="store_true")
-    q.add_argument("--skip-build", action="store_true")
-    q.add_argument("--quick", action="store_true", help="fewer iterations and frames")
-    q.add_argument("--json", type=Path, default=None, help="also write the numbers here")
-    q.add_argument("--work", type=Path, default=None, help="where bench maps are written (default: a temp dir)")
-    _add_budget(q)
-    q.set_defaults(func=_bench)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.datasets.frame import RgbSized
 from shared.geometry import orthonormalize
 from shared.mapdir import rigid_pose_problem
 
@@ -23,7 +24,7 @@ class FrameRejected(ValueError):
 
 
 @dataclass
-class MapFrame:
+class MapFrame(RgbSized):
     """One RGB-D frame in our conventions: rgb uint8 HxWx3 (RGB), depth float32 HxW metres
     (0 / NaN = invalid), K 3x3, world_from_camera 4x4 (optical camera), stamp int64 ns."""
 
@@ -33,14 +34,6 @@ class MapFrame:
     world_from_camera: np.ndarray
     stamp_ns: int
     seq: int = -1
-
-    @property
-    def width(self) -> int:
-        return int(self.rgb.shape[1])
-
-    @property
-    def height(self) -> int:
-        return int(self.rgb.shape[0])
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""``gsm plan``: plan on a map directory, draw its occupancy, explore a simulated home, benchmark.
+"""``gsm plan``: plan on a map directory, draw its occupancy (exploring a simulated home and the benchmark,
+``gsm plan explore`` / ``gsm plan bench``, use the simulator and live in ``services/eval``).
 
 ::
 
@@ -22,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from shared.cli_util import parse_floats
+from shared.cli_util import command_subparsers, parse_floats, print_report
 
 
 def _xy(text: str) -> list[float]:
@@ -50,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--png", type=Path, default=None, help="write a top-down PNG of occupancy, path, robot, target")
     p.add_argument("--no-cache", action="store_true", help="rebuild the occupancy instead of reusing the cached one")
     p.set_defaults(func=_cmd_plan)
-    sub = p.add_subparsers(dest="plan_command", required=False, metavar="COMMAND")
+    sub = command_subparsers(subparsers, "plan", parser=p, required=False)
 
     q = sub.add_parser("occupancy", help="build (or update) a map's occupancy and show it")
     q.add_argument("--map", type=Path, required=True, dest="occ_map")
@@ -58,21 +59,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--json", action="store_true", dest="occ_json")
     q.add_argument("--no-cache", action="store_true", dest="occ_no_cache")
     q.set_defaults(func=_cmd_occupancy)
-
-    e = sub.add_parser("explore", help="frontier exploration of a simulated home; coverage vs its free space")
-    e.add_argument("--seed", type=int, default=0, help="generated home seed")
-    e.add_argument("--scene", type=Path, default=None, help="a saved scene folder instead of a generated home")
-    e.add_argument("--budget", type=int, default=1500, help="step budget")
-    e.add_argument("--image", default="160x90", help="camera WIDTHxHEIGHT (the IIN embodiment's is 640x360)")
-    e.add_argument("--hfov", type=float, default=42.0, help="camera horizontal field of view (deg)")
-    e.add_argument("--png", type=Path, default=None, dest="exp_png")
-    e.add_argument("--json", action="store_true", dest="exp_json")
-    e.set_defaults(func=_cmd_explore)
-
-    b = sub.add_parser("bench", help="planning / occupancy / exploration / path-quality benchmark (printed)")
-    b.add_argument("--quick", action="store_true", help="fewer repetitions and one small home")
-    b.add_argument("--json", type=Path, default=None, dest="bench_json", help="also write the results here")
-    b.set_defaults(func=_cmd_bench)
 
 
 def _fail(msg: str) -> int:
@@ -169,47 +155,5 @@ def _cmd_occupancy(args: argparse.Namespace) -> int:
         args.occ_png.parent.mkdir(parents=True, exist_ok=True)
         args.occ_png.write_bytes(encode_png(topdown_image(L.grid, L.state, L.inflated, max_px=st.image_max_px)))
         info["png"] = str(args.occ_png)
-    if args.occ_json:
-        print(json.dumps(info, indent=2))
-    else:
-        for k, v in info.items():
-            print(f"{k}: {v}")
-    return 0
-
-
-def _cmd_explore(args: argparse.Namespace) -> int:
-    from services.planning.simexplore import SimUnavailable, explore_sim_home
-
-    try:
-        w, h = (int(v) for v in args.image.lower().split("x"))
-    except ValueError:
-        return _fail(f"--image must look like 160x90, got {args.image!r}")
-    if args.budget < 1:
-        return _fail("--budget must be >= 1")
-    try:
-        from services.sim.robot import RobotConfig, RobotError
-
-        try:
-            rc = RobotConfig(image_width=w, image_height=h, hfov_deg=args.hfov)
-        except RobotError as exc:
-            return _fail(str(exc))
-        res = explore_sim_home(seed=args.seed, scene_dir=args.scene, budget=args.budget, progress=True,
-                               png=args.exp_png, robot_config=rc)
-    except SimUnavailable as exc:
-        return _fail(str(exc))
-    if args.exp_json:
-        print(json.dumps(res, indent=2))
-    else:
-        for k, v in res.items():
-            print(f"{k}: {v}")
-    return 0
-
-
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from services.planning.bench import run_bench
-
-    res = run_bench(quick=args.quick)
-    if args.bench_json is not None:
-        args.bench_json.parent.mkdir(parents=True, exist_ok=True)
-        args.bench_json.write_text(json.dumps(res, indent=2))
+    print_report(info, args.occ_json)
     return 0

@@ -159,5 +159,3 @@ class PlanningSettings(BaseSettings):
     frame_wait_s: float = Field(0.5, ge=0, description="after a new state, wait this long for an RGB-D frame at "
                                                        "least as new (frame and state come on two keys) before "
                                                        "going on with the newest frame")
-    drive_on_plan: bool = Field(False, description="after answering a plan request, drive the robot "
-                                                   "(GSM_ROBOT_ID) along it with the navigation loop")

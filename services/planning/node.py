@@ -20,9 +20,10 @@ Service ``planning`` (``shared.runtime.Service``), keys from ``shared.keys``:
   :class:`~shared.messages.VelocityCommand` on ``robot/<id>/cmd_vel``, one command per robot step
   (it waits for the robot's next state, ``step_timeout_s`` at most, so a robot that does not count
   steps is driven at that period);
-* with ``GSM_PLANNING_DRIVE_ON_PLAN=true``, drives the robot along each reachable plan with the same
-  loop (:class:`~services.planning.navigation.Navigator`: replans on map change and deviation,
-  faces the target, sends ``stop``).
+* answers ``robot/<GSM_ROBOT_ID>/navigate`` (:class:`~shared.messages.NavigateCommand` go / cancel /
+  status): drives the robot to a goal with the same loop (:class:`~services.planning.navigation.Navigator`:
+  replans on map change and deviation, faces the target, sends ``stop``). A plan request only plans:
+  driving is always its own request.
 """
 
 from __future__ import annotations
@@ -169,7 +170,7 @@ class PlanningNode:
         t0 = time.perf_counter()
         om = self.occupancy(req.map_id)
         L = om.layers()
-        st, oc, pc = self.settings, self.settings.occupancy, self.settings.planner
+        oc, pc = self.settings.occupancy, self.settings.planner
         goal = list(req.goal)
         vis = om.visibility(goal, pc.camera_height, None, pc.object_radius) if req.goal_is_object else None
         e = self._entry(req.map_id)
@@ -188,8 +189,6 @@ class PlanningNode:
                                reason=f"{exc.code}: {exc.reason}", planning_ms=(time.perf_counter() - t0) * 1e3)
         e.last_path, e.last_target, e.last_goal = p.waypoints, goal, p.goal_xy
         self.service.counters.inc("plan.reachable")
-        if st.drive_on_plan:
-            self.start_navigation(req.map_id, goal, req.goal_is_object, req.success_radius_m, req.target_extent)
         return PlannedPath(request_id=req.request_id, map_id=req.map_id, reachable=True,
                            waypoints=[[float(x), float(y)] for x, y in p.waypoints],
                            final_yaw_rad=p.final_yaw, length_m=float(p.length_m),

@@ -58,19 +58,15 @@ The world is REP-103 (z up), so the floor is a horizontal plane ``z = floor_z``.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "gauscoremap", "numba"))
-
-import numba  # noqa: E402
-
-from services.planning.config import OccupancyConfig  # noqa: E402
-from shared.floor import FloorError, estimate_floor_from_gaussians, estimate_floor_height, lowest_strong_mode  # noqa: E402,F401
-from shared.grid import Grid2D, dilate_disk  # noqa: E402
+from services.planning.config import OccupancyConfig
+from shared.floor import FloorError, estimate_floor_from_gaussians, estimate_floor_height, lowest_strong_mode  # noqa: F401
+from shared.grid import Grid2D, dilate_disk
+from shared.jit import numba
 
 __all__ = [
     "UNKNOWN",
@@ -362,6 +358,17 @@ class OccupancyMap:
             return self._floor_gauss
         return self._floor_depth
 
+    def _estimate_floor_from_gaussians(self) -> None:
+        """The floor height from the Gaussians' full covariances (None when no floor mode is found)."""
+        full_C = np.zeros((len(self._g_means), 3, 3))
+        full_C[:, 0, 0], full_C[:, 0, 1], full_C[:, 1, 1] = self._g_cov.T
+        full_C[:, 1, 0] = full_C[:, 0, 1]
+        full_C[:, 2, 2] = self._g_sz**2
+        try:
+            self._floor_gauss = estimate_floor_from_gaussians(self._g_means, full_C, self._g_alpha, self._below())
+        except FloorError:
+            self._floor_gauss = None
+
     def _below(self) -> float | None:
         return None if not np.isfinite(self._min_cam_z) else self._min_cam_z - 0.3
 
@@ -589,14 +596,7 @@ class OccupancyMap:
             return
         old_floor = self.floor_z
         if _reestimate or self._floor_gauss is None or len(m) > 0.1 * len(self._g_means):
-            full_C = np.zeros((len(self._g_means), 3, 3))
-            full_C[:, 0, 0], full_C[:, 0, 1], full_C[:, 1, 1] = self._g_cov.T
-            full_C[:, 1, 0] = full_C[:, 0, 1]
-            full_C[:, 2, 2] = self._g_sz**2
-            try:
-                self._floor_gauss = estimate_floor_from_gaussians(self._g_means, full_C, self._g_alpha, self._below())
-            except FloorError:
-                self._floor_gauss = None
+            self._estimate_floor_from_gaussians()
         if self.floor_z is None:
             raise OccupancyError("cannot estimate the floor height: no Gaussian lies below the cameras")
         if self._zlo is None:
@@ -834,14 +834,7 @@ class OccupancyMap:
         if len(d["g_means"]):
             om._g_means, om._g_cov, om._g_sz, om._g_alpha, om._g_cov3 = (
                 d[k].astype(np.float64) for k in ("g_means", "g_cov", "g_sz", "g_alpha", "g_cov3"))
-            full_C = np.zeros((len(om._g_means), 3, 3))
-            full_C[:, 0, 0], full_C[:, 0, 1], full_C[:, 1, 1] = om._g_cov.T
-            full_C[:, 1, 0] = full_C[:, 0, 1]
-            full_C[:, 2, 2] = om._g_sz**2
-            try:
-                om._floor_gauss = estimate_floor_from_gaussians(om._g_means, full_C, om._g_alpha, om._below())
-            except FloorError:
-                om._floor_gauss = None
+            om._estimate_floor_from_gaussians()
             if om.floor_z is not None:
                 om._resplat()
         om._touch()

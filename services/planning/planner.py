@@ -36,14 +36,10 @@ never an occupied cell.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "gauscoremap", "numba"))
-
-import numba  # noqa: E402
 import numpy as np
 from scipy import ndimage
 
@@ -57,6 +53,7 @@ from shared.grid import (
     path_length,
     segment_is_free,
 )
+from shared.jit import numba
 
 __all__ = ["Plan", "PlanningFailure", "plan", "speed_field", "line_of_sight", "first_visible", "FAILURE_CODES"]
 

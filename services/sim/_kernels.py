@@ -7,12 +7,9 @@ nothing clever: they fuse what numpy does in several passes over temporary array
 
 from __future__ import annotations
 
-import os
+import numpy as np
 
-os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "gauscoremap", "numba"))
-
-import numba  # noqa: E402  (NUMBA_CACHE_DIR must be set first)
-import numpy as np  # noqa: E402
+from shared.jit import numba
 
 _M1 = np.uint32(0x8DA6B343)
 _M2 = np.uint32(0xD8163841)

@@ -254,13 +254,13 @@ class EpisodeSet:
         return out
 
     def save(self, path: str | Path) -> Path:
-        from services.sim.scene import _write
+        from shared.fsutil import atomic_write_bytes
 
         p = Path(path)
         data = json.dumps(self.to_habitat()).encode()
         if p.name.endswith(".gz"):
             data = gzip.compress(data, mtime=0)
-        _write(p, data)
+        atomic_write_bytes(p, data)
         return p
 
     @classmethod

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Sequence
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
@@ -36,8 +36,16 @@ from shared.grid import (
     segment_is_free,
 )
 
-if TYPE_CHECKING:  # pragma: no cover
-    from services.sim.scene import Scene
+class SceneGeometry(Protocol):
+    """What the free-space computation reads of a scene (:class:`services.sim.scene.Scene` has it); a
+    protocol, so that navigation does not import the scene module that imports it."""
+
+    bounds: tuple[np.ndarray, np.ndarray]
+    floor_z: float
+    vertices: np.ndarray
+    triangles: np.ndarray
+
+    def cast_rays(self, origins: np.ndarray, directions: np.ndarray) -> Any: ...
 
 
 class NavigationError(RuntimeError):
@@ -257,7 +265,7 @@ def rasterize_obstacles(vertices: np.ndarray, triangles: np.ndarray, grid: Grid2
     return mask.astype(bool)
 
 
-def compute_free_space(scene: "Scene", cell_size: float = 0.05, radius: float = 0.17, height: float = 1.41,
+def compute_free_space(scene: SceneGeometry, cell_size: float = 0.05, radius: float = 0.17, height: float = 1.41,
                        step: float = 0.10, pad: float = 0.5) -> FreeSpace:
     """Free space of ``scene`` for a cylinder robot (see the module docstring)."""
     if not (cell_size > 0 and radius >= 0 and height > step > 0):

@@ -33,8 +33,22 @@ class DatasetError(ValueError):
     """A dataset folder or file that cannot be read (the message says which and why)."""
 
 
+class RgbSized:
+    """``width`` and ``height`` (pixels) of a record's ``rgb`` image [H, W, 3] (frames, keyframes)."""
+
+    rgb: np.ndarray
+
+    @property
+    def width(self) -> int:
+        return int(self.rgb.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.rgb.shape[0])
+
+
 @dataclass
-class Frame:
+class Frame(RgbSized):
     """One RGB-D frame in the project's conventions.
 
     Attributes:
@@ -84,14 +98,6 @@ class Frame:
                 setattr(self, nm, a.astype(np.int32, copy=False))
         self.stamp_ns = int(self.stamp_ns)
         self.seq = int(self.seq)
-
-    @property
-    def width(self) -> int:
-        return int(self.rgb.shape[1])
-
-    @property
-    def height(self) -> int:
-        return int(self.rgb.shape[0])
 
 
 class RgbdDataset(Sequence):

@@ -162,17 +162,11 @@ class EncoderIdentity:
 def interp_matrix(centres: np.ndarray, n_out: int, scale: float = 1.0) -> np.ndarray:
     """Linear-interpolation matrix ``M[n_out, n_cells]`` from cells at pixel ``centres`` to the pixel
     centres ``0..n_out-1`` (times ``scale`` when the output is a resized image), clamped at the edges."""
-    centres = np.asarray(centres, dtype=np.float64)
-    n = centres.shape[0]
-    pix = (np.arange(n_out, dtype=np.float64) + 0.5) * scale - 0.5
-    t = np.interp(pix, centres, np.arange(n, dtype=np.float64))
-    i0 = np.clip(np.floor(t).astype(np.int64), 0, n - 1)
-    i1 = np.minimum(i0 + 1, n - 1)
-    f = t - i0
-    M = np.zeros((n_out, n), dtype=np.float32)
+    i0, i1, f = _lin_weights(centres, n_out, scale)
+    M = np.zeros((n_out, len(centres)), dtype=np.float32)
     rows = np.arange(n_out)
-    np.add.at(M, (rows, i0), (1.0 - f).astype(np.float32))
-    np.add.at(M, (rows, i1), f.astype(np.float32))
+    np.add.at(M, (rows, i0), 1.0 - f)
+    np.add.at(M, (rows, i1), f)
     return M
 
 
@@ -279,7 +273,9 @@ class DenseFeatures:
         return out
 
 
-def _lin_weights(centres: np.ndarray, n_out: int, scale: float):
+def _lin_weights(centres: np.ndarray, n_out: int, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each output pixel ``0..n_out-1``: the two cells ``i0, i1`` around it and the weight ``f``
+    (float32) of ``i1`` (see :func:`interp_matrix`)."""
     centres = np.asarray(centres, dtype=np.float64)
     n = centres.shape[0]
     pix = (np.arange(n_out, dtype=np.float64) + 0.5) * scale - 0.5

@@ -13,21 +13,12 @@ contributions so that every kernel takes the same decisions.
 from __future__ import annotations
 
 import os
-from pathlib import Path
-
-if "NUMBA_CACHE_DIR" not in os.environ:
-    _d = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "gauscoremap" / "numba"
-    try:
-        _d.mkdir(parents=True, exist_ok=True)
-        os.environ["NUMBA_CACHE_DIR"] = str(_d)
-    except OSError:  # read-only home: numba falls back to __pycache__ or no cache
-        pass
-
 import threading
 
-import numba
 import numpy as np
 from numba import njit, prange
+
+from shared.jit import numba
 
 # Thread pools (environment notes): numba's default OpenMP layer shares torch's libgomp, whose
 # workers spin after every parallel region unless OMP_WAIT_POLICY=PASSIVE was set before torch

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from services.eval.pipeline import Deployment
-from services.gateway.bench import HomeSpec, prepare_home
+from services.eval.gateway_bench import HomeSpec, prepare_home
 
 # gsm demo --quick's home: seed 7, 2 rooms, 32 m², 300 exploration steps, 160x120 camera; every budget
 # a count (350 training steps, about 40 s here; no wall-clock cap in the live mapper), so that the map

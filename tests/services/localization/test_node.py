@@ -40,8 +40,8 @@ def test_node_localizes_draws_and_trains_over_zenoh(sr, room_map, oracle, backbo
     md.set_status("training", "absent")
     md.set_status("mapping", "running")  # not done yet: the start-up scan leaves it alone
     ep = f"tcp/127.0.0.1:{port}"
-    node = LocalizationNode(sr.tiny_settings(iterations=3), CommonSettings(zenoh_listen=[ep]), text_encoder=oracle,
-                            backbone=backbone, maps_dir=maps)
+    node = LocalizationNode(sr.tiny_settings(iterations=3), CommonSettings(zenoh_listen=[ep], evaluation=True),
+                            text_encoder=oracle, backbone=backbone, maps_dir=maps)
     node.start()
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
@@ -87,6 +87,13 @@ def test_node_localizes_draws_and_trains_over_zenoh(sr, room_map, oracle, backbo
                            timeout=60)
             win = next(c for c in gt.candidates if c.region_id == gt.region_id)
             assert np.all(np.abs(np.asarray(win.centroid)[:2] - (lo + hi)[:2] / 2) < 0.4)
+            node.common.evaluation = False  # a robot's deployment refuses ground truth in a query
+            with pytest.raises(RemoteError) as ei:
+                cli.query(key, GoalQuery(request_id="g5", map_id="room", image=rgb, category="chair",
+                                         method="gt_region", hfov_deg=HFOV, oracle_position=((lo + hi) / 2).tolist()),
+                          TargetEstimate, timeout=60)
+            assert ei.value.reply.code == ErrorCode.bad_request and "evaluation" in ei.value.reply.reason
+            node.common.evaluation = True
             img = cli.query(keys.key("map.image", map_id="room", kind="scores"), ImageRequest(map_id="room", kind="scores"),
                             ImageReply, timeout=30)
             assert img.png[:8] == b"\x89PNG\r\n\x1a\n" and img.width > img.height > 20

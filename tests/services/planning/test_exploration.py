@@ -88,7 +88,7 @@ def test_budget_stops_exploration():
 
 @pytest.mark.slow
 def test_exploration_of_a_small_generated_home_reaches_coverage_target(tmp_path):
-    from services.planning.simexplore import explore_sim_home
+    from services.eval.simexplore import explore_sim_home
     from services.sim.home import HomeConfig
 
     res = explore_sim_home(seed=0, budget=1500, home_config=HomeConfig(rooms=2, area_m2=35.0),

@@ -19,16 +19,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import MappingConfig
+from services.mapping.config import MappingConfig
 
 
 def _bench_map(n: int, width: int, height: int):
     from shared.gaussians import GaussianMap
     from shared.geometry import intrinsics_from_hfov
 
-    from .config import SeedingConfig
-    from .seeding import seed_gaussians
-    from .synthetic import BoxRoom, render_room, room_trajectory
+    from services.mapping.config import SeedingConfig
+    from services.mapping.seeding import seed_gaussians
+    from services.mapping.synthetic import BoxRoom, render_room, room_trajectory
 
     room = BoxRoom()
     K = intrinsics_from_hfov(320, 240, 70)
@@ -113,8 +113,8 @@ def _real_sets(root: Path):
 def bench_builds(args, cfg: MappingConfig, work: Path) -> list[dict]:
     from shared.datasets import DatasetError, open_dataset
 
-    from .build import build_map
-    from .synthetic import room_frames
+    from services.mapping.build import build_map
+    from services.mapping.synthetic import room_frames
 
     rows = []
     quick = bool(getattr(args, "quick", False))
@@ -145,10 +145,10 @@ def bench_builds(args, cfg: MappingConfig, work: Path) -> list[dict]:
 
 
 def main(args) -> int:
-    from .cli import _config
+    from services.mapping.cli import config_from_args
 
     torch.set_num_threads(1)
-    cfg = _config(args)
+    cfg = config_from_args(args)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}",
            "budget": cfg.optim.model_dump()}
     print(f"machine: {res['machine']}")

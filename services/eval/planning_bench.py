@@ -255,7 +255,7 @@ def bench_occupancy(reps: int = 10) -> dict[str, Any]:
 
 
 def bench_exploration(seeds: tuple[int, ...] = (0, 1, 2), budget: int = 1500) -> dict[str, Any]:
-    from services.planning.simexplore import SimUnavailable, explore_sim_home
+    from services.eval.simexplore import SimUnavailable, explore_sim_home
 
     runs = []
     for s in seeds:

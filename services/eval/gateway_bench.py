@@ -430,8 +430,12 @@ def run(args: argparse.Namespace) -> dict:
             f"({result['prepare_s']:.0f} s)")
         pids = {name: p.pid for name, p in dep.topology.procs.items()}
         if args.replicas > 1:
-            env = {"GSM_DATA_DIR": str(home / "data"), "GSM_MAP_ID": MAP_ID, "GSM_ROBOT_ID": "robot0",
-                   "GSM_LOG_FORMAT": "json", "OMP_WAIT_POLICY": "PASSIVE", **spec.env()}
+            from services.configuration import settings_env
+            from shared.settings import CommonSettings
+
+            env = {**settings_env(CommonSettings, {"data_dir": home / "data", "map_id": MAP_ID, "robot_id": "robot0",
+                                                   "log_format": "json", "evaluation": True}),
+                   "OMP_WAIT_POLICY": "PASSIVE", **spec.env()}
             reps = Replicas(dep, args.replicas - 1, env, home / "logs")
             for i, p in enumerate(reps.procs):
                 pids[f"localization replica {i + 2}"] = p.pid

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from services.lifting.bench import auroc, home_auroc, lifting_timing
+from services.eval.lifting_bench import auroc, home_auroc, lifting_timing
 
 
 def test_auroc():

@@ -13,7 +13,7 @@ import uvicorn
 
 from services.cli import main as gsm
 from services.gateway.app import create_app
-from services.gateway.bench import GoalImage, HomeSpec, MemorySampler, Sample, run_level, summarize
+from services.eval.gateway_bench import GoalImage, HomeSpec, MemorySampler, Sample, run_level, summarize
 from services.gateway.config import GatewaySettings
 
 
