@@ -30,14 +30,14 @@ def default_services() -> list[str]:
 
 def peer_env(index: int, ports: list[int], base: dict[str, str] | None = None) -> dict[str, str]:
     """Environment for peer ``index`` of a full loopback mesh over ``ports``."""
+    from services.configuration import settings_env
+    from shared.settings import CommonSettings
+
     env = dict(os.environ if base is None else base)
-    env.update(
-        GSM_ZENOH_MODE="peer",
-        GSM_ZENOH_MULTICAST="false",
-        GSM_ZENOH_LISTEN=f"tcp/127.0.0.1:{ports[index]}",
-        GSM_ZENOH_CONNECT=",".join(f"tcp/127.0.0.1:{p}" for i, p in enumerate(ports) if i != index),
-        PYTHONUNBUFFERED="1",
-    )
+    env.update(settings_env(CommonSettings, {
+        "zenoh_mode": "peer", "zenoh_multicast": False, "zenoh_listen": [f"tcp/127.0.0.1:{ports[index]}"],
+        "zenoh_connect": [f"tcp/127.0.0.1:{p}" for i, p in enumerate(ports) if i != index]}))
+    env["PYTHONUNBUFFERED"] = "1"
     return env
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
@@ -85,6 +86,22 @@ class CommonSettings(BaseSettings):
             if "/" not in e:
                 raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
         return v
+
+
+class RenderSettings(BaseSettings):
+    """Choices of the CPU renderer (``shared.render``; prefix ``GSM_RENDER_``)."""
+
+    model_config = SettingsConfigDict(env_prefix="GSM_RENDER_", env_nested_delimiter=NESTED, extra="forbid")
+
+    projection: Literal["numba", "torch"] = Field(
+        "numba", description="EWA projection of the numba rasteriser on CPU tensors: the numba kernels, or the "
+                             "torch autograd projection (the reference; slower)")
+
+
+@lru_cache(maxsize=1)
+def render_settings() -> RenderSettings:
+    """The process's renderer settings, read once (``rasterize`` runs thousands of times per map)."""
+    return RenderSettings()
 
 
 def zenoh_config(settings: CommonSettings):

@@ -8,9 +8,10 @@ from typing import Literal
 import numpy as np
 import torch
 
+from shared.settings import render_settings
+
 from ._project import ALPHA_MAX, ALPHA_MIN, T_MIN, Projected, project
 from ._torch_ref import rasterize_torch
-from .config import render_settings
 
 Backend = Literal["auto", "numba", "torch", "gsplat"]
 

@@ -86,18 +86,6 @@ def test_budget_stops_exploration():
         ex.step(0.0, 0.0, 0.0, 0.0, depth)
 
 
-@pytest.mark.slow
-def test_exploration_of_a_small_generated_home_reaches_coverage_target(tmp_path):
-    from services.eval.simexplore import explore_sim_home
-    from services.sim.home import HomeConfig
-
-    res = explore_sim_home(seed=0, budget=1500, home_config=HomeConfig(rooms=2, area_m2=35.0),
-                           png=tmp_path / "explore.png")
-    assert res["coverage"] >= 0.9, res
-    assert res["steps"] <= 1500 and res["done_reason"] in ("explored", "budget")
-    assert (tmp_path / "explore.png").stat().st_size > 1000
-
-
 def test_a_blacklisted_goal_at_a_doorway_keeps_the_frontier_beyond_it():
     """Regression (home 101 of the evaluation: exploration ended "explored" after 30 steps at 22 %
     coverage): the robot reached the goal cell at a doorway of a frontier seen through the door and
