@@ -205,7 +205,7 @@ def markdown() -> str:
         "Every setting comes from the environment. Shared settings have the prefix `GSM_`; each service's "
         "have `GSM_<SERVICE>_`, with `__` between a section and its field (`GSM_MAPPING_OPTIM__MAX_SCALE_M`). "
         "A whole section can also be given as JSON (`GSM_PLANNING_CONTROLLER='{\"discrete\": true}'`). "
-        "Lists are comma-separated or JSON. A `GSM_` variable that no model below declares stops `gsm node` "
+        "Lists are comma-separated or JSON; `null` sets an optional setting to none. A `GSM_` variable that no model below declares stops `gsm node` "
         "and `gsm up` at start with its name, so a typo cannot pass silently.",
         "",
     ]

@@ -1,8 +1,9 @@
 """Settings shared by every process (environment prefix ``GSM_``), and the one Zenoh config builder.
 
 Each service adds its own typed config in ``services/<name>/config.py`` (prefix ``GSM_<NAME>_``), in one
-convention: :data:`NESTED` between a section and its field, ``extra="forbid"`` (the shared model alone
-ignores the services' variables, which share its prefix), lists as :data:`EnvList`. Every ``GSM_``
+convention, :func:`settings_config` (:data:`NESTED` between a section and its field, unknown fields
+refused, ``null`` for None; the shared model alone ignores the services' variables, which share its
+prefix), and lists as :data:`EnvList`. Every ``GSM_``
 variable must belong to a model: ``services/configuration.py`` finds them all and rejects the rest.
 """
 
@@ -44,10 +45,19 @@ def split_list(v: object) -> object:
 EnvList = BeforeValidator(split_list)
 
 
+def settings_config(prefix: str, **overrides: object) -> SettingsConfigDict:
+    """The one convention of every settings model: ``prefix``, :data:`NESTED` between a section and its
+    field, unknown fields refused, ``null`` for None (``GSM_LOCALIZATION_RAYS__VIEW_PASSES=null``)."""
+    conf: dict[str, object] = {"env_prefix": prefix, "env_nested_delimiter": NESTED, "extra": "forbid",
+                               "env_parse_none_str": "null", **overrides}
+    return SettingsConfigDict(**conf)  # type: ignore[typeddict-item]
+
+
 class CommonSettings(BaseSettings):
     """Bus, storage and limits for every service. ``GSM_ZENOH_CONNECT=tcp/host:7447`` etc."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_", env_nested_delimiter=NESTED, extra="ignore")
+    # the services' variables share this prefix: they are checked by services/configuration.py instead
+    model_config = settings_config("GSM_", extra="ignore")
 
     zenoh_mode: Literal["peer", "client", "router"] = Field(
         "peer", description="peer: talk peer-to-peer; client: go through the routers in zenoh_connect; "
@@ -91,7 +101,7 @@ class CommonSettings(BaseSettings):
 class RenderSettings(BaseSettings):
     """Choices of the CPU renderer (``shared.render``; prefix ``GSM_RENDER_``)."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_RENDER_", env_nested_delimiter=NESTED, extra="forbid")
+    model_config = settings_config("GSM_RENDER_")
 
     projection: Literal["numba", "torch"] = Field(
         "numba", description="EWA projection of the numba rasteriser on CPU tensors: the numba kernels, or the "

@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 from pydantic import Field, SecretStr
-from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode
 from typing_extensions import Annotated
 
-from shared.settings import NESTED, EnvList
+from shared.settings import EnvList, settings_config
 
 
 class GatewaySettings(BaseSettings):
     """The REST gateway: address, API keys, limits and one timeout per kind of request."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_GATEWAY_", env_nested_delimiter=NESTED, extra="forbid")
+    model_config = settings_config("GSM_GATEWAY_")
 
     host: str = "127.0.0.1"
     port: int = Field(8080, gt=0, lt=65536)

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings
 
-from shared.settings import NESTED
+from shared.settings import settings_config
 
 
 class LiftingSettings(BaseSettings):
     """Lifting keyframe features onto a map's Gaussians (the renderer's contributions, the stored field)."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_LIFTING_", env_nested_delimiter=NESTED, extra="forbid")
+    model_config = settings_config("GSM_LIFTING_")
 
     render_long_side: int = Field(
         160, ge=16, le=4096,

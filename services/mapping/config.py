@@ -25,9 +25,9 @@ from __future__ import annotations
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings
 
-from shared.settings import NESTED
+from shared.settings import settings_config
 
 
 class _Section(BaseModel):
@@ -167,7 +167,7 @@ class MergeConfig(_Section):
 class MappingConfig(BaseSettings):
     """Everything the mapper needs; ``MappingConfig()`` gives the reference defaults."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_MAPPING_", env_nested_delimiter=NESTED, extra="forbid")
+    model_config = settings_config("GSM_MAPPING_")
 
     input: InputConfig = Field(default_factory=InputConfig)
     keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)

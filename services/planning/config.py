@@ -17,9 +17,9 @@ import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings
 
-from shared.settings import NESTED
+from shared.settings import settings_config
 
 
 class _Section(BaseModel):
@@ -145,7 +145,7 @@ class ExplorationConfig(_Section):
 class PlanningSettings(BaseSettings):
     """Everything the planning node reads (``GSM_PLANNING_*``)."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_PLANNING_", env_nested_delimiter=NESTED, extra="forbid")
+    model_config = settings_config("GSM_PLANNING_")
 
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)

@@ -11,16 +11,16 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings
 
 from services.sim.robot import DepthNoise, PoseNoise, RobotConfig
-from shared.settings import NESTED
+from shared.settings import settings_config
 
 
 class SimSettings(BaseSettings):
     """The simulated robot as a service."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_SIM_", env_nested_delimiter=NESTED, extra="forbid")
+    model_config = settings_config("GSM_SIM_")
 
     scene: Path | None = Field(None, description="scene folder (gsm sim scene) or mesh file; None: a procedural home")
     seed: int = Field(0, ge=0, description="seed of the procedural home used when no scene is given")
@@ -50,7 +50,7 @@ class SimSettings(BaseSettings):
 class ReplaySettings(BaseSettings):
     """Publishing a recorded RGB-D sequence as a robot stream."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_REPLAY_", env_nested_delimiter=NESTED, extra="forbid")
+    model_config = settings_config("GSM_REPLAY_")
 
     path: Path | None = None
     format: str = Field("auto", description="7scenes, sun3d, tum, replica, nyu, gsm or auto")

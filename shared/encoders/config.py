@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
-from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode
 
 from shared.encoders.imagenet_vocab import IIN_CATEGORIES, canonical_category
-from shared.settings import NESTED, EnvList
+from shared.settings import EnvList, settings_config
 
 EncoderName = Literal["efficientnet-lite0", "clip", "siglip", "dinov2", "oracle"]
 
@@ -28,7 +28,7 @@ CANONICAL_NEGATIVES: tuple[str, ...] = ("object", "things", "stuff", "texture")
 class EncoderSettings(BaseSettings):
     """The image encoders: the lifted field's, the patch tokens', the goal classifier's."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_ENCODER_", env_nested_delimiter=NESTED, extra="forbid")
+    model_config = settings_config("GSM_ENCODER_")
 
     name: EncoderName = Field("efficientnet-lite0", description="encoder of the lifted feature field")
     patch_encoder: EncoderName | None = Field(

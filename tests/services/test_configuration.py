@@ -28,7 +28,7 @@ def test_every_settings_model_in_the_tree_is_found():
 def test_one_convention_in_every_model():
     for m in conf.settings_models():
         cfg = m.model_config
-        assert cfg.get("env_nested_delimiter") == NESTED, m.__name__
+        assert cfg.get("env_nested_delimiter") == NESTED and cfg.get("env_parse_none_str") == "null", m.__name__
         # the shared model shares its prefix with every service's, so it alone ignores their variables
         assert cfg.get("extra") == ("ignore" if m is CommonSettings else "forbid"), m.__name__
 
