@@ -2,7 +2,7 @@
 #   docker compose up -d                      (CPU image)
 #   docker compose --profile sim up -d        (also the simulated robot, for a demo without hardware)
 #   docker compose up -d --scale localization=3
-# Settings come from the environment (GSM_* = shared, GSM_<SERVICE>_* = one service); see README.
+# Settings come from the environment (GSM_* = shared, GSM_<SERVICE>_* = one service); see docs/configuration.md.
 # The bus is secured (TLS with mutual TLS, passwords, access control; docs/security.md): first
 #   gsm security init --out bus-credentials --uid 10001 --robots robot0 && export GSM_BUS_CREDENTIALS=./bus-credentials
 # Each container mounts only its own folder of it, read-only; nothing of it is committed.

@@ -8,20 +8,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import pkgutil
 import sys
 from pathlib import Path
 
-import services
-
-
-def service_names() -> list[str]:
-    """Service folders under ``services/`` (each a package)."""
-    return sorted(m.name for m in pkgutil.iter_modules(services.__path__) if m.ispkg)
-
-
-def _has_module(service: str, module: str) -> bool:
-    return (Path(services.__path__[0]) / service / f"{module}.py").exists()
+from services import has_module, service_names
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=lambda a: __import__("services.up", fromlist=["main"]).main(a))
 
     p = sub.add_parser("node", help="run one service node in the foreground (settings from GSM_* env)")
-    p.add_argument("service", choices=[s for s in service_names() if _has_module(s, "node")] or ["none"])
+    p.add_argument("service", choices=[s for s in service_names() if has_module(s, "node")] or ["none"])
     p.set_defaults(func=lambda a: importlib.import_module(f"services.{a.service}.node").main())
 
     p = sub.add_parser("health", help="ask a service over the bus how it is (exit 0 when ready)")
@@ -46,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("schemas", help="write api_schemas/ from the code, or --check for drift")
     p.add_argument("--check", action="store_true", help="fail if the committed schemas differ")
     p.add_argument("--dir", type=Path, default=None)
-    p.set_defaults(func=lambda a: __import__("shared.schemas", fromlist=["main"]).main(a))
+    p.set_defaults(func=lambda a: __import__("services.schemas", fromlist=["main"]).main(a))
 
     sec = sub.add_parser("security", help="credentials and configs of a secured bus (see docs/security.md)")
     ssub = sec.add_subparsers(dest="security_command", required=True, metavar="WHAT")
@@ -86,8 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=lambda a: __import__("services.eval.chaos", fromlist=["main"]).main(a))
 
     for name in service_names():
-        if _has_module(name, "cli"):
+        if has_module(name, "cli"):
             importlib.import_module(f"services.{name}.cli").register(sub)
+    # after every service's own commands: the benches and harnesses that need the simulator
+    importlib.import_module("services.eval.cli").register_service_benches(sub)
     return parser
 
 
@@ -111,6 +103,13 @@ def _health(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from services.configuration import UnknownSettingError, check_environment
+
+    try:
+        check_environment()  # a mistyped GSM_ variable would otherwise be ignored
+    except UnknownSettingError as exc:
+        print(f"gsm: {exc}", file=sys.stderr)
+        return 2
     rc = args.func(args)
     return int(rc or 0)
 

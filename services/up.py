@@ -17,27 +17,27 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.cli import _has_module, service_names
+from services import has_module, service_names
 
 # Start order: producers of data before consumers (all of them retry connections anyway).
 ORDER = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
 
 
 def default_services() -> list[str]:
-    have = [s for s in service_names() if _has_module(s, "node")]
+    have = [s for s in service_names() if has_module(s, "node")]
     return sorted(have, key=lambda s: (ORDER.index(s) if s in ORDER else len(ORDER), s))
 
 
 def peer_env(index: int, ports: list[int], base: dict[str, str] | None = None) -> dict[str, str]:
     """Environment for peer ``index`` of a full loopback mesh over ``ports``."""
+    from services.configuration import settings_env
+    from shared.settings import CommonSettings
+
     env = dict(os.environ if base is None else base)
-    env.update(
-        GSM_ZENOH_MODE="peer",
-        GSM_ZENOH_MULTICAST="false",
-        GSM_ZENOH_LISTEN=f"tcp/127.0.0.1:{ports[index]}",
-        GSM_ZENOH_CONNECT=",".join(f"tcp/127.0.0.1:{p}" for i, p in enumerate(ports) if i != index),
-        PYTHONUNBUFFERED="1",
-    )
+    env.update(settings_env(CommonSettings, {
+        "zenoh_mode": "peer", "zenoh_multicast": False, "zenoh_listen": [f"tcp/127.0.0.1:{ports[index]}"],
+        "zenoh_connect": [f"tcp/127.0.0.1:{p}" for i, p in enumerate(ports) if i != index]}))
+    env["PYTHONUNBUFFERED"] = "1"
     return env
 
 
@@ -150,7 +150,7 @@ def main(args: argparse.Namespace) -> int:
     from shared.settings import zenoh_config
 
     services = args.services.split(",") if args.services else default_services()
-    unknown = [s for s in services if not _has_module(s, "node")]
+    unknown = [s for s in services if not has_module(s, "node")]
     if unknown:
         print(f"gsm up: no node for {', '.join(unknown)} (have: {', '.join(default_services())})", file=sys.stderr)
         return 2

@@ -326,8 +326,9 @@ class GoalQuery(Message):
     hfov_source: Literal["caller", "exif"] | None = Field(None, description="where hfov_deg came from (caller "
                                                                              "when None)")
     oracle_position: Vec3 | None = Field(
-        None, description="evaluation only (simulator ground truth): the goal object's position, read by the "
-                          "gt_region ablation and ignored by every other method")
+        None, description="EVALUATION ONLY (simulator ground truth): the goal object's position, read by the "
+                          "gt_region ablation; a deployment that is not an evaluation (GSM_EVALUATION) refuses a "
+                          "query that carries it (bad_request)")
 
     @field_validator("image")
     @classmethod

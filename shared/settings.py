@@ -1,18 +1,26 @@
 """Settings shared by every process (environment prefix ``GSM_``), and the one Zenoh config builder.
 
-Each service adds its own typed config in ``services/<name>/config.py`` (prefix ``GSM_<NAME>_``).
+Each service adds its own typed config in ``services/<name>/config.py`` (prefix ``GSM_<NAME>_``), in one
+convention, :func:`settings_config` (:data:`NESTED` between a section and its field, unknown fields
+refused, ``null`` for None; the shared model alone ignores the services' variables, which share its
+prefix), and lists as :data:`EnvList`. Every ``GSM_``
+variable must belong to a model: ``services/configuration.py`` finds them all and rejects the rest.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import BeforeValidator, Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from typing_extensions import Annotated
+
+#: between a settings section and its field: ``GSM_MAPPING_OPTIM__MAX_SCALE_M``
+NESTED = "__"
 
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -23,8 +31,8 @@ def _default_data_dir() -> Path:
     return Path(base) / "gauscoremap"
 
 
-def _split_list(v: object) -> object:
-    # "tcp/127.0.0.1:7447,tcp/10.0.0.2:7447" or a JSON list, from the environment.
+def split_list(v: object) -> object:
+    """A list from the environment: ``"a,b"`` (blanks dropped) or a JSON list; anything else as it is."""
     if isinstance(v, str):
         s = v.strip()
         if s.startswith("["):
@@ -33,32 +41,53 @@ def _split_list(v: object) -> object:
     return v
 
 
+#: the one list parser of every settings model: ``Annotated[list[str], NoDecode, EnvList]``
+EnvList = BeforeValidator(split_list)
+
+
+def settings_config(prefix: str, **overrides: object) -> SettingsConfigDict:
+    """The one convention of every settings model: ``prefix``, :data:`NESTED` between a section and its
+    field, unknown fields refused, ``null`` for None (``GSM_LOCALIZATION_RAYS__VIEW_PASSES=null``)."""
+    conf: dict[str, object] = {"env_prefix": prefix, "env_nested_delimiter": NESTED, "extra": "forbid",
+                               "env_parse_none_str": "null", **overrides}
+    return SettingsConfigDict(**conf)  # type: ignore[typeddict-item]
+
+
 class CommonSettings(BaseSettings):
     """Bus, storage and limits for every service. ``GSM_ZENOH_CONNECT=tcp/host:7447`` etc."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_", extra="ignore")
+    # the services' variables share this prefix: they are checked by services/configuration.py instead
+    model_config = settings_config("GSM_", extra="ignore")
 
     zenoh_mode: Literal["peer", "client", "router"] = Field(
         "peer", description="peer: talk peer-to-peer; client: go through the routers in zenoh_connect; "
         "router: route for clients (gsm router)"
     )
-    zenoh_connect: Annotated[list[str], NoDecode] = Field(default_factory=list, description="endpoints to connect to")
-    zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list, description="endpoints to listen on")
+    zenoh_connect: Annotated[list[str], NoDecode, EnvList] = Field(default_factory=list,
+                                                                   description="endpoints to connect to")
+    zenoh_listen: Annotated[list[str], NoDecode, EnvList] = Field(default_factory=list,
+                                                                  description="endpoints to listen on")
     zenoh_multicast: bool = Field(False, description="multicast scouting (off: explicit endpoints only)")
     zenoh_config_file: Path | None = Field(None, description="a Zenoh JSON5 config file, applied first")
     robot_id: str = "robot0"
     map_id: str = "default"
     data_dir: Path = Field(default_factory=_default_data_dir, description="maps and service state live here")
+    maps_dir: Path | None = Field(None, description="one directory per map id, for every service (default: "
+                                                    "<data_dir>/maps)")
     max_message_bytes: int = Field(64 * 1024 * 1024, gt=0, description="larger payloads are rejected")
-    query_timeout_s: float = Field(10.0, gt=0)
+    query_timeout_s: float = Field(10.0, gt=0, description="a query between services without its own timeout "
+                                                           "gives up after this")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     log_format: Literal["json", "text"] = "json"
     shutdown_grace_s: float = Field(4.0, gt=0, description="time SIGTERM leaves in-flight work to finish")
+    evaluation: bool = Field(False, description="an evaluation deployment (gsm eval, gsm demo): requests may carry "
+                                                "the simulator's ground truth (GoalQuery.oracle_position), which "
+                                                "every other deployment refuses")
 
-    @field_validator("zenoh_connect", "zenoh_listen", mode="before")
-    @classmethod
-    def _lists(cls, v: object) -> object:
-        return _split_list(v)
+    @property
+    def maps_path(self) -> Path:
+        """Where every service keeps its maps: ``maps_dir``, else ``<data_dir>/maps``."""
+        return self.maps_dir if self.maps_dir is not None else self.data_dir / "maps"
 
     @field_validator("zenoh_connect", "zenoh_listen")
     @classmethod
@@ -67,6 +96,22 @@ class CommonSettings(BaseSettings):
             if "/" not in e:
                 raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
         return v
+
+
+class RenderSettings(BaseSettings):
+    """Choices of the CPU renderer (``shared.render``; prefix ``GSM_RENDER_``)."""
+
+    model_config = settings_config("GSM_RENDER_")
+
+    projection: Literal["numba", "torch"] = Field(
+        "numba", description="EWA projection of the numba rasteriser on CPU tensors: the numba kernels, or the "
+                             "torch autograd projection (the reference; slower)")
+
+
+@lru_cache(maxsize=1)
+def render_settings() -> RenderSettings:
+    """The process's renderer settings, read once (``rasterize`` runs thousands of times per map)."""
+    return RenderSettings()
 
 
 def zenoh_config(settings: CommonSettings):

@@ -17,7 +17,9 @@ import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings
+
+from shared.settings import settings_config
 
 
 class _Section(BaseModel):
@@ -143,15 +145,13 @@ class ExplorationConfig(_Section):
 class PlanningSettings(BaseSettings):
     """Everything the planning node reads (``GSM_PLANNING_*``)."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_PLANNING_", env_nested_delimiter="__", extra="ignore")
+    model_config = settings_config("GSM_PLANNING_")
 
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     navigation: NavigationConfig = Field(default_factory=NavigationConfig)
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
-    maps_dir: str | None = Field(None, description="folder with one map directory per map id (default: "
-                                                   "<GSM_DATA_DIR>/maps)")
     image_max_px: int = Field(1200, ge=64, description="longest side of a top-down PNG")
     step_timeout_s: float = Field(3.0, gt=0, description="driving loops wait this long for the robot's next "
                                                          "state after a command, then go on with the latest one "
@@ -159,5 +159,3 @@ class PlanningSettings(BaseSettings):
     frame_wait_s: float = Field(0.5, ge=0, description="after a new state, wait this long for an RGB-D frame at "
                                                        "least as new (frame and state come on two keys) before "
                                                        "going on with the newest frame")
-    drive_on_plan: bool = Field(False, description="after answering a plan request, drive the robot "
-                                                   "(GSM_ROBOT_ID) along it with the navigation loop")

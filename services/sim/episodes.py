@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from services.sim.categories import GOAL_CATEGORIES
+from shared.categories import GOAL_CATEGORIES
 from services.sim.navigation import FreeSpace, GeodesicField
 from services.sim.scene import Scene, SceneObject
 from shared.geometry import (
@@ -254,13 +254,13 @@ class EpisodeSet:
         return out
 
     def save(self, path: str | Path) -> Path:
-        from services.sim.scene import _write
+        from shared.fsutil import atomic_write_bytes
 
         p = Path(path)
         data = json.dumps(self.to_habitat()).encode()
         if p.name.endswith(".gz"):
             data = gzip.compress(data, mtime=0)
-        _write(p, data)
+        atomic_write_bytes(p, data)
         return p
 
     @classmethod
