@@ -17,10 +17,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     esub = ev.add_subparsers(dest="eval_command", required=True, metavar="WHAT")
     p = esub.add_parser("iin", help="Instance ImageNav episodes on generated homes, every method, one report")
     p.add_argument("--quick", action="store_true", help="1 home, 2 episodes, 3 methods (CI smoke scale)")
-    p.add_argument("--preset", choices=("full", "fast"), default="full",
+    p.add_argument("--preset", choices=("full", "fast", "iin"), default="full",
                    help="full: 3-5 rooms, 1200 exploration steps, 320x240; fast: 2-3 rooms, 600 steps, 160x120, "
                         "60 s fine-tuning, keyframes every 0.4 m / 30 deg (the same >= 10 homes x 10 episodes x all "
-                        "methods at a fraction of the cost)")
+                        "methods at a fraction of the cost); iin: the HM3D v3 agent's camera (360x640, HFOV 42), "
+                        "3-5 rooms, counted budgets only (1200 steps, 600 fine-tuning steps; docs/eval-iin.md)")
+    p.add_argument("--first-seed", type=int, default=None, help="seed of the first generated home (default 100)")
+    p.add_argument("--mesh", type=Path, action="append", default=None, metavar="PLY",
+                   help="also evaluate this scanned mesh (z-up) as a home, goal objects from its geometry "
+                        "(repeatable; reported in its own row)")
     p.add_argument("--homes", type=int, default=10)
     p.add_argument("--episodes", type=int, default=10, help="episodes per home")
     p.add_argument("--methods", default=None, help="comma-separated subset of the methods")

@@ -45,7 +45,7 @@ import numpy as np
 
 from services.eval.demo import localization_errors
 from services.eval.pipeline import Deployment, PipelineError, service_env
-from services.eval.report import EpisodeResult, write_report
+from services.eval.report import EpisodeResult, homes_markdown, write_report
 
 METHODS = ["gauscoremap", "gaussnav", "retrieval", "no_global", "no_local", "no_finetune", "gt_region", "gt_global"]
 TRAINED_METHODS = {"gauscoremap", "no_global", "no_finetune", "gt_region"}  # they read the map's trained scorer
@@ -69,6 +69,13 @@ class EvalConfig:
     train_budget_s: float | None = None  # per-map scorer fine-tuning; None: the localization service's default
     keyframe_translation_m: float | None = None  # mapping's keyframe selection; None: its defaults
     keyframe_rotation_deg: float | None = None
+    # fields below are left out of run.json while at their defaults (earlier runs resume)
+    sim_hfov: float = 79.0
+    train_steps: int | None = None  # per-map fine-tuning as a step count (with ``counted``)
+    counted: bool = False  # every budget a count: the same maps, scorer and episodes on any machine
+    map_opt_width: int | None = None  # mapping optimises keyframes downscaled to this width; None: its default
+    stage_timeout_s: float = 1800.0  # a stage (exploration, map preparation) that takes longer has failed
+    mesh_homes: tuple[str, ...] = ()  # scanned meshes (z-up) evaluated as extra homes, each in its own row
 
     @classmethod
     def quick(cls) -> "EvalConfig":
@@ -84,9 +91,43 @@ class EvalConfig:
                    sim_size=(160, 120), nav_max_steps=400, train_budget_s=60.0, keyframe_translation_m=0.4,
                    keyframe_rotation_deg=30.0)
 
+    @classmethod
+    def iin(cls, homes: int = 10, episodes_per_home: int = 10) -> "EvalConfig":
+        """The HM3D v3 Instance ImageNav embodiment: the agent's RGB-D camera (360 wide x 640 tall, HFOV
+        42 deg; the body is the simulator's 1.41 m x 0.17 m with the camera at 1.31 m) for every
+        observation, 3-5 rooms, and only counted budgets (:data:`COUNTED_ENV`): 1200 exploration
+        steps, 500 steps per drive, the mapper's steps per keyframe on keyframes downscaled to 180 px
+        wide (half the camera's width), 600 fine-tuning steps (about the service's 180 s on a 2-core
+        CPU). The goal images keep the benchmark's statistics (512x512, HFOV 60-120 deg)."""
+        return cls(homes=homes, episodes_per_home=episodes_per_home, rooms=(3, 5), explore_steps=1200,
+                   sim_size=(360, 640), sim_hfov=42.0, nav_max_steps=500, train_steps=600, counted=True,
+                   map_opt_width=180, stage_timeout_s=4 * 3600.0)
+
     def service_env(self) -> dict[str, str]:
         """Settings of the services for this configuration (environment of their processes)."""
-        return service_env(self.train_budget_s, self.keyframe_translation_m, self.keyframe_rotation_deg)
+        if not self.counted:
+            env = service_env(self.train_budget_s, self.keyframe_translation_m, self.keyframe_rotation_deg,
+                              train_steps=self.train_steps)
+        else:  # the step count is the budget; the time budget stays only as a guard against a hang
+            env = {**service_env(COUNTED_GUARD_S, self.keyframe_translation_m, self.keyframe_rotation_deg,
+                                 train_steps=self.train_steps, machine_independent=True), **COUNTED_ENV}
+        if self.map_opt_width is not None:
+            env["GSM_MAPPING_OPTIM__MAX_OPT_WIDTH"] = str(self.map_opt_width)
+        return env
+
+
+COUNTED_GUARD_S = 86400.0  # wall-clock limits that stay in a counted run only guard against a hang
+# The wall-clock limits of the exploration / mapping / training path beside the fine-tuning's time
+# budget, made guards (never reached on a working machine) so that counts decide: the mapper's CPU
+# cap per keyframe and its finalize drain (the map freezes only after every frame is fused), the
+# planner's waits for the step's state and frame (a busy machine would otherwise drive and map on a
+# stale frame). ``service_env(machine_independent=True)`` removes the live mapper's wall cap and drops.
+COUNTED_ENV = {
+    "GSM_MAPPING_OPTIM__CPU_BUDGET_PER_KEYFRAME_S": str(COUNTED_GUARD_S),
+    "GSM_MAPPING_FINALIZE_DRAIN_S": str(COUNTED_GUARD_S),
+    "GSM_PLANNING_STEP_TIMEOUT_S": "14.0",  # two misses (28 s) still end exploration ("no robot state")
+    "GSM_PLANNING_FRAME_WAIT_S": "10.0",
+}
 
 
 def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarray, cfg: EvalConfig) -> EpisodeResult:
@@ -179,9 +220,16 @@ def _repair(path: Path) -> None:
             f.truncate(data.rfind(b"\n") + 1)
 
 
+_LATER_FIELDS = ("sim_hfov", "train_steps", "counted", "map_opt_width", "stage_timeout_s", "mesh_homes")
+
+
 def _config_json(cfg: EvalConfig) -> dict:
     d = json.loads(json.dumps(dataclasses.asdict(cfg)))
     d.pop("homes")  # more homes later extend the same run
+    base = json.loads(json.dumps(dataclasses.asdict(EvalConfig())))
+    for k in _LATER_FIELDS:  # at their defaults they are left out, so that runs made before them resume
+        if d[k] == base[k]:
+            d.pop(k)
     return d
 
 
@@ -208,11 +256,51 @@ def _failed(ep, method: str) -> EpisodeResult:
                          distance_to_goal_m=math.nan, num_steps=0, path_length_m=0.0, geodesic_m=ep.geodesic_distance)
 
 
-def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tuple[list[EpisodeResult], dict]:
-    """One home: generate it, explore and build its map once, then every episode x method on it."""
-    import cv2
+MESH_SEED0 = 1000  # scanned-mesh homes are numbered from here (their seed seeds their episodes)
+MESH_START_DISTANCE = (1.5, 30.0)  # a scanned room is one room: starts >= 1.5 m (geodesic) from the goal
 
-    from services.sim import HomeConfig, generate_home, sample_episodes
+
+def reachable_coverage(scene, explored_free_m2: float, start_xy) -> dict[str, float]:
+    """Exploration coverage: the free area the explorer's map observed (m^2, the planner's free
+    cells) over the reachable free floor (m^2): the floor cells within the robot's radius of the
+    free-space component of ``start_xy`` (world x, y; m) that hold no obstacle. Both count floor a
+    robot could see, not only where its centre may go; a ratio above 1 means the map calls cells
+    free that are not (e.g. under furniture it saw through)."""
+    from scipy.ndimage import binary_dilation
+
+    fs = scene.free_space(cell_size=0.05, radius=0.17)
+    label = fs.component_of(start_xy)
+    comp = fs.labels() == label if label > 0 else fs.largest_component()
+    r = int(math.ceil(fs.radius / fs.cell_size))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    floor = binary_dilation(comp, structure=(xx**2 + yy**2) <= r * r) & fs.navigable & ~fs.occupied
+    total = float(floor.sum() * fs.cell_size**2)
+    return {"explored_free_m2": float(explored_free_m2), "reachable_free_m2": total,
+            "coverage": float(explored_free_m2 / total) if total > 0 else math.nan}
+
+
+def make_home(home_dir: Path, cfg: EvalConfig, seed: int, rooms: int):
+    """The scene and episodes of home ``seed``: a generated home of ``rooms`` rooms, or for a seed from
+    :data:`MESH_SEED0` on the scanned mesh ``cfg.mesh_homes[seed - MESH_SEED0]`` with goal objects
+    from its geometry (:mod:`services.sim.scanned`)."""
+    from services.sim import EpisodeConfig, HomeConfig, generate_home, sample_episodes
+    from services.sim.scanned import SCAN_CATEGORY, scan_home
+
+    if seed >= MESH_SEED0:
+        scene = scan_home(cfg.mesh_homes[seed - MESH_SEED0])
+        ecfg = EpisodeConfig(categories=(SCAN_CATEGORY,), start_distance_range=MESH_START_DISTANCE)
+    else:
+        scene, ecfg = generate_home(seed, HomeConfig(rooms=rooms)), None
+    scene.save(home_dir / "scene")
+    eps = sample_episodes(scene, count=cfg.episodes_per_home, seed=seed, config=ecfg)
+    eps.save(home_dir / "episodes.json")
+    return scene, eps
+
+
+def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tuple[list[EpisodeResult], dict]:
+    """One home: make it (:func:`make_home`), explore and build its map once, then every episode x
+    method on it."""
+    import cv2
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     home_dir = out / f"home{seed}"
@@ -222,27 +310,28 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
         shutil.rmtree(home_dir)
     home_dir.mkdir(parents=True)
     t_home = time.perf_counter()
-    scene = generate_home(seed, HomeConfig(rooms=rooms))
-    scene.save(home_dir / "scene")
-    eps = sample_episodes(scene, count=cfg.episodes_per_home, seed=seed)
-    eps.save(home_dir / "episodes.json")
+    scene, eps = make_home(home_dir, cfg, seed, rooms)
     first = eps.episodes[0]
-    log(f"[eval] home {seed}: {rooms} rooms, {len(eps.episodes)} episodes")
+    log(f"[eval] home {seed} ({scene.name}): {rooms or 'scanned'} rooms, {len(eps.episodes)} episodes")
     env = cfg.service_env()
-    dep = Deployment(home_dir, home_dir / "scene", f"home{seed}",
-                     (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw)),
-                     sim_size=cfg.sim_size, extra_env=env)
+    start = (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw))
+    dep = Deployment(home_dir, home_dir / "scene", f"home{seed}", start, sim_size=cfg.sim_size,
+                     sim_hfov=cfg.sim_hfov, extra_env=env)
     stage: dict[str, float] = {}
     results: list[EpisodeResult] = []
-    ex = info = None
+    ex = info = cov = None
     partial = home_dir / "episodes.partial.jsonl"  # progress of this home, episode by episode
     try:
         t = time.perf_counter()
         dep.wait_ready()
-        ex = dep.explore(cfg.explore_steps)
+        ex = dep.explore(cfg.explore_steps, timeout_s=cfg.stage_timeout_s)
         stage["explore_s"] = time.perf_counter() - t
+        cov = reachable_coverage(scene, float(ex.get("coverage_m2") or 0.0), start[:2])
+        log(f"[eval]   explored {ex.get('steps')} steps ({ex.get('done_reason')}): {cov['explored_free_m2']:.1f} of "
+            f"{cov['reachable_free_m2']:.1f} m2 reachable free floor (coverage {cov['coverage']:.2f})")
         t = time.perf_counter()
-        info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS))
+        info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS),
+                                     timeout_s=cfg.stage_timeout_s)
         stage["map_lift_train_s"] = time.perf_counter() - t
         log(f"[eval]   map ready: {info['n_gaussians']} Gaussians, explore {stage['explore_s']:.0f} s, "
             f"map/lift/train {stage['map_lift_train_s']:.0f} s")
@@ -268,12 +357,22 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
         stage["episodes_s"] = time.perf_counter() - t
     finally:
         dep.close()
-    home = {"seed": seed, "scene_id": first.scene_id, "rooms": rooms, "exploration": ex, "n_gaussians": info["n_gaussians"] if info else None,
+    home = {"seed": seed, "scene_id": first.scene_id, "rooms": rooms, "kind": scene.meta.get("kind", "generated"),
+            "exploration": ex, **(cov if ex is not None else {}), "n_gaussians": info["n_gaussians"] if info else None,
             **stage, "total_s": time.perf_counter() - t_home, "episodes": len(eps.episodes),
             "method_episodes": len(results)}
     if results:
         home["per_method_episode_s"] = stage.get("episodes_s", math.nan) / len(results)
     return results, home
+
+
+def home_plan(cfg: EvalConfig) -> list[tuple[int, int]]:
+    """``(seed, rooms)`` of every home of the run: the generated ones, then the scanned meshes (rooms 0)."""
+    rng = np.random.default_rng(cfg.first_seed)
+    plan = []
+    for h in range(cfg.homes):  # the rooms are drawn for every home, so a resumed run draws the same ones
+        plan.append((cfg.first_seed + h, int(rng.integers(cfg.rooms[0], cfg.rooms[1] + 1))))
+    return plan + [(MESH_SEED0 + i, 0) for i in range(len(cfg.mesh_homes))]
 
 
 def run(out: Path, cfg: EvalConfig, log=None) -> dict:
@@ -287,10 +386,7 @@ def run(out: Path, cfg: EvalConfig, log=None) -> dict:
     for f in (DONE_EPISODES, DONE_HOMES):
         _repair(out / f)
     done_homes = {int(h["seed"]): h for h in _read_lines(out / DONE_HOMES)}
-    rng = np.random.default_rng(cfg.first_seed)
-    plan = []
-    for h in range(cfg.homes):  # the rooms are drawn for every home, so a resumed run draws the same ones
-        plan.append((cfg.first_seed + h, int(rng.integers(cfg.rooms[0], cfg.rooms[1] + 1))))
+    plan = home_plan(cfg)
     todo = [(s, r) for s, r in plan if s not in done_homes]
     if len(todo) < len(plan):
         log(f"[eval] resuming in {out}: {len(plan) - len(todo)} of {len(plan)} homes done, {len(todo)} to go")
@@ -339,6 +435,10 @@ def write_final_report(out: Path, cfg: EvalConfig, seeds: list[int] | None = Non
     report = write_report(results, out, order=order, title="Instance ImageNav on generated homes",
                           extra={"homes": homes, "config": dataclasses.asdict(cfg), "labels": LABELS, "cost": cost,
                                  "failed_homes": failed_homes or []}, real=real)
+    from shared.fsutil import atomic_write_bytes
+
+    md = (out / "report.md").read_text() + "\n" + homes_markdown(homes, results, order)
+    atomic_write_bytes(out / "report.md", md.encode())
     return report
 
 
@@ -400,6 +500,8 @@ def main(args: argparse.Namespace) -> int:
         cfg = EvalConfig.quick()
     elif preset == "fast":
         cfg = EvalConfig.fast(homes=args.homes, episodes_per_home=args.episodes)
+    elif preset == "iin":
+        cfg = EvalConfig.iin(homes=args.homes, episodes_per_home=args.episodes)
     else:
         cfg = EvalConfig(homes=args.homes, episodes_per_home=args.episodes)
     if args.methods:
@@ -414,10 +516,19 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "size", None):
         w, h = (int(v) for v in args.size.lower().split("x"))
         cfg = dataclasses.replace(cfg, sim_size=(w, h))
+    if getattr(args, "first_seed", None) is not None:
+        cfg = dataclasses.replace(cfg, first_seed=int(args.first_seed))
+    if getattr(args, "mesh", None):
+        meshes = tuple(str(m) for m in args.mesh)
+        missing = [m for m in meshes if not Path(m).is_file()]
+        if missing:
+            print(f"eval failed: mesh file(s) not found: {', '.join(missing)}", file=sys.stderr)
+            return 2
+        cfg = dataclasses.replace(cfg, mesh_homes=meshes)
     out = Path(args.out)
     real_dirs = list(getattr(args, "real", None) or [])
     try:
-        report = run(out, cfg) if cfg.homes > 0 else write_final_report(out, cfg, [])
+        report = run(out, cfg) if home_plan(cfg) else write_final_report(out, cfg, [])
     except (PipelineError, ResumeError) as exc:
         print(f"eval failed: {exc}", file=sys.stderr)
         return 1
@@ -425,7 +536,7 @@ def main(args: argparse.Namespace) -> int:
     if real_dirs:
         real = run_real(real_dirs, out, cfg.methods, train_budget_s=args.real_train_budget,
                         holdout_every=getattr(args, "real_holdout_every", 10))
-        report = write_final_report(out, cfg, [cfg.first_seed + h for h in range(cfg.homes)], real=real)
+        report = write_final_report(out, cfg, [h for h, _ in home_plan(cfg)], real=real)
         failed = failed + [r for r in real if "error" in r]
     print((out / "report.md").read_text())
     print(json.dumps({m: v["overall"]["success"]["value"] for m, v in report["summary"].items()}))

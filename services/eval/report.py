@@ -178,6 +178,33 @@ def cost_markdown(cost: dict | None) -> str:
             "Medians over the homes (the map is built once per home; every method runs on it).\n")
 
 
+def homes_markdown(homes: Sequence[dict], results: Sequence[EpisodeResult], order: Sequence[str] | None = None) -> str:
+    """One row per home (a scanned mesh in its own row): kind, rooms, exploration coverage (explored
+    free area / reachable free floor) and each method's SR / SPL / correct instance on its episodes."""
+    if not homes:
+        return ""
+    methods = list(order or sorted({r.method for r in results}))
+    lines = ["### Per home", "", "| home | kind | rooms | coverage (explored / reachable m2) | Gaussians | "
+             + " | ".join(f"{m} SR / SPL / inst" for m in methods) + " |",
+             "|---|---|---|---|---|" + "---|" * len(methods)]
+    for h in homes:
+        cov = h.get("coverage")
+        cov_s = "-" if cov is None else (f"{_num(cov, 2)} ({_num(h.get('explored_free_m2'), 1)} / "
+                                         f"{_num(h.get('reachable_free_m2'), 1)})")
+        cells = []
+        for m in methods:
+            rs = [r for r in results if r.scene_id == h.get("scene_id") and r.method == m]
+            if not rs:
+                cells.append("-")
+                continue
+            inst = [r.correct_instance for r in rs if r.correct_instance is not None and math.isfinite(r.correct_instance)]
+            cells.append(f"{np.mean([r.success for r in rs]):.2f} / {np.mean([r.spl for r in rs]):.2f} / "
+                         f"{np.mean(inst) if inst else math.nan:.2f} (n={len(rs)})")
+        lines.append(f"| {h.get('scene_id')} | {h.get('kind', 'generated')} | {h.get('rooms') or '-'} | {cov_s} | "
+                     f"{h.get('n_gaussians', '-')} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 # The paper's ablations: each removes one part of GauScoreMap, so each should score a lower SR
 ABLATIONS = ("no_global", "no_local", "no_finetune")
 
