@@ -260,12 +260,10 @@ MESH_SEED0 = 1000  # scanned-mesh homes are numbered from here (their seed seeds
 MESH_START_DISTANCE = (1.5, 30.0)  # a scanned room is one room: starts >= 1.5 m (geodesic) from the goal
 
 
-def reachable_coverage(scene, explored_free_m2: float, start_xy) -> dict[str, float]:
-    """Exploration coverage: the free area the explorer's map observed (m^2, the planner's free
-    cells) over the reachable free floor (m^2): the floor cells within the robot's radius of the
-    free-space component of ``start_xy`` (world x, y; m) that hold no obstacle. Both count floor a
-    robot could see, not only where its centre may go; a ratio above 1 means the map calls cells
-    free that are not (e.g. under furniture it saw through)."""
+def reachable_floor(scene, start_xy):
+    """bool ``[H, W]`` on ``scene.free_space(0.05, 0.17).grid``: the floor a robot that starts at
+    ``start_xy`` (world x, y; m) can see around it: cells within its radius of its free-space component
+    that hold no obstacle. Returns ``(free_space, mask)``."""
     from scipy.ndimage import binary_dilation
 
     fs = scene.free_space(cell_size=0.05, radius=0.17)
@@ -273,10 +271,64 @@ def reachable_coverage(scene, explored_free_m2: float, start_xy) -> dict[str, fl
     comp = fs.labels() == label if label > 0 else fs.largest_component()
     r = int(math.ceil(fs.radius / fs.cell_size))
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-    floor = binary_dilation(comp, structure=(xx**2 + yy**2) <= r * r) & fs.navigable & ~fs.occupied
-    total = float(floor.sum() * fs.cell_size**2)
-    return {"explored_free_m2": float(explored_free_m2), "reachable_free_m2": total,
-            "coverage": float(explored_free_m2 / total) if total > 0 else math.nan}
+    return fs, binary_dilation(comp, structure=(xx**2 + yy**2) <= r * r) & fs.navigable & ~fs.occupied
+
+
+def exploration_coverage(scene, poses: np.ndarray, start_xy, hfov_deg: float, size: tuple[int, int],
+                         camera_height: float = 1.31, max_depth: float = 5.0, render_scale: float = 0.25) -> dict:
+    """How much of the home the exploration saw: the share of the reachable floor (:func:`reachable_floor`)
+    that the robot's camera had in view (a floor hit within ``max_depth``) from at least one of
+    ``poses`` (``[N, 4]`` base x, y (m), yaw, camera pitch (rad)), rendered in the true scene at
+    ``render_scale`` of the camera's ``size`` (W, H) with its HFOV.
+
+    Returns ``{"coverage", "seen_floor_m2", "reachable_floor_m2", "poses"}``."""
+    from shared.geometry import camera_pose_from_base, intrinsics_from_hfov
+
+    fs, floor = reachable_floor(scene, start_xy)
+    w, h = max(8, int(round(size[0] * render_scale))), max(8, int(round(size[1] * render_scale)))
+    K = intrinsics_from_hfov(w, h, hfov_deg)
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+    seen = np.zeros_like(floor)
+    for x, y, yaw, pitch in np.unique(np.round(np.asarray(poses, np.float64), 3), axis=0):
+        T = camera_pose_from_base(x, y, yaw, camera_height, pitch)
+        d = scene.render(K, w, h, T, ids=False, rgb=False, max_depth=max_depth).depth.reshape(-1)
+        ok = d > 0
+        P = (rays[ok] * d[ok, None]) @ T[:3, :3].T + T[:3, 3]
+        P = P[P[:, 2] < scene.floor_z + 0.05]
+        r, c = fs.grid.world_to_cell(P[:, :2])
+        inside = fs.grid.contains(r, c)
+        seen[r[inside], c[inside]] = True
+    a = fs.cell_size**2
+    total = float(floor.sum() * a)
+    return {"coverage": float((seen & floor).sum() / max(1, floor.sum())), "seen_floor_m2": float((seen & floor).sum() * a),
+            "reachable_floor_m2": total, "poses": int(len(poses))}
+
+
+class PoseRecorder:
+    """The robot's base pose and camera pitch at every new step heard on the bus (``poses()``: ``[N, 4]``
+    x, y (m), yaw, pitch (rad))."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.rows: list[tuple[float, float, float, float]] = []
+        self.last_step = -1
+        self.lock = threading.Lock()
+
+    def on_state(self, s) -> None:
+        from shared.geometry import yaw_from_quat_xyzw
+
+        with self.lock:
+            if s.step != self.last_step:
+                p = s.world_from_base
+                self.rows.append((float(p.position[0]), float(p.position[1]), float(yaw_from_quat_xyzw(p.orientation)),
+                                  float(s.camera_pitch_rad)))
+                self.last_step = s.step
+
+    def poses(self) -> np.ndarray:
+        with self.lock:
+            return np.asarray(self.rows, np.float64).reshape(-1, 4)
 
 
 def make_home(home_dir: Path, cfg: EvalConfig, seed: int, rooms: int):
@@ -302,6 +354,9 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
     method on it."""
     import cv2
 
+    from shared import keys
+    from shared.messages import RobotState
+
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     home_dir = out / f"home{seed}"
     if home_dir.exists():  # an interrupted earlier try: its map and logs are not reused
@@ -324,11 +379,14 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
     try:
         t = time.perf_counter()
         dep.wait_ready()
+        rec = PoseRecorder()
+        dep.bus.subscribe(keys.key("robot.state", robot_id="robot0"), RobotState, rec.on_state, queue_size=256)
         ex = dep.explore(cfg.explore_steps, timeout_s=cfg.stage_timeout_s)
         stage["explore_s"] = time.perf_counter() - t
-        cov = reachable_coverage(scene, float(ex.get("coverage_m2") or 0.0), start[:2])
-        log(f"[eval]   explored {ex.get('steps')} steps ({ex.get('done_reason')}): {cov['explored_free_m2']:.1f} of "
-            f"{cov['reachable_free_m2']:.1f} m2 reachable free floor (coverage {cov['coverage']:.2f})")
+        cov = exploration_coverage(scene, rec.poses(), start[:2], cfg.sim_hfov, cfg.sim_size)
+        cov["map_free_m2"] = float(ex.get("coverage_m2") or 0.0)  # the planner's free cells (not eroded)
+        log(f"[eval]   explored {ex.get('steps')} steps ({ex.get('done_reason')}): saw {cov['seen_floor_m2']:.1f} of "
+            f"{cov['reachable_floor_m2']:.1f} m2 reachable floor (coverage {cov['coverage']:.2f})")
         t = time.perf_counter()
         info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS),
                                      timeout_s=cfg.stage_timeout_s)

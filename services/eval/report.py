@@ -184,13 +184,13 @@ def homes_markdown(homes: Sequence[dict], results: Sequence[EpisodeResult], orde
     if not homes:
         return ""
     methods = list(order or sorted({r.method for r in results}))
-    lines = ["### Per home", "", "| home | kind | rooms | coverage (explored / reachable m2) | Gaussians | "
+    lines = ["### Per home", "", "| home | kind | rooms | coverage (seen / reachable floor, m2) | Gaussians | "
              + " | ".join(f"{m} SR / SPL / inst" for m in methods) + " |",
              "|---|---|---|---|---|" + "---|" * len(methods)]
     for h in homes:
         cov = h.get("coverage")
-        cov_s = "-" if cov is None else (f"{_num(cov, 2)} ({_num(h.get('explored_free_m2'), 1)} / "
-                                         f"{_num(h.get('reachable_free_m2'), 1)})")
+        cov_s = "-" if cov is None else (f"{_num(cov, 2)} ({_num(h.get('seen_floor_m2'), 1)} / "
+                                         f"{_num(h.get('reachable_floor_m2'), 1)})")
         cells = []
         for m in methods:
             rs = [r for r in results if r.scene_id == h.get("scene_id") and r.method == m]
