@@ -380,7 +380,8 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
         t = time.perf_counter()
         dep.wait_ready()
         rec = PoseRecorder()
-        dep.bus.subscribe(keys.key("robot.state", robot_id="robot0"), RobotState, rec.on_state, queue_size=256)
+        dep.bus.subscribe(keys.key("robot.state", robot_id="robot0"), RobotState, rec.on_state, queue_size=256,
+                       name="exploration_poses")
         ex = dep.explore(cfg.explore_steps, timeout_s=cfg.stage_timeout_s)
         stage["explore_s"] = time.perf_counter() - t
         cov = exploration_coverage(scene, rec.poses(), start[:2], cfg.sim_hfov, cfg.sim_size)
