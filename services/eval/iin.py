@@ -275,13 +275,16 @@ def reachable_floor(scene, start_xy):
 
 
 def exploration_coverage(scene, poses: np.ndarray, start_xy, hfov_deg: float, size: tuple[int, int],
-                         camera_height: float = 1.31, max_depth: float = 5.0, render_scale: float = 0.25) -> dict:
+                         camera_height: float = 1.31, max_depth: float = 5.0, render_scale: float = 0.25,
+                         min_object_px: int = 20) -> dict:
     """How much of the home the exploration saw: the share of the reachable floor (:func:`reachable_floor`)
     that the robot's camera had in view (a floor hit within ``max_depth``) from at least one of
     ``poses`` (``[N, 4]`` base x, y (m), yaw, camera pitch (rad)), rendered in the true scene at
     ``render_scale`` of the camera's ``size`` (W, H) with its HFOV.
 
-    Returns ``{"coverage", "seen_floor_m2", "reachable_floor_m2", "poses"}``."""
+    Returns ``{"coverage", "seen_floor_m2", "reachable_floor_m2", "poses", "object_views"}``, the last
+    ``{object id: number of poses that saw at least min_object_px of it}`` (at the rendered size): whether
+    the exploration looked at a goal object at all, and how often."""
     from shared.geometry import camera_pose_from_base, intrinsics_from_hfov
 
     fs, floor = reachable_floor(scene, start_xy)
@@ -290,9 +293,13 @@ def exploration_coverage(scene, poses: np.ndarray, start_xy, hfov_deg: float, si
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
     seen = np.zeros_like(floor)
+    views = np.zeros(max([o.id for o in scene.objects], default=0) + 1, np.int64)
     for x, y, yaw, pitch in np.unique(np.round(np.asarray(poses, np.float64), 3), axis=0):
         T = camera_pose_from_base(x, y, yaw, camera_height, pitch)
-        d = scene.render(K, w, h, T, ids=False, rgb=False, max_depth=max_depth).depth.reshape(-1)
+        rr = scene.render(K, w, h, T, ids=True, rgb=False, max_depth=max_depth)
+        d = rr.depth.reshape(-1)
+        inst = rr.instance[(rr.depth > 0) & (rr.instance > 0) & (rr.instance < len(views))]
+        views += np.bincount(inst, minlength=len(views)) >= min_object_px
         ok = d > 0
         P = (rays[ok] * d[ok, None]) @ T[:3, :3].T + T[:3, 3]
         P = P[P[:, 2] < scene.floor_z + 0.05]
@@ -302,7 +309,8 @@ def exploration_coverage(scene, poses: np.ndarray, start_xy, hfov_deg: float, si
     a = fs.cell_size**2
     total = float(floor.sum() * a)
     return {"coverage": float((seen & floor).sum() / max(1, floor.sum())), "seen_floor_m2": float((seen & floor).sum() * a),
-            "reachable_floor_m2": total, "poses": int(len(poses))}
+            "reachable_floor_m2": total, "poses": int(len(poses)),
+            "object_views": {str(o.id): int(views[o.id]) for o in scene.objects}}
 
 
 class PoseRecorder:
@@ -384,8 +392,11 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
                        name="exploration_poses")
         ex = dep.explore(cfg.explore_steps, timeout_s=cfg.stage_timeout_s)
         stage["explore_s"] = time.perf_counter() - t
-        cov = exploration_coverage(scene, rec.poses(), start[:2], cfg.sim_hfov, cfg.sim_size)
+        poses = rec.poses()
+        np.save(home_dir / "exploration_poses.npy", poses)  # x, y, yaw, pitch per step (coverage can be redone)
+        cov = exploration_coverage(scene, poses, start[:2], cfg.sim_hfov, cfg.sim_size)
         cov["map_free_m2"] = float(ex.get("coverage_m2") or 0.0)  # the planner's free cells (not eroded)
+        cov["goal_views"] = {e.episode_id: cov["object_views"].get(str(e.goal_object_id), 0) for e in eps.episodes}
         log(f"[eval]   explored {ex.get('steps')} steps ({ex.get('done_reason')}): saw {cov['seen_floor_m2']:.1f} of "
             f"{cov['reachable_floor_m2']:.1f} m2 reachable floor (coverage {cov['coverage']:.2f})")
         t = time.perf_counter()

@@ -185,8 +185,8 @@ def homes_markdown(homes: Sequence[dict], results: Sequence[EpisodeResult], orde
         return ""
     methods = list(order or sorted({r.method for r in results}))
     lines = ["### Per home", "", "| home | kind | rooms | coverage (seen / reachable floor, m2) | Gaussians | "
-             + " | ".join(f"{m} SR / SPL / inst" for m in methods) + " |",
-             "|---|---|---|---|---|" + "---|" * len(methods)]
+             + "goals seen | " + " | ".join(f"{m} SR / SPL / inst" for m in methods) + " |",
+             "|---|---|---|---|---|---|" + "---|" * len(methods)]
     for h in homes:
         cov = h.get("coverage")
         cov_s = "-" if cov is None else (f"{_num(cov, 2)} ({_num(h.get('seen_floor_m2'), 1)} / "
@@ -200,8 +200,10 @@ def homes_markdown(homes: Sequence[dict], results: Sequence[EpisodeResult], orde
             inst = [r.correct_instance for r in rs if r.correct_instance is not None and math.isfinite(r.correct_instance)]
             cells.append(f"{np.mean([r.success for r in rs]):.2f} / {np.mean([r.spl for r in rs]):.2f} / "
                          f"{np.mean(inst) if inst else math.nan:.2f} (n={len(rs)})")
+        gv = h.get("goal_views") or {}
+        seen = f"{sum(v > 0 for v in gv.values())}/{len(gv)}" if gv else "-"
         lines.append(f"| {h.get('scene_id')} | {h.get('kind', 'generated')} | {h.get('rooms') or '-'} | {cov_s} | "
-                     f"{h.get('n_gaussians', '-')} | " + " | ".join(cells) + " |")
+                     f"{h.get('n_gaussians', '-')} | {seen} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

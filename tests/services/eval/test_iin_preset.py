@@ -72,6 +72,9 @@ def test_coverage_grows_with_the_views_and_stays_a_share_of_the_reachable_floor(
     full = exploration_coverage(scene, spin, start, 42.0, (360, 640))
     assert 0 < one["coverage"] < full["coverage"] <= 1.0
     assert full["reachable_floor_m2"] == one["reachable_floor_m2"] > full["seen_floor_m2"] > 0
+    seen = [int(k) for k, v in full["object_views"].items() if v > 0]
+    assert seen and all(full["object_views"][str(k)] >= one["object_views"][str(k)] for k in seen)
+    assert set(full["object_views"]) == {str(o.id) for o in scene.objects}
     wide = exploration_coverage(scene, spin[:1], start, 90.0, (360, 640))
     assert wide["coverage"] > one["coverage"]  # a narrower camera sees less from the same pose
 
@@ -83,12 +86,12 @@ def test_the_per_home_table_has_a_row_per_home_with_its_coverage():
                              correct_instance=s)
 
     homes = [{"scene_id": "home_000100", "kind": "generated", "rooms": 4, "coverage": 0.81, "seen_floor_m2": 30.0,
-              "reachable_floor_m2": 37.0, "n_gaussians": 1000},
+              "reachable_floor_m2": 37.0, "n_gaussians": 1000, "goal_views": {"0": 3, "1": 0}},
              {"scene_id": "office0_mesh", "kind": "mesh", "rooms": 0, "coverage": 0.9, "seen_floor_m2": 6.3,
               "reachable_floor_m2": 7.0, "n_gaussians": 500}]
     md = homes_markdown(homes, [ep("home_000100", "gauscoremap", 1.0), ep("office0_mesh", "gauscoremap", 0.0)],
                         ["gauscoremap"])
     rows = [l for l in md.splitlines() if l.startswith("| home_") or l.startswith("| office0")]
     assert len(rows) == 2
-    assert "0.81 (30.0 / 37.0)" in rows[0] and "1.00 / 0.50 / 1.00 (n=1)" in rows[0]
+    assert "0.81 (30.0 / 37.0)" in rows[0] and "| 1/2 |" in rows[0] and "1.00 / 0.50 / 1.00 (n=1)" in rows[0]
     assert "| mesh |" in rows[1] and "0.00 / 0.00 / 0.00 (n=1)" in rows[1]
