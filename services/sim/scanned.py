@@ -59,8 +59,7 @@ def segment_objects(scene: Scene, cfg: ScanSegmentation | None = None) -> list[n
     cfg = cfg or ScanSegmentation()
     V, T = scene.vertices, scene.triangles
     c = V[T].mean(axis=1)
-    e = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
-    area = 0.5 * np.linalg.norm(e, axis=1)
+    area = scene.triangle_areas()
     floor, ceiling = scene.floor_z, scene.ceiling_z
     keep = ((c[:, 2] > floor + cfg.floor_margin_m) & (c[:, 2] < ceiling - cfg.ceiling_margin_m)
             & (_hull_distance(c[:, :2], V[:, :2]) > cfg.wall_margin_m))
@@ -93,8 +92,7 @@ def scan_home(path: str | Path, up: str = "z", cfg: ScanSegmentation | None = No
     segmentation finds none."""
     scene = Scene.from_mesh(path, up=up, name=name)
     V, T = scene.vertices, scene.triangles
-    e = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
-    area = 0.5 * np.linalg.norm(e, axis=1)
+    area = scene.triangle_areas()
     parts = segment_objects(scene, cfg)
     if not parts:
         raise SceneError(f"{path}: the geometric segmentation found no object standing on the floor")
