@@ -429,6 +429,8 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
         dep.close()
     home = {"seed": seed, "scene_id": first.scene_id, "rooms": rooms, "kind": scene.meta.get("kind", "generated"),
             "exploration": ex, **(cov if ex is not None else {}), "n_gaussians": info["n_gaussians"] if info else None,
+            # the counted cost of the map (a counted run drops no frame)
+            **({k: info.get(k) for k in ("n_keyframes", "frames_received", "frames_dropped")} if info else {}),
             **stage, "total_s": time.perf_counter() - t_home, "episodes": len(eps.episodes),
             "method_episodes": len(results)}
     if results:

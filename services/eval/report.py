@@ -184,9 +184,10 @@ def homes_markdown(homes: Sequence[dict], results: Sequence[EpisodeResult], orde
     if not homes:
         return ""
     methods = list(order or sorted({r.method for r in results}))
-    lines = ["### Per home", "", "| home | kind | rooms | coverage (seen / reachable floor, m2) | Gaussians | "
+    lines = ["### Per home", "", "| home | kind | rooms | coverage (seen / reachable floor, m2) | explore steps | "
+             "keyframes (frames, dropped) | Gaussians | "
              + "goals seen | " + " | ".join(f"{m} SR / SPL / inst" for m in methods) + " |",
-             "|---|---|---|---|---|---|" + "---|" * len(methods)]
+             "|---|---|---|---|---|---|---|---|" + "---|" * len(methods)]
     for h in homes:
         cov = h.get("coverage")
         cov_s = "-" if cov is None else (f"{_num(cov, 2)} ({_num(h.get('seen_floor_m2'), 1)} / "
@@ -202,8 +203,10 @@ def homes_markdown(homes: Sequence[dict], results: Sequence[EpisodeResult], orde
                          f"{np.mean(inst) if inst else math.nan:.2f} (n={len(rs)})")
         gv = h.get("goal_views") or {}
         seen = f"{sum(v > 0 for v in gv.values())}/{len(gv)}" if gv else "-"
+        steps = (h.get("exploration") or {}).get("steps", "-")
+        kf = f"{h.get('n_keyframes', '-')} ({h.get('frames_received', '-')}, {h.get('frames_dropped', '-')})"
         lines.append(f"| {h.get('scene_id')} | {h.get('kind', 'generated')} | {h.get('rooms') or '-'} | {cov_s} | "
-                     f"{h.get('n_gaussians', '-')} | {seen} | " + " | ".join(cells) + " |")
+                     f"{steps} | {kf} | {h.get('n_gaussians', '-')} | {seen} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -86,12 +86,13 @@ def test_the_per_home_table_has_a_row_per_home_with_its_coverage():
                              correct_instance=s)
 
     homes = [{"scene_id": "home_000100", "kind": "generated", "rooms": 4, "coverage": 0.81, "seen_floor_m2": 30.0,
-              "reachable_floor_m2": 37.0, "n_gaussians": 1000, "goal_views": {"0": 3, "1": 0}},
+              "reachable_floor_m2": 37.0, "n_gaussians": 1000, "goal_views": {"0": 3, "1": 0},
+              "exploration": {"steps": 812}, "n_keyframes": 90, "frames_received": 830, "frames_dropped": 0},
              {"scene_id": "office0_mesh", "kind": "mesh", "rooms": 0, "coverage": 0.9, "seen_floor_m2": 6.3,
               "reachable_floor_m2": 7.0, "n_gaussians": 500}]
     md = homes_markdown(homes, [ep("home_000100", "gauscoremap", 1.0), ep("office0_mesh", "gauscoremap", 0.0)],
                         ["gauscoremap"])
     rows = [l for l in md.splitlines() if l.startswith("| home_") or l.startswith("| office0")]
     assert len(rows) == 2
-    assert "0.81 (30.0 / 37.0)" in rows[0] and "| 1/2 |" in rows[0] and "1.00 / 0.50 / 1.00 (n=1)" in rows[0]
+    assert "0.81 (30.0 / 37.0)" in rows[0] and "| 1/2 |" in rows[0] and "| 812 | 90 (830, 0) | 1000 |" in rows[0] and "1.00 / 0.50 / 1.00 (n=1)" in rows[0]
     assert "| mesh |" in rows[1] and "0.00 / 0.00 / 0.00 (n=1)" in rows[1]
