@@ -45,7 +45,7 @@ import numpy as np
 
 from services.eval.demo import localization_errors
 from services.eval.pipeline import Deployment, PipelineError, service_env
-from services.eval.report import EpisodeResult, write_report
+from services.eval.report import EpisodeResult, homes_markdown, write_report
 
 METHODS = ["gauscoremap", "gaussnav", "retrieval", "no_global", "no_local", "no_finetune", "gt_region", "gt_global"]
 TRAINED_METHODS = {"gauscoremap", "no_global", "no_finetune", "gt_region"}  # they read the map's trained scorer
@@ -69,6 +69,13 @@ class EvalConfig:
     train_budget_s: float | None = None  # per-map scorer fine-tuning; None: the localization service's default
     keyframe_translation_m: float | None = None  # mapping's keyframe selection; None: its defaults
     keyframe_rotation_deg: float | None = None
+    # fields below are left out of run.json while at their defaults (earlier runs resume)
+    sim_hfov: float = 79.0
+    train_steps: int | None = None  # per-map fine-tuning as a step count (with ``counted``)
+    counted: bool = False  # every budget a count: the same maps, scorer and episodes on any machine
+    map_opt_width: int | None = None  # mapping optimises keyframes downscaled to this width; None: its default
+    stage_timeout_s: float = 1800.0  # a stage (exploration, map preparation) that takes longer has failed
+    mesh_homes: tuple[str, ...] = ()  # scanned meshes (z-up) evaluated as extra homes, each in its own row
 
     @classmethod
     def quick(cls) -> "EvalConfig":
@@ -84,9 +91,43 @@ class EvalConfig:
                    sim_size=(160, 120), nav_max_steps=400, train_budget_s=60.0, keyframe_translation_m=0.4,
                    keyframe_rotation_deg=30.0)
 
+    @classmethod
+    def iin(cls, homes: int = 10, episodes_per_home: int = 10) -> "EvalConfig":
+        """The HM3D v3 Instance ImageNav embodiment: the agent's RGB-D camera (360 wide x 640 tall, HFOV
+        42 deg; the body is the simulator's 1.41 m x 0.17 m with the camera at 1.31 m) for every
+        observation, 3-5 rooms, and only counted budgets (:data:`COUNTED_ENV`): 1200 exploration
+        steps, 500 steps per drive, the mapper's steps per keyframe on keyframes downscaled to 180 px
+        wide (half the camera's width), 600 fine-tuning steps (about the service's 180 s on a 2-core
+        CPU). The goal images keep the benchmark's statistics (512x512, HFOV 60-120 deg)."""
+        return cls(homes=homes, episodes_per_home=episodes_per_home, rooms=(3, 5), explore_steps=1200,
+                   sim_size=(360, 640), sim_hfov=42.0, nav_max_steps=500, train_steps=600, counted=True,
+                   map_opt_width=180, stage_timeout_s=4 * 3600.0)
+
     def service_env(self) -> dict[str, str]:
         """Settings of the services for this configuration (environment of their processes)."""
-        return service_env(self.train_budget_s, self.keyframe_translation_m, self.keyframe_rotation_deg)
+        if not self.counted:
+            env = service_env(self.train_budget_s, self.keyframe_translation_m, self.keyframe_rotation_deg,
+                              train_steps=self.train_steps)
+        else:  # the step count is the budget; the time budget stays only as a guard against a hang
+            env = {**service_env(COUNTED_GUARD_S, self.keyframe_translation_m, self.keyframe_rotation_deg,
+                                 train_steps=self.train_steps, machine_independent=True), **COUNTED_ENV}
+        if self.map_opt_width is not None:
+            env["GSM_MAPPING_OPTIM__MAX_OPT_WIDTH"] = str(self.map_opt_width)
+        return env
+
+
+COUNTED_GUARD_S = 86400.0  # wall-clock limits that stay in a counted run only guard against a hang
+# The wall-clock limits of the exploration / mapping / training path beside the fine-tuning's time
+# budget, made guards (never reached on a working machine) so that counts decide: the mapper's CPU
+# cap per keyframe and its finalize drain (the map freezes only after every frame is fused), the
+# planner's waits for the step's state and frame (a busy machine would otherwise drive and map on a
+# stale frame). ``service_env(machine_independent=True)`` removes the live mapper's wall cap and drops.
+COUNTED_ENV = {
+    "GSM_MAPPING_OPTIM__CPU_BUDGET_PER_KEYFRAME_S": str(COUNTED_GUARD_S),
+    "GSM_MAPPING_FINALIZE_DRAIN_S": str(COUNTED_GUARD_S),
+    "GSM_PLANNING_STEP_TIMEOUT_S": "14.0",  # two misses (28 s) still end exploration ("no robot state")
+    "GSM_PLANNING_FRAME_WAIT_S": "10.0",
+}
 
 
 def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarray, cfg: EvalConfig) -> EpisodeResult:
@@ -179,9 +220,16 @@ def _repair(path: Path) -> None:
             f.truncate(data.rfind(b"\n") + 1)
 
 
+_LATER_FIELDS = ("sim_hfov", "train_steps", "counted", "map_opt_width", "stage_timeout_s", "mesh_homes")
+
+
 def _config_json(cfg: EvalConfig) -> dict:
     d = json.loads(json.dumps(dataclasses.asdict(cfg)))
     d.pop("homes")  # more homes later extend the same run
+    base = json.loads(json.dumps(dataclasses.asdict(EvalConfig())))
+    for k in _LATER_FIELDS:  # at their defaults they are left out, so that runs made before them resume
+        if d[k] == base[k]:
+            d.pop(k)
     return d
 
 
@@ -208,11 +256,114 @@ def _failed(ep, method: str) -> EpisodeResult:
                          distance_to_goal_m=math.nan, num_steps=0, path_length_m=0.0, geodesic_m=ep.geodesic_distance)
 
 
+MESH_SEED0 = 1000  # scanned-mesh homes are numbered from here (their seed seeds their episodes)
+MESH_START_DISTANCE = (1.5, 30.0)  # a scanned room is one room: starts >= 1.5 m (geodesic) from the goal
+
+
+def reachable_floor(scene, start_xy):
+    """bool ``[H, W]`` on ``scene.free_space(0.05, 0.17).grid``: the floor a robot that starts at
+    ``start_xy`` (world x, y; m) can see around it: cells within its radius of its free-space component
+    that hold no obstacle. Returns ``(free_space, mask)``."""
+    from scipy.ndimage import binary_dilation
+
+    fs = scene.free_space(cell_size=0.05, radius=0.17)
+    label = fs.component_of(start_xy)
+    comp = fs.labels() == label if label > 0 else fs.largest_component()
+    r = int(math.ceil(fs.radius / fs.cell_size))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    return fs, binary_dilation(comp, structure=(xx**2 + yy**2) <= r * r) & fs.navigable & ~fs.occupied
+
+
+def exploration_coverage(scene, poses: np.ndarray, start_xy, hfov_deg: float, size: tuple[int, int],
+                         camera_height: float = 1.31, max_depth: float = 5.0, render_scale: float = 0.25,
+                         min_object_px: int = 20) -> dict:
+    """How much of the home the exploration saw: the share of the reachable floor (:func:`reachable_floor`)
+    that the robot's camera had in view (a floor hit within ``max_depth``) from at least one of
+    ``poses`` (``[N, 4]`` base x, y (m), yaw, camera pitch (rad)), rendered in the true scene at
+    ``render_scale`` of the camera's ``size`` (W, H) with its HFOV.
+
+    Returns ``{"coverage", "seen_floor_m2", "reachable_floor_m2", "poses", "object_views"}``, the last
+    ``{object id: number of poses that saw at least min_object_px of it}`` (at the rendered size): whether
+    the exploration looked at a goal object at all, and how often."""
+    from shared.geometry import camera_pose_from_base, intrinsics_from_hfov
+
+    fs, floor = reachable_floor(scene, start_xy)
+    w, h = max(8, int(round(size[0] * render_scale))), max(8, int(round(size[1] * render_scale)))
+    K = intrinsics_from_hfov(w, h, hfov_deg)
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+    seen = np.zeros_like(floor)
+    views = np.zeros(max([o.id for o in scene.objects], default=0) + 1, np.int64)
+    for x, y, yaw, pitch in np.unique(np.round(np.asarray(poses, np.float64), 3), axis=0):
+        T = camera_pose_from_base(x, y, yaw, camera_height, pitch)
+        rr = scene.render(K, w, h, T, ids=True, rgb=False, max_depth=max_depth)
+        d = rr.depth.reshape(-1)
+        inst = rr.instance[(rr.depth > 0) & (rr.instance > 0) & (rr.instance < len(views))]
+        views += np.bincount(inst, minlength=len(views)) >= min_object_px
+        ok = d > 0
+        P = (rays[ok] * d[ok, None]) @ T[:3, :3].T + T[:3, 3]
+        P = P[P[:, 2] < scene.floor_z + 0.05]
+        r, c = fs.grid.world_to_cell(P[:, :2])
+        inside = fs.grid.contains(r, c)
+        seen[r[inside], c[inside]] = True
+    a = fs.cell_size**2
+    total = float(floor.sum() * a)
+    return {"coverage": float((seen & floor).sum() / max(1, floor.sum())), "seen_floor_m2": float((seen & floor).sum() * a),
+            "reachable_floor_m2": total, "poses": int(len(poses)),
+            "object_views": {str(o.id): int(views[o.id]) for o in scene.objects}}
+
+
+class PoseRecorder:
+    """The robot's base pose and camera pitch at every new step heard on the bus (``poses()``: ``[N, 4]``
+    x, y (m), yaw, pitch (rad))."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.rows: list[tuple[float, float, float, float]] = []
+        self.last_step = -1
+        self.lock = threading.Lock()
+
+    def on_state(self, s) -> None:
+        from shared.geometry import yaw_from_quat_xyzw
+
+        with self.lock:
+            if s.step != self.last_step:
+                p = s.world_from_base
+                self.rows.append((float(p.position[0]), float(p.position[1]), float(yaw_from_quat_xyzw(p.orientation)),
+                                  float(s.camera_pitch_rad)))
+                self.last_step = s.step
+
+    def poses(self) -> np.ndarray:
+        with self.lock:
+            return np.asarray(self.rows, np.float64).reshape(-1, 4)
+
+
+def make_home(home_dir: Path, cfg: EvalConfig, seed: int, rooms: int):
+    """The scene and episodes of home ``seed``: a generated home of ``rooms`` rooms, or for a seed from
+    :data:`MESH_SEED0` on the scanned mesh ``cfg.mesh_homes[seed - MESH_SEED0]`` with goal objects
+    from its geometry (:mod:`services.sim.scanned`)."""
+    from services.sim import EpisodeConfig, HomeConfig, generate_home, sample_episodes
+    from services.sim.scanned import SCAN_CATEGORY, scan_home
+
+    if seed >= MESH_SEED0:
+        scene = scan_home(cfg.mesh_homes[seed - MESH_SEED0])
+        ecfg = EpisodeConfig(categories=(SCAN_CATEGORY,), start_distance_range=MESH_START_DISTANCE)
+    else:
+        scene, ecfg = generate_home(seed, HomeConfig(rooms=rooms)), None
+    scene.save(home_dir / "scene")
+    eps = sample_episodes(scene, count=cfg.episodes_per_home, seed=seed, config=ecfg)
+    eps.save(home_dir / "episodes.json")
+    return scene, eps
+
+
 def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tuple[list[EpisodeResult], dict]:
-    """One home: generate it, explore and build its map once, then every episode x method on it."""
+    """One home: make it (:func:`make_home`), explore and build its map once, then every episode x
+    method on it."""
     import cv2
 
-    from services.sim import HomeConfig, generate_home, sample_episodes
+    from shared import keys
+    from shared.messages import RobotState
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     home_dir = out / f"home{seed}"
@@ -222,27 +373,35 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
         shutil.rmtree(home_dir)
     home_dir.mkdir(parents=True)
     t_home = time.perf_counter()
-    scene = generate_home(seed, HomeConfig(rooms=rooms))
-    scene.save(home_dir / "scene")
-    eps = sample_episodes(scene, count=cfg.episodes_per_home, seed=seed)
-    eps.save(home_dir / "episodes.json")
+    scene, eps = make_home(home_dir, cfg, seed, rooms)
     first = eps.episodes[0]
-    log(f"[eval] home {seed}: {rooms} rooms, {len(eps.episodes)} episodes")
+    log(f"[eval] home {seed} ({scene.name}): {rooms or 'scanned'} rooms, {len(eps.episodes)} episodes")
     env = cfg.service_env()
-    dep = Deployment(home_dir, home_dir / "scene", f"home{seed}",
-                     (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw)),
-                     sim_size=cfg.sim_size, extra_env=env)
+    start = (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw))
+    dep = Deployment(home_dir, home_dir / "scene", f"home{seed}", start, sim_size=cfg.sim_size,
+                     sim_hfov=cfg.sim_hfov, extra_env=env)
     stage: dict[str, float] = {}
     results: list[EpisodeResult] = []
-    ex = info = None
+    ex = info = cov = None
     partial = home_dir / "episodes.partial.jsonl"  # progress of this home, episode by episode
     try:
         t = time.perf_counter()
         dep.wait_ready()
-        ex = dep.explore(cfg.explore_steps)
+        rec = PoseRecorder()
+        dep.bus.subscribe(keys.key("robot.state", robot_id="robot0"), RobotState, rec.on_state, queue_size=256,
+                       name="exploration_poses")
+        ex = dep.explore(cfg.explore_steps, timeout_s=cfg.stage_timeout_s)
         stage["explore_s"] = time.perf_counter() - t
+        poses = rec.poses()
+        np.save(home_dir / "exploration_poses.npy", poses)  # x, y, yaw, pitch per step (coverage can be redone)
+        cov = exploration_coverage(scene, poses, start[:2], cfg.sim_hfov, cfg.sim_size)
+        cov["map_free_m2"] = float(ex.get("coverage_m2") or 0.0)  # the planner's free cells (not eroded)
+        cov["goal_views"] = {e.episode_id: cov["object_views"].get(str(e.goal_object_id), 0) for e in eps.episodes}
+        log(f"[eval]   explored {ex.get('steps')} steps ({ex.get('done_reason')}): saw {cov['seen_floor_m2']:.1f} of "
+            f"{cov['reachable_floor_m2']:.1f} m2 reachable floor (coverage {cov['coverage']:.2f})")
         t = time.perf_counter()
-        info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS))
+        info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS),
+                                     timeout_s=cfg.stage_timeout_s)
         stage["map_lift_train_s"] = time.perf_counter() - t
         log(f"[eval]   map ready: {info['n_gaussians']} Gaussians, explore {stage['explore_s']:.0f} s, "
             f"map/lift/train {stage['map_lift_train_s']:.0f} s")
@@ -268,12 +427,24 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
         stage["episodes_s"] = time.perf_counter() - t
     finally:
         dep.close()
-    home = {"seed": seed, "scene_id": first.scene_id, "rooms": rooms, "exploration": ex, "n_gaussians": info["n_gaussians"] if info else None,
+    home = {"seed": seed, "scene_id": first.scene_id, "rooms": rooms, "kind": scene.meta.get("kind", "generated"),
+            "exploration": ex, **(cov if ex is not None else {}), "n_gaussians": info["n_gaussians"] if info else None,
+            # the counted cost of the map (a counted run drops no frame)
+            **({k: info.get(k) for k in ("n_keyframes", "frames_received", "frames_dropped")} if info else {}),
             **stage, "total_s": time.perf_counter() - t_home, "episodes": len(eps.episodes),
             "method_episodes": len(results)}
     if results:
         home["per_method_episode_s"] = stage.get("episodes_s", math.nan) / len(results)
     return results, home
+
+
+def home_plan(cfg: EvalConfig) -> list[tuple[int, int]]:
+    """``(seed, rooms)`` of every home of the run: the generated ones, then the scanned meshes (rooms 0)."""
+    rng = np.random.default_rng(cfg.first_seed)
+    plan = []
+    for h in range(cfg.homes):  # the rooms are drawn for every home, so a resumed run draws the same ones
+        plan.append((cfg.first_seed + h, int(rng.integers(cfg.rooms[0], cfg.rooms[1] + 1))))
+    return plan + [(MESH_SEED0 + i, 0) for i in range(len(cfg.mesh_homes))]
 
 
 def run(out: Path, cfg: EvalConfig, log=None) -> dict:
@@ -287,10 +458,7 @@ def run(out: Path, cfg: EvalConfig, log=None) -> dict:
     for f in (DONE_EPISODES, DONE_HOMES):
         _repair(out / f)
     done_homes = {int(h["seed"]): h for h in _read_lines(out / DONE_HOMES)}
-    rng = np.random.default_rng(cfg.first_seed)
-    plan = []
-    for h in range(cfg.homes):  # the rooms are drawn for every home, so a resumed run draws the same ones
-        plan.append((cfg.first_seed + h, int(rng.integers(cfg.rooms[0], cfg.rooms[1] + 1))))
+    plan = home_plan(cfg)
     todo = [(s, r) for s, r in plan if s not in done_homes]
     if len(todo) < len(plan):
         log(f"[eval] resuming in {out}: {len(plan) - len(todo)} of {len(plan)} homes done, {len(todo)} to go")
@@ -339,6 +507,10 @@ def write_final_report(out: Path, cfg: EvalConfig, seeds: list[int] | None = Non
     report = write_report(results, out, order=order, title="Instance ImageNav on generated homes",
                           extra={"homes": homes, "config": dataclasses.asdict(cfg), "labels": LABELS, "cost": cost,
                                  "failed_homes": failed_homes or []}, real=real)
+    from shared.fsutil import atomic_write_bytes
+
+    md = (out / "report.md").read_text() + "\n" + homes_markdown(homes, results, order)
+    atomic_write_bytes(out / "report.md", md.encode())
     return report
 
 
@@ -400,6 +572,8 @@ def main(args: argparse.Namespace) -> int:
         cfg = EvalConfig.quick()
     elif preset == "fast":
         cfg = EvalConfig.fast(homes=args.homes, episodes_per_home=args.episodes)
+    elif preset == "iin":
+        cfg = EvalConfig.iin(homes=args.homes, episodes_per_home=args.episodes)
     else:
         cfg = EvalConfig(homes=args.homes, episodes_per_home=args.episodes)
     if args.methods:
@@ -414,10 +588,19 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "size", None):
         w, h = (int(v) for v in args.size.lower().split("x"))
         cfg = dataclasses.replace(cfg, sim_size=(w, h))
+    if getattr(args, "first_seed", None) is not None:
+        cfg = dataclasses.replace(cfg, first_seed=int(args.first_seed))
+    if getattr(args, "mesh", None):
+        meshes = tuple(str(m) for m in args.mesh)
+        missing = [m for m in meshes if not Path(m).is_file()]
+        if missing:
+            print(f"eval failed: mesh file(s) not found: {', '.join(missing)}", file=sys.stderr)
+            return 2
+        cfg = dataclasses.replace(cfg, mesh_homes=meshes)
     out = Path(args.out)
     real_dirs = list(getattr(args, "real", None) or [])
     try:
-        report = run(out, cfg) if cfg.homes > 0 else write_final_report(out, cfg, [])
+        report = run(out, cfg) if home_plan(cfg) else write_final_report(out, cfg, [])
     except (PipelineError, ResumeError) as exc:
         print(f"eval failed: {exc}", file=sys.stderr)
         return 1
@@ -425,7 +608,7 @@ def main(args: argparse.Namespace) -> int:
     if real_dirs:
         real = run_real(real_dirs, out, cfg.methods, train_budget_s=args.real_train_budget,
                         holdout_every=getattr(args, "real_holdout_every", 10))
-        report = write_final_report(out, cfg, [cfg.first_seed + h for h in range(cfg.homes)], real=real)
+        report = write_final_report(out, cfg, [h for h, _ in home_plan(cfg)], real=real)
         failed = failed + [r for r in real if "error" in r]
     print((out / "report.md").read_text())
     print(json.dumps({m: v["overall"]["success"]["value"] for m, v in report["summary"].items()}))
