@@ -18,6 +18,8 @@ message again, so a payload that decodes is a valid message. The Zenoh encoding 
 from __future__ import annotations
 
 import json
+import math
+import re
 import struct
 from typing import Any, TypeVar
 
@@ -31,6 +33,10 @@ ALIGN = 64
 _HDR = struct.Struct("<4sI")
 SCHEMA_PREFIX = "gsm/"
 M = TypeVar("M", bound=Message)
+MAX_DEPTH = 32  # nesting of lists / objects in a body (ours need 4)
+MAX_NDIM = 32
+_DTYPE = re.compile(r"[<>|=]?[biufc][1-9][0-9]?")
+_NONFINITE = {"nan": math.nan, "inf": math.inf, "-inf": -math.inf}  # the encoder's repr() of each
 
 
 class CodecError(ValueError):
@@ -76,7 +82,7 @@ def encode(msg: Message) -> bytes:
         if isinstance(x, (list, tuple)):
             return [strip(v) for v in x]
         if isinstance(x, float) and not np.isfinite(x):
-            return {"$f": repr(x)}
+            return {"$f": repr(float(x))}
         return x
 
     body = strip(msg.model_dump(mode="python"))
@@ -133,11 +139,63 @@ def _read_header(buf: memoryview) -> dict[str, Any]:
         raise CodecError("header length runs past the end of the payload")
     try:
         header = json.loads(bytes(buf[_HDR.size : _HDR.size + hlen]))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CodecError(f"header is not JSON: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # bad UTF-8 / JSON, an integer of too many digits, deep nesting
+        raise CodecError(f"header is not JSON: {str(exc)[:200] or type(exc).__name__}") from None
     if not isinstance(header, dict) or not {"type", "v", "body", "arrays"} <= header.keys():
         raise CodecError("header lacks type / v / body / arrays")
+    if _too_deep(header["body"], MAX_DEPTH):
+        raise CodecError(f"body nests deeper than {MAX_DEPTH} levels")
     return header
+
+
+def _too_deep(x: Any, limit: int) -> bool:
+    """Whether JSON value ``x`` nests lists / objects more than ``limit`` levels (iterative: no recursion)."""
+    stack = [(x, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, (dict, list)):
+            if d >= limit:
+                return True
+            stack.extend((c, d + 1) for c in (v.values() if isinstance(v, dict) else v))
+    return False
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _array_of(i: int, s: Any, buf: memoryview) -> np.ndarray | bytes:
+    """The array (a read-only view into ``buf``) or bytes that descriptor ``s`` names, or a CodecError."""
+    if not isinstance(s, dict):
+        raise CodecError(f"array {i}: descriptor is not an object")
+    dtype, shape, off, nbytes = s.get("dtype"), s.get("shape"), s.get("offset"), s.get("nbytes")
+    # Plain numbers only (no objects, records, sub-arrays, dates, strings or zero-size items), named the
+    # way the encoder names them: checked before numpy parses the text.
+    if not isinstance(dtype, str) or not _DTYPE.fullmatch(dtype):
+        raise CodecError(f"array {i}: dtype {str(dtype)[:40]!r} is not a plain numeric type like '<f4'")
+    try:
+        dt = np.dtype(dtype)
+    except TypeError as exc:  # e.g. '<f3'
+        raise CodecError(f"array {i}: bad dtype {dtype!r} ({exc})") from None
+    if dt.kind not in "biufc" or dt.itemsize == 0:
+        raise CodecError(f"array {i}: dtype {dtype!r} is not a plain numeric type like '<f4'")
+    if not isinstance(shape, list) or len(shape) > MAX_NDIM or not all(_is_int(d) and d >= 0 for d in shape):
+        raise CodecError(f"array {i}: shape must be a list of at most {MAX_NDIM} non-negative integers")
+    if not (_is_int(off) and _is_int(nbytes) and off >= 0 and nbytes >= 0):
+        raise CodecError(f"array {i}: offset and nbytes must be non-negative integers")
+    if math.prod(shape) * dt.itemsize != nbytes:  # exact (Python integers): a huge shape cannot wrap around
+        raise CodecError(f"array {i}: dtype/shape do not match {nbytes} bytes")
+    if off + nbytes > len(buf):
+        raise CodecError(f"array {i}: buffer runs past the end of the payload")
+    raw = buf[off : off + nbytes]
+    if s.get("bytes"):
+        if dt != np.uint8 or len(shape) != 1:
+            raise CodecError(f"array {i}: a bytes buffer must be |u1 of one dimension")
+        return bytes(raw)
+    try:
+        return np.frombuffer(raw, dtype=dt).reshape(shape)
+    except ValueError as exc:  # e.g. an empty array of shape (0, 2**62): "array is too big"
+        raise CodecError(f"array {i}: {exc}") from None
 
 
 def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = None, max_bytes: int | None = None) -> M:
@@ -158,43 +216,38 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
         raise CodecError(f"expected {expected.msg_type}, got {name}")
     if version != cls.msg_version:
         raise CodecError(f"{name} version {version} is not supported (this build speaks {cls.msg_version})")
-    arrays: list[Any] = []
     specs = header["arrays"]
     if not isinstance(specs, list):
         raise CodecError("arrays is not a list")
-    for i, s in enumerate(specs):
-        try:
-            dt = np.dtype(s["dtype"])
-            shape = tuple(int(d) for d in s["shape"])
-            off, nbytes = int(s["offset"]), int(s["nbytes"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CodecError(f"array {i}: bad descriptor ({exc})") from None
-        if dt.hasobject or any(d < 0 for d in shape) or int(np.prod(shape, dtype=np.int64)) * dt.itemsize != nbytes:
-            raise CodecError(f"array {i}: dtype/shape do not match {nbytes} bytes")
-        if off < 0 or off + nbytes > len(buf):
-            raise CodecError(f"array {i}: buffer runs past the end of the payload")
-        raw = buf[off : off + nbytes]
-        arrays.append(bytes(raw) if s.get("bytes") else np.frombuffer(raw, dtype=dt).reshape(shape))
+    arrays = [_array_of(i, s, buf) for i, s in enumerate(specs)]
 
     def fill(x: Any) -> Any:
         if isinstance(x, dict):
             if len(x) == 1:
                 (k, v), = x.items()
                 if k in ("$nd", "$bytes"):
-                    if not isinstance(v, int) or not 0 <= v < len(arrays):
-                        raise CodecError(f"array reference {v!r} out of range")
+                    if not _is_int(v) or not 0 <= v < len(arrays):
+                        raise CodecError(f"array reference {str(v)[:40]!r} out of range")
+                    if isinstance(arrays[v], bytes) != (k == "$bytes"):
+                        raise CodecError(f"{k} reference {v} names a buffer of the other kind")
                     return arrays[v]
                 if k == "$f":
-                    return float(v)
+                    if not isinstance(v, str) or v not in _NONFINITE:
+                        raise CodecError(f"$f marker {str(v)[:40]!r} is not one of {sorted(_NONFINITE)}")
+                    return _NONFINITE[v]
             return {k: fill(v) for k, v in x.items()}
         if isinstance(x, list):
             return [fill(v) for v in x]
         return x
 
+    body = fill(header["body"])
     try:
-        return cls.model_validate(fill(header["body"]))  # type: ignore[return-value]
+        return cls.model_validate(body)  # type: ignore[return-value]
     except ValidationError as exc:
         raise CodecError(f"invalid {name}: {_short(exc)}") from None
+    except (TypeError, ValueError, ArithmeticError, LookupError, RecursionError) as exc:
+        # A validator that trips over a value pydantic let through: still the payload's fault.
+        raise CodecError(f"invalid {name}: {type(exc).__name__}: {str(exc)[:200]}") from None
 
 
 def _short(exc: ValidationError) -> str:

@@ -208,7 +208,7 @@ def test_forged_headers_rejected():
                                                                    "scores": {"$nd": 3}}, "arrays": []}))
     with pytest.raises(codec.CodecError, match="invalid Pose"):
         codec.decode(_forge({"type": "Pose", "v": 1, "body": {"position": [1, 2]}, "arrays": []}))
-    with pytest.raises(codec.CodecError, match="dtype/shape"):
+    with pytest.raises(codec.CodecError, match="plain numeric"):
         codec.decode(_forge({"type": "ScoreReply", "v": 1, "body": {}, "arrays": [
             {"dtype": "|O", "shape": [1], "offset": 0, "nbytes": 8}]}))
 
@@ -226,3 +226,133 @@ def test_schema_names():
     assert codec.parse_schema("gsm/RgbdFrame/1") == ("RgbdFrame", 1)
     with pytest.raises(codec.CodecError):
         codec.parse_schema("text/plain")
+
+
+# ------------------------------------------------------------------ fuzzing: any bytes -> CodecError only
+# Structured-but-wrong payloads: a real message's header, parsed, then one part replaced by hostile JSON
+# (junk values, "$f"/"$nd"/"$bytes" markers with wrong payloads, deep nesting, huge or zero-size array
+# descriptors), re-framed with the real buffers behind it. Decoding must give a message or a CodecError.
+json_scalars = (st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=8)
+                | st.sampled_from(["nan", "inf", "-inf", "1e999", "", "$nd", "$f"]))
+json_values = st.recursive(json_scalars, lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c,
+                                                                                          max_size=4), max_leaves=12)
+markers = st.builds(lambda k, v: {k: v}, st.sampled_from(["$f", "$nd", "$bytes"]), json_values)
+nested = st.builds(lambda depth, kind, leaf: _nest(depth, kind, leaf), st.integers(1, 600),
+                   st.sampled_from(["list", "dict", "marker"]), json_scalars)
+hostile = json_values | markers | nested
+dtypes = st.sampled_from(["<f4", ">f8", "|u1", "<i8", "|b1", "V0", "S0", "<U0", "|V8", "O", "|O", "<M8[ns]", "<m8",
+                          "(2,)<f4", "(0,)<f4", "<c16", "f4,i4", "a", "<f16", "", "S", "?", "<U4"]) | json_values
+dims = st.integers(-3, 2**64) | st.sampled_from([0, 1, 2**31, 2**62, 2**63 - 1]) | json_scalars
+shapes = st.lists(dims, max_size=70) | json_values
+
+
+def _nest(depth: int, kind: str, leaf):
+    x = leaf
+    for _ in range(depth):
+        x = [x] if kind == "list" else {"k": x} if kind == "dict" else {"$f": x} if depth % 2 else {"$nd": x}
+    return x
+
+
+def _paths(x, prefix=()):
+    yield prefix
+    if isinstance(x, dict):
+        for k, v in x.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(x, list):
+        for i, v in enumerate(x):
+            yield from _paths(v, prefix + (i,))
+
+
+def _replace(x, path, value):
+    if not path:
+        return value
+    x[path[0]] = _replace(x[path[0]], path[1:], value)
+    return x
+
+
+@st.composite
+def hostile_payloads(draw):
+    name = draw(st.sampled_from(sorted(STRATEGIES)))
+    data = bytes(codec.encode(draw(STRATEGIES[name])))
+    hlen = struct.unpack_from("<I", data, 4)[0]
+    header, tail = json.loads(data[8 : 8 + hlen]), data[8 + hlen:]
+    where = draw(st.sampled_from(["body", "array", "header", "type"]))
+    if where == "array" and header["arrays"]:
+        spec = draw(st.sampled_from(header["arrays"]))
+        field = draw(st.sampled_from(["dtype", "shape", "offset", "nbytes", "bytes", "all"]))
+        if field == "all":  # a self-consistent descriptor of a huge or zero-size array
+            shape = draw(st.lists(st.integers(0, 2**40), min_size=1, max_size=40))
+            dt = draw(dtypes.filter(lambda d: isinstance(d, str)))
+            spec.update(shape=shape, dtype=dt, nbytes=draw(st.integers(0, 2**66)))
+        else:
+            gen = {"dtype": dtypes, "shape": shapes, "offset": dims, "nbytes": dims}.get(field, json_values)
+            spec[field] = draw(gen)
+    elif where == "header":
+        header[draw(st.sampled_from(["v", "arrays", "body"]))] = draw(hostile)
+    elif where == "type":
+        header["type"] = draw(st.sampled_from(sorted(m.REGISTRY)) | json_values)
+    else:
+        path = draw(st.sampled_from(list(_paths(header["body"]))))
+        header["body"] = _replace(header["body"], path, draw(hostile))
+    h = json.dumps(header).encode()
+    return codec.MAGIC + struct.pack("<I", len(h)) + h + tail
+
+
+def _decodes_or_codec_error(payload: bytes) -> None:
+    try:
+        out = codec.decode(payload)
+    except codec.CodecError as exc:
+        assert str(exc)  # a reason, always
+    else:
+        assert isinstance(out, m.Message)
+
+
+@settings(max_examples=600, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
+@given(hostile_payloads())
+def test_fuzz_structured_headers_and_bodies_raise_only_codec_error(payload):
+    _decodes_or_codec_error(payload)
+
+
+@settings(max_examples=300, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(sorted(STRATEGIES)).flatmap(lambda n: STRATEGIES[n]), st.data())
+def test_fuzz_flipped_and_cut_bytes_raise_only_codec_error(msg, data):
+    raw = bytearray(codec.encode(msg))
+    for _ in range(data.draw(st.integers(1, 8))):
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.none() | st.integers(0, len(raw)))
+    _decodes_or_codec_error(bytes(raw if cut is None else raw[:cut]))
+
+
+@settings(max_examples=200, deadline=None, database=None)
+@given(st.binary(max_size=300), hostile)
+def test_fuzz_arbitrary_bytes_and_json_raise_only_codec_error(blob, value):
+    _decodes_or_codec_error(blob)
+    _decodes_or_codec_error(codec.MAGIC + blob)
+    h = json.dumps(value).encode()
+    _decodes_or_codec_error(codec.MAGIC + struct.pack("<I", len(h)) + h)
+
+
+def test_the_issues_examples_are_codec_errors():
+    """Payloads that ended a service's worker thread (TypeError / OverflowError / RecursionError / ValueError)."""
+    bad = [
+        {"type": "GoalQuery", "v": 1, "body": {"x": {"$f": [1]}}, "arrays": []},
+        {"type": "Pose", "v": 1, "body": {"position": [{"$f": "1e999999"}, 0, 0]}, "arrays": []},
+        {"type": "ScoreReply", "v": 1, "body": {}, "arrays": [
+            {"dtype": "<f4", "shape": [2**62, 2**62, 4], "offset": 64, "nbytes": 0}]},
+        {"type": "ScoreReply", "v": 1, "body": {}, "arrays": [{"dtype": "V0", "shape": [5], "offset": 0, "nbytes": 0}]},
+        {"type": "ScoreReply", "v": 1, "body": {}, "arrays": [
+            {"dtype": "<f4", "shape": [1e999], "offset": 0, "nbytes": 0}]},
+        {"type": "Pose", "v": 1, "body": _nest(700, "list", 1), "arrays": []},
+        {"type": "Pose", "v": 1, "body": {"position": _nest(700, "dict", 1)}, "arrays": []},
+    ]
+    for header in bad:
+        with pytest.raises(codec.CodecError):
+            codec.decode(_forge(header, bytes(64)))
+    deep = b'{"type":"Pose","v":1,"arrays":[],"body":' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+    with pytest.raises(codec.CodecError):
+        codec.decode(codec.MAGIC + struct.pack("<I", len(deep)) + deep)
+    digits = b'{"type":"Pose","v":1,"arrays":[],"body":{"position":[' + b"9" * 5000 + b',0,0]}}'
+    with pytest.raises(codec.CodecError):
+        codec.decode(codec.MAGIC + struct.pack("<I", len(digits)) + digits)
