@@ -476,7 +476,8 @@ class HealthStatus(Message):
     instance: str
     version: str
     pid: int
-    state: Literal["starting", "ready", "stopping"]
+    state: Literal["starting", "ready", "unhealthy", "stopping"]
+    reason: str | None = Field(None, description="why the state is unhealthy")
     uptime_s: float = Field(ge=0)
     counters: dict[str, int] = Field(default_factory=dict)
     queues: dict[str, int] = Field(default_factory=dict, description="current depth of each bounded queue")

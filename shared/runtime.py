@@ -14,6 +14,10 @@ What a node gets from :class:`Service`:
   (:func:`shared.keys.replica_key`), so a caller that tracks the live instances (:meth:`Service.live_set`)
   can spread queries over replicas instead of Zenoh's one best match;
 * a liveliness token ``gsm/v1/alive/<service>/<instance>`` and a health queryable with counters;
+* supervised workers: a handler's exception never ends its worker (counted, logged, a query answered
+  with an ErrorReply); a worker that ends anyway (``SystemExit`` and other non-``Exception`` errors, a
+  bug in the loop) is restarted, and health says ``unhealthy`` with the reason until it has run
+  ``worker_recovery_s`` without dying again;
 * :meth:`Service.run`: blocks until SIGTERM / SIGINT, then stops taking work, lets in-flight work finish
   (``shutdown_grace_s``), runs the ``on_stop`` hooks (flush state), closes the session; exit code 0.
 
@@ -175,8 +179,23 @@ class TypedPublisher(Generic[M]):
         self._service.counters.inc(f"pub.{self.msg_type.msg_type}")
 
 
+@dataclass
+class _Worker:
+    """One supervised worker thread: ``loop`` runs until its queue closes."""
+
+    name: str
+    loop: Callable[[], None]
+    thread: threading.Thread | None = None
+    deaths: int = 0
+    died_at: float | None = None  # time.monotonic() of the last death
+    reason: str = ""
+    restart_at: float = 0.0
+
+
 class Service:
     """Base of every GauScoreMap node (see the module docstring)."""
+
+    SUPERVISE_S = 0.2  # how often dead workers are looked for
 
     def __init__(self, name: str, settings: CommonSettings | None = None, instance: str | None = None):
         self.name = keys.check_chunk(name, "service name")
@@ -190,7 +209,9 @@ class Service:
         self._stop_hooks: list[Callable[[], None]] = []
         self._detail_fns: list[Callable[[], dict[str, Any]]] = []
         self._queues: dict[str, BoundedQueue] = {}
-        self._threads: list[threading.Thread] = []
+        self._workers: list[_Worker] = []
+        self._workers_lock = threading.Lock()
+        self._supervisor: threading.Thread | None = None
         self._declared: list[Any] = []
         self._publishers: list[Any] = []
         self.session: zenoh.Session | None = None
@@ -207,6 +228,8 @@ class Service:
         )
         health_key = keys.key("service.health", service=self.name, instance=self.instance)
         self._declared.append(self.session.declare_queryable(health_key, self._on_health))
+        self._supervisor = threading.Thread(target=self._supervise, name=f"{self.name}-supervisor", daemon=True)
+        self._supervisor.start()
         log.info("service open", extra={"service": self.name, "instance": self.instance})
         return self
 
@@ -257,7 +280,9 @@ class Service:
             time.sleep(0.02)
         for q in self._queues.values():
             q.close()
-        for t in self._threads:
+        with self._workers_lock:
+            threads = [w.thread for w in self._workers if w.thread is not None]
+        for t in threads:
             t.join(timeout=max(0.0, deadline - time.monotonic()) + 0.1)
         for hook in self._stop_hooks:
             try:
@@ -281,6 +306,51 @@ class Service:
         if self.session is not None:
             self.shutdown()
 
+    # ---------------------------------------------------------------------------------- supervision
+    def _start_worker(self, name: str, loop: Callable[[], None]) -> None:
+        w = _Worker(name, loop)
+        with self._workers_lock:
+            self._workers.append(w)
+            self._launch(w)
+
+    def _launch(self, w: _Worker) -> None:
+        w.thread = threading.Thread(target=self._run_worker, args=(w,), name=w.name, daemon=True)
+        w.thread.start()
+
+    def _run_worker(self, w: _Worker) -> None:
+        try:
+            w.loop()
+            if self.stopping:
+                return
+            reason = "its loop returned"
+        except BaseException as exc:  # noqa: BLE001 - recorded; the supervisor restarts the worker
+            reason = f"{type(exc).__name__}: {str(exc)[:300]}"
+            log.error("worker died", exc_info=True, extra={"worker": w.name})
+        with self._workers_lock:
+            w.deaths += 1
+            w.died_at = time.monotonic()
+            w.reason = f"worker {w.name} died ({reason})"
+            w.restart_at = w.died_at + min(5.0, 0.05 * 2 ** min(w.deaths, 7))  # back off a crash loop
+        self.counters.inc("workers.died")
+
+    def _supervise(self) -> None:
+        while not self._stop.wait(self.SUPERVISE_S):
+            now = time.monotonic()
+            with self._workers_lock:
+                for w in self._workers:
+                    if w.thread is not None and not w.thread.is_alive() and now >= w.restart_at and not self.stopping:
+                        self._launch(w)
+                        self.counters.inc("workers.restarted")
+                        log.warning("worker restarted", extra={"worker": w.name, "deaths": w.deaths})
+
+    def unhealthy_reason(self) -> str | None:
+        """Why the service is unhealthy (a worker died less than ``worker_recovery_s`` ago), or None."""
+        now, hold = time.monotonic(), self.settings.worker_recovery_s
+        with self._workers_lock:
+            bad = [w for w in self._workers if w.died_at is not None and
+                   (now - w.died_at < hold or w.thread is None or not w.thread.is_alive())]
+            return "; ".join(f"{w.reason}, {w.deaths} time(s)" for w in bad) or None
+
     # ------------------------------------------------------------------------------------- health
     def health(self) -> HealthStatus:
         detail: dict[str, Any] = {}
@@ -289,9 +359,10 @@ class Service:
                 detail.update(fn())
             except Exception as exc:  # noqa: BLE001 - health must answer regardless
                 detail["detail_error"] = str(exc)
+        reason = self.unhealthy_reason() if self.state == "ready" else None
         return HealthStatus(
             service=self.name, instance=self.instance, version=__version__, pid=os.getpid(),
-            state=self.state, uptime_s=time.monotonic() - self._t0, counters=self.counters.snapshot(),
+            state="unhealthy" if reason else self.state, reason=reason, uptime_s=time.monotonic() - self._t0, counters=self.counters.snapshot(),
             queues={k: len(q) for k, q in self._queues.items()}, detail=detail,
         )
 
@@ -351,28 +422,31 @@ class Service:
                         return
                     continue
                 try:
-                    enc, zbytes = item
-                    try:
-                        check_encoding(enc, msg_type)
-                        msg = codec.decode(zbytes.to_bytes(), msg_type, max_bytes=limit)
-                    except codec.CodecError as exc:
-                        self.counters.inc(f"sub.{name}.malformed")
-                        log.warning("malformed sample", extra={"sub": name, "reason": str(exc)})
-                        continue
-                    try:
-                        handler(msg)
-                        self.counters.inc(f"sub.{name}.handled")
-                    except Exception:
-                        self.counters.inc(f"sub.{name}.handler_errors")
-                        log.exception("subscription handler failed", extra={"sub": name})
+                    self._handle_sample(item, msg_type, handler, name, limit)
                 finally:
                     q.task_done()
 
-        t = threading.Thread(target=work, name=f"{self.name}-sub-{name}", daemon=True)
-        t.start()
-        self._threads.append(t)
+        self._start_worker(f"{self.name}-sub-{name}", work)
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
         return q
+
+    def _handle_sample(self, item, msg_type, handler, name, limit) -> None:
+        enc, zbytes = item
+        try:
+            check_encoding(enc, msg_type)
+            msg = codec.decode(zbytes.to_bytes(), msg_type, max_bytes=limit)
+        except codec.CodecError as exc:
+            self.counters.inc(f"sub.{name}.malformed")
+            log.warning("malformed sample", extra={"sub": name, "reason": str(exc)})
+            return
+        try:
+            handler(msg)
+            self.counters.inc(f"sub.{name}.handled")
+        except BaseException as exc:  # noqa: BLE001 - counted; the subscription keeps going
+            self.counters.inc(f"sub.{name}.handler_errors")
+            log.exception("subscription handler failed", extra={"sub": name})
+            if not isinstance(exc, Exception):
+                raise  # SystemExit & co. end the worker, as Python means them to: the supervisor restarts it
 
     # -------------------------------------------------------------------------------- queryables
     def queryable(
@@ -403,6 +477,8 @@ class Service:
             err = ErrorReply(code=code, reason=reason[:4000], service=self.name, request_id=request_id)
             try:
                 query.reply_err(codec.encode(err), encoding=encoding_of(ErrorReply))
+            except Exception:  # noqa: BLE001 - the querier is gone or timed out: nobody to tell
+                log.warning("could not send an error reply", exc_info=True, extra={"query": name})
             finally:
                 query.drop()
 
@@ -430,9 +506,7 @@ class Service:
                     q.task_done()
 
         for i in range(workers):
-            t = threading.Thread(target=work, name=f"{self.name}-query-{name}-{i}", daemon=True)
-            t.start()
-            self._threads.append(t)
+            self._start_worker(f"{self.name}-query-{name}-{i}", work)
         self._declared.append(self.session.declare_queryable(key_expr, on_query, complete=True))
         self._declared.append(self.session.declare_queryable(keys.replica_key(key_expr, self.instance), on_query,
                                                              complete=True))
@@ -464,16 +538,25 @@ class Service:
         ctx = QueryContext(key_expr=str(query.key_expr), parameters=str(query.parameters))
         try:
             out = handler(req, ctx)
+            if not isinstance(out, Message):
+                raise TypeError(f"the {name} handler returned {type(out).__name__}, not a message")
+            payload = codec.encode(out)
         except ServiceError as exc:
             self.counters.inc(f"query.{name}.errors")
             return reply_error(query, exc.code, exc.reason, rid)
-        except Exception as exc:  # noqa: BLE001 - a bug answers as such and the service keeps serving
+        except BaseException as exc:  # noqa: BLE001 - a bug answers as such and the service keeps serving
             self.counters.inc(f"query.{name}.internal_errors")
             log.exception("query handler failed", extra={"query": name})
-            return reply_error(query, ErrorCode.internal, f"{type(exc).__name__}: {exc}", rid)
+            reply_error(query, ErrorCode.internal, f"{type(exc).__name__}: {exc}", rid)
+            if not isinstance(exc, Exception):
+                raise  # SystemExit & co. end the worker, as Python means them to: the supervisor restarts it
+            return
         try:
-            query.reply(query.key_expr, codec.encode(out), encoding=encoding_of(type(out)))
+            query.reply(query.key_expr, payload, encoding=encoding_of(type(out)))
             self.counters.inc(f"query.{name}.answered")
+        except Exception:  # noqa: BLE001 - the querier is gone or timed out
+            self.counters.inc(f"query.{name}.reply_failed")
+            log.warning("could not send a reply", exc_info=True, extra={"query": name})
         finally:
             query.drop()
 

@@ -83,6 +83,8 @@ class CommonSettings(BaseSettings):
     evaluation: bool = Field(False, description="an evaluation deployment (gsm eval, gsm demo): requests may carry "
                                                 "the simulator's ground truth (GoalQuery.oracle_position), which "
                                                 "every other deployment refuses")
+    worker_recovery_s: float = Field(30.0, gt=0, description="a restarted worker that runs this long without dying "
+                                                             "makes the service healthy again")
 
     @property
     def maps_path(self) -> Path:

@@ -1,8 +1,10 @@
 """The service runtime between real processes over real Zenoh sessions on loopback."""
 
 import json
+import os
 import signal
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -50,11 +52,12 @@ def test_300_vga_frames_at_30hz_none_lost_order_kept(spawn, port):
 
 @pytest.fixture
 def harness(spawn, port, tmp_path):
-    def start(delay: float = 0.0, max_bytes: int = 8 * 1024 * 1024):
+    def start(delay: float = 0.0, max_bytes: int = 8 * 1024 * 1024, env: dict | None = None):
         state = tmp_path / "state.json"
         p = spawn("tests/shared/nodes/harness_node.py", stdout=subprocess.PIPE, text=True, env={
             "GSM_ZENOH_LISTEN": f"tcp/127.0.0.1:{port}", "HARNESS_STATE": str(state),
             "HARNESS_DELAY_S": str(delay), "GSM_MAX_MESSAGE_BYTES": str(max_bytes), "GSM_LOG_FORMAT": "text",
+            **(env or {}),
         })
         assert p.stdout.readline().strip() == "READY"
         return p, state, f"tcp/127.0.0.1:{port}"
@@ -151,3 +154,76 @@ def test_slow_queryable_is_a_timeout_not_a_garbled_reply(ports):
             time.sleep(0.1)
         with pytest.raises(ServiceTimeout):
             asker.query(keys.key("map.info", map_id="m"), MapRequest(map_id="m"), MapInfo, timeout=0.5)
+
+
+def forge(header: dict) -> bytes:
+    h = json.dumps(header).encode()
+    return codec.MAGIC + len(h).to_bytes(4, "little") + h
+
+
+def health_of(s, service: str = "harness") -> HealthStatus:
+    return query(s, keys.key("service.health", service=service, instance="*"), Empty(), HealthStatus)
+
+
+def wait_health(s, state: str, timeout: float = 5.0) -> HealthStatus:
+    end = time.monotonic() + timeout
+    while (h := health_of(s)).state != state:
+        assert time.monotonic() < end, h
+        time.sleep(0.05)
+    return h
+
+
+def test_a_poisoned_message_leaves_every_worker_serving(harness):
+    """The issue's message (a bad "$f" marker in a well-formed header) once ended the worker thread: the
+    service then never answered again while its health still said ready."""
+    proc, _, endpoint = harness()
+    info_key, rgbd = keys.key("map.info", map_id="m1"), keys.key("robot.rgbd", robot_id="r0")
+    with zenoh.open(zenoh_config(CommonSettings(zenoh_connect=[endpoint]))) as s:
+        wait_alive(s, "harness")
+        for body in ({"map_id": {"$f": [1]}}, {"map_id": "m1", "x": {"$f": {"$f": None}}}):
+            err = raw_get(s, info_key, forge({"type": "MapRequest", "v": 1, "body": body, "arrays": []}),
+                          encoding_of(MapRequest))
+            assert err.code == ErrorCode.malformed and "$f" in err.reason
+        s.put(rgbd, forge({"type": "RgbdFrame", "v": 1, "body": {"x": {"$f": [1]}}, "arrays": []}),
+              encoding=encoding_of(RgbdFrame))
+        s.put(rgbd, bytes(codec.encode(make_frame(3, 32, 24))), encoding=encoding_of(RgbdFrame))
+        end = time.monotonic() + 10
+        while query(s, info_key, MapRequest(map_id="m1"), MapInfo, timeout=5).n_keyframes < 1:
+            assert time.monotonic() < end, "the frame after the poisoned one was never handled"
+            time.sleep(0.1)
+        h = health_of(s)
+        assert h.state == "ready" and h.counters["sub.rgbd.malformed"] == 1 and h.counters["query.info.malformed"] == 2
+        # A handler that returns something that is not a message: an internal error, the worker goes on.
+        with pytest.raises(RemoteError) as e:
+            query(s, keys.key("map.info", map_id="wrongtype"), MapRequest(map_id="wrongtype"), MapInfo, timeout=5)
+        assert e.value.reply.code == ErrorCode.internal and "not a message" in e.value.reply.reason
+        assert query(s, info_key, MapRequest(map_id="m1"), MapInfo, timeout=5).n_keyframes == 1
+        assert proc.poll() is None
+
+
+def test_a_dead_worker_makes_the_service_unhealthy_and_is_restarted(harness):
+    proc, _, endpoint = harness(env={"GSM_WORKER_RECOVERY_S": "3"})
+    info_key, rgbd = keys.key("map.info", map_id="m1"), keys.key("robot.rgbd", robot_id="r0")
+    with zenoh.open(zenoh_config(CommonSettings(zenoh_connect=[endpoint]))) as s:
+        wait_alive(s, "harness")
+        with pytest.raises(RemoteError) as e:  # SystemExit in the handler: answered, then the worker ends
+            query(s, keys.key("map.info", map_id="exit"), MapRequest(map_id="exit"), MapInfo, timeout=5)
+        assert e.value.reply.code == ErrorCode.internal and "SystemExit" in e.value.reply.reason
+        h = wait_health(s, "unhealthy")  # the worker ends just after its reply went out
+        assert "harness-query-info-0 died (SystemExit: 3)" in h.reason, h
+        # restarted: correct queries are answered at once, while health still says what happened
+        assert query(s, info_key, MapRequest(map_id="m1"), MapInfo, timeout=5).map_id == "m1"
+        s.put(rgbd, bytes(codec.encode(make_frame(999, 32, 24))), encoding=encoding_of(RgbdFrame))
+        s.put(rgbd, bytes(codec.encode(make_frame(5, 32, 24))), encoding=encoding_of(RgbdFrame))
+        end = time.monotonic() + 10
+        while query(s, info_key, MapRequest(map_id="m1"), MapInfo, timeout=5).n_keyframes < 1:
+            assert time.monotonic() < end, "the subscription worker was not restarted"
+            time.sleep(0.1)
+        h = health_of(s)
+        assert h.state == "unhealthy" and "harness-sub-rgbd died" in h.reason
+        assert h.counters["workers.died"] == 2 and h.counters["workers.restarted"] == 2
+        rc = subprocess.run([sys.executable, "-m", "services.cli", "health", "harness"], capture_output=True,
+                            text=True, timeout=60, env={**os.environ, "GSM_ZENOH_CONNECT": endpoint})
+        assert rc.returncode == 1 and "died" in rc.stdout, rc
+        assert wait_health(s, "ready", 15).reason is None  # healthy again once the restarted workers ran 3 s
+        assert proc.poll() is None

@@ -1,7 +1,9 @@
 """A node built on shared.runtime for the runtime's own process tests (not a product service).
 
 It handles RGB-D frames slowly (``HARNESS_DELAY_S`` each), answers map-info queries with the number
-of frames handled, and writes its state file atomically when it stops.
+of frames handled, and writes its state file atomically when it stops. Faults on demand: map ``missing``
+(typed error), ``crash`` (an exception), ``exit`` (``SystemExit``), ``wrongtype`` (a reply that is not a
+message); frame seq 999 (``SystemExit`` in the subscription).
 """
 
 import json
@@ -30,6 +32,8 @@ def main() -> int:
     svc.open()
 
     def on_frame(f: RgbdFrame) -> None:
+        if f.seq == 999:
+            sys.exit("frame 999 ends the worker")  # a worker that dies anyway: supervised, restarted
         time.sleep(delay)
         with lock:
             handled.append(f.seq)
@@ -39,6 +43,10 @@ def main() -> int:
             raise ServiceError("not_found", "no map named missing")
         if req.map_id == "crash":
             raise RuntimeError("boom")
+        if req.map_id == "exit":
+            sys.exit(3)
+        if req.map_id == "wrongtype":
+            return {"n_keyframes": 1}  # a handler bug: not a message
         with lock:
             return MapInfo(map_id=req.map_id, n_keyframes=len(handled))
 
