@@ -40,9 +40,9 @@ def fsync_dir(path: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success it is fsynced, given the usual mode
-    (0666 minus the umask) and renamed onto ``path`` (parents created); on an exception it is removed
+def atomic_output(path: str | os.PathLike, suffix: str | None = None, mode: int | None = None) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on success it is fsynced, given ``mode`` (default: the
+    usual 0666 minus the umask) and renamed onto ``path`` (parents created); on an exception it is removed
     and ``path`` is untouched. ``suffix`` (default: ``path``'s own) lets libraries that pick a format by
     extension write to it."""
     path = Path(path)
@@ -55,7 +55,7 @@ def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterato
             raise FileNotFoundError(f"nothing was written to the temporary file for {path}")
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)
+        os.chmod(tmp, 0o666 & ~_UMASK if mode is None else mode)
         os.replace(tmp, path)
         fsync_dir(path.parent)
     finally:
@@ -64,10 +64,11 @@ def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterato
                 tmp.unlink()
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes | bytearray | memoryview) -> Path:
+def atomic_write_bytes(path: str | os.PathLike, data: bytes | bytearray | memoryview, mode: int | None = None) -> Path:
+    """``mode`` (e.g. 0o600 for a secret) applies from the temporary file's creation on."""
     path = Path(path)
-    with atomic_output(path) as tmp:
-        with open(tmp, "wb") as f:
+    with atomic_output(path, mode=mode) as tmp:
+        with open(tmp, "wb", opener=lambda p, flags: os.open(p, flags, 0o666 if mode is None else mode)) as f:
             f.write(data)
     return path
 

@@ -22,6 +22,8 @@ Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
 QuatXYZW = Annotated[list[float], Field(min_length=4, max_length=4, description="x, y, z, w")]
 
+# A goal camera's horizontal field of view outside this (degrees) is a mistake, not a lens.
+HFOV_RANGE_DEG = (10.0, 170.0)
 # Tolerance on a received quaternion's norm: anything further from 1 is a producer bug, not rounding.
 _QUAT_NORM_TOL = 1e-2
 
@@ -321,8 +323,9 @@ class GoalQuery(Message):
     category: str | None = Field(None, max_length=64)
     robot_pose: Pose | None = None
     method: str = Field("gauscoremap", max_length=64)
-    hfov_deg: float | None = Field(None, gt=0, lt=180, description="the goal camera's horizontal field of view; "
-                                                                  "None: unknown, estimated with the pose")
+    hfov_deg: float | None = Field(None, ge=HFOV_RANGE_DEG[0], le=HFOV_RANGE_DEG[1],
+                                   description="the goal camera's horizontal field of view (deg); None: unknown, "
+                                               "estimated with the pose")
     hfov_source: Literal["caller", "exif"] | None = Field(None, description="where hfov_deg came from (caller "
                                                                              "when None)")
     oracle_position: Vec3 | None = Field(

@@ -70,6 +70,10 @@ class ServiceTimeout(Exception):
     """No reply came within the timeout (nobody serves the key, or it is too slow)."""
 
 
+class Unserved(ServiceTimeout):
+    """The query ended early without a reply: no queryable (any more) matches the key."""
+
+
 def encoding_of(cls: type[Message]) -> zenoh.Encoding:
     return zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(codec.schema_of(cls))
 
@@ -581,6 +585,19 @@ class Service:
         assert self.session is not None, "open() first"
         return alive(self.session, service)
 
+    def health_of_all(self, service: str = "*", timeout: float = 1.0) -> list[HealthStatus]:
+        """The health of every instance of ``service`` that answers within ``timeout`` seconds."""
+        assert self.session is not None, "open() first"
+        out = []
+        for reply in self.session.get(keys.key("service.health", service=service, instance="*"), payload=b"",
+                                      encoding=encoding_of(Empty), timeout=timeout, target=zenoh.QueryTarget.ALL):
+            if reply.ok is not None:
+                try:
+                    out.append(codec.decode(reply.ok.payload.to_bytes(), HealthStatus))
+                except codec.CodecError:
+                    log.warning("unreadable health reply", extra={"key": str(reply.ok.key_expr)})
+        return out
+
 
 class LiveSet:
     """Instances of one service whose liveliness tokens are up (fed by :meth:`Service.live_set`), and a
@@ -621,8 +638,10 @@ def query(session: zenoh.Session, key_expr: str, request: Message, reply_type: t
     """Send ``request`` to whoever serves ``key_expr``; the first reply wins.
 
     Returns the typed reply; raises :class:`RemoteError` for an ErrorReply, :class:`ServiceTimeout`
-    when nothing answers within ``timeout`` seconds, :class:`codec.CodecError` for a garbled reply.
+    when nothing answers within ``timeout`` seconds (:class:`Unserved` when the query ended early: nothing
+    serves the key), :class:`codec.CodecError` for a garbled reply.
     """
+    t0 = time.monotonic()
     replies = session.get(
         key_expr,
         payload=b"" if isinstance(request, Empty) else codec.encode(request),
@@ -640,6 +659,8 @@ def query(session: zenoh.Session, key_expr: str, request: Message, reply_type: t
             # Not one of ours: zenoh itself answers "Timeout" when a queryable is too slow.
             raise ServiceTimeout(f"{key_expr}: {raw[:200].decode(errors='replace')} after {timeout:.1f} s") from None
         raise RemoteError(err)
+    if time.monotonic() - t0 < 0.5 * timeout:
+        raise Unserved(f"nothing serves {key_expr}")
     raise ServiceTimeout(f"no reply on {key_expr} within {timeout:.1f} s")
 
 

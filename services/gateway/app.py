@@ -11,6 +11,7 @@ Every error is a JSON body ``{"error": {"code": ..., "reason": ...}}`` with a 4x
 
 
 import logging
+import re
 import secrets
 import time
 import uuid
@@ -30,14 +31,16 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.gateway.bus import Bus
 from services.gateway.config import GatewaySettings
+from services.gateway.limits import BodyLimit
+from services.gateway.uploads import DecodeSlots, UploadError, decode_goal_image
 from shared import codec, geometry, keys
 from shared.exif import exif_hfov_deg
 from shared.fsutil import atomic_write_bytes
 from shared.messages import (
-    Empty, ErrorCode, ExploreCommand, ExploreStatus, GaussianSet, GoalQuery, ImageReply, ImageRequest, MapInfo,
+    HFOV_RANGE_DEG, Empty, ErrorCode, ExploreCommand, ExploreStatus, GaussianSet, GoalQuery, ImageReply, ImageRequest, MapInfo,
     MapList, MapRequest, NavigateCommand, NavigateStatus, PlannedPath, PlanRequest, Pose, RobotState, TargetEstimate,
 )
-from shared.runtime import RemoteError, ServiceTimeout
+from shared.runtime import RemoteError, ServiceTimeout, Unserved
 
 log = logging.getLogger("gsm.gateway")
 MAP_ID = r"^[a-z0-9][a-z0-9_.-]{0,63}$"
@@ -72,6 +75,8 @@ class Readiness(BaseModel):
     ready: bool
     alive: dict[str, list[str]] = Field(description="live instances per service")
     missing: list[str]
+    unhealthy: dict[str, str] = Field(default_factory=dict,
+                                      description="why an instance ('service/instance') says it is unhealthy")
 
 
 class GoalResponse(BaseModel):
@@ -92,8 +97,7 @@ def _load_or_create_key(data_dir: Path) -> str:
     if path.exists():
         return path.read_text().strip()
     key = secrets.token_urlsafe(32)
-    atomic_write_bytes(path, key.encode())
-    path.chmod(0o600)
+    atomic_write_bytes(path, key.encode(), mode=0o600)  # 0600 from its creation: never readable by others
     log.warning("no GSM_GATEWAY_API_KEYS configured: generated a key", extra={"key_file": str(path)})
     return key
 
@@ -111,7 +115,11 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "X-API-Key", "Content-Type"])
-    accepted = [k.get_secret_value() for k in settings.api_keys] or [_load_or_create_key(data_dir)]
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    # Compared as bytes: compare_digest refuses str with non-ASCII characters (a header may hold any).
+    accepted = [k.get_secret_value().encode() for k in settings.api_keys] or [_load_or_create_key(data_dir).encode()]
+    slots = DecodeSlots(settings.max_concurrent_decodes, settings.decode_wait_s)
+    scrub = _path_scrubber(data_dir)
     header_key = APIKeyHeader(name="X-API-Key", auto_error=False)
     bearer = HTTPBearer(auto_error=False)
 
@@ -119,7 +127,7 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         x_api_key: Annotated[str | None, Depends(header_key)],
         cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
     ) -> None:
-        given = x_api_key or (cred.credentials if cred else None)
+        given = (x_api_key or (cred.credentials if cred else None) or "").encode("utf-8", "surrogateescape")
         if not given or not any(secrets.compare_digest(given, k) for k in accepted):
             raise ApiError(401, "unauthorized", "a valid X-API-Key header or Bearer token is required")
 
@@ -128,7 +136,8 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
     @app.exception_handler(ApiError)
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
-        return JSONResponse({"error": {"code": exc.code, "reason": exc.reason}}, status_code=exc.status, headers=headers)
+        return JSONResponse({"error": {"code": exc.code, "reason": scrub(exc.reason)}}, status_code=exc.status,
+                            headers=headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -146,9 +155,12 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         log.exception("unhandled error in gateway")
         return JSONResponse({"error": {"code": "internal", "reason": type(exc).__name__}}, status_code=500)
 
-    def call(key_expr: str, request: Any, reply_type: type, timeout: float, what: str, idempotent: bool = False) -> Any:
+    def call(key_expr: str, request: Any, reply_type: type, timeout: float, what: str, idempotent: bool = False,
+             map_id: str | None = None) -> Any:
         """One bus query as an HTTP answer. An idempotent query whose replica vanished mid-request (the
-        query ends early without a reply) is sent again, within the same deadline, to a live replica."""
+        query ends early without a reply) is sent again, within the same deadline, to a live replica.
+        A query on ``map_id`` that no instance of a running ``what`` serves is a 404 (services that hold
+        one map each declare only that map's keys)."""
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()
@@ -159,10 +171,13 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
                 if idempotent and r.code == ErrorCode.shutting_down and deadline - time.monotonic() > 0.5:
                     continue
                 raise ApiError(HTTP_OF.get(r.code, 502), r.code.value, f"{r.service or what}: {r.reason}") from None
-            except ServiceTimeout:
+            except ServiceTimeout as exc:
                 if idempotent and deadline - time.monotonic() > 0.5:
                     time.sleep(0.1)
                     continue
+                running = isinstance(exc, Unserved) and any(s == what for s, _ in _alive())
+                if running and map_id is not None:
+                    raise ApiError(404, "not_found", f"no map {map_id!r}: no running {what} instance serves it") from None
                 raise ApiError(503, "unavailable", f"{what} did not answer within {timeout:.1f} s") from None
             except codec.CodecError as exc:
                 raise ApiError(502, "bad_gateway", f"{what} sent an unreadable reply: {exc}") from None
@@ -173,6 +188,13 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
             raise ApiError(422, "bad_request", f"command is for {command.robot_id}, path names {robot_id}")
         return call(keys.key(key, robot_id=robot_id), command, reply_type, settings.info_timeout_s, "planning")
 
+    def _alive() -> list[tuple[str, str]]:
+        try:
+            return bus.alive()
+        except Exception:  # noqa: BLE001 - a broken bus means nothing is known alive, not a crash
+            log.exception("liveliness query failed")
+            return []
+
     MapIdPath = Annotated[str, PathParam(pattern=MAP_ID, description="map id: lowercase letters, digits, _ . -")]
 
     # ---------------------------------------------------------------------------------- health
@@ -182,15 +204,20 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
 
     @app.get("/readyz", response_model=Readiness, tags=["health"], responses={503: {"model": Readiness}})
     def readyz() -> Any:
+        """Ready when every required service has a live instance that does not say it is unhealthy."""
         live: dict[str, list[str]] = {}
+        for svc, inst in _alive():
+            live.setdefault(svc, []).append(inst)
         try:
-            for svc, inst in bus.alive():
-                live.setdefault(svc, []).append(inst)
-        except Exception:  # noqa: BLE001 - a broken bus means not ready, not a crash
-            log.exception("liveliness query failed")
+            sick = {f"{h.service}/{h.instance}": scrub(h.reason or "unhealthy") for h in bus.health()
+                    if h.state == "unhealthy"}
+        except Exception:  # noqa: BLE001 - instances that cannot say are counted by liveliness alone
+            log.exception("health query failed")
+            sick = {}
         missing = [s for s in settings.required_services if s not in live]
-        body = Readiness(ready=not missing, alive=live, missing=missing)
-        return JSONResponse(body.model_dump(), status_code=200 if not missing else 503)
+        down = [s for s in settings.required_services if s in live and all(f"{s}/{i}" in sick for i in live[s])]
+        body = Readiness(ready=not missing and not down, alive=live, missing=missing, unhealthy=sick)
+        return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
 
     # ------------------------------------------------------------------------------------ maps
     @app.get("/v1/maps", response_model=MapList, tags=["maps"], dependencies=auth, responses=ERRORS)
@@ -200,14 +227,14 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
     @app.get("/v1/maps/{map_id}", response_model=MapInfo, tags=["maps"], dependencies=auth, responses=ERRORS)
     def get_map(map_id: MapIdPath) -> MapInfo:
         return call(keys.key("map.info", map_id=map_id), MapRequest(map_id=map_id), MapInfo,
-                    settings.info_timeout_s, "mapping")
+                    settings.info_timeout_s, "mapping", map_id=map_id)
 
     @app.post("/v1/maps/{map_id}/finalize", response_model=MapInfo, tags=["maps"], dependencies=auth,
               responses=ERRORS)
     def finalize_map(map_id: MapIdPath) -> MapInfo:
         """The robot is done exploring: mapping closes the map; lifting and training follow on their own."""
         return call(keys.key("map.finalize", map_id=map_id), MapRequest(map_id=map_id), MapInfo,
-                    settings.ply_timeout_s, "mapping")
+                    settings.ply_timeout_s, "mapping", map_id=map_id)
 
     @app.get(
         "/v1/maps/{map_id}/gaussians.ply", tags=["maps"], dependencies=auth, response_class=Response,
@@ -218,7 +245,7 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         from shared.gaussians import GaussianMap, ply_bytes
 
         gs: GaussianSet = call(keys.key("map.gaussians", map_id=map_id), MapRequest(map_id=map_id), GaussianSet,
-                               settings.ply_timeout_s, "mapping")
+                               settings.ply_timeout_s, "mapping", map_id=map_id)
         gmap = GaussianMap(means=gs.means, quats_wxyz=geometry.quat_xyzw_to_wxyz(gs.quats_xyzw).astype(np.float32),
                            log_scales=gs.log_scales, opacity_logits=gs.opacity_logits, sh_dc=gs.sh_dc)
         return Response(ply_bytes(gmap), media_type="application/octet-stream",
@@ -247,15 +274,18 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
         robot_x: Annotated[float | None, Form(ge=-1e4, le=1e4, description="robot base x (world, m)")] = None,
         robot_y: Annotated[float | None, Form(ge=-1e4, le=1e4, description="robot base y (world, m)")] = None,
         robot_yaw: Annotated[float | None, Form(ge=-10, le=10, description="robot heading (rad)")] = None,
-        hfov_deg: Annotated[float | None, Form(gt=0, lt=180, description="goal camera horizontal field of view (deg); "
-                                                          "without it: the EXIF focal length, else estimated with the pose")] = None,
+        hfov_deg: Annotated[float | None, Form(ge=HFOV_RANGE_DEG[0], le=HFOV_RANGE_DEG[1],
+                                               description="goal camera horizontal field of view (deg); without "
+                                                           "it: the EXIF focal length, else estimated with the pose")] = None,
     ) -> GoalResponse:
         t0 = time.perf_counter()
-        rgb, data = _read_image(image, settings)
+        rgb, data = _read_image(image, settings, slots)
         hfov_source = "caller" if hfov_deg is not None else None
         if hfov_deg is None:  # the photo's EXIF focal length, else the localizer estimates it with the pose
             ex = exif_hfov_deg(data, rgb.shape[1], rgb.shape[0])
-            hfov_deg, hfov_source = (None, None) if ex is None else (ex.hfov_deg, "exif")
+            # an EXIF focal length outside the sane range (a fisheye, a corrupt tag) counts as none
+            ok = ex is not None and HFOV_RANGE_DEG[0] <= ex.hfov_deg <= HFOV_RANGE_DEG[1]
+            hfov_deg, hfov_source = (ex.hfov_deg, "exif") if ok else (None, None)
         t_dec = time.perf_counter()
         robot_pose = None
         if (robot_x is None) != (robot_y is None):
@@ -313,10 +343,7 @@ def create_app(settings: GatewaySettings, bus: Bus, data_dir: Path) -> FastAPI:
     return app
 
 
-_MAGIC = {b"\xff\xd8\xff": "image/jpeg", b"\x89PNG\r\n\x1a\n": "image/png"}
-
-
-def _read_image(upload: UploadFile, settings: GatewaySettings) -> tuple[np.ndarray, bytes]:
+def _read_image(upload: UploadFile, settings: GatewaySettings, slots: DecodeSlots) -> tuple[np.ndarray, bytes]:
     """(RGB uint8 HxWx3, the encoded bytes) of an uploaded JPEG/PNG, or an ApiError that says what is wrong
     with it."""
     ctype = (upload.content_type or "").split(";")[0].strip().lower()
@@ -325,17 +352,26 @@ def _read_image(upload: UploadFile, settings: GatewaySettings) -> tuple[np.ndarr
     data = upload.file.read(settings.max_image_bytes + 1)
     if len(data) > settings.max_image_bytes:
         raise ApiError(413, "too_large", f"goal image exceeds {settings.max_image_bytes} bytes")
-    if not any(data.startswith(m) for m in _MAGIC):
-        raise ApiError(422, "unreadable_image", "the file is neither a JPEG nor a PNG")
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ApiError(422, "unreadable_image", "the image could not be decoded")
-    h, w = bgr.shape[:2]
-    if h * w > settings.max_image_pixels:
-        raise ApiError(413, "too_large", f"goal image has {w}x{h} pixels, more than {settings.max_image_pixels}")
-    if min(h, w) < 16:
-        raise ApiError(422, "unreadable_image", f"goal image of {w}x{h} pixels is too small (16 at least)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), data
+    try:
+        return decode_goal_image(data, settings.max_image_pixels, slots), data
+    except UploadError as exc:
+        raise ApiError(exc.status, exc.code, exc.reason) from None
+
+
+_ABS_PATH = re.compile(r"(?<![\w.:/~-])/(?:[^\s/'\"]+/)+[^\s/'\",;)]*")
+
+
+def _path_scrubber(data_dir: Path):
+    """``reason -> reason`` without the server's filesystem paths: the data directory becomes
+    ``<data_dir>``, any other absolute path ``<path>`` (services name files in their errors)."""
+    roots = sorted({str(data_dir), str(data_dir.expanduser().resolve())} - {"/", "."}, key=len, reverse=True)
+
+    def scrub(reason: str) -> str:
+        for r in roots:
+            reason = reason.replace(r, "<data_dir>")
+        return _ABS_PATH.sub("<path>", reason)
+
+    return scrub
 
 
 def schema_files() -> dict[str, object]:
@@ -349,6 +385,9 @@ class _NoBus:
         raise ServiceTimeout("no bus")
 
     def alive(self) -> list[tuple[str, str]]:
+        return []
+
+    def health(self) -> list:
         return []
 
     def robot_state(self, robot_id: str) -> None:

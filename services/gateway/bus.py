@@ -10,7 +10,7 @@ import threading
 from typing import Protocol, TypeVar
 
 from shared import keys
-from shared.messages import Message, RobotState
+from shared.messages import HealthStatus, Message, RobotState
 from shared.runtime import LiveSet, Service
 
 R = TypeVar("R", bound=Message)
@@ -20,6 +20,8 @@ class Bus(Protocol):
     def query(self, key_expr: str, request: Message, reply_type: type[R], timeout: float) -> R: ...
 
     def alive(self) -> list[tuple[str, str]]: ...
+
+    def health(self) -> list[HealthStatus]: ...
 
     def robot_state(self, robot_id: str) -> RobotState | None: ...
 
@@ -70,6 +72,10 @@ class ZenohBus:
 
     def alive(self) -> list[tuple[str, str]]:
         return self.service.alive()
+
+    def health(self) -> list[HealthStatus]:
+        """The health of every live instance that answers within a second."""
+        return self.service.health_of_all()
 
     def robot_state(self, robot_id: str) -> RobotState | None:
         with self._lock:

@@ -97,7 +97,7 @@ STRATEGIES = {
     "ScoreReply": st.builds(m.ScoreReply, map_id=ident, query=text, encoder=text,
                             scores=hnp.arrays(np.float32, st.integers(0, 50), elements=st.floats(-1, 1, width=32))),
     "GoalQuery": st.builds(m.GoalQuery, request_id=ident, map_id=ident, image=images, category=st.none() | ident,
-                           robot_pose=st.none() | poses, method=ident, hfov_deg=st.none() | st.floats(1, 179),
+                           robot_pose=st.none() | poses, method=ident, hfov_deg=st.none() | st.floats(10, 170),
                            oracle_position=st.none() | vec3),
     "Candidate": candidates,
     "TargetEstimate": st.builds(m.TargetEstimate, request_id=ident, map_id=ident, method=ident, category=ident,

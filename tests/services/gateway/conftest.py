@@ -61,6 +61,9 @@ class FakeBus:
     def alive(self):
         return [(s, "i1") for s in ("mapping", "lifting", "localization", "planning")]
 
+    def health(self):
+        return []
+
     def robot_state(self, robot_id):
         return self.states.get(robot_id)
 

@@ -152,3 +152,34 @@ def test_goal_field_of_view_from_the_caller_the_exif_or_unknown(client, bus):
     assert goal(client).status_code == 200  # a PNG without EXIF: unknown, the localizer estimates it
     q = localize_query()
     assert q.hfov_deg is None and q.hfov_source is None
+
+
+def test_hfov_outside_10_to_170_degrees_is_422_with_the_reason(client):
+    for bad in ("1e-9", "5", "175", "nan"):
+        r = goal(client, data={"hfov_deg": bad})
+        assert r.status_code == 422 and "hfov_deg" in r.json()["error"]["reason"], (bad, r.text)
+    r = goal(client, data={"hfov_deg": "75"})
+    assert r.status_code == 200, r.text
+
+
+def test_generated_key_file_is_never_readable_by_others(bus, tmp_path, monkeypatch):
+    """The key is written to a temporary file that is renamed into place: that file must be 0600 already
+    (a chmod after the rename leaves a window in which anyone may read the key)."""
+    import os
+
+    seen = []
+    real_replace = os.replace
+
+    def spy(src, dst, *a, **k):
+        if str(dst).endswith("api_key"):
+            seen.append(os.stat(src).st_mode & 0o777)
+        return real_replace(src, dst, *a, **k)
+
+    monkeypatch.setattr(os, "replace", spy)
+    old = os.umask(0o022)
+    try:
+        create_app(GatewaySettings(api_keys=[]), bus, tmp_path)
+    finally:
+        os.umask(old)
+    assert seen == [0o600]
+    assert (tmp_path / "gateway" / "api_key").stat().st_mode & 0o777 == 0o600
