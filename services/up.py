@@ -2,7 +2,9 @@
 
 Peers listen on consecutive loopback ports and connect to each other (multicast scouting off, no
 router). The launcher shows which services are alive (liveliness tokens) and, on Ctrl-C / SIGTERM,
-stops them all with SIGTERM, waiting for each to flush (SIGKILL only past the grace period).
+stops them all with SIGTERM: each finishes its in-flight work within ``GSM_SHUTDOWN_GRACE_S``, flushes
+its state and exits 0; the launcher waits ``--grace`` seconds for that (SIGKILL only past it, and says
+so) and exits 0 when every service did.
 """
 
 from __future__ import annotations
@@ -19,6 +21,9 @@ from pathlib import Path
 
 from services import has_module, service_names
 
+# A service's own grace (GSM_SHUTDOWN_GRACE_S, 4 s) covers its in-flight work; flushing after it (the
+# mapping snapshot, the last optimisation step) took up to 6 s more on a loaded 2-core machine.
+GRACE_S = 20.0
 # Start order: producers of data before consumers (all of them retry connections anyway).
 ORDER = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
 
@@ -49,7 +54,9 @@ class Topology:
     ports: dict[str, int] = field(default_factory=dict)
     launcher_endpoint: str = ""
 
-    def stop(self, grace_s: float = 8.0) -> dict[str, int]:
+    def stop(self, grace_s: float = GRACE_S) -> dict[str, int]:
+        """SIGTERM to every service, then wait up to ``grace_s`` for all; exit codes by service (a
+        service killed past the grace period shows -9)."""
         for p in self.procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
@@ -59,6 +66,7 @@ class Topology:
             try:
                 codes[name] = p.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                print(f"gsm up: {name} did not stop within {grace_s:.0f} s: killed", file=sys.stderr, flush=True)
                 p.kill()
                 codes[name] = p.wait()
         return codes
@@ -179,6 +187,7 @@ def main(args: argparse.Namespace) -> int:
                 print(line, flush=True)
                 last = line
             time.sleep(1.0)
-    codes = topo.stop()
+    print(f"gsm up: stopping {', '.join(topo.procs)} (up to {args.grace:.0f} s)", flush=True)
+    codes = topo.stop(args.grace)
     print("stopped: " + ", ".join(f"{s} exit {c}" for s, c in codes.items()))
     return 0 if all(c == 0 for c in codes.values()) else 1

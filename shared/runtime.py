@@ -18,8 +18,10 @@ What a node gets from :class:`Service`:
   with an ErrorReply); a worker that ends anyway (``SystemExit`` and other non-``Exception`` errors, a
   bug in the loop) is restarted, and health says ``unhealthy`` with the reason until it has run
   ``worker_recovery_s`` without dying again;
-* :meth:`Service.run`: blocks until SIGTERM / SIGINT, then stops taking work, lets in-flight work finish
-  (``shutdown_grace_s``), runs the ``on_stop`` hooks (flush state), closes the session; exit code 0.
+* :meth:`Service.run`: blocks until SIGTERM / SIGINT, then stops taking work (``on_stopping`` hooks end
+  loops that would start more), lets in-flight work finish (``shutdown_grace_s``; what is still queued
+  then is counted, a queued query answered ``shutting_down``), runs the ``on_stop`` hooks (flush
+  state), closes the session; exit code 0.
 
 Pure logic never imports this module; ``services/<name>/node.py`` is the only place that does.
 """
@@ -157,10 +159,14 @@ class BoundedQueue:
         with self._cv:
             return not self._dq and self._busy == 0
 
-    def close(self) -> None:
+    def close(self) -> list[Any]:
+        """Take no more items; returns (and removes) those still queued."""
         with self._cv:
             self.closed = True
+            left = list(self._dq)
+            self._dq.clear()
             self._cv.notify_all()
+            return left
 
 
 @dataclass
@@ -211,6 +217,8 @@ class Service:
         self._t0 = time.monotonic()
         self._stop = threading.Event()
         self._stop_hooks: list[Callable[[], None]] = []
+        self._stopping_hooks: list[Callable[[], None]] = []
+        self._leftover: dict[str, Callable[[Any], None]] = {}  # queue name -> what to do with an item left at stop
         self._detail_fns: list[Callable[[], dict[str, Any]]] = []
         self._queues: dict[str, BoundedQueue] = {}
         self._workers: list[_Worker] = []
@@ -245,6 +253,11 @@ class Service:
         """Register a hook run at shutdown after in-flight work finished (flush state here)."""
         self._stop_hooks.append(fn)
 
+    def on_stopping(self, fn: Callable[[], None]) -> None:
+        """Register a hook run as soon as shutdown begins, before in-flight work drains: end loops that
+        would start new work (e.g. a driving loop); its time counts toward ``shutdown_grace_s``."""
+        self._stopping_hooks.append(fn)
+
     def add_health_detail(self, fn: Callable[[], dict[str, Any]]) -> None:
         self._detail_fns.append(fn)
 
@@ -272,7 +285,14 @@ class Service:
         self._stop.set()
         self.state = "stopping"
         log.info("stopping", extra={"service": self.name})
-        # No new samples or queries: undeclare first (the health queryable goes too).
+        # Not alive any more (callers look elsewhere, and a key it no longer serves is not "unknown"),
+        # then no new samples or queries: undeclare first (the health queryable goes too).
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+            self._token = None
         for d in self._declared:
             try:
                 d.undeclare()
@@ -280,28 +300,31 @@ class Service:
                 pass
         self._declared.clear()
         deadline = time.monotonic() + self.settings.shutdown_grace_s
+        self._run_hooks(self._stopping_hooks, "stopping hook")
         while time.monotonic() < deadline and not all(q.idle() for q in self._queues.values()):
             time.sleep(0.02)
-        for q in self._queues.values():
-            q.close()
+        for name, q in self._queues.items():
+            for item in q.close():  # past the grace period: counted (a query answered), not handled
+                self._leftover[name](item)
         with self._workers_lock:
             threads = [w.thread for w in self._workers if w.thread is not None]
         for t in threads:
             t.join(timeout=max(0.0, deadline - time.monotonic()) + 0.1)
-        for hook in self._stop_hooks:
-            try:
-                hook()
-            except Exception:
-                log.exception("stop hook failed", extra={"service": self.name})
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        self._run_hooks(self._stop_hooks, "stop hook")
         if self.session is not None:
-            self.session.close()
+            try:
+                self.session.close()
+            except Exception:  # noqa: BLE001 - the process is leaving anyway: exit 0 after a clean flush
+                log.warning("closing the session failed", exc_info=True, extra={"service": self.name})
             self.session = None
         log.info("stopped", extra={"service": self.name, "counters": self.counters.snapshot()})
+
+    def _run_hooks(self, hooks: list[Callable[[], None]], what: str) -> None:
+        for hook in hooks:
+            try:
+                hook()
+            except Exception:  # noqa: BLE001 - the other hooks still run (flush what can be flushed)
+                log.exception(f"{what} failed", extra={"service": self.name})
 
     def __enter__(self) -> "Service":
         return self.open()
@@ -410,6 +433,7 @@ class Service:
             raise ValueError(f"subscription name {name!r} already used: pass name=")
         q = BoundedQueue(queue_size)
         self._queues[f"sub.{name}"] = q
+        self._leftover[f"sub.{name}"] = lambda _: self.counters.inc(f"sub.{name}.dropped_at_stop")
         limit = self.settings.max_message_bytes
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -496,6 +520,12 @@ class Service:
                 reply_error(query, ErrorCode.unavailable, f"{self.name} is busy ({q.maxsize} requests queued)")
                 return
             q.put(query)
+
+        def leftover(query: zenoh.Query) -> None:
+            self.counters.inc(f"query.{name}.dropped_at_stop")
+            reply_error(query, ErrorCode.shutting_down, f"{self.name} is shutting down")
+
+        self._leftover[f"query.{name}"] = leftover
 
         def work() -> None:
             while True:

@@ -77,6 +77,7 @@ class LiveMapper:
         self.finalized = self.mapdir.status("mapping") == "done"
         self.final_done = self.finalized  # the final snapshot is on disk
         self.final_error: str | None = None
+        self._finisher: threading.Thread | None = None
         self._thread = threading.Thread(target=self._work, name="mapping-fusion", daemon=True)
         self._thread.start()
 
@@ -162,6 +163,8 @@ class LiveMapper:
                 with self._map_lock:
                     self.mapper.finish()
                     self._view = self.mapper.global_map()
+                if self.mapper.halt.is_set():  # cut short by a stop: stop() snapshots it as still running
+                    raise RuntimeError("the node stopped during finalize: finalize again after the restart")
                 self.snapshot(status="done")
                 self.final_done = True
             except Exception as exc:  # noqa: BLE001 - reported through map info, the service keeps serving
@@ -171,11 +174,12 @@ class LiveMapper:
         if wait:
             finish()
         else:
-            threading.Thread(target=finish, name="mapping-finalize", daemon=True).start()
+            self._finisher = threading.Thread(target=finish, name="mapping-finalize", daemon=True)
+            self._finisher.start()
 
     def wait_idle(self, timeout: float) -> bool:
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
+        while time.monotonic() < end and not self._stop.is_set():  # a stopped fusion thread drains nothing
             if self._q.empty() and not self._fusing:
                 return True
             time.sleep(0.02)
@@ -188,7 +192,10 @@ class LiveMapper:
         if drain_s > 0:
             self.wait_idle(drain_s)
         self._stop.set()
+        self.mapper.halt.set()  # the keyframe (or final merge) in flight ends after its current step
         self._thread.join()
+        if self._finisher is not None:
+            self._finisher.join()
         if self.final_done:
             # frozen and already on disk: another snapshot would bump the version and mark the
             # lifting and training of this very map stale after every restart

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import json
 import shutil
+import threading
 import time
 from collections import defaultdict, deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -206,7 +207,8 @@ class Mapper:
         # the live node's wall-clock cap on the next keyframe's steps (None: the step counts and the
         # CPU cap alone, as offline); keyframes whose steps a cap cut, by cap
         self.wall_budget_s: float | None = None
-        self.capped: dict[str, int] = {"cpu": 0, "wall": 0}
+        self.capped: dict[str, int] = {"cpu": 0, "wall": 0}  # and "halt" once a stop cut a keyframe short
+        self.halt = threading.Event()  # set when the node stops: optimisation steps end early
         self._io: ThreadPoolExecutor | None = None  # keyframe writes off the fusion path (set_async_io)
         self._io_pending: deque[Future] = deque()
 
@@ -411,9 +413,9 @@ class Mapper:
         iters = o.iters_new_submap if new_submap else o.iters_per_keyframe
         with self._timed("optimise"):
             steps = self.model.optimise(iters, newest=target, cpu_budget_s=o.cpu_budget_per_keyframe_s,
-                                        wall_budget_s=self.wall_budget_s)
+                                        wall_budget_s=self.wall_budget_s, halt=self.halt)
         if self.model.last_capped:
-            self.capped[self.model.last_capped] += 1
+            self.capped[self.model.last_capped] = self.capped.get(self.model.last_capped, 0) + 1
         self.total_steps += steps
         self._kf_since_snapshot += 1
         return FrameResult(True, keyframe=True, new_submap=new_submap, kf_id=kf_id, added=len(seeds), steps=steps)
@@ -473,7 +475,7 @@ class Mapper:
         n_final = o.final_iters_per_keyframe * len(self.model.targets)
         if n_final:
             with self._timed("close_optimise"):
-                self.total_steps += self.model.optimise(n_final, newest=None)
+                self.total_steps += self.model.optimise(n_final, newest=None, halt=self.halt)
         with self._timed("merge"):
             self.pruned += self.model.prune()
             g = self.model.to_gaussian_map()

@@ -13,6 +13,7 @@ removed (pruning) between steps with their Adam moments kept.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -282,7 +283,7 @@ class SubmapModel:
         return self.targets[int(self.rng.choice(n, p=w / w.sum()))]
 
     def optimise(self, iters: int, newest: Target | None = None, cpu_budget_s: float | None = None,
-                 wall_budget_s: float | None = None) -> int:
+                 wall_budget_s: float | None = None, halt: threading.Event | None = None) -> int:
         """``iters`` steps on keyframes chosen by :meth:`pick`; returns the steps done.
 
         The step count is the budget: the same input gives the same steps and the same map on a
@@ -291,8 +292,9 @@ class SubmapModel:
         (:func:`time.process_time`: every thread, so numba's rasteriser workers and torch's count;
         time this process waits for a busy machine's cores does not; in the live node the other
         threads' work, e.g. render queries, counts too, which errs toward fewer steps), and ``wall_budget_s`` on
-        wall-clock seconds (the live node's catch-up limit). ``last_capped`` says which cap
-        ended the last call ("cpu", "wall" or None)."""
+        wall-clock seconds (the live node's catch-up limit); ``halt`` ends the steps once set (the
+        node is stopping). ``last_capped`` says which cap ended the last call ("cpu", "wall", "halt"
+        or None)."""
         self.last_capped = None
         if not self.targets or len(self) == 0:
             return 0
@@ -306,6 +308,9 @@ class SubmapModel:
                     break
                 if wall_budget_s is not None and time.perf_counter() - w0 > wall_budget_s:
                     self.last_capped = "wall"
+                    break
+                if halt is not None and halt.is_set():
+                    self.last_capped = "halt"
                     break
             self.step(self.pick(newest))
             done += 1

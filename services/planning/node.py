@@ -473,7 +473,7 @@ class PlanningNode:
         svc.queryable(keys.key("robot.navigate", robot_id=rid), NavigateCommand, self._on_navigate, workers=1,
                       name="navigate")
         svc.add_health_detail(self._detail)
-        svc.on_stop(lambda: self._stop_loop("shutting down"))
+        svc.on_stopping(lambda: self._stop_loop("shutting down"))  # no new commands while in-flight work drains
         svc.ready()
         return self
 

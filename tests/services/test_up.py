@@ -102,3 +102,68 @@ def test_services_die_with_a_killed_launcher(spawn, ports, tmp_path):
     else:
         os.kill(child, signal.SIGKILL)
         raise AssertionError("the gateway outlived its killed launcher")
+
+
+def test_ctrl_c_under_load_every_service_finishes_and_exits_0(spawn, ports, tmp_path):
+    """Exploring (sim renders, mapping fuses, planning drives) with HTTP requests in flight, then Ctrl-C:
+    every service finishes and exits 0, nothing is SIGKILLed, and the keyframes mapping accepted are on
+    disk in a map that loads (once: ``sim exit 1, mapping exit -9``)."""
+    import threading
+
+    from shared.mapdir import MapDir
+
+    http, = ports(1)
+    key = "k-up"
+    base = free_base_port(4, avoid=(http,))
+    p = spawn("-m", "services.cli", "up", "--services", "sim,mapping,planning,gateway", "--base-port", str(base),
+              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+              env={"GSM_DATA_DIR": str(tmp_path), "GSM_GATEWAY_PORT": str(http), "GSM_LOG_FORMAT": "text",
+                   "GSM_GATEWAY_API_KEYS": key})
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True)
+    reader.start()
+    c = httpx.Client(base_url=f"http://127.0.0.1:{http}", headers={"X-API-Key": key}, timeout=30)
+    end = time.monotonic() + 180
+    while True:
+        assert time.monotonic() < end and p.poll() is None, "".join(lines)
+        try:
+            if c.get("/v1/maps/default").status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        time.sleep(0.5)
+    r = c.post("/v1/robots/robot0/explore", json={"robot_id": "robot0", "action": "start"})
+    assert r.status_code == 200 and r.json()["running"], r.text
+    seen = 0
+    while seen < 4:  # mapping is fusing keyframes while the robot drives
+        assert time.monotonic() < end, "".join(lines)
+        seen = c.get("/v1/maps/default").json()["n_keyframes"]
+        time.sleep(0.5)
+    codes: list[int] = []
+
+    def client_load() -> None:  # map reads in flight when the stop begins: answered, or refused cleanly
+        while p.poll() is None:
+            try:
+                codes.append(c.get("/v1/maps/default").status_code)
+            except httpx.TransportError:
+                return
+
+    load = threading.Thread(target=client_load, daemon=True)
+    load.start()
+    time.sleep(1.0)
+    seen = max(seen, c.get("/v1/maps/default").json()["n_keyframes"])
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    p.wait(timeout=60)
+    took = time.monotonic() - t0
+    reader.join(timeout=5)
+    load.join(timeout=5)
+    out = "".join(lines)
+    print(f"stopped in {took:.1f} s; {len(codes)} requests during the stop: {sorted(set(codes))}")
+    assert p.returncode == 0, out
+    assert "stopped: sim exit 0, mapping exit 0, planning exit 0, gateway exit 0" in out, out
+    assert "killed" not in out and took < 20 + 5
+    assert set(codes) <= {200, 503}, codes
+    md = MapDir.open(tmp_path / "maps" / "default")
+    assert len(md.keyframe_ids()) >= seen
+    assert len(md.load_gaussians()) > 0

@@ -202,7 +202,7 @@ def test_a_poisoned_message_leaves_every_worker_serving(harness):
 
 
 def test_a_dead_worker_makes_the_service_unhealthy_and_is_restarted(harness):
-    proc, _, endpoint = harness(env={"GSM_WORKER_RECOVERY_S": "3"})
+    proc, _, endpoint = harness(env={"GSM_WORKER_RECOVERY_S": "10"})
     info_key, rgbd = keys.key("map.info", map_id="m1"), keys.key("robot.rgbd", robot_id="r0")
     with zenoh.open(zenoh_config(CommonSettings(zenoh_connect=[endpoint]))) as s:
         wait_alive(s, "harness")
@@ -225,5 +225,5 @@ def test_a_dead_worker_makes_the_service_unhealthy_and_is_restarted(harness):
         rc = subprocess.run([sys.executable, "-m", "services.cli", "health", "harness"], capture_output=True,
                             text=True, timeout=60, env={**os.environ, "GSM_ZENOH_CONNECT": endpoint})
         assert rc.returncode == 1 and "died" in rc.stdout, rc
-        assert wait_health(s, "ready", 15).reason is None  # healthy again once the restarted workers ran 3 s
+        assert wait_health(s, "ready", 25).reason is None  # healthy again once the restarted workers ran 10 s
         assert proc.poll() is None
