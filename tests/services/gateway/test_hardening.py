@@ -58,6 +58,17 @@ def peak_rss_mb(pid: int) -> float:
     raise AssertionError("no VmHWM")
 
 
+def read_to_close(s: socket.socket) -> bytes:
+    """Everything the server sends until it closes the connection (it says ``connection: close``)."""
+    out = b""
+    try:
+        while chunk := s.recv(65536):
+            out += chunk
+    except (ConnectionResetError, socket.timeout):
+        pass
+    return out
+
+
 @pytest.fixture(scope="module")
 def bomb() -> bytes:
     return png_bomb(32000, 32000)
@@ -119,7 +130,7 @@ def test_oversized_bodies_are_refused_before_they_are_read(gateway):
     # 1. a declared length over the limit: the answer comes before a byte of the body is sent
     with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
         s.sendall((head + "Content-Length: 500000000\r\n\r\n").encode())
-        reply = s.recv(65536).decode()
+        reply = read_to_close(s).decode()
     assert reply.startswith("HTTP/1.1 413") and "exceeds the limit of 3000000 bytes" in reply, reply
     # 2. a chunked body with no length: cut off once it passes the limit, not read to its end
     sent, reply = 0, b""
@@ -139,11 +150,10 @@ def test_oversized_bodies_are_refused_before_they_are_read(gateway):
                     pass
         except (BrokenPipeError, ConnectionResetError, socket.timeout):
             pass
-        if not reply:
-            s.settimeout(5)
-            reply = s.recv(65536)
+        s.settimeout(5)
+        reply += read_to_close(s)
     print(f"chunked body: refused after {sent / 1e6:.1f} MB sent (limit {MAX_BODY / 1e6:.1f} MB)")
-    assert reply.startswith(b"HTTP/1.1 413"), reply[:200]
+    assert reply.startswith(b"HTTP/1.1 413") and b"exceeds the limit" in reply, reply[:300]
     assert sent < 40_000_000  # the limit plus what the sockets' buffers took, never the 200 MB
     assert peak_rss_mb(p.pid) - before < 50
     # the gateway goes on serving
