@@ -187,7 +187,8 @@ def main(args: argparse.Namespace) -> int:
                 print(line, flush=True)
                 last = line
             time.sleep(1.0)
-    print(f"gsm up: stopping {', '.join(topo.procs)} (up to {args.grace:.0f} s)", flush=True)
-    codes = topo.stop(args.grace)
+    grace = GRACE_S if args.grace is None else args.grace
+    print(f"gsm up: stopping {', '.join(topo.procs)} (up to {grace:.0f} s)", flush=True)
+    codes = topo.stop(grace)
     print("stopped: " + ", ".join(f"{s} exit {c}" for s, c in codes.items()))
     return 0 if all(c == 0 for c in codes.values()) else 1

@@ -389,8 +389,8 @@ class Service:
         reason = self.unhealthy_reason() if self.state == "ready" else None
         return HealthStatus(
             service=self.name, instance=self.instance, version=__version__, pid=os.getpid(),
-            state="unhealthy" if reason else self.state, reason=reason, uptime_s=time.monotonic() - self._t0, counters=self.counters.snapshot(),
-            queues={k: len(q) for k, q in self._queues.items()}, detail=detail,
+            state="unhealthy" if reason else self.state, reason=reason, uptime_s=time.monotonic() - self._t0,
+            counters=self.counters.snapshot(), queues={k: len(q) for k, q in self._queues.items()}, detail=detail,
         )
 
     def _on_health(self, query: zenoh.Query) -> None:

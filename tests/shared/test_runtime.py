@@ -173,6 +173,14 @@ def wait_health(s, state: str, timeout: float = 5.0) -> HealthStatus:
     return h
 
 
+def wait_handled(s, info_key: str, n: int, why: str, timeout: float = 10.0) -> None:
+    """Until the harness says it handled ``n`` frames (its map info counts them)."""
+    end = time.monotonic() + timeout
+    while query(s, info_key, MapRequest(map_id="m1"), MapInfo, timeout=5).n_keyframes < n:
+        assert time.monotonic() < end, why
+        time.sleep(0.1)
+
+
 def test_a_poisoned_message_leaves_every_worker_serving(harness):
     """The issue's message (a bad "$f" marker in a well-formed header) once ended the worker thread: the
     service then never answered again while its health still said ready."""
@@ -187,10 +195,7 @@ def test_a_poisoned_message_leaves_every_worker_serving(harness):
         s.put(rgbd, forge({"type": "RgbdFrame", "v": 1, "body": {"x": {"$f": [1]}}, "arrays": []}),
               encoding=encoding_of(RgbdFrame))
         s.put(rgbd, bytes(codec.encode(make_frame(3, 32, 24))), encoding=encoding_of(RgbdFrame))
-        end = time.monotonic() + 10
-        while query(s, info_key, MapRequest(map_id="m1"), MapInfo, timeout=5).n_keyframes < 1:
-            assert time.monotonic() < end, "the frame after the poisoned one was never handled"
-            time.sleep(0.1)
+        wait_handled(s, info_key, 1, "the frame after the poisoned one was never handled")
         h = health_of(s)
         assert h.state == "ready" and h.counters["sub.rgbd.malformed"] == 1 and h.counters["query.info.malformed"] == 2
         # A handler that returns something that is not a message: an internal error, the worker goes on.
@@ -215,10 +220,7 @@ def test_a_dead_worker_makes_the_service_unhealthy_and_is_restarted(harness):
         assert query(s, info_key, MapRequest(map_id="m1"), MapInfo, timeout=5).map_id == "m1"
         s.put(rgbd, bytes(codec.encode(make_frame(999, 32, 24))), encoding=encoding_of(RgbdFrame))
         s.put(rgbd, bytes(codec.encode(make_frame(5, 32, 24))), encoding=encoding_of(RgbdFrame))
-        end = time.monotonic() + 10
-        while query(s, info_key, MapRequest(map_id="m1"), MapInfo, timeout=5).n_keyframes < 1:
-            assert time.monotonic() < end, "the subscription worker was not restarted"
-            time.sleep(0.1)
+        wait_handled(s, info_key, 1, "the subscription worker was not restarted")
         h = health_of(s)
         assert h.state == "unhealthy" and "harness-sub-rgbd died" in h.reason
         assert h.counters["workers.died"] == 2 and h.counters["workers.restarted"] == 2
