@@ -158,8 +158,6 @@ def main(args: argparse.Namespace) -> int:
         print("gsm up: no service has a node yet", file=sys.stderr)
         return 2
     topo = launch(services, args.base_port)
-    print(f"gsm up: warning: the bus is open (no TLS, no passwords, no access control) on loopback ports "
-          f"{args.base_port}-{args.base_port + len(services)}; deployments secure it (docs/security.md)", flush=True)
     stop = {"now": False}
 
     def on_signal(*_: object) -> None:
@@ -171,6 +169,8 @@ def main(args: argparse.Namespace) -> int:
     last = None
     with zenoh.open(zenoh_config(observer_settings(topo, list(topo.ports.values())))) as session:
         print(f"gsm up: started {', '.join(f'{s} (pid {p.pid})' for s, p in topo.procs.items())}; Ctrl-C stops")
+        print(f"gsm up: warning: the bus is open (no TLS, no passwords, no access control) on loopback ports "
+              f"{args.base_port}-{args.base_port + len(services)}; deployments secure it (docs/security.md)", flush=True)
         while not stop["now"] and (t_end is None or time.monotonic() < t_end):
             alive = {s for s, _ in runtime.alive(session)}
             dead = [s for s, p in topo.procs.items() if p.poll() is not None]

@@ -74,7 +74,7 @@ class ChaosConfig:
     frame_rate_hz: float = 10.0
     goal_tolerance_m: float = 1.0
     explore_steps: int = 300
-    recovery_timeout_s: float = 180.0
+    recovery_timeout_s: float = 300.0  # a live map re-fuses its keyframes on restart (3 min for 107 here)
     real: Path = REAL  # a real RGB-D recording (7-Scenes layout) replayed into the live map
 
 
