@@ -48,6 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("out/eval-iin"),
                    help="results folder; a rerun with the same folder skips the homes already finished")
     p.set_defaults(func=lambda a: __import__("services.eval.iin", fromlist=["main"]).main(a))
+    __import__("services.eval.localize_real", fromlist=["register"]).register(esub)
 
 
 def register_service_benches(subparsers: argparse._SubParsersAction) -> None:

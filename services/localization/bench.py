@@ -219,7 +219,8 @@ def _prepare(svc, mid: str, settings) -> dict[str, float]:
     is timed; returns the seconds of each."""
     secs = svc.prepare(mid) if settings.localizer.prepare_regions else {}
     keys = secs.pop("gaussian_keys", 0.0)
-    return {"prepare_regions_s": sum(secs.values()), "prepare_keys_s": keys}
+    kf = secs.pop("keyframe_features", 0.0)
+    return {"prepare_regions_s": sum(secs.values()), "prepare_keys_s": keys, "prepare_keyframe_features_s": kf}
 
 
 def bench_episodes(scene, n: int, seed: int, distinct: bool = True, draw_factor: int = 5):
@@ -314,6 +315,22 @@ def resolve_recording(recording: Path, fmt: str = "auto") -> tuple[str, Path]:
     return detect_format(p), p
 
 
+def lift_if_needed(mdir: Path, encoder=None, progress: bool = True) -> float:
+    """Lift the map at ``mdir`` with ``encoder`` (default: the configured one) unless it is lifted;
+    returns the seconds it took."""
+    from services.localization.mapstate import readiness
+
+    t = time.perf_counter()
+    if not readiness(mdir).lifted:
+        from services.lifting.pipeline import lift_map
+        from shared.encoders import load_encoder
+
+        if progress:
+            _log("lifting")
+        lift_map(mdir, encoder or load_encoder())
+    return time.perf_counter() - t
+
+
 def heldout_indices(n: int, holdout_every: int) -> list[int]:
     """The frames ``services.mapping.build.build_map`` leaves out (its rule: the middle one of every
     ``holdout_every``); checked against the build report."""
@@ -390,15 +407,7 @@ def run_real_bench(recording: Path, work: Path, methods: Sequence[str], *, holdo
             raise RuntimeError(f"the map build held out {rep.heldout_frames}, this bench expected {held}")
         stamp_path.write_text(json.dumps(stamp))
     times["map_build_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    if not readiness(mdir).lifted:
-        from services.lifting.pipeline import lift_map
-        from shared.encoders import load_encoder
-
-        if progress:
-            _log("lifting")
-        lift_map(mdir, encoder or load_encoder())
-    times["lift_s"] = time.perf_counter() - t
+    times["lift_s"] = lift_if_needed(mdir, encoder, progress)
     settings = settings or LocalizationSettings()
     settings.train.time_budget_s = float(train_budget_s)
     svc, mid = LocalizationService.for_map_dir(mdir, settings, auto_train=False, text_encoder=encoder)

@@ -512,6 +512,7 @@ class LocalizationSettings(BaseSettings):
     train: TrainConfig = Field(default_factory=TrainConfig)
     refine: RefineConfig = Field(default_factory=RefineConfig)
     gaussnav: GaussNavConfig = Field(default_factory=GaussNavConfig)
+    keyframe_pose: "KeyframePoseConfig" = Field(default_factory=lambda: KeyframePoseConfig())
     maps_root: str = Field("maps", description="where the node looks for map directories")
     # sections defined at the end of this module (LocalizationSettings.model_rebuild() there)
     focal: FocalConfig = Field(default_factory=lambda: FocalConfig())
@@ -557,4 +558,47 @@ class ConfidenceConfig(_Section):
     render_long_side: int = Field(160, ge=32, description="the render_ncc feature's render size (px)")
 
 
-LocalizationSettings.model_rebuild()  # its fields of the sections above
+class KeyframePoseConfig(_Section):
+    """The keyframe-matching final pose stage (beyond the paper; ``services.localization.keyframe_pose``):
+    the goal image matched (SIFT, mutual + ratio) against the real images of the keyframes that see what
+    the estimated camera sees, the matches lifted with the keyframes' depth, one PnP-RANSAC + LM over
+    all of them; kept only when well supported, else the previous pose stands."""
+
+    enabled: bool = Field(True, description="run the stage after the scorer methods' pose (and the refinement)")
+    keyframes: int = Field(4, ge=1, le=32, description="keyframes matched per candidate place (most co-visible)")
+    min_covisible: float = Field(0.1, ge=0, le=1, description="a keyframe must see this share of the points the "
+                                                             "candidate camera sees")
+    rounds: int = Field(2, ge=1, le=4, description="keyframe selections: the first from the candidate's pose, "
+                                                   "each further one from the last solved pose")
+    retrieval_seeds: int = Field(2, ge=0, le=8, description="candidate places besides the ray stage's pose: the "
+                                                            "poses of this many nearest keyframes by the backbone's "
+                                                            "global descriptor (0: the ray stage's place only)")
+    max_features: int = Field(2000, ge=100, description="SIFT keypoints per image (640x480 7-Scenes frames give "
+                                                          "1700-2000 at most)")
+    long_side: int = Field(640, ge=64, description="images are matched at this many pixels on the longer side")
+    ratio: float = Field(0.8, gt=0, lt=1, description="Lowe's ratio test")
+    ransac_px: float = Field(4.0, gt=0, description="PnP-RANSAC threshold (pixels at long_side; 3 -> 4 on the 7-Scenes stretch protocol: far goals 0.97 -> 0.88 cm median, recall at 5 cm / 5 deg 0.93 -> 1.0)")
+    ransac_iterations: int = Field(2000, ge=10)
+    final_px: float = Field(1.5, gt=0, description="the last Levenberg-Marquardt fit uses the matches within this "
+                                                   "(pixels at long_side): the RANSAC threshold narrows to it")
+    min_inliers: int = Field(40, ge=6, description="a pose needs this many inlier matches ...")
+    min_inlier_ratio: float = Field(0.05, ge=0, le=1, description="... this share of the lifted matches (a goal "
+                                                                 "point matched in several keyframes counts once "
+                                                                 "per keyframe; real depth misregistered with colour "
+                                                                 "makes some outliers: 0.08-0.6 on 7-Scenes goals "
+                                                                 "posed to 2 cm; random sets give none) ...")
+    max_median_px: float = Field(1.5, gt=0, description="... a median inlier reprojection error below this "
+                                                        "(pixels at long_side) ...")
+    min_spread: float = Field(0.05, ge=0, le=1, description="... and inliers spread over this share of the image "
+                                                            "(their bounding box's area)")
+    max_move_m: float = Field(1.0, gt=0, description="consistency: the pose moves at most this far from its "
+                                                     "candidate place's pose ...")
+    max_turn_deg: float = Field(45.0, gt=0, le=180, description="... and turns at most this much")
+    max_depth_step: float = Field(0.03, gt=0, description="a keyframe keypoint is lifted only where its depth "
+                                                          "neighbourhood varies less than this share of the depth "
+                                                          "(no edges: colour and depth of real sensors are offset)")
+    edge_px: int = Field(0, ge=0, description="... and where no depth edge lies within this many pixels (of a "
+                                              "640-wide keyframe; 0: the four neighbours only)")
+
+
+LocalizationSettings.model_rebuild()

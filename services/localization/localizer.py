@@ -35,6 +35,11 @@
                    (:class:`RefinedLocalizer`; also ``RefineConfig.enabled`` for the scorer methods)
 =================  ======================================================================================
 
+The scorer methods (with or without ``+refine``) end with the keyframe-matching pose stage
+(``KeyframePoseConfig``, on by default; :mod:`services.localization.keyframe_pose`): the goal image
+matched against the keyframes that see what the estimated camera sees (and those of the retrieval
+descriptor's nearest keyframes), PnP + LM over them, kept only when verified.
+
 Target position (the object the goal image shows) from the winning region: the opacity-weighted
 centroid of the region's Gaussians that the *estimated* goal camera sees (inside its image, in front
 of it), i.e. the part of the object the goal image shows; the whole region's centroid when the camera
@@ -126,6 +131,8 @@ class Estimate:
     # what the pose came from (pixels [P, 2] of the goal image, world points [P, 3], confidence [P]); not
     # serialised: the focal search (services.localization.focal) and the confidence model read it
     correspondences: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    # the goal image's global descriptor (backbone.Patches.descriptor) when a stage computed it; not serialised
+    goal_descriptor: np.ndarray | None = None
 
     @property
     def position(self) -> np.ndarray:
@@ -705,7 +712,8 @@ class GauScoreMapLocalizer(Localizer):
         geo_g = self._geometric_per_gaussian(len(self.ctx.means), dense_sr)
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, None if winner is None else int(winner.id),
                         candidate_list(regions, geo), timer.total(), compute, details, sem, geo_g,
-                        self._correspondences(dense_sr, patches))
+                        self._correspondences(dense_sr, patches),
+                        goal_descriptor=patches.descriptor())
 
     def _localize_open(self, timer: Timer, rng, rgb, K, cls, compute: dict, details: dict) -> Estimate:
         """No category from the caller (``OpenCategoryConfig``): the candidates are every category's
@@ -776,7 +784,8 @@ class GauScoreMapLocalizer(Localizer):
         cl = [CandidateScore(c.region.id, c.region.centroid, c.region.extent, c.region.size, c.region.mean_score,
                              float(scores[c.region.id]), c.category, c.kind) for c in cands]
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, int(winner.id), cl, timer.total(),
-                        compute, details, sem, geo_g, self._correspondences(dense_sr, patches))
+                        compute, details, sem, geo_g, self._correspondences(dense_sr, patches),
+                        goal_descriptor=patches.descriptor())
 
     def _semantic_candidates(self, timer: Timer, cats, probs: dict, cap: int | None):
         """The best ``cap`` (None: all) global regions of every category (cached per map version and category),
@@ -1136,7 +1145,11 @@ def make_localizer(method: str, ctx, text_encoder, backbone, settings: Localizat
     settings = settings or ctx.settings
     loc = _make_base(base, ctx, text_encoder, backbone, settings)
     if refine or (settings.refine.enabled and base in SCORER_METHODS):
-        return RefinedLocalizer(loc, ctx, settings, method if refine else base)
+        loc = RefinedLocalizer(loc, ctx, settings, method if refine else base)
+    if settings.keyframe_pose.enabled and base in SCORER_METHODS:  # the final pose stage (keyframe_pose.py)
+        from services.localization.keyframe_pose import KeyframePosedLocalizer
+
+        loc = KeyframePosedLocalizer(loc, ctx, backbone, settings)
     return loc
 
 

@@ -153,21 +153,10 @@ class GaussNavLocalizer(Localizer):
 
     # -- views of a region
     def _small_cameras(self) -> list[tuple[int, CameraView]]:
-        """Every keyframe as a camera with its depth at ~80 px wide (cached per map): occlusion tests of
-        all keyframes stay cheap."""
-        def make():
-            out = []
-            for info in self.ctx.keyframe_infos:
-                kf = info.load()
-                f = max(1, int(kf.width) // 80)
-                d = np.ascontiguousarray(kf.depth[::f, ::f])
-                K = kf.K.copy()
-                K[0, :] /= f
-                K[1, :] /= f
-                out.append((kf.id, CameraView(kf.world_from_camera, K, d.shape[1], d.shape[0], d)))
-            return out
+        """Every keyframe as a camera with its depth at ~80 px wide (cached per map)."""
+        from services.localization.keyframe_pose import small_keyframe_cameras
 
-        return self.ctx.cached("gaussnav:small_cameras", make)
+        return small_keyframe_cameras(self.ctx)
 
     def _keyframe_views(self, region, compute: dict) -> list[View]:
         """The ``views_per_instance`` keyframes that see most of the region (inside the image and not

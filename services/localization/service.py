@@ -292,6 +292,12 @@ class LocalizationService:
             if gk is not None:
                 gk.fill()
                 secs["gaussian_keys"] = time.perf_counter() - t
+        if self.settings.keyframe_pose.enabled and r.trained and method in SCORER_METHODS:
+            from services.localization.keyframe_pose import KeyframePoser
+
+            t = time.perf_counter()
+            KeyframePoser(ctx, self.settings.keyframe_pose).prepare()  # the keyframes' lifted SIFT
+            secs["keyframe_features"] = time.perf_counter() - t
         with self._guard:
             self._prepared[map_id] = ctx.stamp()
         return secs

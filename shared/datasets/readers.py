@@ -7,7 +7,7 @@ so only the *world* side is rotated (:data:`~shared.datasets.frame.WORLD_FROM_SO
 ============  =====================================================  ==========  =====================
 format        layout                                                 depth       source world
 ============  =====================================================  ==========  =====================
-``7scenes``   ``[seq-XX/]frame-NNNNNN.{color.png,depth.png,pose.txt}`` mm (/1000) ``y-down`` (first cam)
+``7scenes``   ``[seq-XX/]frame-NNNNNN.{color.png|jpg,depth.png,pose.txt}`` mm (/1000) ``y-down`` (first cam)
 ``sun3d``     same names (3DMatch form) + ``camera-intrinsics.txt``   mm (/1000)  ``y-up``
 ``tum``       ``rgb.txt``, ``depth.txt``, ``groundtruth.txt``         /5000       ``z-up`` (mocap)
 ``replica``   ``results/frameNNNNNN.jpg``, ``depthNNNNNN.png``,       /scale      ``z-up``
@@ -121,9 +121,12 @@ class FramePoseDataset(RgbdDataset):
             items = sorted(groups[folder])
             for num, f in items:
                 stem = f.name[: -len(".pose.txt")]
-                c, d = folder / f"{stem}.color.png", folder / f"{stem}.depth.png"
+                d = folder / f"{stem}.depth.png"
+                # colour is PNG in 7-Scenes / 3DMatch, JPEG where tsdf-fusion-python ships the frames
+                c = next((folder / f"{stem}.color.{e}" for e in ("png", "jpg") if (folder / f"{stem}.color.{e}").is_file()),
+                         folder / f"{stem}.color.png")
                 if not c.is_file() or not d.is_file():
-                    raise DatasetError(f"{f}: missing {c.name} or {d.name}")
+                    raise DatasetError(f"{f}: missing {c.name} (or .color.jpg) or {d.name}")
                 poses.append(_check_pose(_read_matrix(f, (4, 4)), str(f), fix=True))
                 stamps.append(num + offset)
                 names.append(f"{folder.name}/{stem}" if len(groups) > 1 else stem)

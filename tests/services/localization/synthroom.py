@@ -222,6 +222,9 @@ def tiny_settings(**train):
     # which these tests take apart; the default open selection with a category is tested in
     # test_selection.py and runs in the end-to-end test
     s.open_category.with_category = False
+    # the keyframe-matching final stage replaces the ray stages' pose these tests take apart; it is
+    # tested in test_keyframe_pose.py
+    s.keyframe_pose.enabled = False
     return s
 
 

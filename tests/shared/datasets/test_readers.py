@@ -184,3 +184,16 @@ def test_world_override(shelf, tmp_path):
     # the json intrinsics of our own format can't be rotated
     with pytest.raises(DatasetError):
         open_dataset(tmp_path, "gsm", world="y-up")
+
+
+def test_7scenes_jpeg_colour(shelf):
+    """tsdf-fusion-python's layout: ``frames/frame-NNNNNN.color.jpg``."""
+    root = shelf("7scenes-redkitchen-400")
+    ds = open_dataset(root, "7scenes")
+    assert len(ds) == 400 and ds.names[0] == "frame-000000" and ds.names[-1] == "frame-000399"
+    assert np.allclose(ds.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+    f = ds[200]
+    assert f.rgb.shape == (480, 640, 3) and f.rgb.dtype == np.uint8 and f.rgb.std() > 10
+    src = np.loadtxt(root / "frames" / "frame-000200.pose.txt")
+    assert np.allclose(ds.poses[200][:3, 3], (world("7scenes") @ src)[:3, 3])
+    assert reprojection_error(ds[196], ds[200]) < 0.03
