@@ -2,10 +2,10 @@
 
 A *principal* is one identity on the bus (its Zenoh username and its certificate's common name are
 both its name): a robot (``robot.<robot_id>``), a service (``mapping``, ``lifting``, ``localization``,
-``planning``, ``sim``, ``ros``) or the ``gateway``. Its *role* names the entries of
-:data:`shared.keys.KEYS` it publishes, subscribes to, serves and queries; :func:`acl_config` turns the
-principals into the router's ``access_control`` section (default deny), so the key expressions come
-from the table only. What follows:
+``planning``, ``sim``, ``replay``, ``ros``), the ``gateway`` or the router's own client (``router``).
+Its *role* names the entries of :data:`shared.keys.KEYS` it publishes, subscribes to, serves and
+queries; :func:`acl_config` turns the principals into the router's ``access_control`` section
+(default deny), so the key expressions come from the table only. What follows:
 
 * a robot puts only ``robot/<its id>/rgbd`` and ``robot/<its id>/state``, subscribes only to its own
   ``cmd_vel`` and holds only its own ``robot/<its id>/alive/*`` token; it serves and queries nothing;
@@ -21,7 +21,7 @@ same wildcards. Robot-scoped roles get their ``robot_id`` fields filled with the
 from __future__ import annotations
 
 import string
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from shared import keys
 
@@ -86,7 +86,7 @@ class Principal:
     name: str
     role: str
     robot_ids: tuple[str, ...] = ()
-    extra_keys: tuple[str, ...] = field(default=())  # key expressions outside gsm/v1 it may use fully (ROS 2)
+    extra_keys: tuple[str, ...] = ()  # key expressions outside gsm/v1 it may use fully (ROS 2)
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:
