@@ -35,6 +35,7 @@ RETIRED = {
     "GSM_MAPPING_MAPS_DIR": "renamed: GSM_MAPS_DIR",
     "GSM_LIFTING_MAPS_DIR": "renamed: GSM_MAPS_DIR",
     "GSM_PLANNING_MAPS_DIR": "renamed: GSM_MAPS_DIR",
+    "GSM_LOCALIZATION_MAPS_ROOT": "renamed: GSM_MAPS_DIR",
     "GSM_GATEWAY_QUERY_TIMEOUT_S": "renamed: GSM_GATEWAY_INFO_TIMEOUT_S",
     "GSM_PLANNING_DRIVE_ON_PLAN": "removed: a plan never drives; send robot/{robot_id}/navigate "
                                   "(POST /v1/robots/{robot_id}/navigate)",

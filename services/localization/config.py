@@ -7,8 +7,8 @@ nested names, e.g. ``GSM_LOCALIZATION_GLOBAL_SCORING__THRESHOLD=fixed`` or
 logic can take them without the settings machinery (``GlobalScoringConfig()`` etc.).
 
 Reference values: 6DGS (Bortolon et al. 2024) for the rays, the scorer and its training target;
-LUDVIG (Marrie et al.) for the diffusion; see ``../shared/notes/method-digest.md`` §1-2 and the
-docstrings of each field for what was changed and why.
+LUDVIG (Marrie et al.) for the diffusion. What goes beyond the paper, and why each default is what
+it is (with the measurements), is in ``docs/localization.md``; the descriptions here stay short.
 """
 
 from __future__ import annotations
@@ -16,7 +16,9 @@ from __future__ import annotations
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings
+
+from shared.settings import settings_config
 
 
 class _Section(BaseModel):
@@ -27,22 +29,12 @@ class GlobalScoringConfig(_Section):
     """Per-Gaussian semantic score, threshold, diffusion, connected components (paper §3.3)."""
 
     score: Literal["cosine", "relevancy"] = Field(
-        "relevancy", description="relevancy against the encoder's negatives (LERF-style readout; for the offline "
-                                 "ImageNet encoder: the category's probability against the other categories and "
-                                 "the indoor negatives) or the cosine of the feature with the query (paper eq. "
-                                 "S_g). Bench homes 0 / 1 / 3, 12 goals each, correct instance cosine -> "
-                                 "relevancy: 0.92 / 0.58 / 0.42 -> 1.00 / 0.83 / 0.42 with the category, 0.92 / "
-                                 "0.75 / 0.50 -> 1.00 / 0.92 / 0.50 without (home 3's median pose got worse: "
-                                 "0.79 -> 2.16 m without the category)")
+        "relevancy", description="per-Gaussian score: relevancy against the encoder's negatives (LERF-style), or "
+                                 "the cosine with the query (paper S_g); see docs/localization.md")
     threshold: Literal["otsu", "fixed", "quantile", "otsu+quantile"] = Field(
-        "otsu+quantile", description="how the seed threshold tau is chosen: Otsu's, a fixed value, a quantile of "
-                                     "the scores, or the larger of Otsu's and the quantile (default: an instance is a "
-                                     "small part of a home, and on a weak feature field Otsu alone splits the home "
-                                     "in halves; a probe on a lifted 354k-Gaussian home seeded 45 % of it). The "
-                                     "quantile alone (with max_regions 24), 12 goals a home: correct instance with "
-                                     "the category 1.00 / 0.92 / 0.58 -> 1.00 / 0.92 / 0.67 on bench homes 0 / 1 / 3, "
-                                     "without it 1.00 / 0.83 / 0.67 / 0.50 / 0.42 -> 0.83 / 0.83 / 0.67 / 0.42 / 0.42 "
-                                     "on bench homes 0 / 1 / 3 and eval homes 100 / 101")
+        "otsu+quantile", description="seed threshold tau: Otsu's, a fixed value, a quantile of the scores, or the "
+                                     "larger of Otsu's and the quantile (on a weak field Otsu alone seeds half the "
+                                     "home)")
     fixed_threshold: float = Field(0.5, description="tau when threshold='fixed'")
     seed_quantile: float = Field(0.97, gt=0, lt=1, description="tau when threshold='quantile' (the top 3 %)")
     min_score: float | None = Field(None, description="never threshold below this score (None: no floor)")
@@ -60,28 +52,15 @@ class GlobalScoringConfig(_Section):
                                                       "the mass the restart feeds, so gaps do not fill)")
     diffused_threshold: float = Field(0.35, gt=0, lt=1, description="diffused mass that selects a Gaussian")
     support_hops: int = Field(6, ge=0, description="diffusion runs on Gaussians within this many graph hops of a seed")
-    link_factor: float = Field(3.0, gt=0, description="selected neighbours (kNN graph edges) closer than factor x "
-                                                      "median nearest-neighbour distance are one region (3: ~3.8 cm "
-                                                      "on the bench maps). 8 (~10 cm) keeps a couch in one region "
-                                                      "(at 3 home 3's couch fell into many; correct on bench homes "
-                                                      "3 / 0: 0.67 / 1.00 at 8 against 0.42 / 0.92 at 3) but joins "
-                                                      "a weak field's wall fragments into strips metres long whose "
-                                                      "dense pass is off: home 0's median position 0.25 -> 0.46 m, "
-                                                      "and the end-to-end goal 0.21 -> 1.15 m")
+    link_factor: float = Field(3.0, gt=0, description="selected kNN neighbours closer than this x the median "
+                                                      "nearest-neighbour distance are one region (8 joins a weak "
+                                                      "field's wall fragments into metre-long strips)")
     min_region_gaussians: int = Field(20, ge=1)
     min_top_above_floor_m: float | None = Field(
-        None, gt=0, description="regions whose Gaussians (their 90th height percentile) stay within this of the map's "
-                                "floor are floor, not a goal object, and are dropped (None: kept; no floor estimate: "
-                                "kept). Off: at 0.1 it fixed a bench chair goal won by a floor patch and lost another "
-                                "(144 bench goals), and on the maps of a full evaluation (10 homes, 240 goals) it lost "
-                                "2 goals and moved the median pose from 0.52 to 0.62 m with the category, 0.45 to "
-                                "0.50 m without (the selection among the remaining regions changes)")
-    max_regions: int = Field(24, ge=0, description="keep the best regions (0: all). With a weak lifted field a small "
-                                                   "goal object ranks low by mass (a potted plant: 12th of 15 regions "
-                                                   "on a generated home); 16 instead of 8 candidates (1024 sparse rays "
-                                                   "each instead of 1536) took the right-instance rate from 0.67 to "
-                                                   "0.92 and 0.17 to 0.42 on two homes (12 goals each); 24 instead of "
-                                                   "16 took bench home 1 from 0.83 to 0.92 (homes 0 and 3 the same)")
+        None, gt=0, description="drop regions whose 90th height percentile stays within this of the map's floor "
+                                "(None: keep them; off: measured worse, see docs/localization.md)")
+    max_regions: int = Field(24, ge=0, description="keep the best this many regions (0: all); a small goal object "
+                                                   "ranks low by mass on a weak lifted field")
     rank_regions_by: Literal["mass", "mean"] = Field("mass", description="order of the candidates: summed score "
                                                                         "(size x mean; big coherent regions first) "
                                                                         "or mean score")
@@ -102,26 +81,15 @@ class RayConfig(_Section):
                            "rays: 6DGS least-squares intersection of the top rays plus orientation")
     pnp_threshold_cells: tuple[float, ...] = Field((1.5,), min_length=1,
                                                    description="RANSAC reprojection thresholds (patch cells), one "
-                                                               "hypothesis each; the one with most inliers that sees "
-                                                               "the winning region wins. (1.0, 1.5, 2.5) with 3000 "
-                                                               "iterations was the default before the view pass; with "
-                                                               "it, one threshold and 300 iterations were as good at a "
-                                                               "third of the PnP's CPU (see view_passes)")
+                                                               "hypothesis each; the one with most inliers that "
+                                                               "sees the winning region wins")
     pnp_retry_threshold_cells: tuple[float, ...] = Field(
-        (1.0, 2.5), description="when PnP at pnp_threshold_cells finds no pose (too few inliers, or none that sees the "
-                                "winning region), these thresholds are tried, one hypothesis each, before the ray "
+        (1.0, 2.5), description="thresholds tried when pnp_threshold_cells finds no pose, before the ray "
                                 "intersection takes over (not for verification poses); empty: no retry")
     pnp_min_inliers: int = Field(8, ge=4)
     pnp_ransac: Literal["usac", "classic"] = Field(
-        "usac", description="the PnP-RANSAC (pose._ransac): OpenCV's USAC with PROSAC sampling over the patches "
-                            "ordered by attention mass, MSAC scoring and local optimisation, or the classic "
-                            "cv2.solvePnPRansac (uniform sampling, pnp_ransac_solver). Bench homes 0 / 1 / 3 (12 "
-                            "distinct goal images each, category given, pnp_top_m 2), ray-stage median classic "
-                            "1000 iterations -> usac 3000 at most: 0.24 m / 9.5 deg -> 0.23 m / 7.2 deg, 0.31 m / "
-                            "13.0 deg -> 0.26 m / 8.4 deg, 2.55 m / 60 deg -> 2.25 m / 42 deg, at half the CPU (0.07 "
-                            "s against 0.15 s per goal for the PnP stage; classic needed 5000 iterations, 0.4-0.5 s, "
-                            "for the same on home 1: a one-off replay of the bench goals' PnP inputs; the usac "
-                            "figures confirmed by gsm localize bench)")
+        "usac", description="the PnP-RANSAC: OpenCV's USAC (PROSAC over the patches by attention mass, MSAC, local "
+                            "optimisation) or the classic cv2.solvePnPRansac")
     pnp_ransac_solver: Literal["epnp", "ap3p"] = Field("epnp", description="minimal solver inside the classic "
                                                                          "PnP-RANSAC (OpenCV): EPnP on 5 "
                                                                          "correspondences or AP3P on 4")
@@ -129,25 +97,15 @@ class RayConfig(_Section):
                                                                "most: usac stops at 99.9 % confidence; without the "
                                                                "view pass 3000 and 10000 gave the same poses on bench "
                                                                "homes 0 and 1)")
-    pnp_upright: bool = Field(True, description="also solve each PnP hypothesis with zero roll (image goals are level "
-                                                "photos) and keep the level pose by the two rules below "
-                                                "(services.localization.upright). Bench home 0 (category given): "
-                                                "0.31 m -> 0.25 m median, +0.34 CPU s per goal with a finite-difference "
-                                                "Jacobian; the analytic one took the solver from 7.6 s to 1.8 s of "
-                                                "process time for 12 goals (cProfile, home 0); 7-Scenes (handheld, "
-                                                "rolls) kept 0.017 m")
+    pnp_upright: bool = Field(True, description="also solve each PnP hypothesis with zero roll (image goals are "
+                                                "level photos) and keep the level pose by the rules below "
+                                                "(services.localization.upright)")
     upright_min_support: float = Field(0.8, gt=0, description="the level pose wins if it keeps this share of the free "
                                                               "pose's inliers ...")
     upright_max_free_roll_deg: float = Field(25.0, ge=0, le=90, description="... or if the free pose rolls more than this")
-    verify_regions: int = Field(0, ge=0, description="render-and-compare verification of region selection with a "
-                                                      "category on the paper's path (open_category.with_category "
-                                                      "off; beyond the paper; GauScoreMapLocalizer._verify): the "
-                                                      "best this many regions by share are posed and rendered, share x "
-                                                      "(1 + NCC) / 2 decides; 0 or 1: off (the share alone, the paper). "
-                                                      "Bench homes 0 / 1 / 3 (12 goals each) at 3: correct instance "
-                                                      "0.92 / 0.58 / 0.42 -> 0.92 / 0.58 / 0.67 (one goal image of "
-                                                      "home 3), +0.2-0.6 s CPU per goal (4: home 0 lost 0.17); "
-                                                      "without a category it changed nothing and is not applied")
+    verify_regions: int = Field(0, ge=0, description="render-and-compare the best this many regions by share on the "
+                                                     "paper's path with a category (open_category.with_category "
+                                                     "off); 0 or 1: off (the share alone, the paper)")
     verify_margin: float = Field(1.5, ge=1, description="no verification when the best share is this many times the "
                                                        "second's")
     verify_dense_rays: int = Field(8192, ge=64, description="rays of each verification pose's dense pass")
@@ -155,11 +113,9 @@ class RayConfig(_Section):
     verify_pnp_iterations: int = Field(300, ge=10, description="RANSAC iterations of a verification pose (one "
                                                                "threshold, the middle of pnp_threshold_cells)")
     camera_height_range_m: tuple[float, float] | None = Field(
-        (0.3, 2.2), description="plausible goal-camera heights above the map's floor (m; a person or a robot holds the "
-                                "camera; Instance ImageNav v3: 0.78-1.56): a PnP hypothesis outside them brings its "
-                                "mirror image in the attended points' plane, and hypotheses inside win (a bed or couch "
-                                "top is nearly planar; the mirror, below the floor looking up, won 6 of 24 bench "
-                                "goals); None: off")
+        (0.3, 2.2), description="plausible goal-camera heights above the map's floor (m); a PnP hypothesis outside "
+                                "brings its mirror in the attended points' plane, and hypotheses inside win; None: "
+                                "off")
 
     @field_validator("pnp_threshold_cells", "pnp_retry_threshold_cells", mode="before")
     @classmethod
@@ -175,24 +131,11 @@ class RayConfig(_Section):
         return v
     pnp_min_conf_quantile: float = Field(0.2, ge=0, lt=1, description="leave out this share of the least confident "
                                                                       "patches")
-    pnp_top_m: int = Field(2, ge=1, description="attended rays averaged into each patch's 3-D point (more blend "
-                                                "the surfaces a patch attends to: bench homes 0 / 1, 12 distinct goal "
-                                                "images each, classic RANSAC, ray-stage median 1 / 2 / 3 / 4 / 8: "
-                                                "0.25 / 0.24 / 0.29 / 0.26 / 0.24 m on home 0, 0.38 / 0.31 / 0.47 / "
-                                                "0.38 m on home 1 (1-4); rotation 9.8 / 9.5 / 14.8 / 11.9 / 11.7 deg "
-                                                "and 12.0 / 13.0 / 16.4 / 15.5 deg; a one-off replay of the bench "
-                                                "goals' PnP inputs, not the bench)")
-    view_passes: int = Field(1, ge=0, description="after the PnP pose (not the verification poses), this many rounds "
-                                                  "of re-posing on the Gaussians that pose sees (beyond the paper; "
-                                                  "GauScoreMapLocalizer._view_passes): view_rays rays from them, PnP "
-                                                  "again (the winning region must stay in view); the new pose replaces "
-                                                  "the old unless its PnP fails. Why: the region's pool covers the "
-                                                  "object and its surroundings only, so the patches that show the rest "
-                                                  "of the room attend to wrong surfaces. Bench homes 0 / 1 / 3, two "
-                                                  "training seeds, with and without the category: ray-stage medians "
-                                                  "0.14-0.36 m -> 0.10-0.23 m, correct instance unchanged (142 of "
-                                                  "144), CPU per goal no higher (with dense_rays 8192 and one PnP "
-                                                  "threshold); 0: off")
+    pnp_top_m: int = Field(2, ge=1, description="attended rays averaged into each patch's 3-D point (more blend the "
+                                                "surfaces a patch attends to)")
+    view_passes: int = Field(1, ge=0, description="rounds of re-posing on the Gaussians the PnP pose sees "
+                                                  "(view_rays rays, PnP again, the winning region still in view); "
+                                                  "0: off")
     view_rays: int = Field(12288, ge=64, description="rays of each view pass")
     view_max_depth_m: float = Field(8.0, gt=0, description="a view pass casts from Gaussians nearer than this (m) ...")
     view_render_px: int = Field(64, ge=16, description="... and not hidden behind the surface of a depth render of this "
@@ -200,46 +143,21 @@ class RayConfig(_Section):
     view_depth_tol_m: float = Field(0.15, ge=0, description="... by more than this (m, + 3 % of the depth)")
     sparse_rays_per_region: int = Field(1024, ge=16, description="rays per candidate region in the selection pass")
     cache_gaussian_keys: bool = Field(True, description="keep each Gaussian's ray key per map version when the "
-                                                        "scorer's keys depend on the ray's Gaussian only (the default "
-                                                        "scorer on a degree-0 map, pose.GaussianKeys; filled for the "
-                                                        "whole map when the regions are prepared; 184 MB at 240k "
-                                                        "Gaussians, the lifted features beside the keys): the dense "
-                                                        "and view passes gather their keys instead of encoding them "
-                                                        "(measured with a 24576-ray dense pass: ~0.1 s less CPU per "
-                                                        "goal)")
-    cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and encoded keys per map "
-                                                      "version and category (they do not depend on the goal image; "
-                                                      "~13 MB each at 16 x 1024 rays): the same result, ~20 % less "
-                                                      "CPU per goal; in the open selection the same for the attention "
-                                                      "peaks' whole-map rays and the semantic candidates' rays (bench "
-                                                      "homes 0 / 1, category given: 0.48 / 0.51 -> 0.46 / 0.44 CPU s "
-                                                      "per goal, the same poses)")
+                                                        "scorer's keys depend on the Gaussian only "
+                                                        "(pose.GaussianKeys; ~184 MB at 240k Gaussians)")
+    cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and keys per map version and "
+                                                      "category (they do not depend on the goal image; ~13 MB each)")
     region_semantic_power: float = Field(0.5, ge=0, description="the winning region has the best sparse-ray share x "
                                                                 "(its mean semantic score / the best candidate's) ^ "
-                                                                "power (pose.semantic_weighted); 0 = the share alone "
-                                                                "(the paper). With the relevancy score, 12 goals a "
-                                                                "home, correct on bench homes 0 / 1 / 3: 1.00 / 0.83 "
-                                                                "/ 0.42 at 0, 1.00 / 0.83 / 0.58 at 0.25-1, 0.42 on "
-                                                                "home 3 at 2 (an object split into several regions "
-                                                                "loses the shares to a lone region of a lower score)")
-    region_centre_sigma: float | None = Field(0.25, gt=0, description="region selection weighs each patch's attention "
-                                                                      "by exp(-|bearing|^2 / 2 sigma^2): image goals "
-                                                                      "are taken of their object, which sits near the "
-                                                                      "image centre (pose.centre_weights); None = plain "
-                                                                      "sum over patches (the paper)")
+                                                                "power; 0: the share alone (the paper)")
+    region_centre_sigma: float | None = Field(0.25, gt=0, description="region selection weighs each patch's "
+                                                                      "attention by exp(-|bearing|^2 / 2 sigma^2) "
+                                                                      "(image goals are taken of their object); "
+                                                                      "None: plain sum (the paper)")
     target_centre_min_inliers: int | None = Field(
-        20, ge=4, description="when the goal camera's PnP pose has at least this many inliers, the target object is "
-                              "the map's first surface at the centre of its image (an image goal is taken of its "
-                              "object; refine.centre_surface_point), else the selected region's part in view "
-                              "(pose.target_from_region). A well-supported camera is often right where the "
-                              "selection picked a look-alike beside the goal (a neighbouring chair); a weakly "
-                              "supported one is the selected region's pose, often off while the region is right. "
-                              "A one-off replay (bench homes 0 / 1 / 3 with two training seeds, and the maps of two "
-                              "full evaluations; with and without the category; 528 goals): 21 goals gained, 4 "
-                              "lost; 20 was as good as or better than 15, 30 and 40 on each set (with the view "
-                              "pass, which the inliers now count, 384 goals: 20 as good as 10-100 but for one "
-                              "goal at 15). None: the "
-                              "selected region always (the paper)")
+        20, ge=4, description="with at least this many PnP inliers the target is the map's surface at the image "
+                              "centre (refine.centre_surface_point), else the selected region's part in view; None: "
+                              "the region always (the paper)")
     target_centre_window: float = Field(0.1, gt=0, le=1, description="side of the central window (share of the "
                                                                      "image) whose first surface is the image centre's")
     target_centre_snap_m: float = Field(0.15, gt=0, description="the region reported with an image-centre target: "
@@ -295,69 +213,38 @@ class OpenCategoryConfig(_Section):
     enabled: bool = Field(True, description="with no category from the caller: every category's regions plus "
                                             "attention-peak regions, scored together (False: the paper's path "
                                             "on the classifier's top-1 category)")
-    with_category: bool = Field(True, description="a caller's category goes this way too: its regions (all of "
-                                                  "them, prior 1) and the attention-peak regions scored together. "
-                                                  "Correct instance on bench homes 0 / 1 / 3 and eval homes 100 / "
-                                                  "101 (12 distinct goal images each, USAC PnP) 1.00 / 0.83 / 0.42 "
-                                                  "/ 0.17 / 0.25 -> 1.00 / 0.83 / 0.50 / 0.50 / 0.33, median pose "
-                                                  "0.23 / 0.26 / 2.25 / 3.70 / 2.69 m -> 0.24 / 0.26 / 1.57 / 1.64 "
-                                                  "/ 1.78 m, +0.1 s CPU per goal (the peaks' pass). With the "
-                                                  "classic PnP and the repeated goals of the plain episode list it "
-                                                  "had cost the bench homes pose accuracy (home 3 1.22 -> 2.54 m) "
-                                                  "and was off")
+    with_category: bool = Field(True, description="a caller's category takes the open selection too: its regions "
+                                                  "(all, prior 1) beside the attention-peak regions; false: its "
+                                                  "regions alone (the paper)")
     categories: tuple[str, ...] | None = Field(None, description="the categories whose regions are candidates "
                                                                  "(None: the encoder's goal vocabulary)")
     regions_per_category: int = Field(8, ge=1, description="best regions of each category that become candidates "
                                                            "(6 categories x 8 = 48 at most; 4 and 8 measured the "
                                                            "same, 2 lost a goal on bench home 3)")
     sparse_rays_total: int = Field(8192, ge=64, description="rays of the selection pass, split over the candidates "
-                                                            "(~160 each for 52; the paper's path: 16 x 1024). With "
-                                                            "peak_rays, halved from 16384: correct instance 0.40 / 0.50 "
-                                                            "/ 0.83 / 0.50 -> 0.50 / 0.40 / 0.92 / 0.50 (eval homes 100, "
-                                                            "101, bench homes 0, 3), ~0.3 s less per goal")
+                                                            "(the paper's path: 16 x 1024)")
     min_rays_per_region: int = Field(64, ge=8, description="never fewer rays per candidate than this")
-    fine_candidates: int = Field(0, ge=0, description="the best this many candidates of the coarse pass (~300 rays "
-                                                      "each) are scored again in a fine pass with fine_rays_per_region "
-                                                      "rays each, which decides (0: the coarse pass decides). Off: with "
-                                                      "4, correct instance went 0.40 / 0.50 / 0.83 / 0.50 -> 0.40 / "
-                                                      "0.40 / 0.83 / 0.42 on eval homes 100, 101 and bench homes 0, 3")
+    fine_candidates: int = Field(0, ge=0, description="re-score the best this many candidates in a fine pass of "
+                                                      "fine_rays_per_region rays each, which decides (0: the coarse "
+                                                      "pass decides; off: measured worse)")
     fine_rays_per_region: int = Field(1024, ge=16, description="rays per candidate in the fine pass (the paper's "
                                                                "path: 1024)")
     prior_power: float = Field(0.5, ge=0, description="candidate score = share x prior^power (0: the classifier is "
                                                       "ignored, which lost a third of the goals on the bench homes; "
                                                       "0.5 tempers a poorly calibrated classifier and measured as 1)")
-    semantic_power: float = Field(0.5, ge=0, description="a semantic candidate's score is also multiplied by (its "
-                                                         "mean semantic score / the best of its category's "
-                                                         "candidates) ^ power (localizer.relative_semantic; the "
-                                                         "open-category form of RayConfig.region_semantic_power). "
-                                                         "With the relevancy score, 0 -> 0.5: correct instance on eval "
-                                                         "homes 100 / 101 and bench homes 3 / 1 / 0 (12 goals each, no "
-                                                         "category) 0.50 / 0.33 / 0.50 / 0.83 / 1.00 -> 0.50 / 0.42 / "
-                                                         "0.67 / 0.83 / 1.00")
-    size_power: float = Field(0.15, ge=0, description="a semantic candidate's score is also multiplied by (its "
-                                                      "Gaussians / its category's largest candidate's) ^ power "
-                                                      "(localizer.relative_semantic): a 35- or 60-Gaussian fragment "
-                                                      "no longer outranks its category's whole object on share alone. "
-                                                      "0 -> 0.15, correct instance (12 distinct goal images a map, "
-                                                      "with / without the category): bench homes 0 / 1 / 3 and eval "
-                                                      "home 100 70 -> 73 of 96 goals (home 1 0.83 -> 0.92 both ways, "
-                                                      "home 3 0.50 -> 0.58 with the category, no goal lost); held-out "
-                                                      "eval homes 104-109 89 -> 90 of 144; 0.3 lost a home-0 goal")
+    semantic_power: float = Field(0.5, ge=0, description="a semantic candidate's score x (its mean semantic score / "
+                                                         "the best of its category's) ^ power (the open form of "
+                                                         "rays.region_semantic_power)")
+    size_power: float = Field(0.15, ge=0, description="a semantic candidate's score x (its Gaussians / its "
+                                                      "category's largest candidate's) ^ power, so that a fragment "
+                                                      "does not outrank the whole object")
     peaks: int = Field(4, ge=0, description="class-agnostic candidates around the goal image's attention peaks over "
                                             "the whole map (0: none; they took the evaluation maps from 0.2 to 0.5)")
     peak_rays: int = Field(8192, ge=64, description="rays of the whole-map pass that finds the peaks (see "
                                                     "sparse_rays_total for 16384 vs 8192)")
-    peak_quantile: float = Field(0.95, ge=0, lt=1, description="only the whole-map rays' scores above this quantile "
-                                                              "of them count towards a peak (open_category."
-                                                              "excess_weights; 0: every score, which lets walls and big "
-                                                              "furniture outweigh a small object). 0 -> 0.95, correct "
-                                                              "instance (12 distinct goal images a map, with / without "
-                                                              "the category): bench homes 0 / 1 / 3 and eval home 100 73 "
-                                                              "-> 79 of 96 (home 3 0.58 -> 0.83 / 0.75), held-out eval "
-                                                              "homes 104-109 90 -> 96 of 144; 0.98: 81 and 96, but home "
-                                                              "0 1.00 -> 0.92 / 0.83. A one-off probe: the goal "
-                                                              "object's cell among the 4 peaks 31 -> 45 of 48 goals "
-                                                              "(bench homes 0, 1, 3, eval home 100)")
+    peak_quantile: float = Field(0.95, ge=0, lt=1, description="only whole-map ray scores above this quantile count "
+                                                               "towards a peak (0: every score, which lets walls "
+                                                               "and big furniture outweigh a small object)")
     peak_cell_m: float = Field(0.5, gt=0, description="floor cells (m) in which the rays' centre-weighted attention "
                                                       "above peak_quantile is summed (with their 8 neighbours)")
     peak_radius_m: float = Field(0.6, gt=0, description="a peak region: the Gaussians within this distance (m) of "
@@ -395,10 +282,9 @@ class ScorerConfig(_Section):
     patch_colour: bool = Field(True, description="add each patch's mean colour (encoded like the ray colours) to "
                                                  "its query: the same signal the rays carry, beyond the reference")
     keyframe_long_side: int = Field(320, ge=32, description="keyframes enter the backbone at this long side")
-    goal_long_side: int = Field(256, ge=32, description="goal images enter the backbone at this long side (smaller "
-                                                        "than the keyframes': goals are taken 0.5-2 m from the object, "
-                                                        "closer than the survey, and a probe found 224-256 px matched "
-                                                        "the keyframe features' scale best)")
+    goal_long_side: int = Field(256, ge=32, description="goal images enter the backbone at this long side (goals "
+                                                        "are taken closer than the survey; 224-256 px matched the "
+                                                        "keyframe features' scale best)")
     patch_blocks: tuple[int, ...] = Field((10,), description="EfficientNet-Lite blocks whose outputs are the patch "
                                                              "tokens (see backbone.EfficientNetMidLevel)")
 
@@ -427,8 +313,6 @@ class TrainConfig(_Section):
         "origin", description="per-patch target: rays from the patch's cell weighted by their 6DGS target, or by "
                               "visibility of the origin alone (direction free)")
     up_loss_weight: float = Field(0.2, ge=0)
-    novel_views: int = Field(0, ge=0, description="extra training views rendered from the map at poses away from "
-                                                  "the keyframes (needs the mapping renderer)")
     max_keyframes: int = Field(400, ge=1, description="keyframes used for training (evenly spaced)")
     crops_per_keyframe: int = Field(1, ge=0, description="extra training views per keyframe: random zoomed crops "
                                                          "(goal images are taken closer to objects than the survey)")
@@ -437,10 +321,9 @@ class TrainConfig(_Section):
     holdout_lifting: bool = Field(True, description="train each view against token features lifted from the other "
                                                     "half of the keyframes (no view matches its own features)")
     seed: int = 0
-    pretrained: str | None = Field("builtin", description="initial weights: 'builtin' (services/localization/weights/"
-                                                          "scorer_pretrained.pt where present and made for this "
-                                                          "backbone and scorer, else random; none ship), a path (an "
-                                                          "error when it does not fit), or None for random")
+    pretrained: str | None = Field("builtin", description="initial weights: 'builtin' (weights/scorer_pretrained.pt "
+                                                          "where present and made for this backbone and scorer, "
+                                                          "else random; none ship), a path, or None for random")
     torch_threads: int = Field(2, ge=1)
 
 
@@ -449,10 +332,8 @@ class RefineConfig(_Section):
 
     enabled: bool = False
     features: Literal["flow", "sift", "orb", "sift+flow", "orb+flow"] = Field(
-        "flow", description="correspondences goal -> render: dense optical flow (DIS, forward-backward checked; "
-                            "refine.flow_matches), local features (ratio-tested matches), or features and, when "
-                            "they give no correction, the flow. Bench home 0 (12 goals, 4 iterations): sift 0.21 m "
-                            "/ 10.5 deg median (no correction on any potted plant), flow 0.07 m / 2.4 deg")
+        "flow", description="correspondences goal -> render: dense optical flow (DIS, forward-backward checked), "
+                            "SIFT matches, or SIFT and, when it gives no correction, the flow")
     flow_step_px: int = Field(6, ge=1, description="grid spacing (render pixels) of the flow correspondences")
     flow_blur_sigma_px: float = Field(2.0, ge=0, description="the goal image is blurred by this (render pixels) "
                                                             "toward the render's softness before the flow (0 / 2 / 3: "
@@ -465,9 +346,8 @@ class RefineConfig(_Section):
     max_correction_m: float = Field(1.0, gt=0, description="corrections larger than this are rejected")
     min_improvement: float = Field(0.7, gt=0, le=1, description="a correction must bring the inliers' median "
                                                                 "reprojection error below this fraction of the "
-                                                                "current pose's (else the pose already agrees with "
-                                                                "the image: on 7-Scenes frames located to 3 cm, "
-                                                                "unguarded corrections moved them 0.25 m)")
+                                                                "current pose's (unguarded corrections moved "
+                                                                "well-located frames)")
 
 
 class GaussNavConfig(_Section):
@@ -480,18 +360,13 @@ class GaussNavConfig(_Section):
     ransac_px: float = Field(4.0, gt=0)
     pnp: bool = Field(True, description="pose of the goal camera by PnP on the best view's matches (its depth)")
     long_side: int = Field(320, ge=32)
-    region_link_factor: float | None = Field(3.0, gt=0, description="the peer's candidate instances: global scoring "
-                                                                     "with this GlobalScoringConfig.link_factor "
-                                                                     "(None: the scorer's). 3 = the peer as measured; "
-                                                                     "with 8 its correct instance fell 0.67 -> 0.42 "
-                                                                     "on bench home 0 (fewer, larger candidates)")
+    region_link_factor: float | None = Field(3.0, gt=0, description="the peer's candidate instances use this "
+                                                                    "GlobalScoringConfig.link_factor (None: the "
+                                                                    "scorer's); 3 is the peer as measured")
 
 
 class LocalizerConfig(_Section):
     method: Literal["gauscoremap", "gaussnav", "retrieval"] = "gauscoremap"
-    use_global_scoring: bool = Field(True, description="ablation 'w.o. global semantic scoring' when False")
-    use_local_scoring: bool = Field(True, description="ablation 'w.o. local geometric scoring' when False")
-    use_finetuning: bool = Field(True, description="ablation 'w.o. fine-tuning' when False (pre-trained weights)")
     seed: int = 0
     prepare_regions: bool = Field(True, description="once a map is trained (and for trained maps the service finds), "
                                                     "compute every goal category's global regions in the background "
@@ -501,8 +376,7 @@ class LocalizerConfig(_Section):
 class LocalizationSettings(BaseSettings):
     """All settings of the localization service (env prefix ``GSM_LOCALIZATION_``)."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_LOCALIZATION_", env_nested_delimiter="__", extra="forbid",
-                                      env_parse_none_str="null")
+    model_config = settings_config("GSM_LOCALIZATION_")
 
     localizer: LocalizerConfig = Field(default_factory=LocalizerConfig)
     global_scoring: GlobalScoringConfig = Field(default_factory=GlobalScoringConfig)
@@ -512,7 +386,6 @@ class LocalizationSettings(BaseSettings):
     train: TrainConfig = Field(default_factory=TrainConfig)
     refine: RefineConfig = Field(default_factory=RefineConfig)
     gaussnav: GaussNavConfig = Field(default_factory=GaussNavConfig)
-    maps_root: str = Field("maps", description="where the node looks for map directories")
     # sections defined at the end of this module (LocalizationSettings.model_rebuild() there)
     focal: FocalConfig = Field(default_factory=lambda: FocalConfig())
     confidence: ConfidenceConfig = Field(default_factory=lambda: ConfidenceConfig())

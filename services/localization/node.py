@@ -3,7 +3,7 @@
 Service ``localization`` (``shared.runtime.Service``), keys from ``shared.keys``:
 
 * answers ``map/<id>/localize`` (:class:`~shared.messages.GoalQuery` -> :class:`~shared.messages.TargetEstimate`)
-  for any map in ``GSM_LOCALIZATION_MAPS_ROOT`` (relative to ``GSM_DATA_DIR``; default ``<GSM_DATA_DIR>/maps``); typed errors:
+  for any map in ``GSM_MAPS_DIR`` (default ``<GSM_DATA_DIR>/maps``); typed errors:
   ``not_found`` (no such map), ``not_ready`` (not lifted / not trained yet), ``unknown_category``,
   ``unreadable_image``, ``bad_request`` (unknown method, bad map id, a map id that disagrees with the key,
   ``gt_region`` without ``oracle_position``); ``oracle_position`` is read by ``gt_region`` only;
@@ -57,8 +57,7 @@ class LocalizationNode:
         self.settings = settings or LocalizationSettings()
         self.common = common or CommonSettings()
         if maps_dir is None:
-            root = Path(self.settings.maps_root)
-            maps_dir = root if root.is_absolute() else self.common.data_dir / root
+            maps_dir = self.common.maps_path
         self.service = Service("localization", self.common)
         self._pubs: dict[str, Any] = {}
         self._plock = threading.Lock()

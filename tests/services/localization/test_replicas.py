@@ -19,7 +19,7 @@ from shared.settings import CommonSettings
 
 def test_killing_a_replica_mid_load_loses_no_request(room_map, goal_views, spawn, ports, tmp_path):
     gw_port, *rep_ports = ports(3)
-    env = {"GSM_DATA_DIR": str(room_map.root.parent), "GSM_LOCALIZATION_MAPS_ROOT": str(room_map.root),
+    env = {"GSM_DATA_DIR": str(room_map.root.parent), "GSM_MAPS_DIR": str(room_map.root),
            "GSM_ENCODER_NAME": "oracle", "GSM_ENCODER_ORACLE_ALLOWED": "true", "GSM_ENCODER_PATCH_ENCODER": "efficientnet-lite0", "GSM_LOG_FORMAT": "text",
            "GSM_ZENOH_CONNECT": f"tcp/127.0.0.1:{gw_port}", "OMP_WAIT_POLICY": "PASSIVE"}
     replicas = [spawn("-m", "services.cli", "node", "localization", stdout=subprocess.DEVNULL,
