@@ -30,6 +30,8 @@ REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("shared", "services")
 #: Variables the processes read that no settings model owns (the test suite's own knobs).
 RESERVED_PREFIXES = ("GSM_TEST_",)
+#: Variables of the host's shell that compose.yaml reads, never a process (the bus credentials folder).
+HOST_ONLY = ("GSM_BUS_CREDENTIALS",)
 #: Variables that were renamed or removed: the start-up check says what took their place.
 RETIRED = {
     "GSM_MAPPING_MAPS_DIR": "renamed: GSM_MAPS_DIR",
@@ -137,7 +139,7 @@ def unknown_variables(environ: Mapping[str, str] | None = None) -> list[str]:
     env = os.environ if environ is None else environ
     known = env_variables()
     return sorted(k for k in env if k.upper().startswith("GSM_") and k.upper() not in known
-                  and not k.upper().startswith(RESERVED_PREFIXES))
+                  and not k.upper().startswith(RESERVED_PREFIXES) and k.upper() not in HOST_ONLY)
 
 
 def check_environment(environ: Mapping[str, str] | None = None) -> None:
@@ -206,8 +208,9 @@ def markdown() -> str:
         "Every setting comes from the environment. Shared settings have the prefix `GSM_`; each service's "
         "have `GSM_<SERVICE>_`, with `__` between a section and its field (`GSM_MAPPING_OPTIM__MAX_SCALE_M`). "
         "A whole section can also be given as JSON (`GSM_PLANNING_CONTROLLER='{\"discrete\": true}'`). "
-        "Lists are comma-separated or JSON; `null` sets an optional setting to none. A `GSM_` variable that no model below declares stops `gsm node` "
-        "and `gsm up` at start with its name, so a typo cannot pass silently.",
+        "Lists are comma-separated or JSON; `null` sets an optional setting to none. A `GSM_` variable that "
+        "no model below declares stops every `gsm` command at start with its name, so a typo cannot pass "
+        "silently (`GSM_TEST_*` and the host's `GSM_BUS_CREDENTIALS` of compose.yaml excepted).",
         "",
     ]
     for model in settings_models():

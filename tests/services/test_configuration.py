@@ -35,7 +35,8 @@ def test_one_convention_in_every_model():
 
 def test_unknown_variables_are_named_and_known_ones_pass():
     env = {"GSM_MAPPING_QUEUE_SIZE": "4", "GSM_LOCALIZATION_TRAIN__ITERATIONS": "3", "GSM_RENDER_PROJECTION": "torch",
-           "GSM_MAPS_DIR": "/srv/maps", "GSM_MAPING_QUEUE_SIZE": "4", "GSM_TEST_HOME_SEED": "6", "HOME": "/root"}
+           "GSM_MAPS_DIR": "/srv/maps", "GSM_MAPING_QUEUE_SIZE": "4", "GSM_TEST_HOME_SEED": "6", "HOME": "/root",
+           "GSM_BUS_CREDENTIALS": "./bus-credentials"}
     assert conf.unknown_variables(env) == ["GSM_MAPING_QUEUE_SIZE"]
     with pytest.raises(conf.UnknownSettingError, match="GSM_MAPING_QUEUE_SIZE .did you mean GSM_MAPPING_QUEUE_SIZE"):
         conf.check_environment(env)
