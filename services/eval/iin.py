@@ -95,7 +95,7 @@ class EvalConfig:
     def iin(cls, homes: int = 10, episodes_per_home: int = 10) -> "EvalConfig":
         """The HM3D v3 Instance ImageNav embodiment: the agent's RGB-D camera (360 wide x 640 tall, HFOV
         42 deg; the body is the simulator's 1.41 m x 0.17 m with the camera at 1.31 m) for every
-        observation, 3-5 rooms, and only counted budgets (:data:`COUNTED_ENV`): 1200 exploration
+        observation, 3-5 rooms, and only counted budgets (:func:`counted_env`): 1200 exploration
         steps, 500 steps per drive, the mapper's steps per keyframe on keyframes downscaled to 180 px
         wide (half the camera's width), 600 fine-tuning steps (about the service's 180 s on a 2-core
         CPU). The goal images keep the benchmark's statistics (512x512, HFOV 60-120 deg)."""
@@ -110,9 +110,12 @@ class EvalConfig:
                               train_steps=self.train_steps)
         else:  # the step count is the budget; the time budget stays only as a guard against a hang
             env = {**service_env(COUNTED_GUARD_S, self.keyframe_translation_m, self.keyframe_rotation_deg,
-                                 train_steps=self.train_steps, machine_independent=True), **COUNTED_ENV}
+                                 train_steps=self.train_steps, machine_independent=True), **counted_env()}
         if self.map_opt_width is not None:
-            env["GSM_MAPPING_OPTIM__MAX_OPT_WIDTH"] = str(self.map_opt_width)
+            from services.configuration import settings_env
+            from services.mapping.config import MappingConfig
+
+            env.update(settings_env(MappingConfig, {"optim.max_opt_width": self.map_opt_width}))
         return env
 
 
@@ -122,12 +125,18 @@ COUNTED_GUARD_S = 86400.0  # wall-clock limits that stay in a counted run only g
 # cap per keyframe and its finalize drain (the map freezes only after every frame is fused), the
 # planner's waits for the step's state and frame (a busy machine would otherwise drive and map on a
 # stale frame). ``service_env(machine_independent=True)`` removes the live mapper's wall cap and drops.
-COUNTED_ENV = {
-    "GSM_MAPPING_OPTIM__CPU_BUDGET_PER_KEYFRAME_S": str(COUNTED_GUARD_S),
-    "GSM_MAPPING_FINALIZE_DRAIN_S": str(COUNTED_GUARD_S),
-    "GSM_PLANNING_STEP_TIMEOUT_S": "14.0",  # two misses (28 s) still end exploration ("no robot state")
-    "GSM_PLANNING_FRAME_WAIT_S": "10.0",
-}
+COUNTED_MAPPING = {"optim.cpu_budget_per_keyframe_s": COUNTED_GUARD_S, "finalize_drain_s": COUNTED_GUARD_S}
+COUNTED_PLANNING = {"step_timeout_s": 14.0,  # two misses (28 s) still end exploration ("no robot state")
+                    "frame_wait_s": 10.0}
+
+
+def counted_env() -> dict[str, str]:
+    """The environment that turns the limits above into guards (variables of the services' settings)."""
+    from services.configuration import settings_env
+    from services.mapping.config import MappingConfig
+    from services.planning.config import PlanningSettings
+
+    return {**settings_env(MappingConfig, COUNTED_MAPPING), **settings_env(PlanningSettings, COUNTED_PLANNING)}
 
 
 def run_episode(dep: Deployment, scene, eps, ep, method: str, goal_rgb: np.ndarray, cfg: EvalConfig) -> EpisodeResult:

@@ -21,7 +21,10 @@ def test_the_preset_is_the_v3_camera_with_counted_budgets_the_services_read(monk
     from services.mapping.config import MappingConfig
     from services.planning.config import PlanningSettings
 
+    from services.configuration import unknown_variables
+
     cfg = EvalConfig.iin()
+    assert unknown_variables(cfg.service_env()) == []  # every variable is a declared setting
     assert cfg.sim_size == (360, 640) and cfg.sim_hfov == 42.0 and cfg.rooms == (3, 5) and cfg.counted
     for k, v in cfg.service_env().items():
         monkeypatch.setenv(k, v)
