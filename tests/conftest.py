@@ -126,3 +126,17 @@ def crashing_commit():
                               env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
 
     return run
+
+
+@pytest.fixture
+def box_room_ply(tmp_path) -> Path:
+    """A PLY of a closed 4 x 4 x 2.5 m box room: floor, walls and ceiling, nothing standing in it."""
+    import numpy as np
+
+    from services.sim.scene import write_ply
+
+    V = np.array([[x, y, z] for x in (0, 4) for y in (0, 4) for z in (0, 2.5)], float)
+    T = np.array([[0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3], [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5],
+                  [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6]])
+    write_ply(tmp_path / "box.ply", V, T, np.full((len(V), 3), 0.5, np.float32))
+    return tmp_path / "box.ply"

@@ -461,6 +461,8 @@ def run(out: Path, cfg: EvalConfig, log=None) -> dict:
     appended to ``progress/episodes.jsonl`` / ``progress/homes.jsonl`` at once; a rerun with the same ``out`` (and the
     same configuration, ``run.json``; more homes are fine) skips the homes already there. A home that
     was interrupted is redone from its exploration, so that all methods of a home share one map."""
+    from services.sim import EpisodeError, SceneError
+
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, cfg)
@@ -476,7 +478,8 @@ def run(out: Path, cfg: EvalConfig, log=None) -> dict:
     for k, (seed, rooms) in enumerate(todo):
         try:
             results, home = run_home(out, cfg, seed, rooms, log)
-        except PipelineError as exc:  # its services failed: the next homes go on, a rerun retries this one
+        except (PipelineError, SceneError, EpisodeError) as exc:  # its services failed, or no episodes could be
+            # made on it (a scan without objects): the next homes go on, a rerun retries this one
             log(f"[eval] home {seed} failed: {exc}")
             failed.append({"seed": seed, "error": str(exc)})
             continue

@@ -4,16 +4,12 @@ in the run's plan, exploration coverage and the per-home table (no services are 
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from services.eval.iin import (MESH_SEED0, EvalConfig, ResumeError, _check_resume, exploration_coverage, home_plan,
                                make_home)
 from services.eval.report import EpisodeResult, homes_markdown
-
-MESH = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "replica-office0" / "office0_mesh.ply"
 
 
 def test_the_preset_is_the_v3_camera_with_counted_budgets_the_services_read(monkeypatch):
@@ -50,11 +46,11 @@ def test_runs_made_before_the_new_fields_resume_and_the_preset_is_a_new_run(tmp_
         _check_resume(tmp_path, EvalConfig.iin())
 
 
-def test_mesh_homes_follow_the_generated_ones_and_get_episodes(tmp_path):
+def test_mesh_homes_follow_the_generated_ones_and_get_episodes(tmp_path, shelf):
     from services.sim.scanned import SCAN_CATEGORY
 
-    assert MESH.is_file(), f"{MESH} is missing: this test needs ../shared/data beside the repo"
-    cfg = dataclasses.replace(EvalConfig.iin(homes=2, episodes_per_home=2), mesh_homes=(str(MESH),))
+    mesh = shelf("replica-office0/office0_mesh.ply")
+    cfg = dataclasses.replace(EvalConfig.iin(homes=2, episodes_per_home=2), mesh_homes=(str(mesh),))
     plan = home_plan(cfg)
     assert [s for s, _ in plan] == [100, 101, MESH_SEED0] and plan[2][1] == 0 and 3 <= plan[0][1] <= 5
     scene, eps = make_home(tmp_path, cfg, MESH_SEED0, 0)
@@ -99,3 +95,11 @@ def test_the_per_home_table_has_a_row_per_home_with_its_coverage():
     assert len(rows) == 2
     assert "0.81 (30.0 / 37.0)" in rows[0] and "| 1/2 |" in rows[0] and "| 812 | 90 (830, 0) | 1000 |" in rows[0] and "1.00 / 0.50 / 1.00 (n=1)" in rows[0]
     assert "| mesh |" in rows[1] and "0.00 / 0.00 / 0.00 (n=1)" in rows[1]
+
+
+def test_a_scan_without_goal_objects_is_a_failed_home_and_the_run_goes_on(tmp_path, box_room_ply):
+    from services.eval.iin import run
+
+    cfg = dataclasses.replace(EvalConfig.iin(homes=0, episodes_per_home=1), mesh_homes=(str(box_room_ply),))
+    rep = run(tmp_path / "out", cfg, log=lambda m: None)
+    assert [f["seed"] for f in rep["failed_homes"]] == [MESH_SEED0] and "no object" in rep["failed_homes"][0]["error"]

@@ -3,21 +3,17 @@ image-goal episodes on them. These tests need ../shared/data and fail without it
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from services.sim import EpisodeConfig, Scene, SceneError, sample_episodes
 from services.sim.scanned import SCAN_CATEGORY, ScanSegmentation, scan_home, segment_objects
 
-MESH = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "replica-office0" / "office0_mesh.ply"
 
 
 @pytest.fixture(scope="module")
-def office0() -> Scene:
-    assert MESH.is_file(), f"{MESH} is missing: these tests need ../shared/data beside the repo"
-    return scan_home(MESH)
+def office0(shelf) -> Scene:
+    return scan_home(shelf("replica-office0/office0_mesh.ply"))
 
 
 def test_goal_objects_are_floor_standing_components_with_their_own_instance_ids(office0, tmp_path):
@@ -56,13 +52,6 @@ def test_image_goal_episodes_on_the_scan_show_their_object(office0):
         assert bool(office0.free_space(cell_size=cfg.cell_size).is_free(ep.start_xy))
 
 
-def test_a_mesh_without_objects_off_the_walls_is_an_error(tmp_path):
-    from services.sim.scene import write_ply
-
-    # a closed box room: floor, walls and ceiling only
-    V = np.array([[x, y, z] for x in (0, 4) for y in (0, 4) for z in (0, 2.5)], float)
-    T = np.array([[0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3], [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5],
-                  [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6]])
-    write_ply(tmp_path / "box.ply", V, T, np.full((len(V), 3), 0.5, np.float32))
+def test_a_mesh_without_objects_off_the_walls_is_an_error(box_room_ply):
     with pytest.raises(SceneError, match="no object"):
-        scan_home(tmp_path / "box.ply")
+        scan_home(box_room_ply)
