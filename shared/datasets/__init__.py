@@ -6,7 +6,7 @@
 >>> for f in ds: ...
 
 Formats: ``7scenes``, ``sun3d`` (3DMatch form), ``tum``, ``replica`` (NICE-SLAM form), ``nyu``
-(slambook form) and ``gsm`` (our own recordings, :mod:`shared.datasets.gsm_format`). Poses come out as
+(slambook form), ``rosbag2`` (sqlite3 or MCAP: :mod:`shared.ros.bag`) and ``gsm`` (our own recordings, :mod:`shared.datasets.gsm_format`). Poses come out as
 ``world_from_camera`` with optical cameras in a REP-103 world when the source's up axis is known;
 see :mod:`shared.datasets.readers` for each format's conversion.
 """
@@ -27,16 +27,21 @@ from shared.datasets.readers import (
     open_sun3d,
 )
 
-FORMATS = ("7scenes", "sun3d", "tum", "replica", "nyu", "gsm")
-DEFAULT_WORLD = {"7scenes": "y-down", "sun3d": "y-up", "tum": "z-up", "replica": "z-up", "nyu": "y-down", "gsm": "z-up"}
+FORMATS = ("7scenes", "sun3d", "tum", "replica", "nyu", "gsm", "rosbag2")
+DEFAULT_WORLD = {"7scenes": "y-down", "sun3d": "y-up", "tum": "z-up", "replica": "z-up", "nyu": "y-down", "gsm": "z-up",
+                 "rosbag2": "z-up"}
 
 
 def detect_format(path: str | Path) -> str:
     """Guess a folder's format from its files; raises :class:`DatasetError` when it cannot tell
     (7-Scenes and SUN3D/3DMatch share one layout: name the format)."""
     p = Path(path)
+    if p.is_file() and p.suffix in (".mcap", ".db3"):
+        return "rosbag2"
     if not p.is_dir():
         raise DatasetError(f"{p} is not a folder")
+    if (p / "metadata.yaml").is_file():
+        return "rosbag2"
     if (p / "meta.json").is_file() and (p / "poses.jsonl").is_file():
         return "gsm"
     if (p / "traj.txt").is_file() and (p / "results").is_dir():
@@ -51,7 +56,8 @@ def detect_format(path: str | Path) -> str:
     raise DatasetError(f"cannot tell the format of {p}; expected one of {', '.join(FORMATS)}")
 
 
-def open_dataset(path: str | Path, fmt: str = "auto", *, world: str = "auto", K: np.ndarray | None = None) -> RgbdDataset:
+def open_dataset(path: str | Path, fmt: str = "auto", *, world: str = "auto", K: np.ndarray | None = None,
+                 topics: str | None = None) -> RgbdDataset:
     """Open an RGB-D sequence as a random-access sequence of :class:`Frame`.
 
     Args:
@@ -60,6 +66,8 @@ def open_dataset(path: str | Path, fmt: str = "auto", *, world: str = "auto", K:
         world: the source world's convention (``"z-up"``, ``"y-up"``, ``"y-down"``); ``"auto"`` uses the
             format's default (:data:`DEFAULT_WORLD`).
         K: override the intrinsics (3x3).
+        topics: ``rosbag2`` only: ``"colour=/topic,depth=/topic,camera_info=/topic"`` over the
+            RealSense defaults (:func:`shared.ros.bag.parse_topics`).
 
     Raises:
         DatasetError: unknown format, missing or malformed files.
@@ -75,6 +83,14 @@ def open_dataset(path: str | Path, fmt: str = "auto", *, world: str = "auto", K:
     if w not in WORLD_FROM_SOURCE:
         raise DatasetError(f"unknown world convention {w!r}; expected auto or one of {sorted(WORLD_FROM_SOURCE)}")
     Km = None if K is None else np.asarray(K, dtype=np.float64).reshape(3, 3)
+    if fmt == "rosbag2":
+        from shared.ros.bag import RosbagDataset, parse_topics
+
+        if w != "z-up":
+            raise DatasetError("rosbag2 worlds are ROS map / odom frames (REP-103); world must be auto or z-up")
+        return RosbagDataset(p, parse_topics(topics))
+    if topics is not None:
+        raise DatasetError(f"topics apply to rosbag2 recordings, not {fmt}")
     if fmt == "7scenes":
         return open_7scenes(p, w, Km)
     if fmt == "sun3d":
