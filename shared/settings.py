@@ -68,6 +68,8 @@ class CommonSettings(BaseSettings):
     zenoh_listen: Annotated[list[str], NoDecode, EnvList] = Field(default_factory=list,
                                                                   description="endpoints to listen on")
     zenoh_multicast: bool = Field(False, description="multicast scouting (off: explicit endpoints only)")
+    zenoh_timestamping: bool = Field(False, description="stamp samples (needed by advanced publishers' caches: "
+                                                        "the ROS adapter's latched topics)")
     zenoh_config_file: Path | None = Field(None, description="a Zenoh JSON5 config file, applied first")
     robot_id: str = "robot0"
     map_id: str = "default"
@@ -130,6 +132,8 @@ def zenoh_config(settings: CommonSettings):
     if not from_file or "zenoh_mode" in settings.model_fields_set:
         conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
+    if settings.zenoh_timestamping:
+        conf.insert_json5("timestamping/enabled", "true")
     if settings.zenoh_connect:
         conf.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
     if settings.zenoh_listen:
