@@ -49,7 +49,7 @@ class Paired:
     stamp_ns: int
     colour: Any
     depth: Any
-    camera: CameraModel
+    camera: CameraModel | None  # None: the pair came before any camera info and waits for one
     world_from_camera: np.ndarray
     world_frame: str
     camera_frame: str
@@ -60,7 +60,7 @@ class _Waiting:
     c: Stamped
     d: Stamped
     camera_frame: str
-    camera: CameraModel
+    camera: CameraModel | None  # None: the pair came before any camera info and waits for one
 
 
 @dataclass
@@ -77,12 +77,13 @@ class RgbdStream:
         self.newest_image_ns = 0
 
     # -------------------------------------------------------------------------------- messages
-    def camera_info(self, msg: Any) -> None:
+    def camera_info(self, msg: Any) -> list[Paired]:
         try:
             self.camera = decode.camera_model(msg, allow_distortion=self.settings.undistort)
         except RosDecodeError as exc:
             self.rejected[f"camera_info.{exc.reason}"] += 1
             raise
+        return self._retry()
 
     def transforms(self, msg: Any, static: bool) -> list[Paired]:
         """A ``tf2_msgs/TFMessage``; returns the waiting pairs it completes."""
@@ -104,9 +105,6 @@ class RgbdStream:
         self.newest_image_ns = max(self.newest_image_ns, t)
         pairs = self.pairer.push(stream, t, (msg if item is None else item, str(msg.header.frame_id)))
         for c, d in pairs:
-            if self.camera is None:
-                self.rejected["no_camera_info"] += 1
-                continue
             self._waiting.append(_Waiting(c, d, c.item[1], self.camera))
         return self._retry()
 
@@ -116,8 +114,7 @@ class RgbdStream:
             if role in ("colour", "depth"):
                 return self.image(role, msg, item)
             if role == "camera_info":
-                self.camera_info(msg)
-                return []
+                return self.camera_info(msg)
             if role in ("tf", "tf_static"):
                 return self.transforms(msg, role == "tf_static")
             if role == "odom":
@@ -144,10 +141,18 @@ class RgbdStream:
         out, keep = [], collections.deque()
         while self._waiting:
             w = self._waiting.popleft()
+            waited = self.newest_image_ns - w.c.stamp_ns
+            if w.camera is None:
+                w.camera = self.camera
+                if w.camera is None:
+                    if waited <= self.settings.tf_wait_ns:
+                        keep.append(w)
+                    else:
+                        self.rejected["no_camera_info"] += 1
+                    continue
             try:
                 T, wf = self.camera_pose(w.camera_frame, w.c.stamp_ns)
             except TfLookupError as exc:
-                waited = self.newest_image_ns - w.c.stamp_ns
                 if exc.reason in ("tf_future", "tf_missing") and waited <= self.settings.tf_wait_ns:
                     keep.append(w)
                 else:
