@@ -1,6 +1,7 @@
 # GauScoreMap deployment: a Zenoh router, every service, the REST gateway, one volume for maps.
 #   docker compose up -d                      (CPU image)
 #   docker compose --profile sim up -d        (also the simulated robot, for a demo without hardware)
+#   docker compose --profile ros up -d        (also the ROS 2 adapter: a ROS 2 robot, docs/ros2.md)
 #   docker compose up -d --scale localization=3
 # Settings come from the environment (GSM_* = shared, GSM_<SERVICE>_* = one service); see docs/configuration.md.
 # The bus is secured (TLS with mutual TLS, passwords, access control; docs/security.md): first
@@ -81,6 +82,18 @@ services:
     profiles: ["sim"]
     command: ["node", "sim"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "sim"] }
+
+  ros:
+    <<: *service
+    profiles: ["ros"]
+    command: ["node", "ros"]
+    environment:
+      <<: *env
+      GSM_ROS_ENABLED: "true"
+      GSM_ROS_LAYOUT: ${GSM_ROS_LAYOUT:-both}
+      GSM_ROS_DOMAIN_ID: ${ROS_DOMAIN_ID:-0}
+      GSM_ROS_NAMESPACE: ${GSM_ROS_NAMESPACE:-/}
+    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "ros"] }
 
 volumes:
   maps: {}

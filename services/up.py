@@ -25,11 +25,16 @@ from services import has_module, service_names
 # mapping snapshot, the last optimisation step) took up to 6 s more on a loaded 2-core machine.
 GRACE_S = 20.0
 # Start order: producers of data before consumers (all of them retry connections anyway).
-ORDER = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
+ORDER = ["sim", "ros", "mapping", "lifting", "localization", "planning", "gateway"]
+
+
+# Started only when their setting says so (they wait for hardware that may not be there).
+OPTIONAL = {"ros": "GSM_ROS_ENABLED"}
 
 
 def default_services() -> list[str]:
-    have = [s for s in service_names() if has_module(s, "node")]
+    have = [s for s in service_names() if has_module(s, "node")
+            and (s not in OPTIONAL or os.environ.get(OPTIONAL[s], "").lower() in ("1", "true", "yes"))]
     return sorted(have, key=lambda s: (ORDER.index(s) if s in ORDER else len(ORDER), s))
 
 

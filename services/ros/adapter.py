@@ -88,14 +88,14 @@ class RosAdapter:
             for p in pairs:
                 try:
                     rgb, depth, K, bad = decode_pair((self.types["colour"], p.colour), (self.types["depth"], p.depth),
-                                                     p.camera, self.cfg.depth_scale)
+                                                     p.camera, self.cfg.depth_scale, keep_units=True)
                     if bad:
                         self.rejected["depth.invalid_pixels_zeroed"] += 1
                     frame = RgbdFrame(
                         stamp_ns=p.stamp_ns, seq=self._seq, frame_id=p.camera_frame or "camera_optical",
                         robot_id=self.robot_id, rgb=rgb, depth=depth,
                         world_from_camera=Pose.from_matrix(p.world_from_camera, frame_id="world"),
-                        intrinsics=CameraIntrinsics.from_K(K, rgb.shape[1], rgb.shape[0]))
+                        intrinsics=CameraIntrinsics.from_K(K, rgb.shape[1], rgb.shape[0], depth_scale=self.cfg.depth_scale))
                 except RosDecodeError as exc:
                     self.rejected[f"frame.{exc.reason}"] += 1
                     continue

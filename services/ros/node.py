@@ -17,12 +17,14 @@
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
 import threading
 import time
 from typing import Any
 
+import numpy as np
 import zenoh
 import zenoh.ext
 
@@ -94,7 +96,8 @@ class RosNode:
         self._state: RobotState | None = None
         self._cmd: tuple[Any, float] | None = None  # (Twist, until monotonic)
         self._cmd_lock = threading.Lock()
-        self._cloud_lock = threading.Lock()
+        # from the arrival of a pair's last sample to its frame published (the adapter's own latency)
+        self._pair_ms: collections.deque[float] = collections.deque(maxlen=1000)
 
     # ---------------------------------------------------------------------------------- wiring
     def start(self) -> "RosNode":
@@ -132,11 +135,15 @@ class RosNode:
                           queue_size=1, name="map_updated")
         for target, name in ((self._work_inputs, "inputs"), (self._work_goals, "goals"), (self._drive, "cmd_vel")):
             threading.Thread(target=target, name=f"ros-{name}", daemon=True).start()
-        svc.add_health_detail(lambda: {"ros": {**self.adapter.stats(), "layout": cfg.layout,
+        svc.add_health_detail(lambda: {"ros": {**self.adapter.stats(), "layout": cfg.layout, **self._latency(),
                                                "inputs": {r: self.adapter.topic(r) for r in self.adapter.types}}})
         svc.on_stop(self._stop)
         svc.ready()
         return self
+
+    def _latency(self) -> dict[str, float]:
+        a = np.asarray(self._pair_ms)
+        return {"pair_ms_p50": float(np.percentile(a, 50)), "pair_ms_p99": float(np.percentile(a, 99))} if a.size else {}
 
     def _subscribe(self, role: str, topic: str, msgtype: str) -> None:
         s, cfg = self.service.session, self.cfg
@@ -147,7 +154,7 @@ class RosNode:
             c.inc(f"in.{role}.received")
             if rmw:
                 self._check_attachment(role, None if sample.attachment is None else sample.attachment.to_bytes())
-            if not q.put((role, msgtype, sample.payload.to_bytes())):
+            if not q.put((role, msgtype, sample.payload.to_bytes(), time.perf_counter())):
                 c.inc("in.dropped")
 
         if cfg.layout in ("rmw_zenoh", "both"):
@@ -210,10 +217,11 @@ class RosNode:
                     return
                 continue
             try:
-                role, _, raw = item
+                role, _, raw, t_in = item
                 for p in self.adapter.on_sample(role, raw):
                     self._pub_rgbd.put(p.frame)
                     c.inc("frames.published")
+                    self._pair_ms.append((time.perf_counter() - t_in) * 1e3)
                     if p.state is not None:
                         self._state = p.state
                         self._pub_state.put(p.state)
@@ -314,3 +322,43 @@ def main(cfg: RosConfig | None = None, common: CommonSettings | None = None) -> 
     common = common or CommonSettings()
     setup_logging(common.log_level, common.log_format, service="ros")
     return RosNode(cfg or RosConfig(), common).run()
+
+
+# ------------------------------------------------------------------------------------- recording
+def attach_recorder(service: Service, rec, robot_id: str) -> None:
+    """Feed ``rec`` (:class:`~services.ros.record.McapRecorder`) from the bus: the robot's frames,
+    states and velocity commands."""
+    service.subscribe(keys.key("robot.rgbd", robot_id=robot_id), RgbdFrame, rec.frame, queue_size=64, name="rec_rgbd")
+    service.subscribe(keys.key("robot.state", robot_id=robot_id), RobotState, rec.state, queue_size=64, name="rec_state")
+    service.subscribe(keys.key("robot.cmd_vel", robot_id=robot_id), VelocityCommand, rec.command, queue_size=64,
+                      name="rec_cmd")
+
+
+def record_gaussians(service: Service, rec, map_id: str, max_points: int) -> bool:
+    """The map's Gaussians into the recording, if a mapping service answers."""
+    try:
+        g = service.query(keys.key("map.gaussians", map_id=map_id), MapRequest(map_id=map_id, max_gaussians=max_points),
+                          GaussianSet)
+    except (RemoteError, ServiceTimeout) as exc:
+        log.warning("no Gaussians recorded", extra={"reason": str(exc)})
+        return False
+    rec.gaussians(g.means, g.sh_dc)
+    return True
+
+
+def record_main(out, run_for: float | None = None, common: CommonSettings | None = None) -> int:
+    """``gsm record``: record the bus as ROS 2 messages in MCAP until SIGINT / SIGTERM (or ``run_for`` s)."""
+    from .record import McapRecorder
+
+    common = common or CommonSettings()
+    setup_logging(common.log_level, common.log_format, service="record")
+    rec = McapRecorder(out)
+    svc = Service("record", common).open()
+    attach_recorder(svc, rec, keys.check_chunk(common.robot_id, "robot_id"))
+    svc.on_stop(lambda: (record_gaussians(svc, rec, common.map_id, 200_000), rec.close()))
+    if run_for is not None:
+        threading.Timer(run_for, svc.request_stop).start()
+    rc = svc.run()
+    print(f"recorded {sum(rec.counts.values())} messages into {rec.out}: "
+          + ", ".join(f"{k} {v}" for k, v in sorted(rec.counts.items())))
+    return rc

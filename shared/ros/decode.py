@@ -62,6 +62,14 @@ def clean_depth(d: np.ndarray) -> tuple[np.ndarray, int]:
     return d.astype(np.float32, copy=False), n
 
 
+def depth_units(msg: Any) -> np.ndarray | None:
+    """uint16 ``[H, W]`` raw units of a 16UC1 / mono16 depth Image (a view when rows are unpadded and
+    little-endian), None for other encodings: a consumer that takes integer depth skips the conversion."""
+    if str(msg.encoding) not in ("16UC1", "mono16"):
+        return None
+    return _pixels(msg, np.uint16, 1)[:, :, 0]
+
+
 def decode_depth(msg: Any, depth_scale: float = 0.001) -> tuple[np.ndarray, int]:
     """float32 ``[H, W]`` metres of a depth Image (16UC1 / mono16 in units of ``depth_scale`` m,
     32FC1 metres), and the number of invalid (NaN / inf / negative) pixels set to 0."""

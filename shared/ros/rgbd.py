@@ -188,15 +188,17 @@ def decode_image(msgtype: str, msg: Any, role: str, depth_scale: float) -> tuple
     raise RosDecodeError("unsupported_type", f"{role} topic carries {msgtype}, expected {IMAGE} or {COMPRESSED_IMAGE}")
 
 
-def decode_pair(colour: tuple[str, Any], depth: tuple[str, Any], cam: CameraModel,
-                depth_scale: float = 0.001) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def decode_pair(colour: tuple[str, Any], depth: tuple[str, Any], cam: CameraModel, depth_scale: float = 0.001,
+                keep_units: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """``(rgb uint8 [H, W, 3], depth float32 [H, W] m, K [3, 3], invalid depth pixels)`` of a pair's
-    ``(msgtype, msg)`` colour and depth messages, undistorted with the camera model.
+    ``(msgtype, msg)`` colour and depth messages, undistorted with the camera model. With
+    ``keep_units``, 16UC1 depth stays uint16 in units of ``depth_scale`` (no conversion).
 
     Depth must be registered to colour (``aligned_depth_to_color``): sizes must agree with each other
     and with the camera info, else :class:`RosDecodeError` ``size_mismatch``."""
     rgb, _ = decode_image(colour[0], colour[1], "colour", depth_scale)
-    dep, bad = decode_image(depth[0], depth[1], "depth", depth_scale)
+    units = decode.depth_units(depth[1]) if keep_units and depth[0] == IMAGE else None
+    dep, bad = (units, 0) if units is not None else decode_image(depth[0], depth[1], "depth", depth_scale)
     h, w = rgb.shape[:2]
     if dep.shape != (h, w):
         raise RosDecodeError("size_mismatch", f"depth is {dep.shape[1]}x{dep.shape[0]}, colour {w}x{h} "

@@ -1,0 +1,93 @@
+"""What the system saw and produced, as ROS 2 messages in one MCAP file (Foxglove and Rerun open it as
+it is). Topics (all in frame ``map``, stamped):
+
+==========================  ==============================  ==========================================
+topic                       type                            from
+==========================  ==============================  ==========================================
+/camera/color/image_raw     sensor_msgs/Image rgb8          every RgbdFrame
+/camera/depth/image_raw     sensor_msgs/Image 32FC1 / 16UC1 every RgbdFrame (registered to colour)
+/camera/color/camera_info   sensor_msgs/CameraInfo          every RgbdFrame
+/tf                         tf2_msgs/TFMessage              map -> camera optical (frames), map -> base_link (states)
+/robot/path                 nav_msgs/Path                   the base positions so far (every 10 states, and at the end)
+/cmd_vel                    geometry_msgs/Twist             every VelocityCommand
+/gsm/goal_image             sensor_msgs/Image rgb8          each goal
+/gsm/goal_camera            geometry_msgs/PoseStamped       each goal's estimate
+/gsm/target                 geometry_msgs/PoseStamped       each goal's estimate
+/gsm/plan                   nav_msgs/Path                   each goal's planned path
+/gsm/gaussians              sensor_msgs/PointCloud2         the map's Gaussian centres, coloured
+==========================  ==============================  ==========================================
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from shared.messages import PlannedPath, RgbdFrame, RobotState, TargetEstimate, VelocityCommand
+from shared.ros import encode
+from shared.ros.bag import RosbagWriter
+
+from .adapter import cloud_of, goal_msgs, path_of, twist_of
+
+PATH_EVERY = 10
+
+
+class McapRecorder:
+    def __init__(self, out: Path, max_cloud_points: int = 200_000):
+        self.out = Path(out)
+        self._w = RosbagWriter(self.out, "mcap")
+        self._lock = threading.Lock()
+        self._trail: list[np.ndarray] = []
+        self._last_ns = 0
+        self.max_cloud_points = max_cloud_points
+        self.counts: dict[str, int] = {}
+
+    def _write(self, topic: str, msg, stamp_ns: int) -> None:
+        self._w.write(topic, msg, stamp_ns)
+        self._last_ns = max(self._last_ns, stamp_ns)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def frame(self, f: RgbdFrame) -> None:
+        t, cam = f.stamp_ns, f.frame_id
+        with self._lock:
+            self._write("/tf", encode.tf_message([("map", cam, t, f.world_from_camera.matrix())]), t)
+            self._write("/camera/color/camera_info",
+                        encode.camera_info_msg(f.intrinsics.K_matrix(), f.intrinsics.width, f.intrinsics.height, t, cam), t)
+            self._write("/camera/color/image_raw", encode.image_msg(f.rgb, t, cam), t)
+            self._write("/camera/depth/image_raw", encode.image_msg(f.depth, t, cam), t)
+
+    def state(self, s: RobotState) -> None:
+        T = s.world_from_base.matrix()
+        with self._lock:
+            self._write("/tf", encode.tf_message([("map", "base_link", s.stamp_ns, T)]), s.stamp_ns)
+            self._trail.append(T)
+            if len(self._trail) % PATH_EVERY == 0:
+                self._write("/robot/path", encode.path_msg(self._trail, s.stamp_ns), s.stamp_ns)
+
+    def command(self, c: VelocityCommand) -> None:
+        with self._lock:
+            self._write("/cmd_vel", twist_of(c), c.stamp_ns)
+
+    def goal(self, image: np.ndarray, est: TargetEstimate, path: PlannedPath | None, stamp_ns: int | None = None) -> None:
+        t = stamp_ns or max(self._last_ns, time.time_ns())
+        cam, tgt = goal_msgs(est, t)
+        with self._lock:
+            self._write("/gsm/goal_image", encode.image_msg(np.ascontiguousarray(image), t, "goal_camera"), t)
+            self._write("/gsm/goal_camera", cam, t)
+            self._write("/gsm/target", tgt, t)
+            if path is not None and path.reachable:
+                self._write("/gsm/plan", path_of(path, t), t)
+
+    def gaussians(self, means: np.ndarray, sh_dc: np.ndarray, stamp_ns: int | None = None) -> None:
+        with self._lock:
+            t = stamp_ns or self._last_ns
+            self._write("/gsm/gaussians", cloud_of(means, sh_dc, t, self.max_cloud_points), t)
+
+    def close(self) -> Path:
+        with self._lock:
+            if self._trail:
+                self._write("/robot/path", encode.path_msg(self._trail, self._last_ns), self._last_ns)
+            return self._w.close()
