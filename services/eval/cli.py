@@ -19,6 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="a smaller home and budget (about 3 minutes)")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--record", type=Path, default=None, metavar="RUN.mcap",
+                   help="also record the run as ROS 2 messages in MCAP (Foxglove, Rerun; docs/ros2.md)")
     p.set_defaults(func=lambda a: __import__("services.eval.demo", fromlist=["main"]).main(a))
 
     ev = subparsers.add_parser("eval", help="benchmarks of the whole system")

@@ -132,7 +132,7 @@ def compose_picture(topdown: bytes | None, scores: bytes | None, goal_png: bytes
     return path
 
 
-def run(out: Path, cfg: DemoConfig) -> dict:
+def run(out: Path, cfg: DemoConfig, record: Path | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     st = Stages()
     scene, eps, ep, ig, goal_png = st.run("generate home and goal", prepare, out, cfg)
@@ -143,6 +143,13 @@ def run(out: Path, cfg: DemoConfig) -> dict:
     result: dict = {"seed": cfg.seed, "episode_id": ep.episode_id, "category": ep.object_category}
     dep = st.run("start services", Deployment, out, out / "scene", "demo", start, sim_size=cfg.sim_size,
                  extra_env=cfg.service_env())
+    rec = None
+    if record is not None:  # what the system saw and produced, as ROS 2 messages (docs/ros2.md)
+        from services.ros.node import attach_recorder
+        from services.ros.record import McapRecorder
+
+        rec = McapRecorder(record)
+        attach_recorder(dep.bus, rec, "robot0")
     try:
         st.run("wait for services", dep.wait_ready)
         ex = st.run("explore", dep.explore, cfg.explore_steps,
@@ -158,6 +165,11 @@ def run(out: Path, cfg: DemoConfig) -> dict:
         est = goal["estimate"]
         result["estimate"] = est
         result["localization"] = localization_errors(est, ig)
+        if rec is not None:
+            from shared.messages import PlannedPath, TargetEstimate
+
+            rec.goal(cv2.imdecode(np.frombuffer(goal_png, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1],
+                     TargetEstimate.model_validate(est), PlannedPath.model_validate(goal["path"]) if goal.get("path") else None)
         region = next((c for c in est["candidates"] if c["region_id"] == est.get("region_id")), None)
         p0 = st0.world_from_base.position
         dep.trajectory.start((float(p0[0]), float(p0[1])), st0.step)
@@ -169,7 +181,14 @@ def run(out: Path, cfg: DemoConfig) -> dict:
         dep.download_ply(out / "map.ply")
         pic = compose_picture(dep.image("topdown"), dep.image("scores"), goal_png, out)
         result["picture"] = str(pic) if pic else None
+        if rec is not None:
+            from services.ros.node import record_gaussians
+
+            record_gaussians(dep.bus, rec, "demo", 200_000)
+            result["recording"] = str(rec.close())
     finally:
+        if rec is not None and "recording" not in result:
+            rec.close()  # a failed run still leaves a readable recording of what happened
         codes = dep.close()
         result["service_exit_codes"] = codes
     result["timings_s"] = {**st.times, "total": st.total}
@@ -199,7 +218,7 @@ def print_summary(r: dict) -> None:
 def main(args: argparse.Namespace) -> int:
     cfg = DemoConfig.quick(args.seed) if args.quick else DemoConfig(seed=args.seed)
     try:
-        r = run(Path(args.out), cfg)
+        r = run(Path(args.out), cfg, getattr(args, "record", None))
     except PipelineError as exc:
         print(f"demo failed: {exc}", file=sys.stderr)
         return 1

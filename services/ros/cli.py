@@ -22,3 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--json", type=Path, default=None)
     p.set_defaults(func=lambda a: __import__("services.ros.bench", fromlist=["main"]).main(a))
+    p = rsub.add_parser("draw", help="a PNG of a recording (top-down map, paths, goal; last and goal images)")
+    p.add_argument("mcap", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=lambda a: print(__import__("services.ros.record", fromlist=["draw"]).draw(a.mcap, a.out)))

@@ -91,3 +91,62 @@ class McapRecorder:
             if self._trail:
                 self._write("/robot/path", encode.path_msg(self._trail, self._last_ns), self._last_ns)
             return self._w.close()
+
+
+def draw(mcap: Path, out: Path) -> Path:
+    """A picture of a recording as a viewer shows it: top-down, the Gaussians (coloured points), the
+    robot's path, the planned path, goal camera and target; beside it the last colour image and the goal
+    image. Read back through rosbags, so the picture shows what the file holds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from shared.ros.decode import decode_colour
+    from shared.ros.msgs import deserialize, pose_matrix
+    from rosbags.rosbag2 import Reader
+
+    last: dict[str, object] = {}
+    n: dict[str, int] = {}
+    with Reader(Path(mcap)) as r:
+        for c, _, raw in r.messages():
+            n[c.topic] = n.get(c.topic, 0) + 1
+            if c.topic in ("/camera/color/image_raw", "/gsm/goal_image", "/gsm/gaussians", "/robot/path", "/gsm/plan",
+                           "/gsm/goal_camera", "/gsm/target"):
+                last[c.topic] = deserialize(raw, c.msgtype)
+    fig = plt.figure(figsize=(13, 6.5))
+    ax = fig.add_axes([0.03, 0.07, 0.55, 0.86])
+    if "/gsm/gaussians" in last:
+        pc = last["/gsm/gaussians"]
+        rec = np.frombuffer(np.asarray(pc.data).tobytes(), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+        order = np.argsort(rec["z"])  # higher points drawn last, as seen from above
+        rgb = np.stack([(rec["rgb"] >> 16) & 255, (rec["rgb"] >> 8) & 255, rec["rgb"] & 255], 1)[order] / 255.0
+        ax.scatter(rec["x"][order], rec["y"][order], c=rgb, s=0.3, marker=".", linewidths=0)
+    for topic, style, label in (("/robot/path", "-", "robot path"), ("/gsm/plan", "--", "planned path")):
+        if topic in last:
+            xy = np.array([[p.pose.position.x, p.pose.position.y] for p in last[topic].poses])
+            if len(xy):
+                ax.plot(xy[:, 0], xy[:, 1], style, lw=2, label=f"{label} ({topic})")
+    if "/gsm/goal_camera" in last:
+        T = pose_matrix(last["/gsm/goal_camera"].pose)
+        ax.quiver(T[0, 3], T[1, 3], T[0, 2], T[1, 2], color="red", scale=8, width=0.006, label="goal camera")
+    if "/gsm/target" in last:
+        p = last["/gsm/target"].pose.position
+        ax.plot([p.x], [p.y], "*", ms=18, color="gold", mec="k", label="target")
+    ax.set_aspect("equal")
+    ax.set_xlabel("map x (m)")
+    ax.set_ylabel("map y (m)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(f"{Path(mcap).name}: " + ", ".join(f"{k} {v}" for k, v in sorted(n.items()) if k.startswith("/gsm") or
+                                                     k in ("/tf", "/camera/color/image_raw")), fontsize=7)
+    for k, (topic, title) in enumerate((("/camera/color/image_raw", "last /camera/color/image_raw"),
+                                        ("/gsm/goal_image", "/gsm/goal_image"))):
+        a = fig.add_axes([0.62, 0.53 - 0.46 * k, 0.36, 0.4])
+        a.axis("off")
+        if topic in last:
+            a.imshow(decode_colour(last[topic]))
+        a.set_title(title, fontsize=9)
+    out = Path(out)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -96,15 +96,22 @@ class TfBuffer:
         errors = []
         for t in msg.transforms:
             try:
-                self.set_transform(t.header.frame_id, t.child_frame_id, stamp_ns(t.header),
-                                   transform_matrix(t.transform), static)
+                try:
+                    T = transform_matrix(t.transform)
+                except ValueError as exc:  # a zero or NaN quaternion
+                    raise RosDecodeError("bad_transform", f"{t.header.frame_id} -> {t.child_frame_id}: {exc}") from exc
+                self.set_transform(t.header.frame_id, t.child_frame_id, stamp_ns(t.header), T, static)
             except RosDecodeError as exc:
                 errors.append(exc)
         return errors
 
     def add_odometry(self, msg: Any) -> None:
         """``nav_msgs/Odometry`` as the dynamic edge ``header.frame_id -> child_frame_id``."""
-        self.set_transform(msg.header.frame_id, msg.child_frame_id, stamp_ns(msg.header), pose_matrix(msg.pose.pose))
+        try:
+            T = pose_matrix(msg.pose.pose)
+        except ValueError as exc:
+            raise RosDecodeError("bad_transform", f"odometry {msg.header.frame_id} -> {msg.child_frame_id}: {exc}") from exc
+        self.set_transform(msg.header.frame_id, msg.child_frame_id, stamp_ns(msg.header), T)
 
     # ----------------------------------------------------------------------------------- lookup
     def frames(self) -> set[str]:
