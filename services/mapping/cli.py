@@ -34,7 +34,7 @@ def _build(args) -> int:
     from .build import build_map
 
     try:
-        ds = open_dataset(args.input, args.format)
+        ds = open_dataset(args.input, args.format, topics=args.topics)
     except DatasetError as e:
         print(f"gsm map build: {e}", file=sys.stderr)
         return 2
@@ -99,7 +99,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = map_subparsers(subparsers)
     q = sub.add_parser("build", help="build a Gaussian map directory from an RGB-D recording or dataset")
     q.add_argument("--input", type=Path, required=True, help="dataset / recording folder")
-    q.add_argument("--format", default="auto", help="gsm, 7scenes, sun3d, tum, replica, nyu or auto")
+    q.add_argument("--format", default="auto", help="gsm, 7scenes, sun3d, tum, replica, nyu, rosbag2 or auto")
+    q.add_argument("--topics", default=None, help="rosbag2: ROLE=/topic,... over the RealSense defaults (roles: "
+                                                  "colour, depth, camera_info, tf, tf_static; docs/ros2.md)")
     q.add_argument("--out", type=Path, required=True, help="the map directory to write")
     q.add_argument("--map-id", default=None)
     q.add_argument("--holdout-every", type=int, default=10, help="keep every N-th frame out for evaluation (0: none)")

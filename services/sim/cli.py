@@ -91,7 +91,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     r = subparsers.add_parser("replay", help="publish a recorded RGB-D sequence as a robot stream over Zenoh")
     r.add_argument("path", type=Path)
-    r.add_argument("--format", default="auto", help="7scenes, sun3d, tum, replica, nyu, gsm or auto")
+    r.add_argument("--format", default="auto", help="7scenes, sun3d, tum, replica, nyu, gsm, rosbag2 or auto")
+    r.add_argument("--topics", default=None, help="rosbag2: ROLE=/topic,... (docs/ros2.md)")
     r.add_argument("--rate", type=float, default=10.0, help="frames per second (0: as fast as possible)")
     r.add_argument("--loop", action="store_true")
     r.add_argument("--no-restamp", action="store_true", help="keep the source's timestamps")
@@ -232,7 +233,7 @@ def _cmd_replay(a) -> int:
 
     try:
         s = ReplaySettings(path=a.path, format=a.format, rate_hz=a.rate, loop=a.loop, restamp=not a.no_restamp,
-                           max_frames=a.max_frames)
+                           max_frames=a.max_frames, topics=a.topics)
     except ValueError as exc:
         return _fail(str(exc))
     return node.replay_main(s)

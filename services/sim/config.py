@@ -53,7 +53,8 @@ class ReplaySettings(BaseSettings):
     model_config = settings_config("GSM_REPLAY_")
 
     path: Path | None = None
-    format: str = Field("auto", description="7scenes, sun3d, tum, replica, nyu, gsm or auto")
+    format: str = Field("auto", description="7scenes, sun3d, tum, replica, nyu, gsm, rosbag2 or auto")
+    topics: str | None = Field(None, description="rosbag2: ROLE=/topic,... over the RealSense defaults")
     rate_hz: float = Field(10.0, ge=0, description="frames per second (0: as fast as the bus takes them)")
     loop: bool = False
     restamp: bool = Field(True, description="stamp frames with the publishing time (False: the source's stamps)")

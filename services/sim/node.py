@@ -164,7 +164,7 @@ class ReplayNode:
             raise DatasetError("replay needs a dataset path (GSM_REPLAY_PATH or gsm replay DIR)")
         self.settings = settings
         self.common = common or CommonSettings()
-        self.dataset = open_dataset(settings.path, settings.format)
+        self.dataset = open_dataset(settings.path, settings.format, topics=settings.topics)
         self.service = Service("replay", self.common)
         self.robot_id = keys.check_chunk(self.common.robot_id, "robot_id")
         self.sent = 0
