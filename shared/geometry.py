@@ -96,6 +96,21 @@ def rotmat_to_quat_xyzw(R: ArrayLike) -> np.ndarray:
     return out.reshape(R.shape[:-2] + (4,))
 
 
+def quat_slerp_xyzw(qa: ArrayLike, qb: ArrayLike, s: float) -> np.ndarray:
+    """Spherical-linear interpolation between unit xyzw quaternions ``(4,)`` at ``s`` in [0, 1] (the
+    shorter arc; linear, renormalised, when they are nearly equal)."""
+    qa, qb = quat_normalize(qa), quat_normalize(qb)
+    if qa @ qb < 0:
+        qb = -qb
+    dot = float(np.clip(qa @ qb, -1.0, 1.0))
+    if dot > 0.9995:
+        q = (1 - s) * qa + s * qb
+    else:
+        th = np.arccos(dot)
+        q = (np.sin((1 - s) * th) * qa + np.sin(s * th) * qb) / np.sin(th)
+    return q / np.linalg.norm(q)
+
+
 def quat_angle_deg(q1: ArrayLike, q2: ArrayLike) -> np.ndarray:
     """Geodesic angle in degrees between two (sets of) xyzw quaternions."""
     d = np.abs(np.sum(quat_normalize(q1) * quat_normalize(q2), axis=-1))

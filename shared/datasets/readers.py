@@ -38,7 +38,7 @@ from shared.datasets.frame import (
     read_rgb,
     synthetic_stamps,
 )
-from shared.geometry import orthonormalize, quat_xyzw_to_rotmat
+from shared.geometry import orthonormalize, quat_slerp_xyzw, quat_xyzw_to_rotmat
 
 _FRAME_RE = re.compile(r"frame-(\d+)\.pose\.txt$")
 
@@ -243,17 +243,8 @@ class TumDataset(RgbdDataset):
             return None
         s = 0.0 if a == b else (t - gt[a, 0]) / (gt[b, 0] - gt[a, 0])
         p = (1 - s) * gt[a, 1:4] + s * gt[b, 1:4]
-        qa, qb = gt[a, 4:8] / np.linalg.norm(gt[a, 4:8]), gt[b, 4:8] / np.linalg.norm(gt[b, 4:8])
-        if qa @ qb < 0:
-            qb = -qb
-        dot = float(np.clip(qa @ qb, -1.0, 1.0))
-        if dot > 0.9995:
-            q = (1 - s) * qa + s * qb
-        else:
-            th = np.arccos(dot)
-            q = (np.sin((1 - s) * th) * qa + np.sin(s * th) * qb) / np.sin(th)
         T = np.eye(4)
-        T[:3, :3] = quat_xyzw_to_rotmat(q)
+        T[:3, :3] = quat_xyzw_to_rotmat(quat_slerp_xyzw(gt[a, 4:8], gt[b, 4:8], s))
         T[:3, 3] = p
         return T
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.geometry import matrix_to_pose, pose_to_matrix, se3_inverse
+from shared.geometry import matrix_to_pose, pose_to_matrix, quat_slerp_xyzw, se3_inverse
 from shared.ros.msgs import RosDecodeError, pose_matrix, stamp_ns, transform_matrix
 
 
@@ -24,18 +24,9 @@ class TfLookupError(RosDecodeError):
     ``tf_future`` (newer data may still come) or ``tf_past`` / ``tf_gap``."""
 
 
-def _slerp_pose(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], s: float) -> np.ndarray:
-    pa, qa = a
-    pb, qb = b
-    if qa @ qb < 0:
-        qb = -qb
-    dot = float(np.clip(qa @ qb, -1.0, 1.0))
-    if dot > 0.9995:
-        q = (1 - s) * qa + s * qb
-    else:
-        th = np.arccos(dot)
-        q = (np.sin((1 - s) * th) * qa + np.sin(s * th) * qb) / np.sin(th)
-    return pose_to_matrix((1 - s) * pa + s * pb, q / np.linalg.norm(q))
+def _interpolate(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], s: float) -> np.ndarray:
+    """4x4 pose between (position, xyzw) samples a and b at ``s``: linear position, slerp rotation."""
+    return pose_to_matrix((1 - s) * a[0] + s * b[0], quat_slerp_xyzw(a[1], b[1], s))
 
 
 @dataclass
@@ -149,7 +140,7 @@ class TfBuffer:
             raise TfLookupError("tf_gap", f"{e.parent} -> {child} has a {(st[k] - st[k - 1]) / 1e9:.2f} s gap "
                                           f"around {stamp} ns")
         s = (stamp - st[k - 1]) / (st[k] - st[k - 1])
-        return _slerp_pose(e.poses[k - 1], e.poses[k], s)
+        return _interpolate(e.poses[k - 1], e.poses[k], s)
 
     def lookup(self, target: str, source: str, stamp: int) -> np.ndarray:
         """4x4 ``target_from_source`` at ``stamp`` ns (e.g. ``lookup("map", "camera_optical", t)`` is
