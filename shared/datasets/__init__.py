@@ -6,7 +6,8 @@
 >>> for f in ds: ...
 
 Formats: ``7scenes``, ``sun3d`` (3DMatch form), ``tum``, ``replica`` (NICE-SLAM form), ``nyu``
-(slambook form), ``rosbag2`` (sqlite3 or MCAP: :mod:`shared.ros.bag`) and ``gsm`` (our own recordings, :mod:`shared.datasets.gsm_format`). Poses come out as
+(slambook form), ``rosbag2`` (sqlite3 or MCAP: :mod:`shared.ros.bag`) and ``gsm`` (our own
+recordings, :mod:`shared.datasets.gsm_format`). Poses come out as
 ``world_from_camera`` with optical cameras in a REP-103 world when the source's up axis is known;
 see :mod:`shared.datasets.readers` for each format's conversion.
 """
