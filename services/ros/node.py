@@ -240,7 +240,11 @@ class RosNode:
                     return
                 continue
             try:
-                self._goal(*item[1:])
+                _, msgtype, raw, _ = item
+                self._goal(msgtype, raw)
+            except Exception:  # noqa: BLE001 - a bug: log it, keep serving goals
+                self.service.counters.inc("goal.internal_errors")
+                log.exception("goal handling failed")
             finally:
                 self._goals.task_done()
 

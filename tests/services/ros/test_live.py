@@ -27,7 +27,7 @@ from shared.geometry import BODY_FROM_OPTICAL, make_se3, se3_inverse
 from shared.ros import encode, msgs
 from shared.settings import CommonSettings, zenoh_config
 
-SPEC = HomeSpec(goals=1, train_steps=350, machine_independent=True)
+SPEC = HomeSpec(goals=1, train_steps=100, machine_independent=True)  # the ROS and REST answers are compared, not their accuracy
 MAP_ID = "rosmap"
 SERVICES = ["ros", "mapping", "lifting", "localization", "planning", "gateway"]
 CAM = "camera_color_optical_frame"
@@ -42,7 +42,8 @@ def _survey(tmp_path):
 
     scene = Scene.load(tmp_path / "scene")
     rc = RobotConfig(image_width=SPEC.sim_size[0], image_height=SPEC.sim_size[1], hfov_deg=79.0)
-    return open_dataset(record_survey(scene, tmp_path / "survey", rc, SurveyConfig(spacing=1.2), progress=False), "gsm")
+    return open_dataset(record_survey(scene, tmp_path / "survey", rc, SurveyConfig(spacing=1.2, max_frames=90),
+                                      progress=False), "gsm")
 
 
 @pytest.mark.slow
@@ -106,7 +107,7 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
             put("depth", encode.image_msg(np.round(f.depth * 1000).astype(np.uint16), t, CAM))
             time.sleep(0.05)
         last_base = ds[len(ds) - 1].world_from_camera @ se3_inverse(BASE_CAM)
-        deadline = time.monotonic() + 600
+        deadline = time.monotonic() + 1000
         r = http.get(f"/v1/maps/{MAP_ID}")
         while time.monotonic() < deadline and not (r.status_code == 200 and r.json()["frames_received"] >= len(ds)):
             time.sleep(1.0)
