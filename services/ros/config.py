@@ -71,7 +71,7 @@ class RosConfig(BaseSettings):
     cmd_vel_rate_hz: float = Field(10.0, gt=0, description="a velocity command is repeated at this rate for its "
                                                            "duration, then a zero Twist stops the robot")
     goal_timeout_s: float = Field(120.0, gt=0, description="localization of a goal image from the ROS side")
-    plan_timeout_s: float = Field(30.0, gt=0)
+    plan_timeout_s: float = Field(120.0, gt=0, description="the first plan on a new map version builds its occupancy")
     max_cloud_points: int = Field(200_000, gt=0, description="Gaussian centres published at most")
     queue_size: int = Field(8, ge=1, description="samples buffered per input topic (oldest dropped, counted)")
 

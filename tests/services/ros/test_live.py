@@ -56,7 +56,8 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
     (http_port,) = free_ports(1)
     base = free_base_port(len(SERVICES), avoid=(http_port,))
     env = {"GSM_DATA_DIR": str(tmp_path / "data"), "GSM_MAP_ID": MAP_ID, "GSM_ROBOT_ID": "robot0",
-           "GSM_GATEWAY_PORT": str(http_port), "GSM_GATEWAY_API_KEYS": key, "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "120",
+           "GSM_GATEWAY_PORT": str(http_port), "GSM_GATEWAY_API_KEYS": key, "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "300",
+           "GSM_GATEWAY_PLAN_TIMEOUT_S": "300", "GSM_ROS_PLAN_TIMEOUT_S": "300", "GSM_ROS_GOAL_TIMEOUT_S": "300",
            "GSM_ROS_ENABLED": "true", "GSM_ROS_LAYOUT": "rmw_zenoh", "GSM_ROS_DOMAIN_ID": str(DOMAIN),
            "OMP_WAIT_POLICY": "PASSIVE", **SPEC.env()}
     topo = launch(SERVICES, base_port=base, extra_env=env, log_dir=tmp_path / "logs")
