@@ -118,6 +118,9 @@ class RosNode:
         goal_type = COMPRESSED_IMAGE if t.goal_transport == "compressed" else IMAGE
         if t.goal_image:
             self._subscribe("goal", cfg.resolve(t.goal_image), goal_type)
+            tokens.append(layout.entity_token("MS", cfg.domain_id, zid, 0, eid, ns, NODE_NAME, cfg.resolve(t.goal_image),
+                                              goal_type))
+            eid += 1
         outs = {"cmd_vel": (TWIST, False), "plan": (PATH, True), "goal_camera": (POSE_STAMPED, True),
                 "target": (POSE_STAMPED, True), "gaussians": (POINT_CLOUD2, True)}
         for name, (msgtype, latched) in outs.items():
