@@ -44,8 +44,11 @@ class McapRecorder:
         self._last_ns = 0
         self.max_cloud_points = max_cloud_points
         self.counts: dict[str, int] = {}
+        self._closed = False
 
     def _write(self, topic: str, msg, stamp_ns: int) -> None:
+        if self._closed:  # samples still arriving after the recording ended are not part of it
+            return
         self._w.write(topic, msg, stamp_ns)
         self._last_ns = max(self._last_ns, stamp_ns)
         self.counts[topic] = self.counts.get(topic, 0) + 1
@@ -88,15 +91,19 @@ class McapRecorder:
 
     def close(self) -> Path:
         with self._lock:
+            if self._closed:
+                return self.out
             if self._trail:
                 self._write("/robot/path", encode.path_msg(self._trail, self._last_ns), self._last_ns)
+            self._closed = True
             return self._w.close()
 
 
-def draw(mcap: Path, out: Path) -> Path:
-    """A picture of a recording as a viewer shows it: top-down, the Gaussians (coloured points), the
-    robot's path, the planned path, goal camera and target; beside it the last colour image and the goal
-    image. Read back through rosbags, so the picture shows what the file holds."""
+def draw(mcap: Path, out: Path, max_z: float = 1.8) -> Path:
+    """A picture of a recording as a viewer shows it: top-down, the Gaussians below ``max_z`` m (a floor
+    plan: the ceiling would hide the rest) as coloured points, the robot's path, the planned path, goal
+    camera and target; beside it the last colour image and the goal image. Read back through rosbags,
+    so the picture shows what the file holds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -115,13 +122,14 @@ def draw(mcap: Path, out: Path) -> Path:
                            "/gsm/goal_camera", "/gsm/target"):
                 last[c.topic] = deserialize(raw, c.msgtype)
     fig = plt.figure(figsize=(13, 6.5))
-    ax = fig.add_axes([0.03, 0.07, 0.55, 0.86])
+    ax = fig.add_axes([0.06, 0.08, 0.52, 0.82])
     if "/gsm/gaussians" in last:
         pc = last["/gsm/gaussians"]
         rec = np.frombuffer(np.asarray(pc.data).tobytes(), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
-        order = np.argsort(rec["z"])  # higher points drawn last, as seen from above
-        rgb = np.stack([(rec["rgb"] >> 16) & 255, (rec["rgb"] >> 8) & 255, rec["rgb"] & 255], 1)[order] / 255.0
-        ax.scatter(rec["x"][order], rec["y"][order], c=rgb, s=0.3, marker=".", linewidths=0)
+        rec = rec[rec["z"] < max_z]
+        rec = rec[np.argsort(rec["z"])]  # higher points drawn last, as seen from above
+        rgb = np.stack([(rec["rgb"] >> 16) & 255, (rec["rgb"] >> 8) & 255, rec["rgb"] & 255], 1) / 255.0
+        ax.scatter(rec["x"], rec["y"], c=rgb, s=2.0, marker="s", linewidths=0)
     for topic, style, label in (("/robot/path", "-", "robot path"), ("/gsm/plan", "--", "planned path")):
         if topic in last:
             xy = np.array([[p.pose.position.x, p.pose.position.y] for p in last[topic].poses])
@@ -137,8 +145,8 @@ def draw(mcap: Path, out: Path) -> Path:
     ax.set_xlabel("map x (m)")
     ax.set_ylabel("map y (m)")
     ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(f"{Path(mcap).name}: " + ", ".join(f"{k} {v}" for k, v in sorted(n.items()) if k.startswith("/gsm") or
-                                                     k in ("/tf", "/camera/color/image_raw")), fontsize=7)
+    ax.set_title(f"{Path(mcap).name} (top-down, map frame): {n.get('/camera/color/image_raw', 0)} images, "
+                 f"{n.get('/tf', 0)} TF messages, {n.get('/cmd_vel', 0)} Twists", fontsize=9)
     for k, (topic, title) in enumerate((("/camera/color/image_raw", "last /camera/color/image_raw"),
                                         ("/gsm/goal_image", "/gsm/goal_image"))):
         a = fig.add_axes([0.62, 0.53 - 0.46 * k, 0.36, 0.4])
