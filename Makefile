@@ -6,7 +6,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export OMP_WAIT_POLICY ?= PASSIVE
 export HF_HUB_OFFLINE := 1
 
-.PHONY: setup demo demo-quick test pretrain bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize bench-localize-open bench-load bench-eval schemas
+.PHONY: setup demo demo-quick test test-deploy pretrain bench bench-bus bench-sim bench-map bench-lift bench-plan bench-localize bench-localize-open bench-load bench-eval schemas
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -19,6 +19,11 @@ demo-quick: setup
 
 test: setup
 	$(VENV)/bin/python -m pytest
+
+# The image built and compose.yaml run end to end on this host's docker (docs/deployment.md); run it
+# before a change to docker/ or compose.yaml lands.
+test-deploy: setup
+	$(VENV)/bin/python scripts/test_deploy.py
 
 # Pre-trains the scorer by the measured recipe into the builtin weights' path
 # (services/localization/weights/scorer_pretrained.pt; none ship, see docs/benchmarks.md), where fine-tuning starts.

@@ -2,11 +2,15 @@
 #   docker compose up -d                      (CPU image)
 #   docker compose --profile sim up -d        (also the simulated robot, for a demo without hardware)
 #   docker compose up -d --scale localization=3
+#   ... -f compose.yaml -f docker/compose.host.yaml          (every service on the host network, loopback)
+#   ... -f compose.yaml -f docker/compose.gsm-router.yaml    (`gsm router` from our image, not eclipse/zenoh)
 # Settings come from the environment (GSM_* = shared, GSM_<SERVICE>_* = one service); see docs/configuration.md.
 # The bus is secured (TLS with mutual TLS, passwords, access control; docs/security.md): first
 #   gsm security init --out bus-credentials --uid 10001 --robots robot0 && export GSM_BUS_CREDENTIALS=./bus-credentials
 # Each container mounts only its own folder of it, read-only; nothing of it is committed.
 
+# Volumes: maps (maps, the trained scorer, the gateway's key) and numba-cache (numba's compiled kernels
+# outlive a container: a restarted service loads them instead of compiling).
 x-service: &service
   image: gauscoremap:cpu
   build: { context: ., dockerfile: docker/Dockerfile }
@@ -22,7 +26,7 @@ x-service: &service
     GSM_MAP_ID: default
   healthcheck: &health
     interval: 15s
-    timeout: 10s
+    timeout: 30s  # a check is a Python process: seconds on a busy 2-core machine
     retries: 5
     start_period: 60s
 
@@ -40,32 +44,32 @@ services:
 
   mapping:
     <<: *service
-    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/mapping:/run/gsm/bus:ro"]
+    volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/mapping:/run/gsm/bus:ro"]
     command: ["node", "mapping"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "mapping"] }
 
   lifting:
     <<: *service
-    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/lifting:/run/gsm/bus:ro"]
+    volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/lifting:/run/gsm/bus:ro"]
     command: ["node", "lifting"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "lifting"] }
 
   localization:
     <<: *service
-    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/localization:/run/gsm/bus:ro"]
+    volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/localization:/run/gsm/bus:ro"]
     command: ["node", "localization"]
     deploy: { replicas: 2 }
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "localization"] }
 
   planning:
     <<: *service
-    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/planning:/run/gsm/bus:ro"]
+    volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/planning:/run/gsm/bus:ro"]
     command: ["node", "planning"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "planning"] }
 
   gateway:
     <<: *service
-    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/gateway:/run/gsm/bus:ro"]
+    volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/gateway:/run/gsm/bus:ro"]
     command: ["node", "gateway"]
     ports: ["8080:8080"]
     environment:
@@ -73,14 +77,18 @@ services:
       GSM_GATEWAY_HOST: 0.0.0.0
       GSM_GATEWAY_PORT: "8080"
       GSM_GATEWAY_API_KEYS: ${GSM_GATEWAY_API_KEYS:?set GSM_GATEWAY_API_KEYS to one or more comma-separated keys}
-    healthcheck: { <<: *health, test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8080/healthz"] }
+    # the image has no curl: its Python asks /healthz on the port the gateway listens on
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-c", "import os, urllib.request as u; u.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('GSM_GATEWAY_PORT', '8080'), timeout=5)"]
 
   sim:
     <<: *service
-    volumes: ["maps:/data", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/sim:/run/gsm/bus:ro"]
+    volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/sim:/run/gsm/bus:ro"]
     profiles: ["sim"]
     command: ["node", "sim"]
     healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "sim"] }
 
 volumes:
   maps: {}
+  numba-cache: {}

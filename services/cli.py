@@ -14,7 +14,9 @@ from pathlib import Path
 from services import has_module, service_names
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(service_commands: bool = True) -> argparse.ArgumentParser:
+    """The whole command line; without ``service_commands`` only the core commands (no service's CLI
+    imported: ``gsm health``, a container's health check every few seconds, starts in half the time)."""
     parser = argparse.ArgumentParser(prog="gsm", description="GauScoreMap: find and drive to the object in a photo.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -77,11 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/chaos"), help="logs, maps and chaos.json")
     p.set_defaults(func=lambda a: __import__("services.eval.chaos", fromlist=["main"]).main(a))
 
-    for name in service_names():
+    for name in service_names() if service_commands else []:
         if has_module(name, "cli"):
             importlib.import_module(f"services.{name}.cli").register(sub)
-    # after every service's own commands: the benches and harnesses that need the simulator
-    importlib.import_module("services.eval.cli").register_service_benches(sub)
+    if service_commands:
+        # after every service's own commands: the benches and harnesses that need the simulator
+        importlib.import_module("services.eval.cli").register_service_benches(sub)
     return parser
 
 
@@ -92,7 +95,8 @@ def _health(args: argparse.Namespace) -> int:
     from shared.messages import Empty, HealthStatus
     from shared.settings import CommonSettings, zenoh_config
 
-    with zenoh.open(zenoh_config(CommonSettings())) as session:
+    # a client of the bus: it listens nowhere, even beside a router's GSM_ZENOH_LISTEN in its container
+    with zenoh.open(zenoh_config(CommonSettings(zenoh_listen=[]))) as session:
         try:
             h = runtime.query(session, keys.key("service.health", service=args.service, instance="*"), Empty(),
                               HealthStatus, timeout=args.timeout)
@@ -104,7 +108,8 @@ def _health(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(service_commands=argv[:1] != ["health"]).parse_args(argv)
     from services.configuration import UnknownSettingError, check_environment
 
     try:

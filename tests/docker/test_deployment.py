@@ -1,4 +1,7 @@
-"""Docker cannot run here, so compose.yaml and the Dockerfiles are checked statically against the code."""
+"""compose.yaml, its overrides and the Dockerfiles checked against the code, without docker.
+
+``make test-deploy`` (scripts/test_deploy.py) builds the image and runs the whole stack for real.
+"""
 
 import json
 import re
@@ -13,6 +16,8 @@ from shared.settings import CommonSettings
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = yaml.safe_load((REPO / "compose.yaml").read_text())
+HOST = yaml.safe_load((REPO / "docker" / "compose.host.yaml").read_text())
+GSM_ROUTER = yaml.safe_load((REPO / "docker" / "compose.gsm-router.yaml").read_text())
 NODES = [s for s in service_names() if has_module(s, "node")]
 
 
@@ -29,6 +34,17 @@ def settings_env_names() -> set[str]:
                     prefix = obj.model_config.get("env_prefix", "")
                     names |= {f"{prefix}{f}".upper() for f in obj.model_fields}
     return names
+
+
+def defaults(value: str) -> str:
+    """``value`` as compose reads it with no variable set (``${VAR:-default}`` -> default)."""
+    return re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", str(value))
+
+
+def stages(dockerfile: str) -> list[str]:
+    """The text of each stage (from one FROM to the next)."""
+    text = (REPO / "docker" / dockerfile).read_text()
+    return re.split(r"^FROM ", text, flags=re.M)[1:]
 
 
 def test_every_service_with_a_node_is_deployed():
@@ -61,12 +77,35 @@ def test_images_environment_and_volumes_consistent():
     assert "maps" in COMPOSE["volumes"]
 
 
-def test_healthcheck_commands_exist():
+def test_commands_and_healthchecks_are_real():
     parser = build_parser()
-    for name, svc in COMPOSE["services"].items():
+    for name, svc in [*COMPOSE["services"].items(), ("router (gsm)", GSM_ROUTER["services"]["router"])]:
+        if svc.get("image", "gauscoremap:cpu") == "gauscoremap:cpu":
+            parser.parse_args(svc["command"])  # exits on a command gsm does not have
         test = svc.get("healthcheck", {}).get("test")
         if test and test[1] == "gsm":
-            parser.parse_args(test[2:])  # a real gsm command (exits on error)
+            parser.parse_args(test[2:])
+        elif test and test[1] == "python":
+            compile(test[3], f"{name} health check", "exec")
+    # a gsm health check names a service that has a health queryable (every node and the router)
+    for svc in COMPOSE["services"].values():
+        test = svc.get("healthcheck", {}).get("test", [])
+        if test[1:3] == ["gsm", "health"]:
+            assert test[3] in NODES, test
+
+
+def test_host_override_puts_everything_on_loopback():
+    over = HOST["services"]
+    assert set(over) == set(COMPOSE["services"]), "every service of compose.yaml goes on the host network"
+    for name, svc in over.items():
+        assert svc["network_mode"] == "host", name
+        assert svc["pid"] == "host", f"{name}: instances need distinct PIDs under one hostname"
+        for k, v in svc.get("environment", {}).items():
+            if k in ("GSM_ZENOH_CONNECT", "GSM_ZENOH_LISTEN"):
+                assert re.fullmatch(r"tls/127\.\d+\.\d+\.\d+:\d+", defaults(v)), (name, k, v)
+    assert over["gateway"]["environment"]["GSM_GATEWAY_HOST"] == "127.0.0.1"
+    router_cmd = [defaults(a) for a in over["router"]["command"]]
+    assert re.fullmatch(r"tls/127\.\d+\.\d+\.\d+:\d+", router_cmd[router_cmd.index("--listen") + 1])
 
 
 def test_router_config_and_dockerfiles():
@@ -74,10 +113,20 @@ def test_router_config_and_dockerfiles():
     assert conf["mode"] == "router" and conf["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
     boot = (REPO / "scripts" / "bootstrap.sh").read_text()
     pin = re.search(r"torch==([\d.]+)", boot).group(1)
+    ignore = (REPO / ".dockerignore").read_text().split()
     for df in ("Dockerfile", "Dockerfile.cuda"):
         text = (REPO / "docker" / df).read_text()
         assert f"TORCH_VERSION={pin}" in text, f"{df} pins another torch than bootstrap.sh"
-        assert 'ENTRYPOINT ["gsm"]' in text and "libusb-1.0-0" in text
-        for path in re.findall(r"^COPY (\S+)", text, re.M):
+        assert "libusb-1.0-0" in text
+        args = dict(re.findall(r"^ARG (\w+)=(\S+)", text, re.M))
+        for path in re.findall(r"^COPY (?!--from)(\S+)", text, re.M):
+            path = re.sub(r"\$\{(\w+)\}", lambda m: args[m.group(1)], path)
             assert (REPO / path).exists(), f"{df} copies missing {path}"
-    assert "download.pytorch.org/whl/cpu" in (REPO / "docker" / "Dockerfile").read_text()
+            assert f"!{path.rstrip('/')}/" in ignore or f"!{path}" in ignore, f".dockerignore keeps {path} out"
+        final = stages(df)[-1]
+        assert re.search(r"^USER (?!root)\w+", final, re.M), f"{df}: the final stage runs as root"
+        assert final.rstrip().splitlines()[-2:] == ['ENTRYPOINT ["gsm"]', 'CMD ["node", "gateway"]']
+    cpu = stages("Dockerfile")
+    assert "download.pytorch.org/whl/cpu" in "".join(cpu)
+    assert "gcc" not in cpu[0] and "gcc" not in cpu[-1], "a compiler in the runtime base or the final image"
+    assert cpu[-1].startswith("python") and "COPY --from=deps /opt/venv /opt/venv" in cpu[-1]
