@@ -46,26 +46,26 @@ services:
     <<: *service
     volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/mapping:/run/gsm/bus:ro"]
     command: ["node", "mapping"]
-    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "mapping"] }
+    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "mapping", "--timeout", "20"] }
 
   lifting:
     <<: *service
     volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/lifting:/run/gsm/bus:ro"]
     command: ["node", "lifting"]
-    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "lifting"] }
+    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "lifting", "--timeout", "20"] }
 
   localization:
     <<: *service
     volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/localization:/run/gsm/bus:ro"]
     command: ["node", "localization"]
     deploy: { replicas: 2 }
-    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "localization"] }
+    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "localization", "--timeout", "20"] }
 
   planning:
     <<: *service
     volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/planning:/run/gsm/bus:ro"]
     command: ["node", "planning"]
-    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "planning"] }
+    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "planning", "--timeout", "20"] }
 
   gateway:
     <<: *service
@@ -87,7 +87,7 @@ services:
     volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/sim:/run/gsm/bus:ro"]
     profiles: ["sim"]
     command: ["node", "sim"]
-    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "sim"] }
+    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "sim", "--timeout", "20"] }
 
 volumes:
   maps: {}

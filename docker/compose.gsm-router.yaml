@@ -8,7 +8,7 @@ services:
     image: gauscoremap:cpu
     command: ["router", "--config", "/etc/zenoh/zenohd.json5"]
     healthcheck:
-      test: ["CMD", "gsm", "health", "router"]
+      test: ["CMD", "gsm", "health", "router", "--timeout", "20"]
       interval: 15s
       timeout: 30s
       retries: 5
