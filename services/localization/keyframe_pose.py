@@ -369,8 +369,6 @@ class KeyframePoser:
         return best[0], best[1], info
 
 
-
-
 # ------------------------------------------------------------------------------- as a final stage
 
 class KeyframePosedLocalizer(Localizer):
