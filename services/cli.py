@@ -23,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--base-port", type=int, default=7460, help="first loopback TCP port for the peers")
     p.add_argument("--for", dest="run_for", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--grace", type=float, default=None, help="seconds the services get to stop before SIGKILL "
-                                                             "(default 20)")
+                                                             "(default 30)")
     p.set_defaults(func=lambda a: __import__("services.up", fromlist=["main"]).main(a))
 
     p = sub.add_parser("node", help="run one service node in the foreground (settings from GSM_* env)")

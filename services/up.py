@@ -21,9 +21,10 @@ from pathlib import Path
 
 from services import has_module, service_names
 
-# A service's own grace (GSM_SHUTDOWN_GRACE_S, 4 s) covers its in-flight work; flushing after it (the
-# mapping snapshot, the last optimisation step) took up to 6 s more on a loaded 2-core machine.
-GRACE_S = 20.0
+# A service's own grace (GSM_SHUTDOWN_GRACE_S, 4 s) covers its in-flight work; then it flushes (mapping:
+# the last optimisation step, the snapshot) and the interpreter exits. Ctrl-C while exploring took 10.8 s
+# in all on a 2-core machine, 16.7-20.3 s at load average 28-43.
+GRACE_S = 30.0
 # Start order: producers of data before consumers (all of them retry connections anyway).
 ORDER = ["sim", "mapping", "lifting", "localization", "planning", "gateway"]
 

@@ -6,7 +6,7 @@ import time
 
 import httpx
 
-from services.up import free_base_port
+from services.up import GRACE_S, free_base_port
 
 
 def test_up_starts_shows_alive_and_stops_on_ctrl_c(spawn, ports, tmp_path):
@@ -83,6 +83,8 @@ def test_services_die_with_a_killed_launcher(spawn, ports, tmp_path):
               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
               env={"GSM_DATA_DIR": str(tmp_path), "GSM_GATEWAY_PORT": str(http), "GSM_LOG_FORMAT": "text"})
     line = p.stdout.readline()
+    while line and "started gateway (pid" not in line:  # a warning (the open bus) may come first
+        line = p.stdout.readline()
     assert "started gateway (pid" in line, line
     child = int(line.split("(pid ")[1].split(")")[0])
     p.kill()  # no chance to forward SIGTERM
@@ -160,9 +162,10 @@ def test_ctrl_c_under_load_every_service_finishes_and_exits_0(spawn, ports, tmp_
     load.join(timeout=5)
     out = "".join(lines)
     print(f"stopped in {took:.1f} s; {len(codes)} requests during the stop: {sorted(set(codes))}")
+    print("".join(line for line in lines if "stopp" in line))  # when each service began and ended its stop
     assert p.returncode == 0, out
     assert "stopped: sim exit 0, mapping exit 0, planning exit 0, gateway exit 0" in out, out
-    assert "killed" not in out and took < 20 + 5
+    assert "killed" not in out and took < GRACE_S + 5
     assert set(codes) <= {200, 503}, codes
     md = MapDir.open(tmp_path / "maps" / "default")
     assert len(md.keyframe_ids()) >= seen
