@@ -8,7 +8,7 @@ settings model therefore shows up in ``docs/configuration.md`` (generated, check
 * :func:`settings_models` - the models, sorted by prefix;
 * :func:`env_variables` - ``{GSM_NAME: (model, dotted field path, FieldInfo)}`` for every leaf;
 * :func:`unknown_variables` - the ``GSM_*`` names in an environment that no model declares;
-* :func:`check_environment` - raises :class:`UnknownSettingError` naming them (``gsm node``/``gsm up``);
+* :func:`check_environment` - raises :class:`UnknownSettingError` naming them (every ``gsm`` command);
 * :func:`env_name` / :func:`settings_env` - variable names and values built from a model's fields (a
   renamed field fails where its variable is written);
 * :func:`markdown` - the text of ``docs/configuration.md``.
