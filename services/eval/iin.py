@@ -516,7 +516,8 @@ def write_final_report(out: Path, cfg: EvalConfig, seeds: list[int] | None = Non
             real = json.loads((out / "report.json").read_text()).get("real")
         except (OSError, ValueError):
             real = None
-    report = write_report(results, out, order=order, title="Instance ImageNav on generated homes",
+    title = "Instance ImageNav on generated homes" + (" and scanned meshes" if cfg.mesh_homes else "")
+    report = write_report(results, out, order=order, title=title,
                           extra={"homes": homes, "config": dataclasses.asdict(cfg), "labels": LABELS, "cost": cost,
                                  "failed_homes": failed_homes or []}, real=real)
     from shared.fsutil import atomic_write_bytes
