@@ -27,6 +27,11 @@ every 0.4 m / 30 deg) keeps
 episodes), coarser maps (fewer Gaussians from smaller images) and a shorter per-map fine-tuning
 (a weaker scorer: ``gauscoremap`` vs ``no_finetune`` narrows) for time. The numbers measured are in
 docs/benchmarks.md.
+
+The ``iin`` preset (:meth:`EvalConfig.iin`) is the benchmark's own embodiment (the HM3D v3 agent's
+360x640 HFOV 42 camera, 3-5 rooms) with counted budgets only; ``--mesh`` adds scanned meshes as homes
+with goal objects from their geometry; every home's row reports its exploration coverage. See
+docs/eval-iin.md.
 """
 
 from __future__ import annotations
@@ -270,9 +275,9 @@ MESH_START_DISTANCE = (1.5, 30.0)  # a scanned room is one room: starts >= 1.5 m
 
 
 def reachable_floor(scene, start_xy):
-    """bool ``[H, W]`` on ``scene.free_space(0.05, 0.17).grid``: the floor a robot that starts at
-    ``start_xy`` (world x, y; m) can see around it: cells within its radius of its free-space component
-    that hold no obstacle. Returns ``(free_space, mask)``."""
+    """``(free_space, mask)``: ``scene.free_space(0.05, 0.17)`` and the bool ``[H, W]`` mask on its grid of
+    the floor a robot that starts at ``start_xy`` (world x, y; m) can see around it: cells within its
+    radius of its free-space component that hold no obstacle."""
     from scipy.ndimage import binary_dilation
 
     fs = scene.free_space(cell_size=0.05, radius=0.17)
