@@ -712,7 +712,7 @@ class GauScoreMapLocalizer(Localizer):
         geo_g = self._geometric_per_gaussian(len(self.ctx.means), dense_sr)
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, None if winner is None else int(winner.id),
                         candidate_list(regions, geo), timer.total(), compute, details, sem, geo_g,
-                        self._correspondences(dense_sr, patches),
+                        correspondences=self._correspondences(dense_sr, patches),
                         goal_descriptor=patches.descriptor())
 
     def _localize_open(self, timer: Timer, rng, rgb, K, cls, compute: dict, details: dict) -> Estimate:
@@ -784,7 +784,7 @@ class GauScoreMapLocalizer(Localizer):
         cl = [CandidateScore(c.region.id, c.region.centroid, c.region.extent, c.region.size, c.region.mean_score,
                              float(scores[c.region.id]), c.category, c.kind) for c in cands]
         return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, int(winner.id), cl, timer.total(),
-                        compute, details, sem, geo_g, self._correspondences(dense_sr, patches),
+                        compute, details, sem, geo_g, correspondences=self._correspondences(dense_sr, patches),
                         goal_descriptor=patches.descriptor())
 
     def _semantic_candidates(self, timer: Timer, cats, probs: dict, cap: int | None):
