@@ -59,13 +59,13 @@ def test_the_shipped_model_is_fitted_and_sane():
     assert m.coef[i["render_ncc"]] > 0 and m.coef[i["inliers"]] + m.coef[i["inlier_share"]] > 0
 
 
-def test_an_estimate_gets_the_probability_and_a_reason_when_low(room_map, oracle, backbone, goal_views):
-    from lochelpers import HFOV
+def test_an_estimate_gets_the_probability_and_a_reason_when_low(sr, room_map, oracle, backbone, goal_views):
     from services.localization.confidence import apply_confidence, confidence_features
     from services.localization.localizer import make_localizer
     from services.localization.mapstate import MapContext
     from shared.geometry import intrinsics_from_hfov
 
+    HFOV = sr.HFOV
     ctx = MapContext(room_map.path, room_map.settings)
     loc = make_localizer("gauscoremap", ctx, oracle, backbone, room_map.settings)
     rgb, T = goal_views[1][0]

@@ -4,14 +4,9 @@ view of the kitchen gets more."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
-
-REPO = Path(__file__).resolve().parents[3]
-DATA = REPO.parent / "shared" / "data"
 
 
 def _png(rgb: np.ndarray) -> bytes:
@@ -19,7 +14,7 @@ def _png(rgb: np.ndarray) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def kitchen(tmp_path_factory):
+def kitchen(tmp_path_factory, shelf):
     import torch
 
     from services.lifting.pipeline import lift_map
@@ -31,8 +26,7 @@ def kitchen(tmp_path_factory):
     from shared.datasets import open_dataset
     from shared.encoders import load_encoder
 
-    rec = DATA / "7scenes-redkitchen-50"
-    assert rec.is_dir(), f"{rec} is missing: the real-data tests need ../shared/data"
+    rec = shelf("7scenes-redkitchen-50")
     torch.set_num_threads(2)
     fmt, root = resolve_recording(rec)
     ds = open_dataset(root, fmt)
@@ -45,12 +39,12 @@ def kitchen(tmp_path_factory):
     lift_map(out, load_encoder())
     s = LocalizationSettings()
     s.train.iterations = 60
-    s.train.time_budget_s = 60.0
+    s.train.time_budget_s = 3600.0  # the 60 steps end it: the same scorer on a loaded machine
     train_map(out, s, progress=False)
     return out, ds, s
 
 
-def test_a_goal_from_another_recording_gets_a_low_confidence(kitchen):
+def test_a_goal_from_another_recording_gets_a_low_confidence(kitchen, shelf):
     from services.localization.bench import hfov_of, resolve_recording
     from services.localization.confidence import LOW_CONFIDENCE
     from services.localization.service import LocalizationService
@@ -58,7 +52,7 @@ def test_a_goal_from_another_recording_gets_a_low_confidence(kitchen):
 
     out, ds, s = kitchen
     svc, mid = LocalizationService.for_map_dir(out, s, auto_train=False)
-    fmt, root = resolve_recording(DATA / "sun3d-studyroom")
+    fmt, root = resolve_recording(shelf("sun3d-studyroom"))
     other = open_dataset(root, fmt)
     ofr = other[len(other) // 2]
     away = svc.localize(mid, _png(ofr.rgb), None, None, hfov_of(ofr.K, ofr.width))

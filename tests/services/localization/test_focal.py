@@ -56,14 +56,12 @@ def test_no_support_is_none_and_bad_input_is_typed():
         estimate_focal(X, px, W, H, hfov_range=(120.0, 30.0))
 
 
-def test_the_localizer_estimates_an_unknown_focal(room_map, oracle, backbone, goal_views):
-    from lochelpers import HFOV
+def test_the_localizer_estimates_an_unknown_focal(sr, room_map, oracle, backbone, goal_views):
     from services.localization.config import FocalConfig
     from services.localization.localizer import make_localizer
     from services.localization.mapstate import MapContext
 
-    import synthroom as sr
-
+    HFOV = sr.HFOV
     ctx = MapContext(room_map.path, room_map.settings)
     loc = make_localizer("gauscoremap", ctx, oracle, backbone, room_map.settings)
     _, T = goal_views[1][0]
