@@ -142,6 +142,8 @@ class SimNode:
         svc.add_health_detail(self._detail)
         self._thread = threading.Thread(target=self._idle, name="sim-idle", daemon=True)
         self._thread.start()
+        # a render still running when the interpreter exits ends the process with exit code 1
+        svc.on_stop(lambda: self._thread.join(timeout=self.common.shutdown_grace_s))
         svc.ready()
         self.publish()
         return self
