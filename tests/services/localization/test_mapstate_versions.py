@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.lifting.field import FeatureField, Projection, save_field
+from shared.field import FeatureField, Projection, save_field
 from services.localization.errors import NoMapError, NotLiftedError
 from services.localization.mapstate import MapContext, readiness
 from shared.encoders.base import EncoderIdentity
