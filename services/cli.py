@@ -16,7 +16,7 @@ from services import has_module, service_names
 
 def build_parser(service_commands: bool = True) -> argparse.ArgumentParser:
     """The whole command line; without ``service_commands`` only the core commands (no service's CLI
-    imported: ``gsm health``, a container's health check every few seconds, starts in half the time)."""
+    imported: what ``gsm health`` needs)."""
     parser = argparse.ArgumentParser(prog="gsm", description="GauScoreMap: find and drive to the object in a photo.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -109,14 +109,18 @@ def _health(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(service_commands=argv[:1] != ["health"]).parse_args(argv)
-    from services.configuration import UnknownSettingError, check_environment
+    # `gsm health` runs every few seconds in each container: no service's CLI, and no check of an
+    # environment that the container's node checked when it started (each costs over a second of CPU)
+    health = argv[:1] == ["health"]
+    args = build_parser(service_commands=not health).parse_args(argv)
+    if not health:
+        from services.configuration import UnknownSettingError, check_environment
 
-    try:
-        check_environment()  # a mistyped GSM_ variable would otherwise be ignored
-    except UnknownSettingError as exc:
-        print(f"gsm: {exc}", file=sys.stderr)
-        return 2
+        try:
+            check_environment()  # a mistyped GSM_ variable would otherwise be ignored
+        except UnknownSettingError as exc:
+            print(f"gsm: {exc}", file=sys.stderr)
+            return 2
     rc = args.func(args)
     return int(rc or 0)
 
