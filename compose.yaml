@@ -92,6 +92,7 @@ services:
 
   ros:
     <<: *service
+    volumes: ["maps:/data", "numba-cache:/var/cache/gsm/numba", "${GSM_BUS_CREDENTIALS:?run gsm security init (docs/security.md)}/ros:/run/gsm/bus:ro"]
     profiles: ["ros"]
     command: ["node", "ros"]
     environment:
@@ -100,7 +101,7 @@ services:
       GSM_ROS_LAYOUT: ${GSM_ROS_LAYOUT:-both}
       GSM_ROS_DOMAIN_ID: ${ROS_DOMAIN_ID:-0}
       GSM_ROS_NAMESPACE: ${GSM_ROS_NAMESPACE:-/}
-    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "ros"] }
+    healthcheck: { <<: *health, test: ["CMD", "gsm", "health", "ros", "--timeout", "20"] }
 
 volumes:
   maps: {}

@@ -28,6 +28,7 @@ services:
   localization: *host
   planning: *host
   sim: *host
+  ros: *host
   gateway:
     <<: *host
     environment:
