@@ -10,9 +10,10 @@ from __future__ import annotations
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings
 
 from shared.ros.rgbd import StreamSettings
+from shared.settings import settings_config
 
 
 class _Section(BaseModel):
@@ -44,7 +45,7 @@ class TopicConfig(_Section):
 class RosConfig(BaseSettings):
     """Everything the adapter needs; ``RosConfig()`` gives a RealSense robot on rmw_zenoh, domain 0."""
 
-    model_config = SettingsConfigDict(env_prefix="GSM_ROS_", env_nested_delimiter="__", extra="ignore")
+    model_config = settings_config("GSM_ROS_")
 
     enabled: bool = Field(False, description="gsm up starts the adapter only when true (it waits for a robot)")
     topics: TopicConfig = Field(default_factory=TopicConfig)

@@ -19,7 +19,7 @@ import zenoh
 import zenoh.ext
 
 from services.eval.pipeline import free_ports
-from services.gateway.bench import HomeSpec, prepare_home
+from services.eval.gateway_bench import HomeSpec, prepare_home
 from services.ros import layout
 from services.up import free_base_port, launch
 from shared.datasets import open_dataset
