@@ -20,6 +20,7 @@ from __future__ import annotations
 import collections
 import logging
 import os
+import sys
 import threading
 import time
 from typing import Any
@@ -28,7 +29,7 @@ import numpy as np
 import zenoh
 import zenoh.ext
 
-from shared import keys
+from shared import keys, robotid
 from shared.log import setup_logging
 from shared.messages import GaussianSet, MapRequest, MapUpdated, PlannedPath, PlanRequest, RobotState, RgbdFrame, TargetEstimate, VelocityCommand
 from shared.ros.msgs import COMPRESSED_IMAGE, IMAGE, PATH, POINT_CLOUD2, POSE_STAMPED, TWIST, RosDecodeError, serialize
@@ -103,6 +104,11 @@ class RosNode:
     def start(self) -> "RosNode":
         svc = self.service.open()
         s = svc.session
+        try:  # the adapter speaks for its robot id: a second one of this robot is refused here
+            self._held.append(robotid.claim(s, self.robot_id))
+        except robotid.RobotIdTaken:
+            svc.shutdown()
+            raise
         cfg, t = self.cfg, self.cfg.topics
         self._pub_rgbd = svc.publisher(keys.key("robot.rgbd", robot_id=self.robot_id), RgbdFrame)
         self._pub_state = svc.publisher(keys.key("robot.state", robot_id=self.robot_id), RobotState)
@@ -328,7 +334,11 @@ def main(cfg: RosConfig | None = None, common: CommonSettings | None = None) -> 
     """``gsm node ros``: the ROS 2 adapter until SIGTERM / SIGINT."""
     common = common or CommonSettings()
     setup_logging(common.log_level, common.log_format, service="ros")
-    return RosNode(cfg or RosConfig(), common).run()
+    try:
+        return RosNode(cfg or RosConfig(), common).run()
+    except robotid.RobotIdTaken as exc:
+        print(f"gsm node ros: refused: {exc}", file=sys.stderr)
+        return 3
 
 
 # ------------------------------------------------------------------------------------- recording

@@ -197,3 +197,23 @@ def test_adapter_turns_ros_topics_into_frames_and_commands_into_twist(kind, port
         proc.terminate()
         proc.wait(timeout=20)
         robot.close()
+
+
+def test_a_second_adapter_of_one_robot_id_is_refused_with_the_reason(port):
+    from services.ros.config import RosConfig
+    from services.ros.node import RosNode
+    from shared.robotid import RobotIdTaken
+
+    ep = f"tcp/127.0.0.1:{port}"
+    first = RosNode(RosConfig(), CommonSettings(zenoh_listen=[ep]))
+    first.start()
+    try:
+        second = RosNode(RosConfig(), CommonSettings(zenoh_connect=[ep]))
+        with pytest.raises(RobotIdTaken, match="robot0.*already claimed"):
+            second.start()
+        assert second.service.session is None  # it shut down without publishing
+        other = RosNode(RosConfig(), CommonSettings(zenoh_connect=[ep], robot_id="robot9"))
+        other.start()
+        other.service.shutdown()
+    finally:
+        first.service.shutdown()
