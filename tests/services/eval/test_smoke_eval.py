@@ -34,8 +34,11 @@ def test_smoke_evaluation_runs_end_to_end_and_its_metrics_are_consistent(tmp_pat
     home = report["homes"][0]
     assert home["n_gaussians"] > 1000 and home["exploration"]["steps"] > 0
     assert home["explore_s"] > 0 and home["map_lift_train_s"] > 0 and report["cost"]["homes"] == 1
+    # the exploration's coverage from its recorded poses, and how often it saw the goal
+    assert 0.0 < home["coverage"] <= 1.0 and home["poses"] >= home["exploration"]["steps"] > 0
+    assert (tmp_path / "home100" / "exploration_poses.npy").is_file() and set(home["goal_views"]) == {"0"}
     md = (tmp_path / "report.md").read_text()
-    assert "| retrieval |" in md and "| gt_global |" in md and "### Cost" in md
+    assert "| retrieval |" in md and "| gt_global |" in md and "### Cost" in md and "### Per home" in md
     assert (tmp_path / "sr_spl.png").read_bytes()[:4] == b"\x89PNG"
     # resumable: the same folder again skips the finished home (no services start) and keeps its results
     marker = tmp_path / f"home{cfg.first_seed}" / "kept"
