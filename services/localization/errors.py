@@ -60,6 +60,10 @@ class UnreadableImageError(LocalizationError):
     code = "unreadable_image"
 
 
+class TrainingStopped(Exception):
+    """The caller asked a training to stop (its ``should_stop`` said so); nothing is persisted."""
+
+
 class NoCandidatesError(LocalizationError):
     """Global scoring found no region of the requested category."""
 

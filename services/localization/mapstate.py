@@ -412,8 +412,10 @@ def _even(ids: list[int], n: int) -> list[int]:
 
 def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = None, backbone: Backbone | None = None,
               *, time_budget_s: float | None = None, iterations: int | None = None, progress: bool = True,
-              callback: Callable[[float, str], None] | None = None) -> TrainReport:
+              callback: Callable[[float, str], None] | None = None,
+              should_stop: Callable[[], bool] | None = None) -> TrainReport:
     """Fine-tune the scorer on the map's own keyframes (once per map version) and persist it.
+    ``should_stop()`` true ends it at the next keyframe or step with ``TrainingStopped``.
 
     ``callback(fraction, message)`` gets the progress (for the node's ``map.progress``). The map's
     ``training`` status is ``running`` meanwhile, then ``done`` (or ``failed`` with the reason)."""
@@ -472,7 +474,8 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
             return backbone.patches(rgb, K, kf_side)
 
         data, pca = build_training_data(src, frames, patch_fn, cfg.train, pca=pca,
-                                        feature_dim=scorer_cfg.feature_dim, progress=progress, name=md.map_id)
+                                        feature_dim=scorer_cfg.feature_dim, progress=progress, name=md.map_id,
+                                        should_stop=should_stop)
         token_dim = int(pca[0].shape[0])
         torch.manual_seed(cfg.train.seed)
         net = build_scorer(scorer_cfg, token_dim, None if ck is None else _checkpoint_state(ck))
@@ -489,7 +492,8 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
                 frac = max((step + 1) / max(its, 1), (time.perf_counter() - t0 - t_prep) / budget)
                 callback(0.05 + 0.9 * min(frac, 1.0), f"step {step + 1}: loss {info.get('loss', float('nan')):.4g}")
 
-        stats = train_scorer(net, [data], cfg.train, cfg.rays, progress=progress, desc=f"train {md.map_id}", callback=cb)
+        stats = train_scorer(net, [data], cfg.train, cfg.rays, progress=progress, desc=f"train {md.map_id}", callback=cb,
+                             should_stop=should_stop)
         ckpt = {"format": SCORER_FORMAT, "format_version": SCORER_FORMAT_VERSION,
                 "scorer_config": scorer_cfg.model_dump(), "token_dim": token_dim,
                 "finetuned": net.state_dict(), "pretrained": init_state, "pretrained_source": pre_desc,

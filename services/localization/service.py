@@ -32,7 +32,7 @@ from services.localization.backbone import decode_image
 from services.localization.config import LocalizationSettings
 from services.localization.errors import (
     DegenerateRaysError, InvalidInputError, LocalizationError, NoCandidatesError, NoMapError, NotLiftedError,
-    NotTrainedError, UnknownCategoryError, UnreadableImageError,
+    NotTrainedError, TrainingStopped, UnknownCategoryError, UnreadableImageError,
 )
 from services.localization.localizer import (
     SCORER_METHODS, Estimate, GauScoreMapLocalizer, UnknownMethodError, goal_categories, make_localizer, methods_needing,
@@ -93,7 +93,7 @@ def _inference_threads(n: int = 1):
     return _BLAS_POOLS.limit(limits=n, user_api="blas")
 
 
-class TrainingCancelled(Exception):
+class TrainingCancelled(TrainingStopped):
     """Raised from the training callback when the service shuts down."""
 
 
@@ -356,7 +356,7 @@ class LocalizationService:
             log.info("trained", extra={"map_id": map_id, "steps": rep.steps, "seconds": rep.seconds_train})
             if self.settings.localizer.prepare_regions and not self._stop.is_set():
                 self._prepare_quietly(map_id)
-        except TrainingCancelled:
+        except TrainingStopped:
             log.info("training cancelled", extra={"map_id": map_id})
         except Exception as exc:  # noqa: BLE001 - a failed training is recorded in the map's status
             self.train_errors[map_id] = f"{type(exc).__name__}: {exc}"
@@ -377,8 +377,9 @@ class LocalizationService:
 
         try:
             rep = train_map(path, self.settings, self.backbone, time_budget_s=time_budget_s, iterations=iterations,
-                            progress=self.train_progress_bar if progress_bar is None else progress_bar, callback=cb)
-        except TrainingCancelled:
+                            progress=self.train_progress_bar if progress_bar is None else progress_bar, callback=cb,
+                            should_stop=self._stop.is_set)
+        except TrainingStopped:
             from shared.mapdir import MapDir
 
             MapDir.open(path).set_status("training", "absent", reason="cancelled: the service stopped")

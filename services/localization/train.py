@@ -36,7 +36,7 @@ import torch
 
 from services.localization.backbone import ImagePatches
 from services.localization.config import RayConfig, TrainConfig
-from services.localization.errors import InvalidInputError
+from services.localization.errors import InvalidInputError, TrainingStopped
 from services.localization.rays import CameraView, RaySet, RaySource, sample_rays, sixdgs_target, visible_mask
 from services.localization.scorer import RayImageScorer
 from shared.encoders.base import cell_bilinear
@@ -297,9 +297,11 @@ def _group_views_by_grid(data: MapTrainingData) -> list[tuple[int | None, list[i
 
 def train_scorer(net: RayImageScorer, datasets: Sequence[MapTrainingData], cfg: TrainConfig, rays_cfg: RayConfig,
                  *, progress: bool = True, desc: str = "train scorer",
-                 callback: Callable[[int, dict], None] | None = None) -> TrainStats:
+                 callback: Callable[[int, dict], None] | None = None,
+                 should_stop: Callable[[], bool] | None = None) -> TrainStats:
     """Optimise ``net`` on ``datasets`` (one map for fine-tuning, many for pre-training) until
-    ``cfg.iterations`` steps or ``cfg.time_budget_s`` seconds, whichever comes first."""
+    ``cfg.iterations`` steps or ``cfg.time_budget_s`` seconds, whichever comes first. Raises
+    :class:`TrainingStopped` at the next step once ``should_stop()`` is true (a stopping service)."""
     datasets = [d for d in datasets if d.views]
     if not datasets:
         raise InvalidInputError("no training views")
@@ -320,6 +322,8 @@ def train_scorer(net: RayImageScorer, datasets: Sequence[MapTrainingData], cfg: 
     rays_cache: dict[int, RaySet] = {}
     try:
         for step in range(cfg.iterations):
+            if should_stop is not None and should_stop():
+                raise TrainingStopped(f"stopped at step {step}")
             elapsed = time.monotonic() - t0
             if elapsed > cfg.time_budget_s:
                 stats.stopped_by = "time_budget"
@@ -370,10 +374,12 @@ def train_scorer(net: RayImageScorer, datasets: Sequence[MapTrainingData], cfg: 
 def build_training_data(source: RaySource, frames: Iterable[tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray, str]],
                         patch_fn: Callable[[np.ndarray, np.ndarray], ImagePatches], cfg: TrainConfig, *,
                         pca: tuple[np.ndarray, np.ndarray] | None = None, feature_dim: int = 64,
-                        progress: bool = False, name: str = "") -> tuple[MapTrainingData, tuple[np.ndarray, np.ndarray]]:
+                        progress: bool = False, name: str = "",
+                        should_stop: Callable[[], bool] | None = None) -> tuple[MapTrainingData, tuple[np.ndarray, np.ndarray]]:
     """Training data of one map from ``frames`` = (rgb, depth or None, K, world_from_camera, name):
     patch tokens of every frame, the token PCA (``pca`` given, e.g. a pre-trained model's, or fitted
-    here), what each camera sees, and the lifted per-Gaussian token features. Returns (data, pca)."""
+    here), what each camera sees, and the lifted per-Gaussian token features. Returns (data, pca).
+    Raises :class:`TrainingStopped` before the next image once ``should_stop()`` is true."""
     frames = list(frames)
     rng = np.random.default_rng(cfg.seed + 17)
     jobs = []
@@ -391,7 +397,11 @@ def build_training_data(source: RaySource, frames: Iterable[tuple[np.ndarray, np
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        raw = [(patch_fn(rgb, K), rgb, depth, K, T, nm) for rgb, depth, K, T, nm in it]
+        raw = []
+        for rgb, depth, K, T, nm in it:
+            if should_stop is not None and should_stop():
+                raise TrainingStopped(f"stopped while encoding image {len(raw)}")
+            raw.append((patch_fn(rgb, K), rgb, depth, K, T, nm))
     finally:
         torch.set_num_threads(prev_threads)
     if pca is None:

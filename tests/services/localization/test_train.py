@@ -101,3 +101,29 @@ def test_optimisation_lowers_the_loss_on_a_fixed_batch(tiny):
     # 6DGS MSE both go down
     assert after["patch_kl"] < 0.9 * before["patch_kl"]
     assert after["mse"] < before["mse"]
+
+
+def test_a_stop_request_ends_encoding_and_training_at_the_next_image_or_step(tiny):
+    from services.localization.errors import TrainingStopped
+
+    room, frames, src = tiny
+    cfg = TrainConfig(crops_per_keyframe=0, rays_per_step=256, images_per_step=2, iterations=50, time_budget_s=1e4,
+                      holdout_lifting=False, patches_per_view=None)
+    encoded = []
+
+    def patch_fn(rgb, K):
+        encoded.append(1)
+        return image_patches(ColourCells(), rgb, K, 96)
+
+    with pytest.raises(TrainingStopped, match="encoding image 2"):
+        build_training_data(src, frames, patch_fn, cfg, feature_dim=8, should_stop=lambda: len(encoded) >= 2)
+    assert len(encoded) == 2  # not every keyframe: the stop came before the third
+    data, pca = build_training_data(src, frames, patch_fn, cfg, feature_dim=8)
+    net = build_scorer(ScorerConfig(feature_dim=8, hidden=16, dim=16), 12)
+    net.set_token_pca(*pca)
+    net.set_scene(data.centre, data.scale)
+    steps = []
+    with pytest.raises(TrainingStopped, match="step 3"):
+        train_scorer(net, [data], cfg, RayConfig(), progress=False, callback=None,
+                     should_stop=lambda: (steps.append(1), len(steps) > 3)[1])
+    assert not net.training  # left in eval mode as after a normal end
