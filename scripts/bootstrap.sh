@@ -10,6 +10,8 @@ TORCH_PIN=${GSM_TORCH_PIN:-torch==2.13.0}
 need_apt=()
 # open3d imports only with libusb present.
 ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || need_apt+=(libusb-1.0-0)
+# the openssl command line makes the bus's certificates (gsm security init).
+command -v openssl >/dev/null 2>&1 || need_apt+=(openssl)
 # libgomp for open3d / numba threading.
 ldconfig -p 2>/dev/null | grep -q 'libgomp.so.1' || need_apt+=(libgomp1)
 if [ ${#need_apt[@]} -gt 0 ]; then
