@@ -169,11 +169,9 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
     goal's row (``{"summary": {method: {"near": ..., "far": ...}}, "rows": ..., ...}``)."""
     import torch
 
-    from services.localization.bench import _prepare, hfov_of
+    from services.localization.bench import hfov_of, trained_service
     from services.localization.config import LocalizationSettings
     from services.localization.localizer import methods_needing
-    from services.localization.mapstate import readiness
-    from services.localization.service import LocalizationService
     from shared.mapdir import MapDir
 
     methods = list(methods)
@@ -185,15 +183,9 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
                                         encoder=encoder, fmt=fmt, progress=progress)
     mapped, near, far = split_frames(len(ds), stride, stretch, max_goals)
     settings = settings or LocalizationSettings()
-    settings.train.time_budget_s = float(train_budget_s)
-    svc, mid = LocalizationService.for_map_dir(mdir, settings, auto_train=False, text_encoder=encoder)
-    t = time.perf_counter()
-    if any("trained" in methods_needing(m) for m in methods) and not readiness(mdir).trained:
-        if progress:
-            _log(f"fine-tuning the scorer ({train_budget_s:.0f} s budget)")
-        svc.train(mid, progress_bar=progress)
-    times["train_s"] = time.perf_counter() - t
-    times.update(_prepare(svc, mid, settings))
+    svc, mid, svc_times = trained_service(mdir, settings=settings, methods=methods, train_budget_s=train_budget_s,
+                                          encoder=encoder, progress=progress)
+    times.update(svc_times)
     goals = [(kind, i) for kind, ids in (("near", near), ("far", far)) for i in ids]
     frames = {i: ds[i] for _, i in goals}
     rows: dict[str, list[dict]] = {m: [] for m in methods}

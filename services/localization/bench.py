@@ -331,6 +331,29 @@ def lift_if_needed(mdir: Path, encoder=None, progress: bool = True) -> float:
     return time.perf_counter() - t
 
 
+def trained_service(mdir: Path, methods: Sequence[str], settings, train_budget_s: float, encoder=None,
+                    progress: bool = True) -> tuple:
+    """The localization service of the map at ``mdir`` (``settings``: LocalizationSettings), its scorer
+    fine-tuned first (within ``train_budget_s`` seconds) when one of ``methods`` needs it, and its
+    per-map caches prepared. Returns (service, map id, times: train_s, train_steps when trained, the
+    preparation's)."""
+    from services.localization.localizer import methods_needing
+    from services.localization.mapstate import readiness
+    from services.localization.service import LocalizationService
+
+    settings.train.time_budget_s = float(train_budget_s)
+    svc, mid = LocalizationService.for_map_dir(mdir, settings, auto_train=False, text_encoder=encoder)
+    times: dict[str, float] = {}
+    t = time.perf_counter()
+    if any("trained" in methods_needing(m) for m in methods) and not readiness(mdir).trained:
+        if progress:
+            _log(f"fine-tuning the scorer ({train_budget_s:.0f} s budget)")
+        times["train_steps"] = svc.train(mid, progress_bar=progress).steps
+    times["train_s"] = time.perf_counter() - t
+    times.update(_prepare(svc, mid, settings))
+    return svc, mid, times
+
+
 def heldout_indices(n: int, holdout_every: int) -> list[int]:
     """The frames ``services.mapping.build.build_map`` leaves out (its rule: the middle one of every
     ``holdout_every``); checked against the build report."""
@@ -363,8 +386,6 @@ def run_real_bench(recording: Path, work: Path, methods: Sequence[str], *, holdo
 
     from services.localization.config import LocalizationSettings
     from services.localization.localizer import methods_needing
-    from services.localization.mapstate import readiness
-    from services.localization.service import LocalizationService
     from shared.datasets import open_dataset
     from shared.geometry import rotation_angle_deg
     from shared.mapdir import MapDir
@@ -409,16 +430,8 @@ def run_real_bench(recording: Path, work: Path, methods: Sequence[str], *, holdo
     times["map_build_s"] = time.perf_counter() - t
     times["lift_s"] = lift_if_needed(mdir, encoder, progress)
     settings = settings or LocalizationSettings()
-    settings.train.time_budget_s = float(train_budget_s)
-    svc, mid = LocalizationService.for_map_dir(mdir, settings, auto_train=False, text_encoder=encoder)
-    t = time.perf_counter()
-    if any("trained" in methods_needing(m) for m in methods) and not readiness(mdir).trained:
-        if progress:
-            _log(f"fine-tuning the scorer ({train_budget_s:.0f} s budget)")
-        rep = svc.train(mid, progress_bar=progress)
-        times["train_steps"] = rep.steps
-    times["train_s"] = time.perf_counter() - t
-    times.update(_prepare(svc, mid, settings))
+    svc, mid, svc_times = trained_service(mdir, methods, settings, train_budget_s, encoder, progress)
+    times.update(svc_times)
     goals = []
     for i in held:
         fr = ds[i]
