@@ -14,8 +14,10 @@ map. On a secured bus only the robot's own credential may declare its token (:mo
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
+from typing import Callable
 
 import zenoh
 
@@ -24,6 +26,19 @@ from shared import keys
 
 class RobotIdTaken(Exception):
     """Another session already speaks for this robot id."""
+
+
+REFUSED_EXIT = 3  # the exit code of a robot-side process whose robot id is taken
+
+
+def run_refused_if_taken(command: str, run: Callable[[], int]) -> int:
+    """``run()``'s exit code, or :data:`REFUSED_EXIT` with the reason on stderr when its robot id is
+    taken (the entry point of every robot-side process: ``command`` names it in the message)."""
+    try:
+        return run()
+    except RobotIdTaken as exc:
+        print(f"{command}: refused: {exc}", file=sys.stderr)
+        return REFUSED_EXIT
 
 
 def claimants(session: zenoh.Session, robot_id: str, timeout_s: float = 1.0) -> list[str]:

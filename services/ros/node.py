@@ -20,7 +20,6 @@ from __future__ import annotations
 import collections
 import logging
 import os
-import sys
 import threading
 import time
 from typing import Any
@@ -334,11 +333,7 @@ def main(cfg: RosConfig | None = None, common: CommonSettings | None = None) -> 
     """``gsm node ros``: the ROS 2 adapter until SIGTERM / SIGINT."""
     common = common or CommonSettings()
     setup_logging(common.log_level, common.log_format, service="ros")
-    try:
-        return RosNode(cfg or RosConfig(), common).run()
-    except robotid.RobotIdTaken as exc:
-        print(f"gsm node ros: refused: {exc}", file=sys.stderr)
-        return 3
+    return robotid.run_refused_if_taken("gsm node ros", RosNode(cfg or RosConfig(), common).run)
 
 
 # ------------------------------------------------------------------------------------- recording

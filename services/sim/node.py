@@ -210,11 +210,7 @@ def main(settings: SimSettings | None = None, common: CommonSettings | None = No
     """``gsm node sim`` / ``gsm sim run``: the simulated robot until SIGTERM / SIGINT."""
     common = common or CommonSettings()
     setup_logging(common.log_level, common.log_format, service="sim")
-    try:
-        return SimNode(settings or SimSettings(), common).run()
-    except robotid.RobotIdTaken as exc:
-        print(f"gsm sim: refused: {exc}", file=sys.stderr)
-        return 3
+    return robotid.run_refused_if_taken("gsm sim", SimNode(settings or SimSettings(), common).run)
 
 
 def replay_main(settings: ReplaySettings | None = None, common: CommonSettings | None = None) -> int:
@@ -228,8 +224,4 @@ def replay_main(settings: ReplaySettings | None = None, common: CommonSettings |
     except DatasetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    try:
-        return node.run()
-    except robotid.RobotIdTaken as exc:
-        print(f"gsm replay: refused: {exc}", file=sys.stderr)
-        return 3
+    return robotid.run_refused_if_taken("gsm replay", node.run)

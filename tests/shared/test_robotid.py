@@ -96,3 +96,14 @@ def test_claim_keys_are_in_the_table():
     assert keys.fields_of("robot.alive", k) == {"robot_id": "robot0", "instance": "abc123"}
     with pytest.raises(ValueError):
         keys.key("robot.alive", robot_id="robot0", instance="Bad/Zid")
+
+
+def test_a_taken_robot_id_is_a_refusal_with_its_reason_and_exit_code(capsys):
+    from shared.robotid import REFUSED_EXIT, RobotIdTaken, run_refused_if_taken
+
+    def taken() -> int:
+        raise RobotIdTaken("robot id 'robot0' is already claimed by session abc")
+
+    assert run_refused_if_taken("gsm sim", taken) == REFUSED_EXIT == 3
+    assert "gsm sim: refused: robot id 'robot0' is already claimed" in capsys.readouterr().err
+    assert run_refused_if_taken("gsm sim", lambda: 0) == 0
