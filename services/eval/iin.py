@@ -336,7 +336,7 @@ class PoseRecorder:
 
         self.rows: list[tuple[float, float, float, float]] = []
         self.last_step = -1
-        self.lock = threading.Lock()
+        self.lock = threading.Condition()
 
     def on_state(self, s) -> None:
         from shared.geometry import yaw_from_quat_xyzw
@@ -347,6 +347,13 @@ class PoseRecorder:
                 self.rows.append((float(p.position[0]), float(p.position[1]), float(yaw_from_quat_xyzw(p.orientation)),
                                   float(s.camera_pitch_rad)))
                 self.last_step = s.step
+                self.lock.notify_all()
+
+    def wait_for(self, n: int, timeout_s: float) -> bool:
+        """Wait until ``n`` poses are in (the last steps' states may still be on the bus when the
+        exploration's reply arrives); False after ``timeout_s`` seconds."""
+        with self.lock:
+            return self.lock.wait_for(lambda: len(self.rows) >= n, timeout=timeout_s)
 
     def poses(self) -> np.ndarray:
         with self.lock:
@@ -406,6 +413,7 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
                        name="exploration_poses")
         ex = dep.explore(cfg.explore_steps, timeout_s=cfg.stage_timeout_s)
         stage["explore_s"] = time.perf_counter() - t
+        rec.wait_for(int(ex.get("steps") or 0), timeout_s=5.0)
         poses = rec.poses()
         np.save(home_dir / "exploration_poses.npy", poses)  # x, y, yaw, pitch per step (coverage can be redone)
         cov = exploration_coverage(scene, poses, start[:2], cfg.sim_hfov, cfg.sim_size)
