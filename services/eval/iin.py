@@ -411,6 +411,10 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
         rec = PoseRecorder()
         dep.bus.subscribe(keys.key("robot.state", robot_id="robot0"), RobotState, rec.on_state, queue_size=256,
                        name="exploration_poses")
+        # A subscription reaches the simulator's session a moment after it is declared: wait for the first
+        # idle state (2 Hz) so that the exploration's first steps are heard too.
+        if not rec.wait_for(1, timeout_s=30.0):
+            raise PipelineError("no robot state heard on the bus within 30 s")
         ex = dep.explore(cfg.explore_steps, timeout_s=cfg.stage_timeout_s)
         stage["explore_s"] = time.perf_counter() - t
         rec.wait_for(int(ex.get("steps") or 0), timeout_s=5.0)
