@@ -284,6 +284,7 @@ class MapDir:
     def __init__(self, path: Path, meta: dict):
         self.path = Path(path)
         self._meta = meta
+        self._beats: dict[str, float] = {}  # stage -> heartbeat interval (s) while this object beats it
 
     # ---- lifecycle ----------------------------------------------------------------------------
     @classmethod
@@ -419,15 +420,16 @@ class MapDir:
         records this process as the stage's writer (kept while the same process stays running)."""
         if state not in STATUS_VALUES or state == "interrupted":
             raise MapDirError(f"status {state!r} not in {STATUS_VALUES[:-1]}")
+        beats = self._beats.get(stage)
 
         def f(meta):
             st = meta.setdefault("status", {})
             if state == "running" and "writer" not in info and "pid" not in info:  # (pid / host given: that's the writer)
                 w = st.get(stage, {}).get("writer")
                 if isinstance(w, dict) and _is_me(w) and st.get(stage, {}).get("state") == "running":
-                    info["writer"] = {**w, "heartbeat_ns": time.time_ns()}
+                    info["writer"] = {**w, "heartbeat_ns": time.time_ns(), **({"heartbeat_s": beats} if beats else {})}
                 else:
-                    info["writer"] = writer_info()
+                    info["writer"] = writer_info(beats)
             st[stage] = {"state": state, "updated_ns": time.time_ns(), **info}
 
         return self.update_meta(f)
@@ -442,31 +444,39 @@ class MapDir:
         return dict(self.meta.get("status", {}).get(stage, {"state": "absent"}))
 
     def heartbeat(self, stage: str) -> bool:
-        """Refresh this process's heartbeat on a ``running`` stage; False when it is not the writer."""
+        """Refresh this process's heartbeat on a ``running`` stage; False (and nothing written) when it
+        is not the writer."""
+        if not self._writing(self.stage_status(stage)):
+            return False
         beat = []
 
         def f(meta):
             st = meta.get("status", {}).get(stage, {})
-            w = st.get("writer")
-            if st.get("state") == "running" and isinstance(w, dict) and _is_me(w):
-                w["heartbeat_ns"] = time.time_ns()
+            if self._writing(st):
+                st["writer"]["heartbeat_ns"] = time.time_ns()
                 beat.append(True)
 
         self.update_meta(f)
         return bool(beat)
 
+    @staticmethod
+    def _writing(st: dict) -> bool:
+        w = st.get("writer")
+        return st.get("state") == "running" and isinstance(w, dict) and _is_me(w)
+
     @contextlib.contextmanager
-    def running(self, stage: str, heartbeat_s: float = 10.0, **info: Any) -> Iterator["MapDir"]:
-        """Mark ``stage`` running by this process with a heartbeat every ``heartbeat_s`` (a thread) for
-        the ``with`` block: a reader on another host sees ``interrupted`` once the beats stop."""
-        self.set_status(stage, "running", writer=writer_info(heartbeat_s), **info)
+    def beating(self, stage: str, heartbeat_s: float = 10.0) -> Iterator["MapDir"]:
+        """For the ``with`` block, beat every ``heartbeat_s`` (a thread) whenever this process is the
+        ``running`` writer of ``stage``, and record that interval with it, so that a reader on another
+        host sees ``interrupted`` once the beats stop (a live node: the stage turns running, done and
+        running again while it beats)."""
+        self._beats[stage] = heartbeat_s
         stop = threading.Event()
 
         def beat():
             while not stop.wait(heartbeat_s):
                 with contextlib.suppress(Exception):
-                    if not self.heartbeat(stage):
-                        return
+                    self.heartbeat(stage)
 
         t = threading.Thread(target=beat, name=f"mapdir-heartbeat-{stage}", daemon=True)
         t.start()
@@ -475,6 +485,14 @@ class MapDir:
         finally:
             stop.set()
             t.join()
+            self._beats.pop(stage, None)
+
+    @contextlib.contextmanager
+    def running(self, stage: str, heartbeat_s: float = 10.0, **info: Any) -> Iterator["MapDir"]:
+        """Mark ``stage`` running by this process for the ``with`` block, beating as :meth:`beating`."""
+        with self.beating(stage, heartbeat_s):
+            self.set_status(stage, "running", **info)
+            yield self
 
     # ---- the version store --------------------------------------------------------------------
     def _stage_version(self, version: int, files: dict[str, bytes]) -> dict:

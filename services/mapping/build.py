@@ -129,8 +129,7 @@ def preview_png(shown, path: Path, max_rows: int = 4) -> None:
 
 def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = None, *, holdout_every: int = 0,
               frame_step: int = 1, max_frames: int | None = None, map_id: str | None = None, resume: bool = False,
-              progress: bool = True, source: str = "", snapshot_min_interval_s: float = 60.0,
-              heartbeat_s: float = 10.0) -> BuildReport:
+              progress: bool = True, source: str = "", snapshot_min_interval_s: float = 60.0) -> BuildReport:
     """Fuse ``dataset`` (random-access frames) into the map directory ``out``. Snapshots (for
     ``resume``) follow ``cfg.snapshot_every_keyframes`` but at most one per
     ``snapshot_min_interval_s``: each rewrites the whole map, and keyframes after the last one are
@@ -154,7 +153,7 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
         md = MapDir.create(out, map_id=map_id, settings={"mapping": json.loads(cfg.model_dump_json()), "source": source})
         mapper = Mapper(cfg, md)
     # pid, host and a heartbeat: a build killed now reads "interrupted", and --resume finishes it
-    writing.enter_context(md.running("mapping", heartbeat_s=heartbeat_s))
+    writing.enter_context(md.running("mapping", heartbeat_s=cfg.heartbeat_s))
     mapper.set_async_io(True)
     n = len(dataset)
     idx = list(range(0, n, max(1, frame_step)))
@@ -184,7 +183,7 @@ def build_map(dataset: Sequence, out: str | Path, cfg: MappingConfig | None = No
                 continue  # already fused before the restart
             r = mapper.add_frame(to_map_frame(fr))
             fused += int(r.accepted)
-            if r.keyframe and mapper._kf_since_snapshot >= cfg.snapshot_every_keyframes \
+            if r.keyframe and mapper.kf_since_snapshot >= cfg.snapshot_every_keyframes \
                     and time.perf_counter() - t_snap >= snapshot_min_interval_s:
                 mapper.snapshot()
                 t_snap = time.perf_counter()

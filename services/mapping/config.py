@@ -183,4 +183,8 @@ class MappingConfig(BaseSettings):
                                                            "received before the request are handled, or after "
                                                            "this many seconds")
     snapshot_every_keyframes: int = Field(10, ge=1, description="node: persist a snapshot this often")
+    heartbeat_s: float = Field(10.0, gt=0, description="node and build: the map's writer refreshes its heartbeat "
+                                                      "this often (s); a reader on another host sees a map "
+                                                      "whose beats stopped for 4 intervals (30 s at least) "
+                                                      "as interrupted")
     progress_every_frames: int = Field(10, ge=1, description="node: publish progress this often")

@@ -13,6 +13,7 @@ written every ``snapshot_every_keyframes`` fused keyframes and at ``stop``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -78,6 +79,10 @@ class LiveMapper:
         self.final_done = self.finalized  # the final snapshot is on disk
         self.final_error: str | None = None
         self._finisher: threading.Thread | None = None
+        # the map's writer record ("running" after each snapshot) beats, as a build's does: from
+        # another host a killed node then reads interrupted, not running
+        self._beating = contextlib.ExitStack()
+        self._beating.enter_context(self.mapdir.beating("mapping", self.cfg.heartbeat_s))
         self._thread = threading.Thread(target=self._work, name="mapping-fusion", daemon=True)
         self._thread.start()
 
@@ -115,7 +120,7 @@ class LiveMapper:
                     self._new_kf.append(kf_id)
                     n_g, n_k = len(self._view), self.mapper.num_keyframes
                 self._emit(LiveEvent("fused", time.time_ns(), n_g, n_k, [kf_id], self._q.qsize()))
-                if self.mapper._kf_since_snapshot >= self.cfg.snapshot_every_keyframes:
+                if self.mapper.kf_since_snapshot >= self.cfg.snapshot_every_keyframes:
                     self.snapshot()
             except Exception:  # noqa: BLE001 - the worker must survive one bad keyframe
                 log.exception("fusion failed", extra={"kf_id": kf_id})
@@ -196,11 +201,13 @@ class LiveMapper:
         self._thread.join()
         if self._finisher is not None:
             self._finisher.join()
-        if self.final_done:
-            # frozen and already on disk: another snapshot would bump the version and mark the
-            # lifting and training of this very map stale after every restart
-            return
-        self.snapshot(status="running")
+        try:
+            if not self.final_done:
+                # (frozen and already on disk: another snapshot would bump the version and mark the
+                # lifting and training of this very map stale after every restart)
+                self.snapshot(status="running")
+        finally:
+            self._beating.close()
 
     # ---- queries ------------------------------------------------------------------------------
     @property

@@ -201,7 +201,7 @@ class Mapper:
         self.snapshots = 0
         self.t_fusion = 0.0
         self.fused_kf_max = -1
-        self._kf_since_snapshot = 0
+        self.kf_since_snapshot = 0
         self.phase_s: dict[str, float] = defaultdict(float)  # wall seconds per phase (profiling)
         self.phase_cpu_s: dict[str, float] = defaultdict(float)  # process CPU seconds per phase
         # the live node's wall-clock cap on the next keyframe's steps (None: the step counts and the
@@ -417,7 +417,7 @@ class Mapper:
         if self.model.last_capped:
             self.capped[self.model.last_capped] = self.capped.get(self.model.last_capped, 0) + 1
         self.total_steps += steps
-        self._kf_since_snapshot += 1
+        self.kf_since_snapshot += 1
         return FrameResult(True, keyframe=True, new_submap=new_submap, kf_id=kf_id, added=len(seeds), steps=steps)
 
     def _own_pixels(self, f: MapFrame, carve: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -568,7 +568,7 @@ class Mapper:
         for p in root.glob("snap-*"):
             if p.name != name.split("/")[-1]:
                 shutil.rmtree(p, ignore_errors=True)
-        self._kf_since_snapshot = 0
+        self.kf_since_snapshot = 0
         return version
 
     @classmethod
