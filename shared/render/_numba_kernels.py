@@ -34,6 +34,54 @@ ALPHA_MAX = 0.99
 T_MIN = 1e-4
 
 
+@njit(cache=True, inline="always")
+def tile_box(tile, ntx, ts, width, height):
+    """Pixel box ``[x0, x1) x [y0, y1)`` of tile number ``tile`` (row-major, ``ntx`` tiles a row)."""
+    ty = tile // ntx
+    tx = tile - ty * ntx
+    x0 = tx * ts
+    y0 = ty * ts
+    return x0, y0, min(x0 + ts, width), min(y0 + ts, height)
+
+
+@njit(cache=True, inline="always")
+def splat(g, means2d, conics, opac, dgrad):
+    """Gaussian ``g``'s conic (a, b, c), opacity o, centre (mx, my) and depth gradient (gu, gv), float64."""
+    return (np.float64(conics[g, 0]), np.float64(conics[g, 1]), np.float64(conics[g, 2]), np.float64(opac[g]),
+            np.float64(means2d[g, 0]), np.float64(means2d[g, 1]), np.float64(dgrad[g, 0]), np.float64(dgrad[g, 1]))
+
+
+@njit(cache=True, inline="always")
+def pixel_contributions(px, py, lo, hi, tile_g, prect, means2d, conics, opac, gids, weights):
+    """The Gaussians ``tile_g[lo:hi]`` that contribute to pixel (px, py), front to back, by the alpha
+    rule above: their ids in ``gids`` and weights alpha T in ``weights``; returns how many."""
+    T = 1.0
+    n = 0
+    for k in range(lo, hi):
+        g = tile_g[k]
+        if px < prect[g, 0] or px > prect[g, 1] or py < prect[g, 2] or py > prect[g, 3]:
+            continue
+        dx = px - np.float64(means2d[g, 0])
+        dy = py - np.float64(means2d[g, 1])
+        sigma = 0.5 * (np.float64(conics[g, 0]) * dx * dx + np.float64(conics[g, 2]) * dy * dy) \
+            + np.float64(conics[g, 1]) * dx * dy
+        if sigma < 0.0:
+            continue
+        al = np.float64(opac[g]) * np.exp(-sigma)
+        if al > ALPHA_MAX:
+            al = ALPHA_MAX
+        if al < ALPHA_MIN:
+            continue
+        nt = T * (1.0 - al)
+        if nt <= T_MIN:
+            break
+        gids[n] = g
+        weights[n] = al * T
+        T = nt
+        n += 1
+    return n
+
+
 @njit(cache=True)
 def build_tiles(means2d, extent, order, width, height, ts):
     """Bin Gaussians to tiles in the given (depth) order.
@@ -104,12 +152,7 @@ def forward(tile_off, tile_g, prect, means2d, conics, opac, feats, dgrad, bg, wi
     nty = (height + ts - 1) // ts
     nch = feats.shape[1]
     for tile in prange(ntx * nty):
-        ty = tile // ntx
-        tx = tile - ty * ntx
-        x0 = tx * ts
-        y0 = ty * ts
-        x1 = min(x0 + ts, width)
-        y1 = min(y0 + ts, height)
+        x0, y0, x1, y1 = tile_box(tile, ntx, ts, width, height)
         tw = x1 - x0
         npix = tw * (y1 - y0)
         T = np.ones(npix)
@@ -119,20 +162,11 @@ def forward(tile_off, tile_g, prect, means2d, conics, opac, feats, dgrad, bg, wi
         ndone = 0
         for k in range(tile_off[tile], tile_off[tile + 1]):
             g = tile_g[k]
-            gx0 = max(prect[g, 0], x0)
-            gx1 = min(prect[g, 1], x1 - 1)
-            gy0 = max(prect[g, 2], y0)
-            gy1 = min(prect[g, 3], y1 - 1)
+            gx0, gx1, gy0, gy1 = max(prect[g, 0], x0), min(prect[g, 1], x1 - 1), max(prect[g, 2], y0), \
+                min(prect[g, 3], y1 - 1)  # its alpha >= 1/255 box within the tile
             if gx0 > gx1 or gy0 > gy1:
                 continue
-            a = np.float64(conics[g, 0])
-            b = np.float64(conics[g, 1])
-            c = np.float64(conics[g, 2])
-            o = np.float64(opac[g])
-            mx = np.float64(means2d[g, 0])
-            my = np.float64(means2d[g, 1])
-            gu = np.float64(dgrad[g, 0])
-            gv = np.float64(dgrad[g, 1])
+            a, b, c, o, mx, my, gu, gv = splat(g, means2d, conics, opac, dgrad)
             for py in range(gy0, gy1 + 1):
                 dy = py - my
                 for px in range(gx0, gx1 + 1):
@@ -180,12 +214,7 @@ def backward(tile_off, tile_g, prect, means2d, conics, opac, feats, dgrad, bg, w
     nty = (height + ts - 1) // ts
     nch = feats.shape[1]
     for tile in prange(ntx * nty):
-        ty = tile // ntx
-        tx = tile - ty * ntx
-        x0 = tx * ts
-        y0 = ty * ts
-        x1 = min(x0 + ts, width)
-        y1 = min(y0 + ts, height)
+        x0, y0, x1, y1 = tile_box(tile, ntx, ts, width, height)
         tw = x1 - x0
         npix = tw * (y1 - y0)
         T = np.empty(npix)
@@ -205,20 +234,11 @@ def backward(tile_off, tile_g, prect, means2d, conics, opac, feats, dgrad, bg, w
             g = tile_g[k]
             for j in range(8 + nch):
                 g_isect[k, j] = 0.0
-            gx0 = max(prect[g, 0], x0)
-            gx1 = min(prect[g, 1], x1 - 1)
-            gy0 = max(prect[g, 2], y0)
-            gy1 = min(prect[g, 3], y1 - 1)
+            gx0, gx1, gy0, gy1 = max(prect[g, 0], x0), min(prect[g, 1], x1 - 1), max(prect[g, 2], y0), \
+                min(prect[g, 3], y1 - 1)  # its alpha >= 1/255 box within the tile
             if gx0 > gx1 or gy0 > gy1:
                 continue
-            a = np.float64(conics[g, 0])
-            b = np.float64(conics[g, 1])
-            c = np.float64(conics[g, 2])
-            o = np.float64(opac[g])
-            mx = np.float64(means2d[g, 0])
-            my = np.float64(means2d[g, 1])
-            gu = np.float64(dgrad[g, 0])
-            gv = np.float64(dgrad[g, 1])
+            a, b, c, o, mx, my, gu, gv = splat(g, means2d, conics, opac, dgrad)
             s_gu = 0.0
             s_gv = 0.0
             s_mx = 0.0
@@ -300,102 +320,38 @@ def reduce_isect(tile_g, g_isect, m):
 
 
 @njit(parallel=True, cache=True)
-def count_contributions(tile_off, tile_g, prect, means2d, conics, opac, width, height, ts, cap):
-    """Per pixel (H*W,) int64: number of contributing Gaussians (at most ``cap`` if cap > 0)."""
+def contributions(tile_off, tile_g, prect, means2d, conics, opac, width, height, ts, cap, offsets, gids, weights):
+    """Per pixel (H*W,) int64: the number of contributing Gaussians (at most ``cap`` if cap > 0). Given
+    ``offsets`` (H*W + 1,), it also fills gids / weights in the slots offsets[p] .. offsets[p+1] of each
+    pixel p, front to back, keeping the cap largest weights (still in front-to-back order) when cap > 0;
+    with an empty ``offsets`` it only counts (the first pass, which sizes the second)."""
+    fill = offsets.shape[0] > 0
     ntx = (width + ts - 1) // ts
     nty = (height + ts - 1) // ts
     counts = np.zeros(width * height, np.int64)
     for tile in prange(ntx * nty):
-        ty = tile // ntx
-        tx = tile - ty * ntx
-        x0 = tx * ts
-        y0 = ty * ts
-        x1 = min(x0 + ts, width)
-        y1 = min(y0 + ts, height)
-        for py in range(y0, y1):
-            for px in range(x0, x1):
-                T = 1.0
-                n = 0
-                for k in range(tile_off[tile], tile_off[tile + 1]):
-                    g = tile_g[k]
-                    if px < prect[g, 0] or px > prect[g, 1] or py < prect[g, 2] or py > prect[g, 3]:
-                        continue
-                    dx = px - np.float64(means2d[g, 0])
-                    dy = py - np.float64(means2d[g, 1])
-                    sigma = 0.5 * (np.float64(conics[g, 0]) * dx * dx + np.float64(conics[g, 2]) * dy * dy) \
-                        + np.float64(conics[g, 1]) * dx * dy
-                    if sigma < 0.0:
-                        continue
-                    al = np.float64(opac[g]) * np.exp(-sigma)
-                    if al > ALPHA_MAX:
-                        al = ALPHA_MAX
-                    if al < ALPHA_MIN:
-                        continue
-                    nt = T * (1.0 - al)
-                    if nt <= T_MIN:
-                        break
-                    T = nt
-                    n += 1
-                if cap > 0 and n > cap:
-                    n = cap
-                counts[py * width + px] = n
-    return counts
-
-
-@njit(parallel=True, cache=True)
-def fill_contributions(tile_off, tile_g, prect, means2d, conics, opac, width, height, ts, cap,
-                       offsets, gids, weights):
-    """Fill gids / weights in the slots offsets[p] .. offsets[p+1] of each pixel p, front to back.
-    With cap > 0 the cap largest weights are kept (still in front-to-back order)."""
-    ntx = (width + ts - 1) // ts
-    nty = (height + ts - 1) // ts
-    for tile in prange(ntx * nty):
-        ty = tile // ntx
-        tx = tile - ty * ntx
-        x0 = tx * ts
-        y0 = ty * ts
-        x1 = min(x0 + ts, width)
-        y1 = min(y0 + ts, height)
+        x0, y0, x1, y1 = tile_box(tile, ntx, ts, width, height)
         nmax = tile_off[tile + 1] - tile_off[tile]
-        bg_ids = np.empty(nmax, np.int32)
-        bw = np.empty(nmax, np.float64)
+        ids = np.empty(nmax, np.int32)
+        ws = np.empty(nmax, np.float64)
         for py in range(y0, y1):
             for px in range(x0, x1):
-                T = 1.0
-                n = 0
-                for k in range(tile_off[tile], tile_off[tile + 1]):
-                    g = tile_g[k]
-                    if px < prect[g, 0] or px > prect[g, 1] or py < prect[g, 2] or py > prect[g, 3]:
-                        continue
-                    dx = px - np.float64(means2d[g, 0])
-                    dy = py - np.float64(means2d[g, 1])
-                    sigma = 0.5 * (np.float64(conics[g, 0]) * dx * dx + np.float64(conics[g, 2]) * dy * dy) \
-                        + np.float64(conics[g, 1]) * dx * dy
-                    if sigma < 0.0:
-                        continue
-                    al = np.float64(opac[g]) * np.exp(-sigma)
-                    if al > ALPHA_MAX:
-                        al = ALPHA_MAX
-                    if al < ALPHA_MIN:
-                        continue
-                    nt = T * (1.0 - al)
-                    if nt <= T_MIN:
-                        break
-                    bg_ids[n] = g
-                    bw[n] = al * T
-                    T = nt
-                    n += 1
+                n = pixel_contributions(px, py, tile_off[tile], tile_off[tile + 1], tile_g, prect, means2d, conics,
+                                        opac, ids, ws)
                 p = py * width + px
-                s = offsets[p]
                 if cap > 0 and n > cap:
-                    sel = np.sort(np.argsort(-bw[:n], kind="mergesort")[:cap])
-                    for j in range(cap):
-                        gids[s + j] = bg_ids[sel[j]]
-                        weights[s + j] = bw[sel[j]]
-                else:
+                    if fill:
+                        sel = np.sort(np.argsort(-ws[:n], kind="mergesort")[:cap])
+                        for j in range(cap):
+                            gids[offsets[p] + j] = ids[sel[j]]
+                            weights[offsets[p] + j] = ws[sel[j]]
+                    n = cap
+                elif fill:
                     for j in range(n):
-                        gids[s + j] = bg_ids[j]
-                        weights[s + j] = bw[j]
+                        gids[offsets[p] + j] = ids[j]
+                        weights[offsets[p] + j] = ws[j]
+                counts[p] = n
+    return counts
 
 
 @njit(parallel=True, cache=True)

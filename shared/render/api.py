@@ -150,7 +150,7 @@ def _project_fn(backend: str, device: torch.device):
     """The projection the numba rasteriser uses: the numba kernels on CPU tensors (unless
     ``GSM_RENDER_PROJECTION=torch``), else the torch one (also the reference backend's)."""
     if backend == "numba" and device.type == "cpu" and render_settings().projection == "numba":
-        from ._numba_project import project_numba
+        from .numba_project import project_numba
 
         return project_numba
     return project
@@ -417,14 +417,14 @@ def contributions(gmap, world_from_camera: np.ndarray, K: np.ndarray, width: int
     tile_off, tile_g, prect = nk.build_tiles(m2, ext, order, width, height, tile_size)
     cap = int(max_per_pixel)
     with nk.KERNEL_LOCK:
-        counts = nk.count_contributions(tile_off, tile_g, prect, m2, cn, op, width, height, tile_size, cap)
+        walk = (tile_off, tile_g, prect, m2, cn, op, width, height, tile_size, cap)
+        counts = nk.contributions(*walk, np.empty(0, np.int64), np.empty(0, np.int32), np.empty(0, np.float32))
         offsets = np.zeros(width * height + 1, np.int64)
         np.cumsum(counts, out=offsets[1:])
         M = int(offsets[-1])
         gids = np.empty(M, np.int32)
         weights = np.empty(M, np.float32)
-        nk.fill_contributions(tile_off, tile_g, prect, m2, cn, op, width, height, tile_size, cap, offsets, gids,
-                              weights)
+        nk.contributions(*walk, offsets, gids, weights)
     pix = np.repeat(np.arange(width * height, dtype=np.int64), counts)
     return Contributions(pix, index[gids].astype(np.int32), weights, width, height, n)
 
