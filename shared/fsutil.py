@@ -93,3 +93,13 @@ def atomic_write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
     bio = io.BytesIO()
     np.savez(bio, **arrays)
     return atomic_write_bytes(path, bio.getvalue())
+
+
+def format_mismatch(head: dict, name: str, version: int, path: str | os.PathLike) -> str | None:
+    """Why the JSON header ``head`` read from ``path`` is not a ``name`` file that this code reads (its
+    ``format`` differs, or its ``version`` is newer than ``version``), or None."""
+    if head.get("format") != name:
+        return f"{path} is not a {name} file"
+    if int(head.get("version", 0)) > version:
+        return f"{path}: {name} version {head.get('version')} is newer than {version}"
+    return None

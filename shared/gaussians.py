@@ -49,6 +49,8 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from shared.geometry import quat_wxyz_to_xyzw, quat_xyzw_to_rotmat
+
 __all__ = [
     "SH_C0",
     "GaussianMap",
@@ -109,19 +111,9 @@ def sh_dc_to_rgb(sh_dc: np.ndarray, clip: bool = True) -> np.ndarray:
 def quat_wxyz_to_rotmat(q: np.ndarray) -> np.ndarray:
     """Quaternions (..., 4) in w x y z order (normalised here) -> rotation matrices (..., 3, 3)."""
     q = np.asarray(q, dtype=np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if np.any(n < 1e-12):
+    if np.any(np.linalg.norm(q, axis=-1) < 1e-12):
         raise GaussianMapError("zero-length quaternion")
-    w, x, y, z = np.moveaxis(q / n, -1, 0)
-    R = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )
-    return R.reshape(q.shape[:-1] + (3, 3))
+    return quat_xyzw_to_rotmat(quat_wxyz_to_xyzw(q))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -373,6 +373,15 @@ def geodesic_distance(
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True, inline="always")
+def _first_crossing(cell: int, start: float, d: float) -> tuple[float, float]:
+    """Along one axis of a segment from ``start`` moving ``d`` (cells per unit t): the t of its first
+    cell border after ``cell`` and the t between borders (both 1e30 when it does not move)."""
+    if d == 0.0:
+        return 1e30, 1e30
+    return ((cell + 1 - start) / d) if d > 0 else ((cell - start) / d), abs(1.0 / d)
+
+
 @numba.njit(cache=True)
 def _segment_free(free: np.ndarray, r0: float, c0: float, r1: float, c1: float) -> bool:
     """True when every cell the segment (r0, c0) -> (r1, c1) touches is inside and free.
@@ -397,19 +406,8 @@ def _segment_free(free: np.ndarray, r0: float, c0: float, r1: float, c1: float) 
     dx = x1 - x0
     step_i = 1 if dy > 0 else -1
     step_j = 1 if dx > 0 else -1
-    inf = 1e30
-    if dy != 0.0:
-        t_max_i = ((i + 1 - y0) / dy) if dy > 0 else ((i - y0) / dy)
-        t_delta_i = abs(1.0 / dy)
-    else:
-        t_max_i = inf
-        t_delta_i = inf
-    if dx != 0.0:
-        t_max_j = ((j + 1 - x0) / dx) if dx > 0 else ((j - x0) / dx)
-        t_delta_j = abs(1.0 / dx)
-    else:
-        t_max_j = inf
-        t_delta_j = inf
+    t_max_i, t_delta_i = _first_crossing(i, y0, dy)
+    t_max_j, t_delta_j = _first_crossing(j, x0, dx)
     n_max = abs(i_end - i) + abs(j_end - j) + 2
     for _ in range(n_max):
         if i == i_end and j == j_end:
@@ -510,6 +508,19 @@ def _path_free(free: np.ndarray, p: np.ndarray) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True, inline="always")
+def _difference(after: float, v: float, before: float) -> float:
+    """The derivative at a cell of value ``v`` from its neighbours' values (inf: none there): central
+    where both are finite, one-sided where one is, 0 where none is."""
+    if np.isfinite(after) and np.isfinite(before):
+        return 0.5 * (after - before)
+    if np.isfinite(after):
+        return after - v
+    if np.isfinite(before):
+        return v - before
+    return 0.0
+
+
 @numba.njit(cache=True)
 def _cell_gradient(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-cell gradient (d/dr, d/dc) from finite neighbours: central differences where both
@@ -522,22 +533,8 @@ def _cell_gradient(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             v = D[i, j]
             if not np.isfinite(v):
                 continue
-            up = D[i + 1, j] if i + 1 < H else np.inf
-            dn = D[i - 1, j] if i - 1 >= 0 else np.inf
-            if np.isfinite(up) and np.isfinite(dn):
-                gr[i, j] = 0.5 * (up - dn)
-            elif np.isfinite(up):
-                gr[i, j] = up - v
-            elif np.isfinite(dn):
-                gr[i, j] = v - dn
-            rt = D[i, j + 1] if j + 1 < W else np.inf
-            lf = D[i, j - 1] if j - 1 >= 0 else np.inf
-            if np.isfinite(rt) and np.isfinite(lf):
-                gc[i, j] = 0.5 * (rt - lf)
-            elif np.isfinite(rt):
-                gc[i, j] = rt - v
-            elif np.isfinite(lf):
-                gc[i, j] = v - lf
+            gr[i, j] = _difference(D[i + 1, j] if i + 1 < H else np.inf, v, D[i - 1, j] if i - 1 >= 0 else np.inf)
+            gc[i, j] = _difference(D[i, j + 1] if j + 1 < W else np.inf, v, D[i, j - 1] if j - 1 >= 0 else np.inf)
     return gr, gc
 
 

@@ -22,6 +22,7 @@ from typing import Callable
 import zenoh
 
 from shared import keys
+from shared.runtime import liveliness_change
 
 
 class RobotIdTaken(Exception):
@@ -91,16 +92,15 @@ class RobotClaims:
         return rc
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            f = keys.fields_of("robot.alive", str(sample.key_expr))
-        except ValueError:
+        if (seen := liveliness_change(sample, "robot.alive")) is None:
             return
+        f, alive = seen
         with self._lock:
             held = self._claims.setdefault(f["robot_id"], {})
-            if sample.kind == zenoh.SampleKind.DELETE:
-                held.pop(f["instance"], None)
-            else:
+            if alive:
                 held.setdefault(f["instance"], time.monotonic())
+            else:
+                held.pop(f["instance"], None)
 
     def conflict(self, robot_id: str) -> str | None:
         """Why ``robot_id``'s frames must be refused now, or None (zero or one claim)."""

@@ -340,6 +340,33 @@ class Service:
             self._workers.append(w)
             self._launch(w)
 
+    def _new_queue(self, kind: str, what: str, key_expr, name: str | None, size: int) -> tuple[str, BoundedQueue]:
+        """The counters' name (default: the key's last chunk) and the queue of a new ``kind``
+        (sub | query) endpoint on ``key_expr``; a name already in use is refused."""
+        assert self.session is not None, "open() first"
+        name = name or str(key_expr).rsplit("/", 1)[-1]
+        if f"{kind}.{name}" in self._queues:
+            raise ValueError(f"{what} name {name!r} already used: pass name=")
+        q = BoundedQueue(size)
+        self._queues[f"{kind}.{name}"] = q
+        return name, q
+
+    def _start_consumer(self, name: str, q: BoundedQueue, handle: Callable[[Any], None]) -> None:
+        """A worker that hands each item of ``q`` to ``handle`` until ``q`` is closed."""
+        def work() -> None:
+            while True:
+                item = q.get(timeout=0.5)
+                if item is None:
+                    if q.closed:
+                        return
+                    continue
+                try:
+                    handle(item)
+                finally:
+                    q.task_done()
+
+        self._start_worker(name, work)
+
     def _launch(self, w: _Worker) -> None:
         w.thread = threading.Thread(target=self._run_worker, args=(w,), name=w.name, daemon=True)
         w.thread.start()
@@ -427,12 +454,7 @@ class Service:
         Counters (``sub.<name>.received|dropped|malformed|handled|handler_errors``, ``name`` defaulting
         to the key's last chunk) say what happened to every sample: none vanishes silently.
         """
-        assert self.session is not None, "open() first"
-        name = name or str(key_expr).rsplit("/", 1)[-1]
-        if f"sub.{name}" in self._queues:
-            raise ValueError(f"subscription name {name!r} already used: pass name=")
-        q = BoundedQueue(queue_size)
-        self._queues[f"sub.{name}"] = q
+        name, q = self._new_queue("sub", "subscription", key_expr, name, queue_size)
         self._leftover[f"sub.{name}"] = lambda _: self.counters.inc(f"sub.{name}.dropped_at_stop")
         limit = self.settings.max_message_bytes
 
@@ -442,19 +464,8 @@ class Service:
             if not q.put((sample.encoding, sample.payload)):
                 self.counters.inc(f"sub.{name}.dropped")
 
-        def work() -> None:
-            while True:
-                item = q.get(timeout=0.5)
-                if item is None:
-                    if q.closed:
-                        return
-                    continue
-                try:
-                    self._handle_sample(item, msg_type, handler, name, limit)
-                finally:
-                    q.task_done()
-
-        self._start_worker(f"{self.name}-sub-{name}", work)
+        self._start_consumer(f"{self.name}-sub-{name}", q,
+                             lambda item: self._handle_sample(item, msg_type, handler, name, limit))
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
         return q
 
@@ -493,12 +504,7 @@ class Service:
         ErrorReply right away; a full queue answers ``unavailable``; a handler's :class:`ServiceError`
         becomes its typed error, any other exception an ``internal`` error (logged). Never a crash.
         """
-        assert self.session is not None, "open() first"
-        name = name or str(key_expr).rsplit("/", 1)[-1]
-        if f"query.{name}" in self._queues:
-            raise ValueError(f"queryable name {name!r} already used: pass name=")
-        q = BoundedQueue(queue_size)
-        self._queues[f"query.{name}"] = q
+        name, q = self._new_queue("query", "queryable", key_expr, name, queue_size)
         limit = self.settings.max_message_bytes
 
         def reply_error(query: zenoh.Query, code: ErrorCode, reason: str, request_id: str | None = None) -> None:
@@ -527,20 +533,9 @@ class Service:
 
         self._leftover[f"query.{name}"] = leftover
 
-        def work() -> None:
-            while True:
-                query = q.get(timeout=0.5)
-                if query is None:
-                    if q.closed:
-                        return
-                    continue
-                try:
-                    self._handle_query(query, request_type, handler, name, limit, reply_error)
-                finally:
-                    q.task_done()
-
         for i in range(workers):
-            self._start_worker(f"{self.name}-query-{name}-{i}", work)
+            self._start_consumer(f"{self.name}-query-{name}-{i}", q, lambda query: self._handle_query(
+                query, request_type, handler, name, limit, reply_error))
         self._declared.append(self.session.declare_queryable(key_expr, on_query, complete=True))
         self._declared.append(self.session.declare_queryable(keys.replica_key(key_expr, self.instance), on_query,
                                                              complete=True))
@@ -629,6 +624,16 @@ class Service:
         return out
 
 
+def liveliness_change(sample: zenoh.Sample, name: str) -> tuple[dict[str, str], bool] | None:
+    """A liveliness sample of the key ``name`` (:mod:`shared.keys`): its fields and whether the token
+    appeared (True) or went away (False); None for a key of another shape."""
+    try:
+        f = keys.fields_of(name, str(sample.key_expr))
+    except ValueError:
+        return None
+    return f, sample.kind != zenoh.SampleKind.DELETE
+
+
 class LiveSet:
     """Instances of one service whose liveliness tokens are up (fed by :meth:`Service.live_set`), and a
     round-robin pick over them for callers that spread load across replicas."""
@@ -640,15 +645,14 @@ class LiveSet:
         self._turn = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            f = keys.fields_of("service.alive", str(sample.key_expr))
-        except ValueError:
+        if (seen := liveliness_change(sample, "service.alive")) is None:
             return
+        f, alive = seen
         with self._lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self._live.discard(f["instance"])
-            else:
+            if alive:
                 self._live.add(f["instance"])
+            else:
+                self._live.discard(f["instance"])
 
     def instances(self) -> list[str]:
         with self._lock:

@@ -84,56 +84,49 @@ class Success(Measure):
         self.value = 1.0 if (step.stop and math.isfinite(d) and d <= ctx.success_distance) else 0.0
 
 
-class _PathLength:
-    """Accumulates the agent's path length between updates."""
+class _PathMeasure(Measure):
+    """A measure of the agent's path against the start's distance to the goal: ``agent_distance``
+    (the path length so far) and ``start_distance``; :meth:`score` turns them into the value."""
 
-    def _path_reset(self, start: AgentStep) -> None:
+    def reset(self, ctx, start, values):
         self._prev = np.asarray(start.position, np.float64)
         self.agent_distance = 0.0
+        self.start_distance = values["distance_to_goal"]
+        self.value = 0.0
 
-    def _path_step(self, step: AgentStep) -> None:
+    def update(self, ctx, step, values):
         p = np.asarray(step.position, np.float64)
         self.agent_distance += float(np.linalg.norm(p - self._prev))
         self._prev = p
+        self.value = self.score(values)
+
+    def score(self, values) -> float:
+        raise NotImplementedError
 
 
-class SPL(Measure, _PathLength):
+class SPL(_PathMeasure):
     uuid = "spl"
     depends_on = ("success", "distance_to_goal")
 
-    def reset(self, ctx, start, values):
-        self._path_reset(start)
-        self.start_distance = values["distance_to_goal"]
-        self.value = 0.0
-
-    def update(self, ctx, step, values):
-        self._path_step(step)
+    def score(self, values) -> float:
         l_opt = self.start_distance
         if not math.isfinite(l_opt):
-            self.value = 0.0
-            return
+            return 0.0
         denom = max(l_opt, self.agent_distance)
-        self.value = values["success"] * (l_opt / denom if denom > 0 else 1.0)
+        return values["success"] * (l_opt / denom if denom > 0 else 1.0)
 
 
-class SoftSPL(Measure, _PathLength):
+class SoftSPL(_PathMeasure):
     uuid = "soft_spl"
     depends_on = ("distance_to_goal",)
 
-    def reset(self, ctx, start, values):
-        self._path_reset(start)
-        self.start_distance = values["distance_to_goal"]
-        self.value = 0.0
-
-    def update(self, ctx, step, values):
-        self._path_step(step)
+    def score(self, values) -> float:
         d0, d = self.start_distance, values["distance_to_goal"]
         if not math.isfinite(d0) or not math.isfinite(d):
-            self.value = 0.0
-            return
+            return 0.0
         soft = max(0.0, 1.0 - d / d0) if d0 > 0 else 1.0
         denom = max(d0, self.agent_distance)
-        self.value = soft * (d0 / denom if denom > 0 else 1.0)
+        return soft * (d0 / denom if denom > 0 else 1.0)
 
 
 class NumSteps(Measure):

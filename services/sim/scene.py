@@ -30,6 +30,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from shared.categories import GOAL_CATEGORIES, SEMANTIC_CLASSES, SEMANTIC_ID
+from shared.fsutil import format_mismatch
 from services.sim.textures import LIGHTS, Material, lambert, shade_material
 
 FORMAT_NAME = "gsm-scene"
@@ -340,7 +341,7 @@ class Scene:
             raise SceneError(f"bad image size {width}x{height}")
         import open3d as o3d
 
-        from services.sim import _kernels as _k
+        from services.sim import kernels as _k
 
         rays = _k.make_rays(self._pixel_dirs(K, width, height), np.ascontiguousarray(T[:3, :3], np.float32),
                             np.ascontiguousarray(T[:3, 3], np.float32))
@@ -386,7 +387,7 @@ class Scene:
     def shade(self, tri: np.ndarray, bary: np.ndarray, normals: np.ndarray, view_dirs: np.ndarray) -> np.ndarray:
         """Colours ``[N, 3]`` float32 in [0, 1] of hits on triangles ``tri [N]`` with barycentric
         ``bary [N, 2]`` (hit = (1-a-b) v0 + a v1 + b v2), face ``normals [N, 3]``, ray ``view_dirs``."""
-        from services.sim import _kernels as _k
+        from services.sim import kernels as _k
 
         if self._tri_uv is None:
             self._tri_uv = np.ascontiguousarray(self.vertex_uv[self.triangles])  # [T, 3, 2]
@@ -601,10 +602,8 @@ class Scene:
             head = json.loads((d / "scene.json").read_text())
         except json.JSONDecodeError as exc:
             raise SceneError(f"{d / 'scene.json'} is not valid JSON: {exc}") from exc
-        if head.get("format") != FORMAT_NAME:
-            raise SceneError(f"{d / 'scene.json'} is not a {FORMAT_NAME} file")
-        if int(head.get("version", 0)) > FORMAT_VERSION:
-            raise SceneError(f"scene format version {head.get('version')} is newer than {FORMAT_VERSION}")
+        if why := format_mismatch(head, FORMAT_NAME, FORMAT_VERSION, d / "scene.json"):
+            raise SceneError(why)
         with np.load(d / "geometry.npz") as z:
             arr = {k: z[k] for k in z.files}
         objs = []

@@ -30,6 +30,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from shared.datasets.frame import DatasetError, Frame, RgbdDataset, read_depth_u16, read_rgb
+from shared.fsutil import format_mismatch
 from shared.geometry import matrix_to_pose, pose_to_matrix
 
 FORMAT = "gsm-rgbd"
@@ -130,6 +131,13 @@ class GsmWriter:
         self.n += 1
         return i
 
+    def flush(self) -> None:
+        """Push the poses written so far to the files: a recording cut here (the process dies, meta
+        still says incomplete) reads up to its last pose."""
+        for f in (self._poses, self._true):
+            if f is not None:
+                f.flush()
+
     def close(self) -> Path:
         if self._poses is not None:
             self._poses.close()
@@ -192,10 +200,8 @@ class GsmDataset(RgbdDataset):
             raise DatasetError(f"{root} is not a gsm recording: {exc.filename} is missing") from exc
         except json.JSONDecodeError as exc:
             raise DatasetError(f"{root}: broken JSON ({exc})") from exc
-        if meta.get("format") != FORMAT:
-            raise DatasetError(f"{root / 'meta.json'} is not a {FORMAT} file")
-        if int(meta.get("version", 0)) > VERSION:
-            raise DatasetError(f"{root}: recording version {meta.get('version')} is newer than {VERSION}")
+        if why := format_mismatch(meta, FORMAT, VERSION, root / "meta.json"):
+            raise DatasetError(why)
         super().__init__(root, np.asarray(intr["K"], dtype=np.float64), intr["width"], intr["height"], "z-up")
         self.meta = meta
         self.depth_scale = float(intr.get("depth_scale", DEPTH_SCALE))

@@ -282,12 +282,7 @@ class ReplicaDataset(RgbdDataset):
         except (KeyError, ValueError, TypeError, json.JSONDecodeError) as exc:
             raise DatasetError(f"{cp}: not a NICE-SLAM cam_params.json ({exc})") from exc
         super().__init__(root, Kc if K is None else K, w, h, world)
-        try:
-            rows = np.loadtxt(traj, dtype=np.float64, ndmin=2)
-        except ValueError as exc:
-            raise DatasetError(f"{traj}: {exc}") from exc
-        if rows.shape[1] != 16:
-            raise DatasetError(f"{traj}: rows must hold 16 numbers (a row-major 4x4), got {rows.shape[1]}")
+        rows = _number_rows(traj, 16, "hold 16 numbers (a row-major 4x4)")
         nums = sorted(int(m.group(1)) for p in res.glob("frame*.jpg") if (m := re.match(r"frame(\d+)\.jpg$", p.name)))
         nums = [n for n in nums if (res / f"depth{n:06d}.png").is_file()]
         if not nums:
@@ -304,6 +299,18 @@ class ReplicaDataset(RgbdDataset):
         return read_rgb(c), depth_to_metres(read_depth_u16(d), self.depth_scale_units), None, None
 
 
+def _number_rows(path: Path, ncols: int, layout: str) -> np.ndarray:
+    """The whitespace-separated numbers of a text file, ``(rows, ncols)`` float64; the rows must
+    ``layout`` (said in the error)."""
+    try:
+        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise DatasetError(f"{path}: {exc}") from exc
+    if rows.shape[1] != ncols:
+        raise DatasetError(f"{path}: rows must {layout}, got {rows.shape[1]} numbers")
+    return rows
+
+
 # ------------------------------------------------------------------------------- NYU (slambook)
 class NyuSlambookDataset(RgbdDataset):
     """The slambook2 ``ch5/rgbd`` layout: ``color/N.png``, ``depth/N.pgm`` (16-bit, mm) and
@@ -317,12 +324,7 @@ class NyuSlambookDataset(RgbdDataset):
         pf = root / "pose.txt"
         if not pf.is_file() or not (root / "color").is_dir() or not (root / "depth").is_dir():
             raise DatasetError(f"{root} needs color/, depth/ and pose.txt (slambook layout)")
-        try:
-            rows = np.loadtxt(pf, dtype=np.float64, ndmin=2)
-        except ValueError as exc:
-            raise DatasetError(f"{pf}: {exc}") from exc
-        if rows.shape[1] != 7:
-            raise DatasetError(f"{pf}: rows must be 'tx ty tz qx qy qz qw', got {rows.shape[1]} numbers")
+        rows = _number_rows(pf, 7, "be 'tx ty tz qx qy qz qw'")
         if K is None:
             fx, fy, cx, cy = self.DEFAULT_K
             K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])

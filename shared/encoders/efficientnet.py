@@ -32,16 +32,8 @@ import cv2
 import numpy as np
 import torch
 
-from shared.encoders.base import (
-    Classification,
-    DenseFeatures,
-    ImageEncoder,
-    PatchFeatures,
-    Query,
-    Readout,
-    check_rgb,
-    normalize_rows,
-)
+from shared.encoders.base import (Classification, DenseFeatures, ImageEncoder, PatchFeatures, Query, Readout,
+                                  check_rgb, normalize_rows)
 from shared.encoders.errors import EncoderUnavailableError
 from shared.encoders.imagenet_vocab import (
     CATEGORY_CLASSES,
@@ -51,7 +43,7 @@ from shared.encoders.imagenet_vocab import (
     imagenet_class_name,
 )
 
-__all__ = ["EfficientNetLiteEncoder", "default_weights_path", "cell_centres", "build_lite0"]
+__all__ = ["EfficientNetLiteEncoder", "default_weights_path", "cell_centres", "build_lite0", "dilate_last_stage"]
 
 _CODE_VERSION = "1"
 _MODEL = "efficientnet-lite0"
@@ -79,7 +71,7 @@ def _file_sha256(path: str, size: int, mtime_ns: int) -> str:
     return h.hexdigest()
 
 
-def _dilate_last_stage(model: torch.nn.Module, output_stride: int) -> None:
+def dilate_last_stage(model: torch.nn.Module, output_stride: int) -> None:
     """Turn strided depthwise convolutions beyond ``output_stride`` into dilated ones (in place)."""
     stride = int(model._conv_stem.stride[0])
     dilation = 1
@@ -118,7 +110,7 @@ def build_lite0(weights: Path, output_stride: int = 16) -> torch.nn.Module:
         ) from exc
     if output_stride not in (16, 32):
         raise ValueError("output_stride must be 16 or 32")
-    _dilate_last_stage(model, output_stride)
+    dilate_last_stage(model, output_stride)
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)

@@ -30,16 +30,8 @@ import cv2
 import numpy as np
 import torch
 
-from shared.encoders.base import (
-    Classification,
-    DenseFeatures,
-    ImageEncoder,
-    PatchFeatures,
-    Query,
-    Readout,
-    check_rgb,
-    normalize_rows,
-)
+from shared.encoders.base import (Classification, DenseFeatures, ImageEncoder, PatchFeatures, Query, Readout,
+                                  check_rgb, normalize_rows)
 from shared.encoders.config import CANONICAL_NEGATIVES
 from shared.encoders.errors import EncoderCapabilityError, EncoderUnavailableError
 from shared.encoders.imagenet_vocab import IIN_CATEGORIES, canonical_category
@@ -141,7 +133,8 @@ class _HFBase(ImageEncoder):
         return {"long_side": self.long_side, "model_type": self.kind}
 
     # -- image preparation
-    def _tensor(self, img: np.ndarray) -> torch.Tensor:
+    def to_tensor(self, img: np.ndarray) -> torch.Tensor:
+        """The network's input ``[1, 3, H, W]`` float of an RGB uint8 image ``[H, W, 3]`` (normalised)."""
         x = torch.from_numpy(np.ascontiguousarray(img)).to(self.device).float().div_(255.0)
         x = (x - torch.from_numpy(self.mean).to(self.device)) / torch.from_numpy(self.std).to(self.device)
         return x.permute(2, 0, 1)[None]
@@ -165,7 +158,8 @@ class _HFBase(ImageEncoder):
         ys = (patch * np.arange(gh) + (patch - 1) / 2.0 + 0.5) * (H / h_in) - 0.5
         return DenseFeatures(tokens.reshape(gh, gw, -1).astype(np.float32), xs, ys, (H, W))
 
-    def _centre_crop(self, rgb: np.ndarray, size: int) -> np.ndarray:
+    def centre_crop(self, rgb: np.ndarray, size: int) -> np.ndarray:
+        """The centre ``size`` x ``size`` crop of ``rgb`` scaled so that its short side is ``size``."""
         H, W = rgb.shape[:2]
         s = size / min(H, W)
         img = cv2.resize(rgb, (max(size, int(round(W * s))), max(size, int(round(H * s)))),
@@ -223,12 +217,13 @@ class HFClipEncoder(_HFBase):
         self.patch = int(vc.patch_size)
         self.image_size = int(vc.image_size)
         with torch.inference_mode():
-            self.feature_dim = int(self._text_embed(["x"]).shape[1])
+            self.feature_dim = int(self.text_embed(["x"]).shape[1])
         self._text_cache: dict[str, np.ndarray] = {}
 
     # -- towers
     @torch.inference_mode()
-    def _text_embed(self, texts: Sequence[str]) -> np.ndarray:
+    def text_embed(self, texts: Sequence[str]) -> np.ndarray:
+        """Joint-space embeddings ``[len(texts), E]`` float32 of ``texts`` (not normalised)."""
         if self.kind == "siglip":
             max_len = int(self.model.config.text_config.max_position_embeddings)
             tok = self.tokenizer(list(texts), padding="max_length", max_length=max_len, truncation=True,
@@ -244,7 +239,7 @@ class HFClipEncoder(_HFBase):
 
     def _text(self, text: str) -> np.ndarray:
         if text not in self._text_cache:
-            self._text_cache[text] = normalize_rows(self._text_embed([text])[0])
+            self._text_cache[text] = normalize_rows(self.text_embed([text])[0])
         return self._text_cache[text]
 
     def _post_ln(self):
@@ -255,7 +250,7 @@ class HFClipEncoder(_HFBase):
         return ln
 
     @torch.inference_mode()
-    def _tokens_to_joint(self, hidden: torch.Tensor) -> torch.Tensor:
+    def tokens_to_joint(self, hidden: torch.Tensor) -> torch.Tensor:
         """Per-token projection of vision tokens ``[n, D]`` into the joint space ``[n, E]``."""
         if self.kind == "clip":
             return self.model.visual_projection(self._post_ln()(hidden))
@@ -269,18 +264,18 @@ class HFClipEncoder(_HFBase):
     @torch.inference_mode()
     def _dense(self, rgb: np.ndarray, long_side: int) -> DenseFeatures:
         img = self._resize_to_patches(rgb, long_side, self.patch)
-        out = self.model.vision_model(pixel_values=self._tensor(img), interpolate_pos_encoding=True)
+        out = self.model.vision_model(pixel_values=self.to_tensor(img), interpolate_pos_encoding=True)
         hs = out.last_hidden_state[0]
         n_patch = (img.shape[0] // self.patch) * (img.shape[1] // self.patch)
         tokens = hs[hs.shape[0] - n_patch :]
-        joint = self._tokens_to_joint(tokens).float().cpu().numpy()
+        joint = self.tokens_to_joint(tokens).float().cpu().numpy()
         return self._grid(joint, img.shape[:2], rgb.shape[:2], self.patch)
 
     @torch.inference_mode()
     def image_embedding(self, rgb: np.ndarray) -> np.ndarray:
         """The pooled image embedding (unit length) of the centre crop at the model's image size."""
-        img = self._centre_crop(check_rgb(rgb), self.image_size)
-        out = self.model.vision_model(pixel_values=self._tensor(img))
+        img = self.centre_crop(check_rgb(rgb), self.image_size)
+        out = self.model.vision_model(pixel_values=self.to_tensor(img))
         pooled = out.pooler_output
         if self.kind == "clip":
             pooled = self.model.visual_projection(pooled)
@@ -346,7 +341,7 @@ class HFDinov2Encoder(_HFBase):
     @torch.inference_mode()
     def _dense(self, rgb: np.ndarray, long_side: int) -> DenseFeatures:
         img = self._resize_to_patches(rgb, long_side, self.patch)
-        out = self.model(pixel_values=self._tensor(img))
+        out = self.model(pixel_values=self.to_tensor(img))
         hs = out.last_hidden_state[0]
         n_patch = (img.shape[0] // self.patch) * (img.shape[1] // self.patch)
         tokens = hs[hs.shape[0] - n_patch :].float().cpu().numpy()

@@ -15,16 +15,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from shared.encoders.base import (
-    Classification,
-    DenseFeatures,
-    ImageEncoder,
-    PatchFeatures,
-    Query,
-    Readout,
-    check_rgb,
-    check_semantic,
-)
+from shared.encoders.base import (Classification, DenseFeatures, ImageEncoder, PatchFeatures, Query, Readout,
+                                  check_rgb, check_semantic)
 from shared.encoders.errors import EncoderInputError, UnknownCategoryError
 from shared.encoders.imagenet_vocab import canonical_category
 
