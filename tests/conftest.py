@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,16 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 SHELF = REPO.parent / "shared"
 DATA = SHELF / "data"
+
+
+def wait_until(pred, timeout_s: float = 15.0, every_s: float = 0.05) -> bool:
+    """Poll ``pred()`` until it is true (True) or ``timeout_s`` passed (False)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(every_s)
+    return False
 
 
 def free_port() -> int:
@@ -74,7 +85,7 @@ def spawn():
             p.wait()
 
 
-def _seeded_gmap(seed: int):
+def seeded_gaussians(seed: int):
     """The Gaussians of test map version ``seed``: 20 + 10 seed of them (a sidecar of another version
     cannot pass), ids from 1000 seed, an extra field."""
     import numpy as np
@@ -96,7 +107,7 @@ import os, sys
 import numpy as np
 sys.path.insert(0, sys.argv[4])
 import shared.mapdir as m
-from conftest import _seeded_gmap as seeded_gmap
+from conftest import seeded_gaussians as seeded_gmap
 path, k, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 steps = []
 def hook(name):
@@ -114,8 +125,8 @@ print("\\n".join(steps))
 
 @pytest.fixture(scope="session")
 def seeded_gmap():
-    """``seeded_gmap(seed)``: the Gaussians of test map version ``seed`` (see :func:`_seeded_gmap`)."""
-    return _seeded_gmap
+    """``seeded_gmap(seed)``: the Gaussians of test map version ``seed`` (see :func:`seeded_gaussians`)."""
+    return seeded_gaussians
 
 
 @pytest.fixture(scope="session")

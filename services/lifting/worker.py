@@ -61,9 +61,15 @@ class LiftingWorker:
             raise LiftInputError(f"bad map id {map_id!r}")
         return self.maps_dir / map_id
 
-    def _lock(self, map_id: str) -> threading.Lock:
+    def map_lock(self, map_id: str) -> threading.Lock:
+        """The lock a lift of ``map_id`` holds (one lift of a map at a time)."""
         with self._guard:
             return self._locks.setdefault(map_id, threading.Lock())
+
+    def lift_pending(self, map_id: str) -> bool:
+        """Whether an update of ``map_id`` came while it was being lifted (one more pass follows)."""
+        with self._guard:
+            return map_id in self._pending
 
     # ------------------------------------------------------------------ lifting
     def maps_needing_lift(self) -> list[str]:
@@ -87,7 +93,7 @@ class LiftingWorker:
     def map_updated(self, map_id: str) -> LiftReport | None:
         """Lift ``map_id`` (incrementally). Returns the last report, or None if another thread was
         already lifting it (that thread then runs one more pass)."""
-        lock = self._lock(map_id)
+        lock = self.map_lock(map_id)
         if not lock.acquire(blocking=False):
             with self._guard:
                 self._pending.add(map_id)

@@ -384,7 +384,7 @@ class Mapper:
         ds = downscale_factor(f.width, self.cfg.optim.max_opt_width)
         # what the closed submaps already explain is left to them: no seeds there, no loss there
         with self._timed("own_render"):
-            own, own_seed = self._own_pixels(f, carve=self.cfg.carve.enabled)
+            own, own_seed = self.own_pixels(f, carve=self.cfg.carve.enabled)
         with self._timed("seed"):
             if self.cfg.carve.enabled and len(self.model):
                 gone = free_space(self.model.params["means"].detach().cpu().numpy(), depth, f.K,
@@ -420,7 +420,12 @@ class Mapper:
         self.kf_since_snapshot += 1
         return FrameResult(True, keyframe=True, new_submap=new_submap, kf_id=kf_id, added=len(seeds), steps=steps)
 
-    def _own_pixels(self, f: MapFrame, carve: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
+    @property
+    def io_pending(self) -> int:
+        """Keyframe writes still in flight (asynchronous I/O, see :meth:`set_async_io`)."""
+        return len(self._io_pending)
+
+    def own_pixels(self, f: MapFrame, carve: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(loss mask, seeding mask) of the pixels the closed submaps do not explain yet: rendered
         alpha below ``densify_alpha`` or rendered depth behind the sensor's; None if there are no
         closed submaps. ``carve``: first remove the closed submaps' Gaussians this frame sees
@@ -620,7 +625,7 @@ class Mapper:
             m.model.add(cur)
             for kid in m.submap.kf_ids:
                 kf = mapdir.keyframe(kid)
-                own, _ = m._own_pixels(MapFrame(kf.rgb, kf.depth, kf.K, kf.world_from_camera, kf.stamp_ns))
+                own, _ = m.own_pixels(MapFrame(kf.rgb, kf.depth, kf.K, kf.world_from_camera, kf.stamp_ns))
                 m.model.targets.append(prepare_target(kid, kf.rgb, kf.depth, kf.K, kf.world_from_camera,
                                                       m.cfg.optim.max_opt_width, m.cfg.optim.device, own=own))
         if refuse:

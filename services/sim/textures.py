@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from services.sim import _kernels as _k
+from services.sim import kernels as _k
 
 KINDS = (
     "plain", "noise", "wood", "fabric", "tiles", "stripes", "checker", "dots", "print",

@@ -4,7 +4,7 @@ One call, chosen by device (:func:`rasterize`, gsplat-style arguments, every sha
 there): numba CPU kernels (tile-parallel forward, analytic backward, a torch.autograd.Function)
 on CPU tensors; gsplat's CUDA rasteriser on CUDA tensors when gsplat is installed; a pure-torch
 reference (``backend="torch"``, the test oracle) anywhere. The EWA projection in front of the
-numba rasteriser is numba too on CPU tensors (``_numba_project``: forward and analytic backward,
+numba rasteriser is numba too on CPU tensors (``numba_project``: forward and analytic backward,
 tested against the torch ``project``; ``GSM_RENDER_PROJECTION=torch`` selects the torch one).
 
 Conventions: world REP-103 metres; ``viewmat`` = camera_from_world, optical (OpenCV) camera;

@@ -9,12 +9,18 @@ import httpx
 from services.up import GRACE_S, free_base_port
 
 
-def test_up_starts_shows_alive_and_stops_on_ctrl_c(spawn, ports, tmp_path):
+def _up_gateway(spawn, ports, tmp_path):
+    """``gsm up`` of the gateway alone (output on its stdout): the process and the gateway's HTTP port."""
     http, = ports(1)
     base = free_base_port(1, avoid=(http,))  # the gateway listens on base + 1
     p = spawn("-m", "services.cli", "up", "--services", "gateway", "--base-port", str(base),
               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
               env={"GSM_DATA_DIR": str(tmp_path), "GSM_GATEWAY_PORT": str(http), "GSM_LOG_FORMAT": "text"})
+    return p, http
+
+
+def test_up_starts_shows_alive_and_stops_on_ctrl_c(spawn, ports, tmp_path):
+    p, http = _up_gateway(spawn, ports, tmp_path)
     lines = []
     end = time.monotonic() + 60
     while time.monotonic() < end:
@@ -77,11 +83,7 @@ def test_up_refuses_unknown_service(spawn):
 def test_services_die_with_a_killed_launcher(spawn, ports, tmp_path):
     import os
 
-    http, = ports(1)
-    base = free_base_port(1, avoid=(http,))  # the gateway listens on base + 1
-    p = spawn("-m", "services.cli", "up", "--services", "gateway", "--base-port", str(base),
-              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-              env={"GSM_DATA_DIR": str(tmp_path), "GSM_GATEWAY_PORT": str(http), "GSM_LOG_FORMAT": "text"})
+    p, http = _up_gateway(spawn, ports, tmp_path)
     line = p.stdout.readline()
     while line and "started gateway (pid" not in line:  # a warning (the open bus) may come first
         line = p.stdout.readline()

@@ -7,14 +7,13 @@ import os
 import subprocess
 import sys
 import textwrap
-import time
 
 import pytest
 import zenoh
 
 from shared import keys, robotid
 from shared.settings import CommonSettings, zenoh_config
-from tests.conftest import REPO
+from tests.conftest import REPO, wait_until
 
 
 def router(listen: str) -> zenoh.Session:
@@ -45,12 +44,6 @@ def claimer(endpoint: str, robot_id: str, hold_s: float, raw: bool = False) -> s
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def wait_for(cond, timeout_s: float = 10.0) -> None:
-    t_end = time.monotonic() + timeout_s
-    while not cond() and time.monotonic() < t_end:
-        time.sleep(0.05)
-
-
 def test_a_second_claim_on_one_robot_id_is_refused_with_a_reason(port):
     endpoint = f"tcp/127.0.0.1:{port}"
     with router(endpoint) as hub:
@@ -64,7 +57,7 @@ def test_a_second_claim_on_one_robot_id_is_refused_with_a_reason(port):
         assert robotid.claimants(hub, "robot7") != []
         first.kill()
         first.wait()
-        wait_for(lambda: robotid.claimants(hub, "robot7") == [])  # a killed robot's claim drops with its session
+        wait_until(lambda: robotid.claimants(hub, "robot7") == [], 10.0)  # a killed robot's claim drops with its session
         again = claimer(endpoint, "robot7", hold_s=1)
         assert again.communicate(timeout=60)[0].strip() == "CLAIMED"
 
@@ -75,16 +68,16 @@ def test_a_consumer_sees_two_robots_on_one_id_until_one_leaves(port):
         claims = robotid.RobotClaims.watch(mapping, "robot7")
         first = claimer(endpoint, "robot7", hold_s=30)
         assert first.stdout.readline().strip() == "CLAIMED"
-        wait_for(lambda: claims.snapshot().get("robot7"))
+        wait_until(lambda: claims.snapshot().get("robot7"), 10.0)
         assert claims.conflict("robot7") is None
         rogue = claimer(endpoint, "robot7", hold_s=30, raw=True)
         assert rogue.stdout.readline().strip() == "CLAIMED"
-        wait_for(lambda: claims.conflict("robot7") is not None)
+        wait_until(lambda: claims.conflict("robot7") is not None, 10.0)
         reason = claims.conflict("robot7")
         assert reason and "2 sessions" in reason and "refused" in reason
         rogue.kill()
         rogue.wait()
-        wait_for(lambda: claims.conflict("robot7") is None)
+        wait_until(lambda: claims.conflict("robot7") is None, 10.0)
         assert claims.conflict("robot7") is None and len(claims.snapshot()["robot7"]) == 1
         first.kill()
         first.wait()

@@ -17,7 +17,7 @@ import zenoh
 
 from shared import acl, keys, robotid, security
 from shared.settings import CommonSettings, zenoh_config
-from tests.conftest import REPO, free_port
+from tests.conftest import REPO, free_port, wait_until
 
 ROBOTS = ["robot0", "robot1"]
 
@@ -56,7 +56,9 @@ def collect(sess: zenoh.Session, key: str) -> tuple[list[bytes], object]:
     return got, sess.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
 
 
-def answers(sess: zenoh.Session, key: str) -> list[bytes]:
+def answers(sess: zenoh.Session, key: str, settle_s: float = 0.0) -> list[bytes]:
+    """The answers to ``key``, asked ``settle_s`` after the queryables were declared."""
+    time.sleep(settle_s)
     return [r.ok.payload.to_bytes() for r in sess.get(key, timeout=2.0) if r.ok is not None]
 
 
@@ -71,12 +73,6 @@ def run_robot(gen: security.Generated, script: str) -> None:
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-
-
-def wait_for(cond, timeout_s: float = 3.0) -> None:
-    t_end = time.monotonic() + timeout_s
-    while not cond() and time.monotonic() < t_end:
-        time.sleep(0.05)
 
 
 # ------------------------------------------------------------------------------------- refused
@@ -113,8 +109,7 @@ def test_a_wrong_password_or_a_foreign_certificate_is_refused(bus, tmp_path):
         except zenoh.ZError:
             return  # refused at the handshake: fine too
         with mixed:
-            time.sleep(0.5)
-            assert answers(mixed, keys.key("map.info", map_id="mixed")) == []
+            assert answers(mixed, keys.key("map.info", map_id="mixed"), settle_s=0.5) == []
         q.undeclare()
 
 
@@ -133,7 +128,7 @@ def test_a_robot_cannot_drive_itself_impersonate_another_robot_or_read_maps(bus)
             got = [r.ok for r in s.get({keys.key("map.info", map_id="default")!r}, timeout=2.0) if r.ok is not None]
             assert got == [], "a robot read a map"
         """)
-        wait_for(lambda: own)
+        wait_until(lambda: own, 3.0)
         assert own == [b"frame"]  # the robot's own frames pass: the refusals below are the rules'
         assert cmd == [] and other == []
         for d in (s1, s2, s3, info):
@@ -144,8 +139,7 @@ def test_a_robot_cannot_serve_a_service_key(bus):
     gen, _ = bus
     with session(gen, "robot.robot0") as robot, session(gen, "gateway") as gw:
         q = robot.declare_queryable(keys.key("map.localize", map_id="default"), lambda q: q.reply(q.key_expr, b"lie"))
-        time.sleep(0.5)
-        assert answers(gw, keys.key("map.localize", map_id="default")) == []
+        assert answers(gw, keys.key("map.localize", map_id="default"), settle_s=0.5) == []
         q.undeclare()
 
 
@@ -155,7 +149,7 @@ def test_a_robot_claims_only_its_own_id(bus):
         claims = robotid.RobotClaims.watch(mapping)
         token = robotid.claim(robot, "robot0", wait_s=0.5)
         forged = robot.liveliness().declare_token(keys.key("robot.alive", robot_id="robot1", instance="f00d"))
-        wait_for(lambda: claims.snapshot().get("robot0"))
+        wait_until(lambda: claims.snapshot().get("robot0"), 3.0)
         assert claims.snapshot() == {"robot0": [str(robot.info.zid())]}
         for d in (token, forged):
             d.undeclare()
@@ -174,14 +168,13 @@ def test_service_credentials_work_for_what_each_service_does(bus):
         cmd, s1 = collect(sim, keys.key("robot.cmd_vel", robot_id="robot0"))
         cmd_robot, s2 = collect(robot, keys.key("robot.cmd_vel", robot_id="robot0"))
         frames, s3 = collect(mapping, keys.key("robot.rgbd", robot_id="*"))
-        time.sleep(0.5)
-        assert answers(gw, keys.key("map.info", map_id="default")) == [b"info"]
+        assert answers(gw, keys.key("map.info", map_id="default"), settle_s=0.5) == [b"info"]
         assert answers(gw, replica_key) == [b"replica"]
         alive = [str(r.ok.key_expr) for r in gw.liveliness().get(keys.wildcard("service.alive"), timeout=2.0) if r.ok]
         assert keys.key("service.alive", service="mapping", instance="m-1") in alive
         planning.put(keys.key("robot.cmd_vel", robot_id="robot0"), b"go")
         sim.put(keys.key("robot.rgbd", robot_id="robot0"), b"simframe")
-        wait_for(lambda: cmd and cmd_robot and frames)
+        wait_until(lambda: cmd and cmd_robot and frames, 3.0)
         assert cmd == [b"go"] and cmd_robot == [b"go"] and frames == [b"simframe"]
         for d in (info, replica, token, s1, s2, s3):
             d.undeclare()

@@ -27,9 +27,9 @@ def test_worker_lifts_scores_and_coalesces(tmp_path, oracle, map_kit):
     s2, _ = w.score("home1", "chair", ids)
     assert np.allclose(s2, s[[0, 5]])
     # a concurrent update while lifting: coalesced into one more pass by the running thread
-    lock = w._lock("home1")
+    lock = w.map_lock("home1")
     lock.acquire()
-    assert w.map_updated("home1") is None and "home1" in w._pending
+    assert w.map_updated("home1") is None and w.lift_pending("home1")
     lock.release()
     with pytest.raises(Exception):
         w.map_path("../etc")

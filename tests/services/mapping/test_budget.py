@@ -93,7 +93,7 @@ def test_async_keyframe_writes_are_on_disk_before_a_snapshot(tmp_path, small_fra
     m.set_async_io(True)
     n = sum(m.add_frame(f).keyframe for f in small_frames[:6])
     m.snapshot()
-    assert not m._io_pending and md.keyframe_ids() == list(range(n))
+    assert m.io_pending == 0 and md.keyframe_ids() == list(range(n))
     r = Mapper.restore(md, fast_cfg)
     assert r.num_keyframes == n and len(r.global_map()) == len(m.global_map())
     # a failed write is not lost: it surfaces at the next snapshot

@@ -34,12 +34,18 @@ def test_merge_drops_seam_duplicates():
     assert len(np.unique(voxel_keys(np.array([[-0.01, 0, 0], [0.01, 0, 0]]), 0.02))) == 2
 
 
-def test_snapshot_restore_resumes_with_the_same_gaussians(tmp_path, small_frames, fast_cfg):
+def _snapshotted(tmp_path, frames, cfg):
+    """A map directory and its mapper after fusing ``frames`` and a snapshot."""
     md = MapDir.create(tmp_path / "m")
-    m = Mapper(fast_cfg, md)
-    for f in small_frames[:7]:
+    m = Mapper(cfg, md)
+    for f in frames:
         m.add_frame(f)
     m.snapshot()
+    return md, m
+
+
+def test_snapshot_restore_resumes_with_the_same_gaussians(tmp_path, small_frames, fast_cfg):
+    md, m = _snapshotted(tmp_path, small_frames[:7], fast_cfg)
     g_before = m.global_map()
     stats = m.stats()
     # a restarted process
@@ -57,11 +63,7 @@ def test_snapshot_restore_resumes_with_the_same_gaussians(tmp_path, small_frames
 
 
 def test_keyframes_after_the_snapshot_are_refused_on_restore(tmp_path, small_frames, fast_cfg):
-    md = MapDir.create(tmp_path / "m")
-    m = Mapper(fast_cfg, md)
-    for f in small_frames[:4]:
-        m.add_frame(f)
-    m.snapshot()
+    md, m = _snapshotted(tmp_path, small_frames[:4], fast_cfg)
     n_snap = m.num_keyframes
     for f in small_frames[4:8]:
         m.add_frame(f)  # stored as keyframes, then the process dies before the next snapshot
@@ -131,9 +133,9 @@ def test_own_pixels_at_a_lower_render_resolution(small_frames, fast_cfg):
     for f in small_frames[:7]:
         m.add_frame(f)
     f = small_frames[9]
-    own_full, seed_full = m._own_pixels(f)
+    own_full, seed_full = m.own_pixels(f)
     m.cfg.seeding.own_render_max_width = 32
-    own_half, seed_half = m._own_pixels(f)
+    own_half, seed_half = m.own_pixels(f)
     assert own_full.shape == own_half.shape == f.depth.shape
     assert (own_full == own_half).mean() > 0.9
     assert own_full.any() and own_half.any()  # frame 9 sees beyond the closed submaps

@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -13,6 +12,7 @@ import pytest
 
 from services.mapping.config import MappingConfig
 from shared.mapdir import MapDir
+from tests.conftest import wait_until
 
 
 def _cfg(tmp_path):
@@ -32,15 +32,6 @@ def _msg(f, robot="robot0"):
                      world_from_camera=Pose.from_matrix(f.world_from_camera), intrinsics=CameraIntrinsics.from_K(f.K, w, h))
 
 
-def _wait(pred, timeout=30.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
-
-
 def _lag_handler(node, delay_s: float = 0.3) -> None:
     """Make the node's frame handler lag the stream, so that frames queue up behind it."""
     real_submit = node.live.submit
@@ -57,7 +48,7 @@ def _wait_frozen(cli, timeout: float = 120.0) -> bool:
     from shared import keys
     from shared.messages import MapInfo, MapRequest, MapStage
 
-    return _wait(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
+    return wait_until(lambda: cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo,
                                    timeout=10).status.mapping == MapStage.ready, timeout)
 
 
@@ -75,7 +66,7 @@ def test_node_streams_answers_and_restarts_with_the_same_gaussians(tmp_path, sma
     node = MappingNode(cfg, common).start()
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
-            assert _wait(lambda: cli.alive("mapping"), 10)
+            assert wait_until(lambda: cli.alive("mapping"), 10)
             updates = []
             cli.subscribe(keys.key("map.updated", map_id="home"), MapUpdated, updates.append)
             time.sleep(0.3)
@@ -83,9 +74,9 @@ def test_node_streams_answers_and_restarts_with_the_same_gaussians(tmp_path, sma
             for f in small_frames[:6]:
                 pub.put(_msg(f))
             pub.put(_msg(small_frames[2]))  # out of order: rejected and counted
-            assert _wait(lambda: node.live.stats()["keyframes"] >= 3 and node.live.stats()["fusion_queue"] == 0
+            assert wait_until(lambda: node.live.stats()["keyframes"] >= 3 and node.live.stats()["fusion_queue"] == 0
                          and not node.live.stats()["fusing"], 60)
-            assert _wait(lambda: len(updates) >= 1, 30)
+            assert wait_until(lambda: len(updates) >= 1, 30)
             info = cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
             assert info.n_gaussians > 500 and info.n_keyframes >= 3 and info.frames_received == 7
             assert info.frames_rejected == 1 and info.bounds_min is not None
@@ -150,7 +141,7 @@ def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
     p = start()
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
-            assert _wait(lambda: cli.alive("mapping"), 60), p.stderr.read().decode() if p.poll() is not None else ""
+            assert wait_until(lambda: cli.alive("mapping"), 60), p.stderr.read().decode() if p.poll() is not None else ""
             time.sleep(0.3)
             pub = cli.publisher(keys.key("robot.rgbd", robot_id="robot0"), RgbdFrame_cls())
             for f in small_frames[:4]:
@@ -166,7 +157,7 @@ def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
                 return (i.frames_received >= 4 and i.n_keyframes >= 2 and " 0 keyframes queued" in i.status.message
                         and len(seen) >= 4 and len(set(seen[-4:])) == 1)
 
-            assert _wait(settled, 90)
+            assert wait_until(settled, 90)
             gs = cli.query(keys.key("map.gaussians", map_id="home"), MapRequest(map_id="home"), GaussianSet, timeout=20)
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=30) == 0
@@ -183,7 +174,7 @@ def test_sigterm_in_a_subprocess_then_restart(tmp_path, small_frames, port):
     p2 = start()
     try:
         with Service("client2", CommonSettings(zenoh_connect=[ep])) as cli:
-            assert _wait(lambda: cli.alive("mapping"), 60)
+            assert wait_until(lambda: cli.alive("mapping"), 60)
             gs2 = cli.query(keys.key("map.gaussians", map_id="home"), MapRequest(map_id="home"), GaussianSet, timeout=20)
             np.testing.assert_array_equal(gs2.means, gs.means)
             np.testing.assert_array_equal(gs2.ids, gs.ids)
@@ -209,7 +200,7 @@ def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, po
     node = MappingNode(cfg, CommonSettings(zenoh_listen=[ep], map_id="home", maps_dir=tmp_path / "maps")).start()
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
-            assert _wait(lambda: cli.alive("mapping"), 10)
+            assert wait_until(lambda: cli.alive("mapping"), 10)
             fin = keys.key("map.finalize", map_id="home")
             with pytest.raises(RemoteError) as ei:  # nothing to finalize yet
                 cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=10)
@@ -218,7 +209,7 @@ def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, po
             time.sleep(0.3)
             for f in small_frames[:4]:
                 pub.put(_msg(f))
-            assert _wait(lambda: node.live.stats()["keyframes"] >= 2, 60)
+            assert wait_until(lambda: node.live.stats()["keyframes"] >= 2, 60)
             info = cli.query(keys.key("map.info", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
             assert info.status.mapping == MapStage.running
             info = cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=30)
@@ -228,7 +219,7 @@ def test_finalize_closes_freezes_and_survives_restart(tmp_path, small_frames, po
             n_kf = node.live.stats()["keyframes"]
             for f in small_frames[4:6]:  # frozen: counted, not fused
                 pub.put(_msg(f))
-            assert _wait(lambda: node.service.counters.get("frames.not_fused") >= 2, 30)
+            assert wait_until(lambda: node.service.counters.get("frames.not_fused") >= 2, 30)
             assert node.live.stats()["keyframes"] == n_kf
             assert cli.query(fin, MapRequest(map_id="home"), MapInfo, timeout=30).status.mapping == MapStage.ready
     finally:
@@ -264,12 +255,12 @@ def test_finalize_keeps_the_frames_received_before_it(tmp_path, small_frames, po
     _lag_handler(node)
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
-            assert _wait(lambda: cli.alive("mapping"), 10)
+            assert wait_until(lambda: cli.alive("mapping"), 10)
             pub = cli.publisher(keys.key("robot.rgbd", robot_id="robot0"), RgbdFrame)
             time.sleep(0.3)
             for f in frames:
                 pub.put(_msg(f))
-            assert _wait(lambda: node.service.counters.get("sub.rgbd.received") == len(frames), 10)
+            assert wait_until(lambda: node.service.counters.get("sub.rgbd.received") == len(frames), 10)
             assert node.service.counters.get("frames.accepted") < len(frames)  # still queued
             cli.query(keys.key("map.finalize", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
             assert _wait_frozen(cli)
@@ -295,14 +286,14 @@ def test_finalize_does_not_wait_forever_for_a_malformed_sample(tmp_path, small_f
     _lag_handler(node)  # the malformed sample is still queued at finalize
     try:
         with Service("client", CommonSettings(zenoh_connect=[ep])) as cli:
-            assert _wait(lambda: cli.alive("mapping"), 10)
+            assert wait_until(lambda: cli.alive("mapping"), 10)
             key = keys.key("robot.rgbd", robot_id="robot0")
             pub = cli.publisher(key, RgbdFrame)
             time.sleep(0.3)
             for f in small_frames[:3]:
                 pub.put(_msg(f))
             cli.session.put(key, b"not a frame")
-            assert _wait(lambda: node.service.counters.get("sub.rgbd.received") == 4, 10)
+            assert wait_until(lambda: node.service.counters.get("sub.rgbd.received") == 4, 10)
             cli.query(keys.key("map.finalize", map_id="home"), MapRequest(map_id="home"), MapInfo, timeout=10)
             assert _wait_frozen(cli)
             assert node.service.counters.get("sub.rgbd.malformed") == 1

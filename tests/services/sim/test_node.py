@@ -17,7 +17,7 @@ from shared import keys
 from shared.messages import RgbdFrame, RobotState, VelocityCommand
 from shared.runtime import Service
 from shared.settings import CommonSettings
-
+from tests.conftest import wait_until
 
 
 def _room() -> Scene:
@@ -28,15 +28,6 @@ def _room() -> Scene:
     a = b.arrays()
     return Scene(a["vertices"], a["triangles"], a["vertex_uv"], a["tri_material"], a["tri_instance"], a["tri_semantic"],
                  b.table.materials, meta={"name": "room"})
-
-
-def _wait(pred, timeout=15.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_sim_robot_publishes_frames_and_obeys_velocity_commands(port):
@@ -56,13 +47,13 @@ def test_sim_robot_publishes_frames_and_obeys_velocity_commands(port):
                 time.sleep(0.1)
                 return len(frames) > 0
 
-            assert _wait(link_up)
+            assert wait_until(link_up)
             time.sleep(0.5)  # the zero commands still in flight land
             x0 = frames[-1].world_from_camera.position[0]
             assert x0 == pytest.approx(0.0, abs=0.05)
             pub.put(VelocityCommand(stamp_ns=time.time_ns(), linear_mps=0.3, angular_radps=0.0, duration_s=1.0))
             moved = lambda: [f for f in frames if abs(f.world_from_camera.position[0] - x0) > 1e-3]  # noqa: E731
-            assert _wait(lambda: len(moved()) > 0)
+            assert wait_until(lambda: len(moved()) > 0)
             f = moved()[0]
             assert f.rgb.shape == (24, 32, 3) and f.intrinsics.width == 32 and f.robot_id == "robot0"
             assert f.world_from_camera.position[0] == pytest.approx(x0 + 0.3, abs=1e-6)
@@ -71,15 +62,15 @@ def test_sim_robot_publishes_frames_and_obeys_velocity_commands(port):
             # limits: a 2 m/s command for 1 s moves 0.35 m at most; 10 rad/s turns 60 deg at most
             n1 = len(frames)
             pub.put(VelocityCommand(stamp_ns=time.time_ns(), linear_mps=2.0, angular_radps=10.0, duration_s=1.0))
-            assert _wait(lambda: len(frames) > n1)
+            assert wait_until(lambda: len(frames) > n1)
             assert node.robot.state.yaw == pytest.approx(np.radians(60))
             assert np.hypot(node.robot.state.x - (x0 + 0.3), node.robot.state.y) <= 0.35 + 1e-9
             # other robots' commands are ignored; STOP is a step
             steps = node.robot.steps
             pub.put(VelocityCommand(stamp_ns=time.time_ns(), stop=True))
-            assert _wait(lambda: node.robot.stopped)
+            assert wait_until(lambda: node.robot.stopped)
             assert node.robot.steps == steps + 1
-            assert _wait(lambda: len(states) > 0 and states[-1].step == node.robot.steps)
+            assert wait_until(lambda: len(states) > 0 and states[-1].step == node.robot.steps)
             assert states[-1].world_from_base.position[2] == pytest.approx(0.0)
     finally:
         node.close()
@@ -97,7 +88,7 @@ def test_replay_publishes_the_recorded_frames_with_their_poses(port, shelf):
         t = threading.Thread(target=node.run, kwargs={"install_signals": False}, daemon=True)
         t.start()
         try:
-            assert _wait(lambda: len(got) >= 7, timeout=20)
+            assert wait_until(lambda: len(got) >= 7, timeout_s=20)
         finally:
             node.service.request_stop()
             t.join(timeout=10)
@@ -122,7 +113,7 @@ def test_sim_reset_puts_the_robot_at_an_episode_start(port):
     try:
         with Service("tester", CommonSettings(zenoh_connect=[ep])) as cli:
             key = keys.key("sim.reset", robot_id="robot0")
-            assert _wait(lambda: bool(cli.alive("sim")))
+            assert wait_until(lambda: bool(cli.alive("sim")))
             st = cli.query(key, Pose(position=[1.5, -1.0, 0.0], orientation=quat_xyzw_from_yaw(0.5).tolist()),
                            RobotState, timeout=10)
             assert st.world_from_base.position[:2] == pytest.approx([1.5, -1.0])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.sim import _kernels as K
+from services.sim import kernels as K
 from services.sim.textures import (
     KINDS,
     LIGHTS,

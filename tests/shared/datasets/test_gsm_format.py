@@ -73,7 +73,7 @@ def test_interrupted_recording_is_readable_up_to_its_last_pose(tmp_path):
     w = GsmWriter(tmp_path / "cut", fs[0].K, 20, 12)
     for f in fs:
         w.write(f)
-    w._poses.flush()  # the process dies here: meta.json still says complete = false
+    w.flush()  # the process dies here: meta.json still says complete = false
     meta = json.loads((tmp_path / "cut" / "meta.json").read_text())
     assert meta["complete"] is False
     ds = open_dataset(tmp_path / "cut", "gsm")

@@ -152,11 +152,11 @@ def test_inference_fusion_keeps_the_network_s_outputs(H, W):
     odd input sizes (odd: the strided layers' asymmetric SAME padding stays separate)."""
     from efficientnet_lite_pytorch import EfficientNet
 
-    from shared.encoders.efficientnet import _dilate_last_stage
+    from shared.encoders.efficientnet import dilate_last_stage
 
     ref = EfficientNet.from_name("efficientnet-lite0", image_size=None)
     ref.load_state_dict(torch.load(str(default_weights_path()), map_location="cpu", weights_only=True))
-    _dilate_last_stage(ref, 16)
+    dilate_last_stage(ref, 16)
     ref.eval()
     fused = build_lite0(default_weights_path(), 16)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())

@@ -44,10 +44,10 @@ def test_text_image_encoder_from_dir(tiny_models, rgb, kind):
 def test_clip_patch_projection_is_the_pooled_path(tiny_models, rgb):
     """The per-token projection into the joint space is exactly what CLIP does to its CLS token."""
     enc = HFClipEncoder(tiny_models["clip"], "clip")
-    x = enc._tensor(enc._centre_crop(rgb, enc.image_size))
+    x = enc.to_tensor(enc.centre_crop(rgb, enc.image_size))
     with torch.inference_mode():
         out = enc.model.vision_model(pixel_values=x)
-        via_tokens = enc._tokens_to_joint(out.last_hidden_state[0, :1])
+        via_tokens = enc.tokens_to_joint(out.last_hidden_state[0, :1])
         pooled = enc.model.visual_projection(out.pooler_output)
     assert torch.allclose(via_tokens, pooled, atol=1e-5)
 
@@ -57,7 +57,7 @@ def test_siglip_token_head_is_the_pooling_head_on_one_token(tiny_models):
     enc = HFClipEncoder(tiny_models["siglip"], "siglip")
     tok = torch.randn(3, enc.model.config.vision_config.hidden_size)
     with torch.inference_mode():
-        mine = enc._tokens_to_joint(tok)
+        mine = enc.tokens_to_joint(tok)
         ref = torch.stack([enc.model.vision_model.head(t[None, None])[0] for t in tok])
     assert torch.allclose(mine, ref, atol=1e-5)
 
@@ -68,7 +68,7 @@ def test_text_embedding_matches_model_forward(tiny_models):
     with torch.inference_mode():
         ref = enc.model.get_text_features(**tok)
     ref = getattr(ref, "pooler_output", ref)[0].numpy()
-    assert np.allclose(enc._text_embed(["a photo of a chair ."])[0], ref, atol=1e-5)
+    assert np.allclose(enc.text_embed(["a photo of a chair ."])[0], ref, atol=1e-5)
 
 
 def test_dinov2_patch_tokens_and_no_text(tiny_models, rgb):

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from shared.render._numba_project import project_numba
-from shared.render._project import project
+from shared.render import project
+from shared.render.numba_project import project_numba
 
 K = torch.tensor([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]], dtype=torch.float64)
 W, H = 64, 48
