@@ -105,9 +105,8 @@ def seeded_gaussians(seed: int):
 _COMMIT = """
 import os, sys
 import numpy as np
-sys.path.insert(0, sys.argv[4])
 import shared.mapdir as m
-from conftest import seeded_gaussians as seeded_gmap
+from tests.conftest import seeded_gaussians as seeded_gmap
 path, k, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 steps = []
 def hook(name):
@@ -133,7 +132,7 @@ def seeded_gmap():
 def crashing_commit():
     """``run(map_path, k, seed)``: commit seeded_gmap(seed) in a subprocess that dies after step k."""
     def run(path: Path, k: int, seed: int) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-c", _COMMIT, str(path), str(k), str(seed), str(REPO / "tests")],
+        return subprocess.run([sys.executable, "-c", _COMMIT, str(path), str(k), str(seed)],
                               env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
 
     return run

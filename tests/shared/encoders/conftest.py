@@ -66,8 +66,8 @@ _VISION = dict(hidden_size=32, intermediate_size=37, num_hidden_layers=2, num_at
 
 @pytest.fixture(scope="session")
 def tiny_models(tmp_path_factory) -> dict[str, Path]:
-    """Randomly initialised CLIP, SigLIP and DINOv2 (a few kB each) saved with save_pretrained."""
-    pytest.importorskip("transformers")
+    """Randomly initialised CLIP, SigLIP and DINOv2 (a few kB each) saved with save_pretrained
+    (transformers: a test dependency, so its absence fails here)."""
     import torch
     from transformers import CLIPConfig, CLIPModel, Dinov2Config, Dinov2Model, SiglipConfig, SiglipModel
 

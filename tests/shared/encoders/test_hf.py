@@ -11,8 +11,6 @@ from shared.encoders import EncoderSettings, load_encoder
 from shared.encoders.errors import EncoderCapabilityError, EncoderUnavailableError
 from shared.encoders.hf import HFClipEncoder, HFDinov2Encoder, check_model_dir
 
-pytest.importorskip("transformers")
-
 
 @pytest.fixture
 def rgb():
