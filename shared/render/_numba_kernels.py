@@ -52,9 +52,9 @@ def splat(g, means2d, conics, opac, dgrad):
 
 
 @njit(cache=True, inline="always")
-def pixel_contributions(px, py, lo, hi, tile_g, prect, means2d, conics, opac, gids, weights):
-    """The Gaussians ``tile_g[lo:hi]`` that contribute to pixel (px, py), front to back, by the alpha
-    rule above: their ids in ``gids`` and weights alpha T in ``weights``; returns how many."""
+def pixel_contributions(px, py, lo, hi, tile_g, prect, means2d, conics, opac, gids, weights, store):
+    """How many of the Gaussians ``tile_g[lo:hi]`` contribute to pixel (px, py), front to back, by the
+    alpha rule above; with ``store``, their ids in ``gids`` and weights alpha T in ``weights``."""
     T = 1.0
     n = 0
     for k in range(lo, hi):
@@ -75,8 +75,9 @@ def pixel_contributions(px, py, lo, hi, tile_g, prect, means2d, conics, opac, gi
         nt = T * (1.0 - al)
         if nt <= T_MIN:
             break
-        gids[n] = g
-        weights[n] = al * T
+        if store:
+            gids[n] = g
+            weights[n] = al * T
         T = nt
         n += 1
     return n
@@ -337,7 +338,7 @@ def contributions(tile_off, tile_g, prect, means2d, conics, opac, width, height,
         for py in range(y0, y1):
             for px in range(x0, x1):
                 n = pixel_contributions(px, py, tile_off[tile], tile_off[tile + 1], tile_g, prect, means2d, conics,
-                                        opac, ids, ws)
+                                        opac, ids, ws, fill)
                 p = py * width + px
                 if cap > 0 and n > cap:
                     if fill:
