@@ -46,10 +46,11 @@ def run(seeds: list[int], frames: int = 30, episodes: int = 5, quiet: bool = Fal
     out["triangles_mean"] = float(np.mean(tris))
     out["area_m2_mean"] = float(np.mean(areas))
     sc = scenes[0]
-    # free space from scratch (generation already cached one)
-    sc._free_cache.clear()
+    # free space from scratch (Scene.free_space would return the one generation cached)
+    from services.sim.navigation import compute_free_space
+
     t = time.perf_counter()
-    fs = sc.free_space()
+    fs = compute_free_space(sc)
     out["free_space_s"] = time.perf_counter() - t
     rng = np.random.default_rng(0)
     pts = fs.cells_xy(fs.largest_component())
