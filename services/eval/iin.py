@@ -560,7 +560,7 @@ REAL_EXCLUDED = {"gt_global", "gt_region"}  # they need the true object, which a
 
 def real_methods(methods) -> list[str]:
     """The localization methods of ``methods`` that run on a real recording."""
-    from services.localization.localizer import METHODS as LOC_METHODS
+    from services.localization.methods import METHODS as LOC_METHODS
 
     return [m for m in methods if m in LOC_METHODS and m not in REAL_EXCLUDED]
 

@@ -171,7 +171,7 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
 
     from services.localization.bench import hfov_of, trained_service
     from services.localization.config import LocalizationSettings
-    from services.localization.localizer import methods_needing
+    from services.localization.methods import methods_needing
     from shared.mapdir import MapDir
 
     methods = list(methods)

@@ -337,7 +337,7 @@ def trained_service(mdir: Path, methods: Sequence[str], settings, train_budget_s
     fine-tuned first (within ``train_budget_s`` seconds) when one of ``methods`` needs it, and its
     per-map caches prepared. Returns (service, map id, times: train_s, train_steps when trained, the
     preparation's)."""
-    from services.localization.localizer import methods_needing
+    from services.localization.methods import methods_needing
     from services.localization.mapstate import readiness
     from services.localization.service import LocalizationService
 
@@ -385,7 +385,7 @@ def run_real_bench(recording: Path, work: Path, methods: Sequence[str], *, holdo
     import torch
 
     from services.localization.config import LocalizationSettings
-    from services.localization.localizer import methods_needing
+    from services.localization.methods import methods_needing
     from shared.datasets import open_dataset
     from shared.geometry import rotation_angle_deg
     from shared.mapdir import MapDir

@@ -166,7 +166,8 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from services.localization.localizer import METHODS, REFINE_SUFFIX
+    from services.localization.localizer import REFINE_SUFFIX
+    from services.localization.methods import METHODS
 
     msub = map_subparsers(subparsers)
     p = msub.add_parser("train", help="fine-tune the map's ray/image scorer on its keyframes (once per map version)")

@@ -158,7 +158,7 @@ class TrainedScorer:
         return self.finetuned if finetuned else self.pretrained
 
 
-def _resolve_pretrained(spec: str | None) -> tuple[dict | None, str]:
+def resolve_pretrained(spec: str | None) -> tuple[dict | None, str]:
     """(checkpoint dict or None, description) for ``TrainConfig.pretrained``."""
     import torch
 
@@ -454,7 +454,7 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         kfs = [md.keyframe(i) for i in _even(kf_ids, cfg.train.max_keyframes)]
         cams = [CameraView(k.world_from_camera, k.K, k.width, k.height, k.depth) for k in kfs]
         src = ray_source_from_map(gmap, cams, cfg.rays)
-        ck, pre_desc = _resolve_pretrained(cfg.train.pretrained)
+        ck, pre_desc = resolve_pretrained(cfg.train.pretrained)
         if ck is not None:
             ck, pre_desc = _fitting_checkpoint(ck, pre_desc, backbone.identity, cfg.scorer,
                                                builtin=cfg.train.pretrained == "builtin")

@@ -4,7 +4,7 @@ Instance ImageNav gives the robot an image, not a category. The paper's path cla
 and keeps the regions of the top-1 category only; here the candidates come from every category (each
 with the classifier's probability as a prior) plus class-agnostic regions where the goal image's
 attention over the whole map peaks, and they all compete in one sparse-ray pass
-(:meth:`services.localization.localizer.GauScoreMapLocalizer._select_open`).
+(:class:`services.localization.selection.OpenSelection`).
 
 * :func:`excess_weights`: each ray's score above a quantile of all of them (the top rays only).
 * :func:`attention_peaks`: floor-plan cells of summed ray weights, each cell with its 8 neighbours;
@@ -15,25 +15,12 @@ attention over the whole map peaks, and they all compete in one sparse-ray pass
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from services.localization.errors import InvalidInputError
 
 #: the 3 x 3 neighbourhood of a floor cell
 _NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
-
-
-@dataclass
-class OpenCandidate:
-    """A candidate region of the open-category selection: ``kind`` ``"semantic"`` (a global region
-    of ``category``) or ``"peak"`` (class-agnostic, ``category`` None); ``prior`` its weight."""
-
-    region: object  # services.localization.global_scoring.Region (id unique among the candidates)
-    kind: str
-    category: str | None
-    prior: float
 
 
 def _cell_keys(cells: np.ndarray) -> np.ndarray:
@@ -137,4 +124,4 @@ def combined_scores(shares: np.ndarray, priors: np.ndarray, power: float) -> np.
     return v / t if t > 0 else np.full(len(v), 1.0 / max(len(v), 1))
 
 
-__all__ = ["OpenCandidate", "attention_peaks", "excess_weights", "ball_region_ids", "combined_scores"]
+__all__ = ["attention_peaks", "excess_weights", "ball_region_ids", "combined_scores"]

@@ -1,4 +1,4 @@
-"""The localizers GauScoreMap is compared with, behind the same :class:`~services.localization.localizer.Localizer`
+"""The localizers GauScoreMap is compared with, behind the same :class:`~services.localization.interface.Localizer`
 interface.
 
 * :class:`GaussNavLocalizer` (GaussNav-style, Lei et al.; method digest §3): for every candidate instance
@@ -20,6 +20,7 @@ comparisons) next to the per-stage timings, so the evaluation can compare comput
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,9 +30,11 @@ import numpy as np
 from services.localization.backbone import check_goal_rgb
 from services.localization.config import LocalizationSettings
 from services.localization.errors import InvalidInputError, NoCandidatesError
-from services.localization.localizer import (
-    Estimate, Localizer, Timer, candidate_list, goal_category, goal_intrinsics, global_regions,
-)
+from services.localization.candidates import candidate_list, global_regions
+from services.localization.global_scoring import region_from_ids
+from services.localization.goal import goal_category, goal_intrinsics
+from services.localization.interface import Estimate, Localizer, Timer
+from services.localization.pose import target_from_region
 from services.localization.rays import CameraView, visible_mask
 from shared.geometry import look_at, se3_inverse
 
@@ -211,9 +214,6 @@ class GaussNavLocalizer(Localizer):
         return detect(view.rgb, self.cfg.features, self.cfg.long_side)
 
     def localize(self, goal_rgb, category=None, robot_pose=None, hfov_deg=None, *, oracle_position=None) -> Estimate:
-        from services.localization.global_scoring import region_from_ids
-        from services.localization.pose import target_from_region
-
         timer = Timer()
         rgb = check_goal_rgb(goal_rgb)
         K = goal_intrinsics(rgb, hfov_deg)
@@ -272,9 +272,10 @@ class GaussNavLocalizer(Localizer):
         conf = 0.0 if tot == 0 else (n_in / tot) * min(1.0, n_in / 50.0)
         details.update({"pose_rule": how, "best_view": view.name, "inliers": n_in, "target_rule": rule})
         geo = {rid: float(b[0]) for rid, b in best_per_region.items()} if regions else None
-        return Estimate(self.method, cat, T, np.asarray(tgt, float), float(np.clip(conf, 0, 1)),
-                        int(win.id) if regions else None, candidate_list(regions, geo), timer.total(), compute,
-                        details, s, None)
+        return Estimate(method=self.method, category=cat, world_from_camera=T, target_position=np.asarray(tgt, float),
+                        confidence=float(np.clip(conf, 0, 1)), region_id=int(win.id) if regions else None,
+                        candidates=candidate_list(regions, geo), timings_ms=timer.total(), compute=compute,
+                        details=details, semantic_scores=s)
 
 
 # -------------------------------------------------------------------------------------------- retrieval
@@ -310,8 +311,6 @@ class RetrievalLocalizer(Localizer):
         return self.ctx.cached(f"retrieval:{_ident_str(self.backbone.identity)}", make)
 
     def localize(self, goal_rgb, category=None, robot_pose=None, hfov_deg=None, *, oracle_position=None) -> Estimate:
-        from services.localization.pose import target_from_region
-
         timer = Timer()
         rgb = check_goal_rgb(goal_rgb)
         K = goal_intrinsics(rgb, hfov_deg)
@@ -349,13 +348,13 @@ class RetrievalLocalizer(Localizer):
                 details["target_rule"] = "keyframe_centre_depth"
         second = float(np.partition(sim, -2)[-2]) if len(sim) > 1 else -1.0
         conf = float(np.clip(0.5 + 5.0 * (float(sim[j]) - second), 0.0, 1.0))
-        return Estimate(self.method, cat, T, np.asarray(tgt, float), conf, rid, candidate_list(regions), timer.total(),
-                        {"descriptor_comparisons": int(len(ids)), "images_encoded": 1}, details, s, None)
+        return Estimate(method=self.method, category=cat, world_from_camera=T, target_position=np.asarray(tgt, float),
+                        confidence=conf, region_id=rid, candidates=candidate_list(regions), timings_ms=timer.total(),
+                        compute={"descriptor_comparisons": int(len(ids)), "images_encoded": 1}, details=details,
+                        semantic_scores=s)
 
 
 def _ident_str(ident: dict) -> str:
-    import json
-
     return json.dumps(ident, sort_keys=True, default=str)
 
 

@@ -19,7 +19,7 @@ What is per map and what is shared:
 * :func:`~services.localization.train.train_scorer` interleaves the maps (each step draws one map,
   then views of it).
 
-The checkpoint is what ``mapstate._resolve_pretrained`` loads: a torch dict with ``format``
+The checkpoint is what ``mapstate.resolve_pretrained`` loads: a torch dict with ``format``
 (``gauscoremap-scorer``), ``scorer_config``, ``token_dim``, ``state`` (the state dict), the backbone
 identity and the provenance (maps, seed, steps, losses), written atomically.
 

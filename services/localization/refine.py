@@ -31,7 +31,7 @@ def _detector(kind: str):
     raise InvalidInputError(f"unknown feature kind {kind!r} (sift | orb)")
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
+def gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
 
 
@@ -42,7 +42,7 @@ def _match(da, db, norm, ratio: float):
     return [p[0] for p in m if len(p) == 2 and p[0].distance < ratio * p[1].distance]
 
 
-def _render(gmap, T: np.ndarray, K: np.ndarray, w: int, h: int):
+def render_at(gmap, T: np.ndarray, K: np.ndarray, w: int, h: int):
     """(rgb float [0, 1] [h, w, 3], z-depth m [h, w]) of ``gmap`` seen by world_from_camera ``T``."""
     from shared.render.api import render_numpy
 
@@ -96,20 +96,20 @@ def render_similarity(gmap, goal_rgb: np.ndarray, K: np.ndarray, world_from_came
     looks like the goal image: normalised cross-correlation in [-1, 1] of the two grey images at
     ``long_side`` pixels (the goal blurred by 1.5 px toward the render's softness); -1 when the pose
     sees almost nothing of the map. ``render`` as in :func:`refine_pose`."""
-    render = render or _render
-    w, h, Ks = _render_frame(goal_rgb, K, long_side)
+    render = render or render_at
+    w, h, Ks = render_frame(goal_rgb, K, long_side)
     ids = frustum_subset(gmap, world_from_camera, Ks, w, h, margin=0.1)
     if ids.size < 50:
         return -1.0
     rgb_r, _ = render(gmap.subset(ids), np.asarray(world_from_camera, np.float64), Ks, w, h)
-    a = cv2.GaussianBlur(_gray(cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA)), (0, 0), 1.5)
-    b = _gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8))
+    a = cv2.GaussianBlur(gray(cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA)), (0, 0), 1.5)
+    b = gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8))
     a, b = a.astype(np.float64), b.astype(np.float64)
     a, b = (a - a.mean()) / max(a.std(), 1.0), (b - b.mean()) / max(b.std(), 1.0)
     return float(np.clip((a * b).mean(), -1.0, 1.0))
 
 
-def _render_frame(goal_rgb: np.ndarray, K: np.ndarray, long_side: int) -> tuple[int, int, np.ndarray]:
+def render_frame(goal_rgb: np.ndarray, K: np.ndarray, long_side: int) -> tuple[int, int, np.ndarray]:
     """(w, h, K) of renders compared with the goal image (intrinsics ``K``): its size scaled to
     ``long_side`` pixels on the longer side (16 at least), pixel centres kept."""
     H, W = goal_rgb.shape[:2]
@@ -248,11 +248,11 @@ def refine_pose(gmap, goal_rgb: np.ndarray, K: np.ndarray, T0: np.ndarray, cfg: 
 
     ``render(gmap, T, K, w, h) -> (rgb float [0,1], depth m)`` defaults to the mapping renderer."""
     cfg = cfg or RefineConfig()
-    render = render or _render
+    render = render or render_at
     T = np.asarray(T0, np.float64).copy()
-    w, h, Ks = _render_frame(goal_rgb, K, cfg.render_long_side)
+    w, h, Ks = render_frame(goal_rgb, K, cfg.render_long_side)
     goal = cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA)
-    goal_g = _gray(goal)
+    goal_g = gray(goal)
     kinds = cfg.features.split("+")  # "sift+flow": the flow when the features find no correction
     dets = {k: _detector(k) for k in kinds if k != "flow"}
     kps = {k: d.detectAndCompute(goal_g, None) for k, (d, _) in dets.items()}
@@ -264,7 +264,7 @@ def refine_pose(gmap, goal_rgb: np.ndarray, K: np.ndarray, T0: np.ndarray, cfg: 
             info["stopped"] = "the estimate sees almost no Gaussians"
             break
         rgb_r, depth_r = render(gmap.subset(ids), T, Ks, w, h)
-        img_g = _gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8))
+        img_g = gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8))
         for kind in kinds:
             if kind == "flow":
                 pg, pr = flow_matches(goal_g, img_g, cfg.flow_step_px, blur_sigma_px=cfg.flow_blur_sigma_px)

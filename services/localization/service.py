@@ -3,7 +3,7 @@
 :class:`LocalizationService` holds the maps of ``<maps_dir>/<map_id>`` (``shared.mapdir.MapDir``), one
 cached :class:`~services.localization.mapstate.MapContext` per map version, and:
 
-* :meth:`localize` answers a goal image with an :class:`~services.localization.localizer.Estimate` or a
+* :meth:`localize` answers a goal image with an :class:`~services.localization.interface.Estimate` or a
   typed error (:func:`error_code` names it for the wire): no map -> ``not_found``; not lifted /
   not trained (for the methods that need it) -> ``not_ready``; unknown category ->
   ``unknown_category``; undecodable image -> ``unreadable_image``; unknown method or bad argument ->
@@ -34,10 +34,9 @@ from services.localization.errors import (
     DegenerateRaysError, InvalidInputError, LocalizationError, NoCandidatesError, NoMapError, NotLiftedError,
     NotTrainedError, TrainingStopped, UnknownCategoryError, UnreadableImageError,
 )
-from services.localization.localizer import (
-    SCORER_METHODS, Estimate, GauScoreMapLocalizer, UnknownMethodError, goal_categories, make_localizer, methods_needing,
-    prepare_regions, split_method,
-)
+from services.localization.candidates import goal_categories, prepare_regions
+from services.localization.interface import Estimate, UnknownMethodError
+from services.localization.methods import make_localizer, method_of, methods_needing, scoring_of, split_method
 from services.localization.mapstate import (
     Backbone, MapContext, Readiness, TrainReport, load_backbone, load_text_encoder, readiness, train_map,
 )
@@ -71,7 +70,7 @@ def error_code(exc: BaseException) -> str:
 _BLAS_POOLS = None
 
 
-def _inference_threads(n: int = 1):
+def inference_threads(n: int = 1):
     """One torch thread for a goal, and a context manager that holds the BLAS libraries (numpy's,
     scipy's, OpenCV's OpenBLAS) at ``n`` threads while it is entered.
 
@@ -228,9 +227,9 @@ class LocalizationService:
                 hfov_deg, hfov_source = (None, None) if ex is None else (ex.hfov_deg, "exif")
         self._check_ready(map_id, method)
         ctx = self.context(map_id)
-        needs_backbone = split_method(method)[0] != "no_local"
+        needs_backbone = method_of(split_method(method)[0]).backbone
         loc = make_localizer(method, ctx, self.text_encoder, self.backbone if needs_backbone else None, self.settings)
-        with _inference_threads():
+        with inference_threads():
             est = localize_with_fov(loc, image, category, robot_pose, hfov_deg, hfov_source, self.settings.focal,
                                     oracle_position=oracle_position, gmap=ctx.gmap)
             self._confidence(est, image, ctx)
@@ -271,9 +270,9 @@ class LocalizationService:
     # ----------------------------------------------------------------------------- preparation
     def prepare(self, map_id: str) -> dict[str, float]:
         """Compute every goal category's global regions on the map now (blocking; kept in the map's
-        context until its version changes, :func:`~services.localization.localizer.prepare_regions`)
+        context until its version changes, :func:`~services.localization.candidates.prepare_regions`)
         and, once the map is trained, the configured scorer method's per-Gaussian ray keys
-        (``GauScoreMapLocalizer.gaussian_keys``); returns the seconds per category and, for the keys,
+        (``RayScoring.gaussian_keys``); returns the seconds per category and, for the keys,
         under ``"gaussian_keys"``."""
         from services.localization.peers import peer_global_scoring
 
@@ -285,14 +284,14 @@ class LocalizationService:
         if peer != self.settings.global_scoring:  # the GaussNav-style peer's candidates: the same work for it
             for c, t in prepare_regions(ctx, self.text_encoder, cats, peer).items():
                 secs[c] += t
-        method = split_method(self.settings.localizer.method)[0]
-        if r.trained and method in SCORER_METHODS:
+        scoring = scoring_of(self.settings.localizer.method, ctx, self.backbone, self.settings) if r.trained else None
+        if scoring is not None:
             t = time.perf_counter()
-            gk = GauScoreMapLocalizer(ctx, self.text_encoder, self.backbone, self.settings, method).gaussian_keys()
+            gk = scoring.gaussian_keys()
             if gk is not None:
                 gk.fill()
                 secs["gaussian_keys"] = time.perf_counter() - t
-        if self.settings.keyframe_pose.enabled and r.trained and method in SCORER_METHODS:
+        if self.settings.keyframe_pose.enabled and scoring is not None:
             from services.localization.keyframe_pose import KeyframePoser
 
             t = time.perf_counter()

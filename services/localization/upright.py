@@ -73,14 +73,14 @@ def roll_deg(R: np.ndarray) -> float:
 _ANY = 1 << 30  # image size for projections that need no in-image test
 
 
-def _pose(p: np.ndarray) -> np.ndarray:
+def level_pose(p: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = upright_rotation(p[3], p[4])
     T[:3, 3] = p[:3]
     return T
 
 
-def _project_with_jacobian(p: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project_with_jacobian(p: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixels ``uv [N, 2]``, depths ``z [N]`` and the Jacobian ``d uv / d p [N, 2, 5]`` of the points
     ``X [N, 3]`` seen by the upright camera ``p = (x, y, z, yaw, pitch)`` (:func:`upright_rotation`)."""
     cy, sy, cp, sp = math.cos(p[3]), math.sin(p[3]), math.cos(p[4]), math.sin(p[4])
@@ -114,7 +114,7 @@ def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray,
     ``X [N, 3]`` world points (m) seen at pixels ``px [N, 2]`` of a camera with intrinsics ``K``.
     The pose starts at ``T0``'s centre, yaw and pitch and minimises the Cauchy-robust reprojection
     error (scale ``scale_px``: ``sum s^2 log(1 + (r / s)^2)``) over those 5 degrees of freedom, with
-    the projection's analytic Jacobian (:func:`_project_with_jacobian`; a finite-difference one cost
+    the projection's analytic Jacobian (:func:`project_with_jacobian`; a finite-difference one cost
     six residual evaluations per step); a point behind the camera costs a constant. The inliers
     (reprojection below ``scale_px``, in front of the camera) are re-selected and the pose polished
     ``rounds`` times."""
@@ -131,7 +131,7 @@ def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray,
     def project(p: np.ndarray, idx: np.ndarray):
         key = (p.tobytes(), id(idx))
         if memo.get("key") != key:
-            memo["key"], memo["val"] = key, _project_with_jacobian(p, X[idx], K)
+            memo["key"], memo["val"] = key, project_with_jacobian(p, X[idx], K)
         return memo["val"]
 
     def residuals(p: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -147,7 +147,7 @@ def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray,
         return J
 
     def inliers(p: np.ndarray) -> np.ndarray:
-        uv, z, _ = project_to_camera(X, _pose(p), K, _ANY, _ANY)
+        uv, z, _ = project_to_camera(X, level_pose(p), K, _ANY, _ANY)
         return np.flatnonzero((z > 0.05) & (np.linalg.norm(uv - px, axis=1) < s))
 
     yaw, pitch = yaw_pitch_of(np.asarray(T0)[:3, :3])
@@ -159,4 +159,4 @@ def upright_refine(T0: np.ndarray, X: np.ndarray, px: np.ndarray, K: np.ndarray,
         if inl.size < 3:
             break
         idx = inl
-    return _pose(p), inliers(p)
+    return level_pose(p), inliers(p)

@@ -61,7 +61,7 @@ def test_the_shipped_model_is_fitted_and_sane():
 
 def test_an_estimate_gets_the_probability_and_a_reason_when_low(sr, room_map, oracle, backbone, goal_views):
     from services.localization.confidence import apply_confidence, confidence_features
-    from services.localization.localizer import make_localizer
+    from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
     from shared.geometry import intrinsics_from_hfov
 

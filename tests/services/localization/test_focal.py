@@ -58,7 +58,7 @@ def test_no_support_is_none_and_bad_input_is_typed():
 
 def test_the_localizer_estimates_an_unknown_focal(sr, room_map, oracle, backbone, goal_views):
     from services.localization.config import FocalConfig
-    from services.localization.localizer import make_localizer
+    from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
     HFOV = sr.HFOV

@@ -146,7 +146,7 @@ def test_the_stage_follows_the_scorer_methods_and_confirms_refinements(room_map,
     method's name, reports per place, never leaves a pose worse than the ray stage's by more than
     noise, and after ``+refine`` the ray stage's pose stands unless a place verifies."""
     from services.localization.keyframe_pose import KeyframePosedLocalizer
-    from services.localization.localizer import make_localizer
+    from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
     ctx = MapContext(room_map.path, room_map.settings)

@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 
 from services.localization.errors import InvalidInputError, UnknownCategoryError, UnreadableImageError
-from services.localization.localizer import (
-    METHODS, NO_LOCAL_DISTANCE_M, NO_LOCAL_HEIGHT_M, UnknownMethodError, make_localizer, methods_needing,
-)
+from services.localization.candidates import category_scores, global_regions
+from services.localization.goal import goal_intrinsics
+from services.localization.interface import Timer, UnknownMethodError
+from services.localization.localizer import RefinedLocalizer
 from services.localization.mapstate import MapContext
+from services.localization.methods import METHODS, make_localizer, methods_needing, split_method
+from services.localization.pose_stages import NO_LOCAL_DISTANCE_M, NO_LOCAL_HEIGHT_M
+from services.localization.selection import Goal
 
 HFOV = 75.0
 
@@ -116,7 +120,6 @@ def test_target_position_rule(ctx, oracle, backbone, goal_views, room_map):
     estimated camera's image (the part of the object the goal image shows); the region's centroid
     when the camera sees too few of them."""
     from services.localization.global_scoring import global_scoring
-    from services.localization.localizer import category_scores, goal_intrinsics
     from services.localization.rays import project_to_camera
 
     room = room_map.room
@@ -148,7 +151,6 @@ def test_a_well_supported_camera_takes_the_target_from_its_image_centre(ctx, ora
     """With enough PnP inliers the target is the map's surface at the estimated camera's image centre
     (an image goal is taken of its object) and the region the chair candidate there; a weakly
     supported camera, or the setting off, leaves the selected region's rule."""
-    from services.localization.localizer import global_regions, goal_intrinsics
 
     room = room_map.room
     loc = make_localizer("gauscoremap", ctx, oracle, backbone)
@@ -160,13 +162,13 @@ def test_a_well_supported_camera_takes_the_target_from_its_image_centre(ctx, ora
     for label in (1, 2):
         rgb, T_true = goal_views[label][0]
         K = goal_intrinsics(rgb, HFOV)
-        p, region = loc._centred_target(T_true, K, rgb.shape[1], rgb.shape[0], need, regions)
+        p, region = loc.target.centred(T_true, K, rgb.shape[1], rgb.shape[0], need, regions)
         assert _inside(p, _box(room, label, 0.1))
         assert region is None or _inside(region.centroid, _box(room, label, 0.2))
-        p2, region = far._centred_target(T_true, K, rgb.shape[1], rgb.shape[0], need, regions)
+        p2, region = far.target.centred(T_true, K, rgb.shape[1], rgb.shape[0], need, regions)
         assert np.allclose(p2, p) and region is not None and _inside(region.centroid, _box(room, label, 0.2))
-        assert loc._centred_target(T_true, K, rgb.shape[1], rgb.shape[0], need - 1, regions) is None
-        assert loc._centred_target(T_true, K, rgb.shape[1], rgb.shape[0], None, regions) is None
+        assert loc.target.centred(T_true, K, rgb.shape[1], rgb.shape[0], need - 1, regions) is None
+        assert loc.target.centred(T_true, K, rgb.shape[1], rgb.shape[0], None, regions) is None
         # through the pipeline: the rule follows the pose's support
         e = loc.localize(rgb, "chair", hfov_deg=HFOV)
         assert e.details["target_rule"] == ("image_centre" if e.details.get("pnp_inliers", 0) >= need
@@ -180,7 +182,6 @@ def test_a_well_supported_camera_takes_the_target_from_its_image_centre(ctx, ora
 def test_the_view_pass_reposes_on_what_the_region_pose_sees(ctx, oracle, backbone, goal_views, room_map):
     """After the region's PnP pose, one round of PnP on rays from the Gaussians that pose sees replaces
     it (RayConfig.view_passes); off, the region's pose stands and is the round's starting point."""
-    from services.localization.localizer import goal_intrinsics
     from services.localization.refine import visible_gaussians
 
     rgb, _ = goal_views[1][0]
@@ -243,7 +244,6 @@ def test_refinement_is_a_method_suffix_and_a_setting(ctx, oracle, backbone, goal
     """``<method>+refine`` wraps the method's estimate in the render-and-match refinement (its info in
     the details, a ``refine`` timing, the unrefined pose kept); ``RefineConfig.enabled`` refines the
     scorer methods without the suffix; the refined pose of a goal is no worse than the unrefined one."""
-    from services.localization.localizer import RefinedLocalizer, split_method
     from shared.geometry import rotation_angle_deg
 
     assert split_method("gauscoremap+refine") == ("gauscoremap", True) and split_method("gaussnav") == ("gaussnav", False)
@@ -276,14 +276,13 @@ def test_the_map_floor_bounds_the_plausible_goal_cameras(ctx, oracle, backbone):
     assert abs(ctx.floor_z) < 0.03  # the synthetic room's floor is z = 0
     loc = make_localizer("gauscoremap", ctx, oracle, backbone, ctx.settings.model_copy(deep=True))
     lo, hi = loc.settings.rays.camera_height_range_m
-    assert np.allclose(loc._height_band(), (ctx.floor_z + lo, ctx.floor_z + hi))
+    assert np.allclose(loc.pose.height_band(), (ctx.floor_z + lo, ctx.floor_z + hi))
     loc.settings.rays.camera_height_range_m = None
-    assert loc._height_band() is None
+    assert loc.pose.height_band() is None
 
 
 def test_verification_prefers_the_region_whose_pose_renders_like_the_goal(ctx, oracle, backbone, goal_views,
                                                                           room_map, monkeypatch):
-    from services.localization.localizer import Timer, goal_intrinsics
     from services.localization.refine import render_similarity
 
     rgb, T_true = goal_views[1][0]
@@ -292,7 +291,7 @@ def test_verification_prefers_the_region_whose_pose_renders_like_the_goal(ctx, o
     settings.rays.verify_regions = 2
     loc = make_localizer("gauscoremap", ctx, oracle, backbone, settings)
     K = goal_intrinsics(rgb, HFOV)
-    regions = loc._global(Timer(), "chair")[1].regions
+    regions = global_regions(ctx, oracle, "chair", settings.global_scoring)[1].regions
     right, wrong = _region_of_regions(regions, room_map.room, 1), _region_of_regions(regions, room_map.room, 2)
     assert render_similarity(ctx.gmap, rgb, K, T_true) > render_similarity(ctx.gmap, rgb, K, T_other)
 
@@ -300,20 +299,26 @@ def test_verification_prefers_the_region_whose_pose_renders_like_the_goal(ctx, o
         assert quick and n_rays == settings.rays.verify_dense_rays
         return (T_true if np.allclose(must_see, right.centroid) else T_other), None, {}
 
-    monkeypatch.setattr(loc, "_pose", pose)
-    trained, net = loc._net()
-    patches, q = loc._goal_patches(Timer(), net, rgb, K, {})
-    details, compute = {}, {}
+    monkeypatch.setattr(loc.pose, "pose", pose)
+    net = loc.scoring.net()
+    patches, q = loc.scoring.goal_patches(Timer(), net, rgb, K, {})
+    stage = loc.selection.category  # the paper's selection among the category's regions
+
+    def goal():
+        return Goal(rgb, K, None, "chair", None, None, np.random.default_rng(0), Timer(), scoring=loc.scoring)
+
+    g = goal()
     # the wrong chair's region has the (slightly) better share: verification overturns it
     score = {r.id: 0.01 for r in regions} | {wrong.id: 0.32, right.id: 0.30}
-    got = loc._verify(Timer(), net, q, patches, regions, score, rgb, K, loc._dense_pool, compute, details)
+    got = stage.verify(g, net, q, patches, regions, score, loc.scoring.dense_pool)
+    details, compute = g.details, g.compute
     assert got.id == right.id and compute["regions_verified"] == 2
     assert [d["region_id"] for d in details["verified"]] == [wrong.id, right.id]
     # a clear winner by share is not verified
     score = {r.id: 0.01 for r in regions} | {wrong.id: 0.6, right.id: 0.3}
-    details = {}
-    assert loc._verify(Timer(), net, q, patches, regions, score, rgb, K, loc._dense_pool, {}, details).id == wrong.id
-    assert details["verified"] == "skipped (clear winner)"
+    g = goal()
+    assert stage.verify(g, net, q, patches, regions, score, loc.scoring.dense_pool).id == wrong.id
+    assert g.details["verified"] == "skipped (clear winner)"
 
 
 def _region_of_regions(regions, room, label):
@@ -324,13 +329,11 @@ def _region_of_regions(regions, room, label):
 
 
 def test_the_dense_pool_is_the_grown_box_and_the_region(ctx, oracle, backbone):
-    from services.localization.localizer import Timer
-
     loc = make_localizer("gauscoremap", ctx, oracle, backbone, ctx.settings.model_copy(deep=True))
     P, m = ctx.means, loc.settings.rays.dense_margin
-    regions = loc._global(Timer(), "chair")[1].regions
+    regions = global_regions(ctx, oracle, "chair", loc.settings.global_scoring)[1].regions
     assert regions
     for r in regions:
         inside = np.all((P >= r.bbox_min - m) & (P <= r.bbox_max + m), axis=1)
         want = np.union1d(np.flatnonzero(inside), r.gaussian_ids)
-        assert np.array_equal(loc._dense_pool(r), want)
+        assert np.array_equal(loc.scoring.dense_pool(r), want)

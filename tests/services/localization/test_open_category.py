@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.localization.errors import InvalidInputError
-from services.localization.localizer import make_localizer
+from services.localization.methods import make_localizer
 from services.localization.mapstate import MapContext
 from services.localization.open_category import attention_peaks, ball_region_ids, combined_scores, excess_weights
 from shared.encoders.base import Classification

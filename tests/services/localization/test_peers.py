@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.localization.localizer import make_localizer
+from services.localization.methods import make_localizer
 from services.localization.mapstate import MapContext
 from services.localization.peers import detect, match, pnp_pose
 from shared.geometry import look_at, rotation_angle_deg

@@ -1,7 +1,7 @@
 """Pre-training across maps (``gsm localize pretrain``) and fine-tuning from its checkpoint.
 
 Two tiny maps of the synthetic room (different textures), the real EfficientNet-Lite backbone, a few
-steps: checks the checkpoint format (what ``mapstate._resolve_pretrained`` loads), that the token PCA
+steps: checks the checkpoint format (what ``mapstate.resolve_pretrained`` loads), that the token PCA
 is shared, determinism given the seed, and that ``train_map`` starts from exactly these weights.
 """
 
@@ -18,7 +18,7 @@ import torch
 from services.cli import build_parser
 from services.localization.config import LocalizationSettings
 from services.localization.errors import InvalidInputError, NoMapError
-from services.localization.mapstate import SCORER_ARTIFACT, TRAINING_ARTIFACT, _resolve_pretrained, train_map
+from services.localization.mapstate import SCORER_ARTIFACT, TRAINING_ARTIFACT, resolve_pretrained, train_map
 from services.localization.pretrain import pretrain_on_maps
 from services.localization.scorer import build_scorer
 from shared.mapdir import MapDir
@@ -67,7 +67,7 @@ def test_pretrain_writes_a_checkpoint_that_fine_tuning_loads(pretrained, two_map
     assert rep.views == 2 * 5 * 2  # 5 keyframes + 1 crop each, per map
     assert rep.bytes == out.stat().st_size > 0
     assert not list(out.parent.glob(".*tmp*"))  # the atomic write left no temporary file
-    ck, desc = _resolve_pretrained(str(out))
+    ck, desc = resolve_pretrained(str(out))
     assert desc == str(out) and ck["format"] == "gauscoremap-scorer" and ck["kind"] == "pretrained"
     assert [m["map_id"] for m in ck["maps"]] == ["roomA", "roomB"] and ck["seed"] == 5
     # the state loads into the configured architecture, and its token PCA is a fitted one

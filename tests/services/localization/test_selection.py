@@ -16,11 +16,10 @@ from services.localization import pose as P
 from services.localization.config import GlobalScoringConfig, ScorerConfig
 from services.localization.errors import InvalidInputError
 from services.localization.global_scoring import build_knn_graph, global_scoring, region_from_ids
-from services.localization.localizer import relative_semantic
-from services.localization.open_category import OpenCandidate
+from services.localization.candidates import Candidate, relative_semantic
 from services.localization.rays import RaySet
 from services.localization.scorer import build_scorer
-from services.localization.upright import _pose, _project_with_jacobian
+from services.localization.upright import level_pose, project_with_jacobian
 
 
 def _slab(x0, x1, step, rng):
@@ -80,8 +79,8 @@ def test_relative_semantic_compares_means_within_a_category():
         r.mean_score = m
         return r
 
-    cands = [OpenCandidate(reg(0, 0.2), "semantic", "tv", 0.5), OpenCandidate(reg(1, 0.1), "semantic", "tv", 0.5),
-             OpenCandidate(reg(2, 0.8), "semantic", "bed", 0.2), OpenCandidate(reg(3, 0.0), "peak", None, 0.2)]
+    cands = [Candidate(reg(0, 0.2), "semantic", "tv", 0.5), Candidate(reg(1, 0.1), "semantic", "tv", 0.5),
+             Candidate(reg(2, 0.8), "semantic", "bed", 0.2), Candidate(reg(3, 0.0), "peak", None, 0.2)]
     f = relative_semantic(cands, 1.0)
     # each category's best is 1 (a bed's cosine scale does not beat a tv's), peaks are neutral
     assert np.allclose(f, [1.0, 0.5, 1.0, 1.0])
@@ -97,8 +96,8 @@ def test_relative_semantic_size_factor_compares_sizes_within_a_category():
         return r
 
     # a 25-Gaussian tv region beside a 400-Gaussian one; the bed's size does not enter the tv's factor
-    cands = [OpenCandidate(reg(0, 400), "semantic", "tv", 0.5), OpenCandidate(reg(1, 25), "semantic", "tv", 0.5),
-             OpenCandidate(reg(2, 100), "semantic", "bed", 0.2), OpenCandidate(reg(3, 50), "peak", None, 0.2)]
+    cands = [Candidate(reg(0, 400), "semantic", "tv", 0.5), Candidate(reg(1, 25), "semantic", "tv", 0.5),
+             Candidate(reg(2, 100), "semantic", "bed", 0.2), Candidate(reg(3, 50), "peak", None, 0.2)]
     assert np.allclose(relative_semantic(cands, 1.0, 0.0), [1.0, 1.0, 1.0, 1.0])
     assert np.allclose(relative_semantic(cands, 1.0, 0.5), [1.0, 0.25, 1.0, 1.0])
 
@@ -137,23 +136,23 @@ def test_level_camera_jacobian_matches_finite_differences():
     K = np.array([[120.0, 0, 80.0], [0, 130.0, 60.0], [0, 0, 1]])
     rng = np.random.default_rng(2)
     p = np.array([1.0, -0.5, 1.2, 0.7, -0.35])
-    X = (_pose(p)[:3, :3] @ np.stack([rng.uniform(-1, 1, 20), rng.uniform(-1, 1, 20), rng.uniform(1.5, 4, 20)])).T + p[:3]
-    uv, z, J = _project_with_jacobian(p, X, K)
+    X = (level_pose(p)[:3, :3] @ np.stack([rng.uniform(-1, 1, 20), rng.uniform(-1, 1, 20), rng.uniform(1.5, 4, 20)])).T + p[:3]
+    uv, z, J = project_with_jacobian(p, X, K)
     from services.localization.rays import project_to_camera
 
-    uv0, z0, _ = project_to_camera(X, _pose(p), K, 1 << 30, 1 << 30)
+    uv0, z0, _ = project_to_camera(X, level_pose(p), K, 1 << 30, 1 << 30)
     assert np.allclose(uv, uv0) and np.allclose(z, z0)
     for i in range(5):
         e = np.zeros(5)
         e[i] = 1e-6
-        num = (_project_with_jacobian(p + e, X, K)[0] - _project_with_jacobian(p - e, X, K)[0]) / 2e-6
+        num = (project_with_jacobian(p + e, X, K)[0] - project_with_jacobian(p - e, X, K)[0]) / 2e-6
         assert np.allclose(J[:, :, i], num, atol=1e-4 * np.abs(J).max())
 
 
 def test_cached_selection_pass_gives_the_fresh_result(room_map, oracle, backbone, goal_views):
     """The selection pass's rays and keys are kept per map and category: a second goal gets the same
     estimate as a localizer that samples and encodes them afresh."""
-    from services.localization.localizer import make_localizer
+    from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
     HFOV = 75.0
@@ -182,7 +181,7 @@ def test_cached_peak_pass_gives_the_fresh_result(room_map, oracle, backbone, goa
     from shared.encoders.base import Classification
     from shared.encoders.oracle import OracleEncoder
 
-    from services.localization.localizer import make_localizer
+    from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
     class Guess(OracleEncoder):  # the oracle's field and queries with a classifier's guess (no category given)
@@ -215,7 +214,7 @@ def test_a_callers_category_can_take_the_open_selection(room_map, oracle, backbo
     """``OpenCategoryConfig.with_category``: the caller's category's regions (all, prior 1) and the
     attention-peak regions are the candidates; no other category's region is one, and the estimate keeps
     the caller's category."""
-    from services.localization.localizer import make_localizer
+    from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
     s = room_map.settings.model_copy(deep=True)

@@ -11,7 +11,8 @@ import pytest
 from services.localization.errors import (
     InvalidInputError, NoMapError, NotLiftedError, NotTrainedError, UnknownCategoryError, UnreadableImageError,
 )
-from services.localization.localizer import GauScoreMapLocalizer, UnknownMethodError
+from services.localization.interface import UnknownMethodError
+from services.localization.raypass import RayScoring
 from services.localization.service import LocalizationService, error_code
 from shared.mapdir import MapDir
 
@@ -116,7 +117,7 @@ def test_a_restarted_service_prepares_a_trained_maps_regions_in_the_background(s
     assert "global_cached" in e.timings_ms and "semantic_scores" not in e.timings_ms
     secs = s.prepare("copy")  # cached now: every category of the vocabulary and the keys, at no cost
     assert set(secs) == set(oracle.vocabulary) | {"gaussian_keys"} and "chair" in secs and max(secs.values()) < 0.05
-    gk = GauScoreMapLocalizer(s.context("copy"), oracle, backbone, room_map.settings).gaussian_keys()
+    gk = RayScoring(s.context("copy"), backbone, room_map.settings).gaussian_keys()
     assert gk.filled == int(s.context("copy").ray_source().valid.sum())  # every Gaussian's key, kept per map version
     s._stop.clear()
     assert s.on_map_event("copy") is False and not s._preparing["copy"].is_alive()
@@ -219,10 +220,10 @@ def test_a_goal_query_from_the_bus_with_robot_pose_and_hfov_localizes(svc, goal_
 def test_a_goal_runs_with_one_blas_thread_and_the_pools_are_restored_after():
     from threadpoolctl import threadpool_info
 
-    from services.localization.service import _inference_threads
+    from services.localization.service import inference_threads
 
     before = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
-    with _inference_threads():
+    with inference_threads():
         inside = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
     assert inside and set(inside.values()) == {1}
     assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == before
