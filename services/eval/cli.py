@@ -1,5 +1,6 @@
 """``gsm demo`` and ``gsm eval``: the main job and the Instance ImageNav benchmark; and the commands of
 other services that need the simulator or the whole system (``gsm map bench``, ``gsm lift bench``,
+``gsm localize bench``, ``gsm localize fovbench``,
 ``gsm plan explore``, ``gsm plan bench``, ``gsm gateway bench``), added to those services' commands by
 :func:`register_service_benches` after every service has registered its own.
 """
@@ -54,7 +55,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
-    """``gsm map bench``, ``gsm lift bench``, ``gsm plan explore|bench``, ``gsm gateway bench``."""
+    """``gsm map bench``, ``gsm lift bench``, ``gsm localize bench|fovbench``, ``gsm plan explore|bench``,
+    ``gsm gateway bench``."""
     from services.mapping.cli import add_budget_args
 
     maps = map_subparsers(subparsers)
@@ -100,6 +102,18 @@ def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--json", type=Path, default=None, dest="bench_json", help="also write the results here")
     b.set_defaults(func=_plan_bench)
 
+    loc = command_subparsers(subparsers, "localize")  # made by services.localization.cli
+    b = loc.add_parser("bench", help="gauscoremap vs gaussnav vs retrieval on a small generated home (printed)")
+    from services.eval.localization_bench import add_arguments as add_bench_arguments
+
+    add_bench_arguments(b)
+    b.set_defaults(func=_localize_bench)
+    b = loc.add_parser("fovbench", help="goal frames of a real recording with and without their field of view")
+    from services.eval.localization_fovbench import add_arguments as add_fovbench_arguments
+
+    add_fovbench_arguments(b)
+    b.set_defaults(func=_localize_fovbench)
+
     gw = command_subparsers(subparsers, "gateway", "REST gateway tools: load benchmark")
     b = gw.add_parser("bench", help="goal requests under load (1/4/16 clients) against a ready map")
     from services.eval.gateway_bench import add_arguments
@@ -110,6 +124,18 @@ def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
 
 def _map_bench(args: argparse.Namespace) -> int:
     from services.eval.mapping_bench import main
+
+    return main(args)
+
+
+def _localize_bench(args: argparse.Namespace) -> int:
+    from services.eval.localization_bench import main
+
+    return main(args)
+
+
+def _localize_fovbench(args: argparse.Namespace) -> int:
+    from services.eval.localization_fovbench import main
 
     return main(args)
 

@@ -567,10 +567,10 @@ def real_methods(methods) -> list[str]:
 
 def run_real(recordings, out: Path, methods, train_budget_s: float = 120.0, holdout_every: int = 10,
              log=None) -> list[dict]:
-    """Goal-image localization on real RGB-D recordings (``services.localization.bench.run_real_bench``
+    """Goal-image localization on real RGB-D recordings (``services.eval.localization_bench.run_real_bench``
     per recording, its work under ``out/real/<name>``): one result dict per recording, or
     ``{"dataset", "error"}`` when a recording cannot be evaluated (the others go on)."""
-    from services.localization.bench import run_real_bench
+    from services.eval.localization_bench import run_real_bench
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     ms = real_methods(methods)

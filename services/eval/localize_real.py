@@ -102,7 +102,7 @@ def prepare_map(recording: Path, work: Path, stride: int, stretch: tuple[int, in
     differs."""
     import shutil
 
-    from services.localization.bench import lift_if_needed, resolve_recording
+    from services.eval.localization_bench import lift_if_needed, resolve_recording
     from shared.datasets import open_dataset
     from shared.mapdir import MapDir
 
@@ -169,7 +169,7 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
     goal's row (``{"summary": {method: {"near": ..., "far": ...}}, "rows": ..., ...}``)."""
     import torch
 
-    from services.localization.bench import hfov_of, trained_service
+    from services.eval.localization_bench import hfov_of, trained_service
     from services.localization.config import LocalizationSettings
     from services.localization.methods import methods_needing
     from shared.mapdir import MapDir

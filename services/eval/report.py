@@ -138,7 +138,7 @@ def _num(v, digits: int) -> str:
 
 def real_markdown(real: Sequence[dict], order: Sequence[str] | None = None) -> str:
     """The localization table on real recordings, one row per (recording, method): what
-    ``services.localization.bench.run_real_bench`` returns for each recording (``{"dataset",
+    ``services.eval.localization_bench.run_real_bench`` returns for each recording (``{"dataset",
     "frames", "methods": {m: {"position_error_m_median", "rotation_error_deg_median",
     "localize_ms_median", "n", ...}}}``), or ``{"dataset", "error"}`` for one that failed."""
     if not real:

@@ -74,7 +74,7 @@ def _row(svc, mid: str, est, rgb: np.ndarray, label: int, **meta) -> dict:
 def _goals(work: Path, seed: int, rooms: int, area: float, episodes: int):
     """(scene, [(episode, image goal, rgb)]) of generated home ``seed``: the scene reused from
     ``work/home<seed>/scene`` (as ``bench.prepare_home`` keeps it), else generated there; the bench's goals."""
-    from services.localization.bench import bench_episodes
+    from services.eval.localization_bench import bench_episodes
     from services.sim import HomeConfig, Scene, generate_home
 
     sdir = Path(work) / f"home{seed}" / "scene"
@@ -94,7 +94,7 @@ def collect_home(work: Path, seed: int, others: dict, episodes: int, train_budge
     :func:`_goals`) as out-of-map goals, as many as its own."""
     import torch
 
-    from services.localization.bench import _prepare, prepare_home
+    from services.eval.localization_bench import prepare_service, prepare_home
     from services.localization.mapstate import readiness
     from services.localization.service import LocalizationService
     from services.sim.metrics import target_on_goal_object
@@ -107,7 +107,7 @@ def collect_home(work: Path, seed: int, others: dict, episodes: int, train_budge
     if not readiness(mdir).trained:
         _log(f"home {seed}: fine-tuning the scorer ({train_budget:.0f} s)")
         svc.train(mid, progress_bar=False)
-    _prepare(svc, mid, settings)
+    prepare_service(svc, mid, settings)
     _, goals = _goals(work, seed, rooms, area, episodes)
     rows = []
     t = time.perf_counter()
@@ -242,7 +242,7 @@ def check_real(map_dir: Path, recording: Path, every: int = 5, out_of_map: Path 
     frames spread over ``out_of_map`` (another recording) as goals that are not in the map."""
     import cv2
 
-    from services.localization.bench import hfov_of, resolve_recording
+    from services.eval.localization_bench import hfov_of, resolve_recording
     from services.localization.service import LocalizationService
     from shared.datasets import open_dataset
 

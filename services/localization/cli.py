@@ -2,12 +2,11 @@
 
 ``gsm map train --map MAPDIR``                                  fine-tune the map's scorer (time budget, progress bar)
 ``gsm localize --map MAPDIR --goal IMAGE [--category C] [--method M] --json``   localize a goal image
-``gsm localize bench``                                          gauscoremap / gaussnav / retrieval side by side on
-                                                                a small generated home
 ``gsm localize calibrate [--seeds 21,22] [--work W]``             fit the confidence model on generated homes
-``gsm localize fovbench --map MAP --recording REC``               goals with and without their field of view
 ``gsm localize pretrain [--seeds 11,12] [--map DIR] [--out PT]``  pre-train one scorer on generated homes (and/or
                                                                 maps); fine-tuning starts from it (``--pretrained``)
+
+``gsm localize bench`` and ``gsm localize fovbench`` are the evaluation's (``services.eval.cli``).
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from shared.cli_util import add_encoder_args, encoder_settings, map_subparsers, parse_floats
+from shared.cli_util import add_encoder_args, command_subparsers, encoder_settings, map_subparsers, parse_floats
 
 def _settings(args):
     from services.localization.config import LocalizationSettings
@@ -109,18 +108,6 @@ def _calibrate(args: argparse.Namespace) -> int:
     return calibrate.main(args)
 
 
-def _fovbench(args: argparse.Namespace) -> int:
-    from services.localization import fovbench
-
-    return fovbench.main(args)
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from services.localization import bench
-
-    return bench.main(args)
-
-
 #: the measured pre-training recipe (docs/benchmarks.md, Localization), ``gsm localize pretrain`` without arguments:
 #: generated homes (not the bench homes 0, 1, 3 nor the evaluation's 100-109) and survey frames per
 #: home; the 4000 steps end it inside the time budget, so the weights do not depend on the machine's speed
@@ -194,34 +181,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_encoder_args(lp)
     lp.add_argument("--json", action="store_true", help="print the estimate as JSON")
     lp.set_defaults(func=_localize)
-    lsub = lp.add_subparsers(dest="localize_command", required=False, metavar="COMMAND")
-    b = lsub.add_parser("bench", help="gauscoremap vs gaussnav vs retrieval on a small generated home (printed)")
-    b.add_argument("--seed", type=int, default=0, help="home seed")
-    b.add_argument("--rooms", type=int, default=2)
-    b.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
-    b.add_argument("--episodes", type=int, default=12, help="goals (episodes) per home")
-    b.add_argument("--goals", choices=["distinct", "episodes"], default="distinct",
-                   help="distinct: one episode per distinct goal image (default); episodes: the first --episodes "
-                        "episodes as sampled (goal images repeat)")
-    b.add_argument("--methods", default="gauscoremap,gaussnav,retrieval",
-                   help=f"comma-separated, of {', '.join(METHODS)}")
-    b.add_argument("--work", type=Path, default=None, help="keep the home, survey and map here (reused when present)")
-    b.add_argument("--train-budget", type=float, default=180.0, help="fine-tuning seconds")
-    b.add_argument("--pretrained", default=None, help="fine-tuning start weights: 'builtin', a checkpoint path or "
-                                                      "'none' (random); only used when the map is not trained yet")
-    b.add_argument("--max-frames", type=int, default=None, help="survey frames at most")
-    b.add_argument("--width", type=int, default=320)
-    b.add_argument("--height", type=int, default=240)
-    b.add_argument("--iters-per-keyframe", type=int, default=None, help="mapping optimisation steps per keyframe")
-    b.add_argument("--real", type=Path, action="append", default=[], metavar="DIR",
-                   help="a real RGB-D recording (e.g. ../shared/data/7scenes-redkitchen-50; repeatable) instead of a "
-                        "generated home: map it with held-out frames, localize those (--work: one folder per recording)")
-    b.add_argument("--holdout-every", type=int, default=10, help="--real: every N-th frame is a goal, not mapped")
-    b.add_argument("--no-category", action="store_true",
-                   help="generated homes: do not give the goal's category (Instance ImageNav): the localizer decides")
-    b.add_argument("--json", type=Path, default=None, help="also write the numbers here")
-    b.set_defaults(func=_bench)
-
+    lsub = command_subparsers(subparsers, "localize", parser=lp, required=False)
     c = lsub.add_parser("calibrate", help="fit the confidence model on generated homes (or check it on a real map)")
     c.add_argument("--seeds", default="21,22", help="generated home seeds, comma-separated, two at least (not the bench "
                                                    "homes 0, 1, 3, the pre-training's 11-16 nor the evaluation's 100-109)")
@@ -241,14 +201,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--out-of-map", type=Path, default=None, help="another recording: its frames are out-of-map goals")
     c.add_argument("--json", type=Path, default=None, help="also write the rows and the report here")
     c.set_defaults(func=_calibrate)
-
-    fb = lsub.add_parser("fovbench", help="goal frames of a real recording with and without their field of view")
-    fb.add_argument("--map", type=Path, required=True, help="the recording's map (lifted and trained)")
-    fb.add_argument("--recording", type=Path, required=True, help="the recording (goal frames)")
-    fb.add_argument("--every", type=int, default=5, help="every N-th frame is a goal")
-    fb.add_argument("--method", default="gauscoremap")
-    fb.add_argument("--json", type=Path, default=None, help="also write the rows here")
-    fb.set_defaults(func=_fovbench)
 
     pp = lsub.add_parser("pretrain", help="pre-train one scorer on generated homes (and/or maps): the start of every "
                                           "map's fine-tuning")

@@ -4,7 +4,7 @@ The per-map fine-tuning (:func:`services.localization.mapstate.train_map`) start
 ``TrainConfig.pretrained``; this module makes those weights: ONE scorer trained on the keyframes of
 several maps -- generated homes by default (``services.sim`` home + survey, built by
 ``services.mapping.build.build_map`` and lifted by ``services.lifting.pipeline.lift_map``, through
-:func:`services.localization.bench.prepare_home`), or existing map directories.
+:func:`services.eval.localization_bench.prepare_home`), or existing map directories.
 
 What is per map and what is shared:
 
@@ -194,8 +194,8 @@ def prepare_homes(seeds: Sequence[int], work: str | os.PathLike, *, rooms: int =
                   width: int = 320, height: int = 240, max_frames: int | None = None,
                   iters_per_keyframe: int | None = None) -> list[Path]:
     """The map directories of the generated homes ``seeds`` under ``work/home<seed>`` (made -- home,
-    survey, map, lifting -- by :func:`services.localization.bench.prepare_home`, reused when there)."""
-    from services.localization.bench import prepare_home
+    survey, map, lifting -- by :func:`services.eval.localization_bench.prepare_home`, reused when there)."""
+    from services.eval.localization_bench import prepare_home
 
     out = []
     for s in seeds:

@@ -18,7 +18,7 @@ def kitchen(tmp_path_factory, shelf):
     import torch
 
     from services.lifting.pipeline import lift_map
-    from services.localization.bench import resolve_recording
+    from services.eval.localization_bench import resolve_recording
     from services.localization.config import LocalizationSettings
     from services.localization.mapstate import train_map
     from services.mapping.build import build_map
@@ -45,7 +45,7 @@ def kitchen(tmp_path_factory, shelf):
 
 
 def test_a_goal_from_another_recording_gets_a_low_confidence(kitchen, shelf):
-    from services.localization.bench import hfov_of, resolve_recording
+    from services.eval.localization_bench import hfov_of, resolve_recording
     from services.localization.confidence import LOW_CONFIDENCE
     from services.localization.service import LocalizationService
     from shared.datasets import open_dataset

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.localization.bench import bench_episodes
+from services.eval.localization_bench import bench_episodes
 
 
 @pytest.fixture(scope="module")

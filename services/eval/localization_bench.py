@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> dict:
         rep = svc.train(mid, progress_bar=True)
         times["train_steps"] = rep.steps
     times["train_s"] = time.perf_counter() - t
-    times.update(_prepare(svc, mid, settings))
+    times.update(prepare_service(svc, mid, settings))
     distinct = getattr(args, "goals", "distinct") == "distinct"
     eps, picked = bench_episodes(scene, args.episodes, args.seed, distinct=distinct)
     from shared.mapdir import MapDir
@@ -213,7 +213,7 @@ def run(args: argparse.Namespace) -> dict:
             "work": str(work), "times_s": times, "summary": summary, "rows": rows}
 
 
-def _prepare(svc, mid: str, settings) -> dict[str, float]:
+def prepare_service(svc, mid: str, settings) -> dict[str, float]:
     """Every goal category's regions of the map (both methods') and the scorer's per-Gaussian keys, as
     the service computes them after training (``LocalizerConfig.prepare_regions``), before any goal
     is timed; returns the seconds of each."""
@@ -270,6 +270,36 @@ def print_summary(res: dict) -> None:
     g, n = res["summary"].get("gauscoremap"), res["summary"].get("gaussnav")
     if g and n and g["cpu_median_s"] > 0:
         print(f"  gaussnav / gauscoremap CPU per goal: {n['cpu_median_s'] / g['cpu_median_s']:.2f}x")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``gsm localize bench``."""
+    from services.localization.methods import METHODS
+
+    p.add_argument("--seed", type=int, default=0, help="home seed")
+    p.add_argument("--rooms", type=int, default=2)
+    p.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
+    p.add_argument("--episodes", type=int, default=12, help="goals (episodes) per home")
+    p.add_argument("--goals", choices=["distinct", "episodes"], default="distinct",
+                   help="distinct: one episode per distinct goal image (default); episodes: the first --episodes "
+                        "episodes as sampled (goal images repeat)")
+    p.add_argument("--methods", default="gauscoremap,gaussnav,retrieval",
+                   help=f"comma-separated, of {', '.join(METHODS)}")
+    p.add_argument("--work", type=Path, default=None, help="keep the home, survey and map here (reused when present)")
+    p.add_argument("--train-budget", type=float, default=180.0, help="fine-tuning seconds")
+    p.add_argument("--pretrained", default=None, help="fine-tuning start weights: 'builtin', a checkpoint path or "
+                                                      "'none' (random); only used when the map is not trained yet")
+    p.add_argument("--max-frames", type=int, default=None, help="survey frames at most")
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--iters-per-keyframe", type=int, default=None, help="mapping optimisation steps per keyframe")
+    p.add_argument("--real", type=Path, action="append", default=[], metavar="DIR",
+                   help="a real RGB-D recording (e.g. ../shared/data/7scenes-redkitchen-50; repeatable) instead of a "
+                        "generated home: map it with held-out frames, localize those (--work: one folder per recording)")
+    p.add_argument("--holdout-every", type=int, default=10, help="--real: every N-th frame is a goal, not mapped")
+    p.add_argument("--no-category", action="store_true",
+                   help="generated homes: do not give the goal's category (Instance ImageNav): the localizer decides")
+    p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -350,7 +380,7 @@ def trained_service(mdir: Path, methods: Sequence[str], settings, train_budget_s
             _log(f"fine-tuning the scorer ({train_budget_s:.0f} s budget)")
         times["train_steps"] = svc.train(mid, progress_bar=progress).steps
     times["train_s"] = time.perf_counter() - t
-    times.update(_prepare(svc, mid, settings))
+    times.update(prepare_service(svc, mid, settings))
     return svc, mid, times
 
 

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from services.localization.bench import heldout_indices, hfov_of, resolve_recording, run_real_bench
+from services.eval.localization_bench import heldout_indices, hfov_of, resolve_recording, run_real_bench
 
 
 def test_heldout_rule_and_hfov():

@@ -23,7 +23,7 @@ def run_fovbench(map_dir: Path, recording: Path, every: int = 5, method: str = "
     import cv2
     import torch
 
-    from services.localization.bench import hfov_of, resolve_recording
+    from services.eval.localization_bench import hfov_of, resolve_recording
     from services.localization.service import LocalizationService
     from shared.datasets import open_dataset
 
@@ -60,6 +60,15 @@ def run_fovbench(map_dir: Path, recording: Path, every: int = 5, method: str = "
                      "hfov_error_deg_max": float(np.max([abs(r["hfov_deg"] - r["true_hfov_deg"]) for r in rs])),
                      "cpu_s_median": float(np.median([r["cpu_s"] for r in rs]))}
     return out
+
+
+def add_arguments(p) -> None:
+    """The arguments of ``gsm localize fovbench``."""
+    p.add_argument("--map", type=Path, required=True, help="the recording's map (lifted and trained)")
+    p.add_argument("--recording", type=Path, required=True, help="the recording (goal frames)")
+    p.add_argument("--every", type=int, default=5, help="every N-th frame is a goal")
+    p.add_argument("--method", default="gauscoremap")
+    p.add_argument("--json", type=Path, default=None, help="also write the rows here")
 
 
 def main(args) -> int:
