@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings
 
 from shared.settings import settings_config
@@ -29,12 +29,11 @@ class GlobalScoringConfig(_Section):
     """Per-Gaussian semantic score, threshold, diffusion, connected components (paper §3.3)."""
 
     score: Literal["cosine", "relevancy"] = Field(
-        "relevancy", description="per-Gaussian score: relevancy against the encoder's negatives (LERF-style), or "
-                                 "the cosine with the query (paper S_g); see docs/localization.md")
+        "relevancy",
+        description="per-Gaussian score: relevancy against the encoder's negatives (LERF) or cosine (paper S_g)")
     threshold: Literal["otsu", "fixed", "quantile", "otsu+quantile"] = Field(
-        "otsu+quantile", description="seed threshold tau: Otsu's, a fixed value, a quantile of the scores, or the "
-                                     "larger of Otsu's and the quantile (on a weak field Otsu alone seeds half the "
-                                     "home)")
+        "otsu+quantile",
+        description="seed threshold tau: Otsu's, a fixed value, a quantile, or the larger of Otsu's and the quantile")
     fixed_threshold: float = Field(0.5, description="tau when threshold='fixed'")
     seed_quantile: float = Field(0.97, gt=0, lt=1, description="tau when threshold='quantile' (the top 3 %)")
     min_score: float | None = Field(None, description="never threshold below this score (None: no floor)")
@@ -47,20 +46,17 @@ class GlobalScoringConfig(_Section):
     colour_weight: float = Field(1.0, ge=0, description="weight of the RGB colour in the appearance vector")
     diffusion_iters: int = Field(60, ge=0)
     diffusion_alpha: float = Field(0.97, gt=0, lt=1, description="propagation vs restart toward the seeds")
-    unary_power: float = Field(0.0, ge=0, description="exponent of the (min-max normalised) score prior u in "
-                                                      "sqrt(u) A sqrt(u); 0 = off (a probe found any u < 1 drains "
-                                                      "the mass the restart feeds, so gaps do not fill)")
+    unary_power: float = Field(
+        0.0, ge=0, description="exponent of the normalised score prior u in sqrt(u) A sqrt(u); 0: off")
     diffused_threshold: float = Field(0.35, gt=0, lt=1, description="diffused mass that selects a Gaussian")
     support_hops: int = Field(6, ge=0, description="diffusion runs on Gaussians within this many graph hops of a seed")
-    link_factor: float = Field(3.0, gt=0, description="selected kNN neighbours closer than this x the median "
-                                                      "nearest-neighbour distance are one region (8 joins a weak "
-                                                      "field's wall fragments into metre-long strips)")
+    link_factor: float = Field(
+        3.0, gt=0,
+        description="selected kNN neighbours closer than this x the median neighbour distance are one region")
     min_region_gaussians: int = Field(20, ge=1)
     min_top_above_floor_m: float | None = Field(
-        None, gt=0, description="drop regions whose 90th height percentile stays within this of the map's floor "
-                                "(None: keep them; off: measured worse, see docs/localization.md)")
-    max_regions: int = Field(24, ge=0, description="keep the best this many regions (0: all); a small goal object "
-                                                   "ranks low by mass on a weak lifted field")
+        None, gt=0, description="drop regions whose 90th height percentile stays this close to the floor (None: keep)")
+    max_regions: int = Field(24, ge=0, description="keep the best this many regions (0: all)")
     rank_regions_by: Literal["mass", "mean"] = Field("mass", description="order of the candidates: summed score "
                                                                         "(size x mean; big coherent regions first) "
                                                                         "or mean score")
@@ -77,35 +73,29 @@ class RayConfig(_Section):
     infer_rays_per_gaussian: int | None = Field(None, ge=1, description="rays per Gaussian at inference (None: 1 for "
                                                                        "the pnp solver, 4 for the rays solver)")
     pose_solver: Literal["pnp", "rays"] = Field(
-        "pnp", description="pnp: PnP-RANSAC on the patch -> attended-origin correspondences (beyond the paper); "
-                           "rays: 6DGS least-squares intersection of the top rays plus orientation")
-    pnp_threshold_cells: tuple[float, ...] = Field((1.5,), min_length=1,
-                                                   description="RANSAC reprojection thresholds (patch cells), one "
-                                                               "hypothesis each; the one with most inliers that "
-                                                               "sees the winning region wins")
+        "pnp",
+        description="pnp: PnP-RANSAC on patch -> attended-origin pairs; rays: 6DGS line intersection (paper)")
+    pnp_threshold_cells: tuple[float, ...] = Field(
+        (1.5,), min_length=1, description="RANSAC reprojection thresholds (patch cells), one hypothesis each")
     pnp_retry_threshold_cells: tuple[float, ...] = Field(
-        (1.0, 2.5), description="thresholds tried when pnp_threshold_cells finds no pose, before the ray "
-                                "intersection takes over (not for verification poses); empty: no retry")
+        (1.0, 2.5),
+        description="thresholds tried when those find no pose, before the ray intersection (empty: no retry)")
     pnp_min_inliers: int = Field(8, ge=4)
     pnp_ransac: Literal["usac", "classic"] = Field(
-        "usac", description="the PnP-RANSAC: OpenCV's USAC (PROSAC over the patches by attention mass, MSAC, local "
-                            "optimisation) or the classic cv2.solvePnPRansac")
+        "usac",
+        description="OpenCV's USAC (PROSAC by attention mass, MSAC, local optimisation) or classic solvePnPRansac")
     pnp_ransac_solver: Literal["epnp", "ap3p"] = Field("epnp", description="minimal solver inside the classic "
                                                                          "PnP-RANSAC (OpenCV): EPnP on 5 "
                                                                          "correspondences or AP3P on 4")
-    pnp_ransac_iterations: int = Field(300, ge=10, description="RANSAC iterations per threshold hypothesis (at "
-                                                               "most: usac stops at 99.9 % confidence; without the "
-                                                               "view pass 3000 and 10000 gave the same poses on bench "
-                                                               "homes 0 and 1)")
-    pnp_upright: bool = Field(True, description="also solve each PnP hypothesis with zero roll (image goals are "
-                                                "level photos) and keep the level pose by the rules below "
-                                                "(services.localization.upright)")
+    pnp_ransac_iterations: int = Field(300, ge=10, description="RANSAC iterations per threshold hypothesis (at most)")
+    pnp_upright: bool = Field(
+        True, description="also solve each PnP hypothesis with zero roll and keep the level pose by the rules below")
     upright_min_support: float = Field(0.8, gt=0, description="the level pose wins if it keeps this share of the free "
                                                               "pose's inliers ...")
-    upright_max_free_roll_deg: float = Field(25.0, ge=0, le=90, description="... or if the free pose rolls more than this")
-    verify_regions: int = Field(0, ge=0, description="render-and-compare the best this many regions by share on the "
-                                                     "paper's path with a category (open_category.with_category "
-                                                     "off); 0 or 1: off (the share alone, the paper)")
+    upright_max_free_roll_deg: float = Field(
+        25.0, ge=0, le=90, description="... or if the free pose rolls more than this")
+    verify_regions: int = Field(
+        0, ge=0, description="render-and-compare the best this many regions on the paper's selection; 0 or 1: off")
     verify_margin: float = Field(1.5, ge=1, description="no verification when the best share is this many times the "
                                                        "second's")
     verify_dense_rays: int = Field(8192, ge=64, description="rays of each verification pose's dense pass")
@@ -113,9 +103,7 @@ class RayConfig(_Section):
     verify_pnp_iterations: int = Field(300, ge=10, description="RANSAC iterations of a verification pose (one "
                                                                "threshold, the middle of pnp_threshold_cells)")
     camera_height_range_m: tuple[float, float] | None = Field(
-        (0.3, 2.2), description="plausible goal-camera heights above the map's floor (m); a PnP hypothesis outside "
-                                "brings its mirror in the attended points' plane, and hypotheses inside win; None: "
-                                "off")
+        (0.3, 2.2), description="plausible goal-camera heights above the map's floor (m); None: off")
 
     @field_validator("pnp_threshold_cells", "pnp_retry_threshold_cells", mode="before")
     @classmethod
@@ -133,49 +121,42 @@ class RayConfig(_Section):
                                                                       "patches")
     pnp_top_m: int = Field(2, ge=1, description="attended rays averaged into each patch's 3-D point (more blend the "
                                                 "surfaces a patch attends to)")
-    view_passes: int = Field(1, ge=0, description="rounds of re-posing on the Gaussians the PnP pose sees "
-                                                  "(view_rays rays, PnP again, the winning region still in view); "
-                                                  "0: off")
+    view_passes: int = Field(1, ge=0, description="rounds of re-posing on the Gaussians the PnP pose sees; 0: off")
     view_rays: int = Field(12288, ge=64, description="rays of each view pass")
     view_max_depth_m: float = Field(8.0, gt=0, description="a view pass casts from Gaussians nearer than this (m) ...")
     view_render_px: int = Field(64, ge=16, description="... and not hidden behind the surface of a depth render of this "
                                                        "long side (px)")
     view_depth_tol_m: float = Field(0.15, ge=0, description="... by more than this (m, + 3 % of the depth)")
     sparse_rays_per_region: int = Field(1024, ge=16, description="rays per candidate region in the selection pass")
-    cache_gaussian_keys: bool = Field(True, description="keep each Gaussian's ray key per map version when the "
-                                                        "scorer's keys depend on the Gaussian only "
-                                                        "(pose.GaussianKeys; ~184 MB at 240k Gaussians)")
-    cache_sparse_keys: bool = Field(True, description="keep the selection pass's rays and keys per map version and "
-                                                      "category (they do not depend on the goal image; ~13 MB each)")
-    region_semantic_power: float = Field(0.5, ge=0, description="the winning region has the best sparse-ray share x "
-                                                                "(its mean semantic score / the best candidate's) ^ "
-                                                                "power; 0: the share alone (the paper)")
-    region_centre_sigma: float | None = Field(0.25, gt=0, description="region selection weighs each patch's "
-                                                                      "attention by exp(-|bearing|^2 / 2 sigma^2) "
-                                                                      "(image goals are taken of their object); "
-                                                                      "None: plain sum (the paper)")
+    cache_gaussian_keys: bool = Field(
+        True, description="keep each Gaussian's ray key per map version where keys depend on the Gaussian only")
+    cache_sparse_keys: bool = Field(
+        True, description="keep the selection pass's rays and keys per map version and category")
+    region_semantic_power: float = Field(
+        0.5, ge=0,
+        description="winner: best share x (mean semantic score / the best candidate's) ^ power; 0: the share alone")
+    region_centre_sigma: float | None = Field(
+        0.25, gt=0,
+        description="selection weighs patches by exp(-|bearing|^2 / 2 sigma^2); None: plain sum (the paper)")
     target_centre_min_inliers: int | None = Field(
-        20, ge=4, description="with at least this many PnP inliers the target is the map's surface at the image "
-                              "centre (refine.centre_surface_point), else the selected region's part in view; None: "
-                              "the region always (the paper)")
+        20, ge=4, description="with this many PnP inliers the target is the surface at the image centre; None: off")
     target_centre_window: float = Field(0.1, gt=0, le=1, description="side of the central window (share of the "
                                                                      "image) whose first surface is the image centre's")
-    target_centre_snap_m: float = Field(0.15, gt=0, description="the region reported with an image-centre target: "
-                                                                "the candidate of the goal's category with a Gaussian "
-                                                                "this close to it (else the selected one)")
-    dense_rays: int = Field(8192, ge=64, description="rays inside the winning region for the pose (24576 before the "
-                                                     "view pass, which now refines that pose: see view_passes)")
-    dense_margin: float = Field(0.75, ge=0, description="the dense pass also casts from Gaussians this close (m) "
-                                                        "to the winning region's box (its surroundings in the goal image)")
+    target_centre_snap_m: float = Field(
+        0.15, gt=0, description="an image-centre target reports the goal category's candidate this close to it")
+    dense_rays: int = Field(8192, ge=64, description="rays of the pose's dense pass in and around the winning region")
+    dense_margin: float = Field(
+        0.75, ge=0, description="the dense pass also casts from Gaussians this close (m) to the winning region's box")
     top_k: int = Field(100, ge=2, description="best rays that are triangulated (6DGS: ~100)")
-    recast_rounds: int = Field(1, ge=0, description="rounds of re-casting rays at the current estimate "
-                                                    "(beats the random-direction floor of the least squares)")
+    recast_rounds: int = Field(
+        1, ge=0, description="rounds of re-casting rays at the current centre estimate (rays solver)")
     recast_rays: int = Field(8192, ge=16)
-    recast_spread: float = Field(0.35, gt=0, description="re-cast rays aim at points this spread (m) around the estimate")
+    recast_spread: float = Field(
+        0.35, gt=0, description="re-cast rays aim at points this spread (m) around the estimate")
     robust_iters: int = Field(3, ge=0, description="Cauchy re-weighting rounds of the line intersection")
     orientation: Literal["correspondence", "mean_direction"] = Field(
-        "correspondence", description="rotation from patch->ray correspondences (Kabsch) or 6DGS's score-weighted "
-                                      "mean direction plus the up vector")
+        "correspondence",
+        description="rotation from patch -> ray correspondences (Kabsch) or 6DGS's mean direction + up vector")
     up_source: Literal["network", "gravity"] = Field(
         "network", description="camera up from the scorer's up head, or assume no roll (world z is up)")
 
@@ -194,66 +175,40 @@ class OpenCategoryConfig(_Section):
     together in one sparse-ray pass (``pose.region_scores``) and a candidate's score is its share
     times a prior to the power ``prior_power``: the classifier's probability of its category for a
     semantic region, ``peak_prior`` for a peak region. The winner's category is the goal's category
-    (the classifier's top-1 when a peak region wins).
+    (the classifier's top-1 when a peak region wins). Measured: docs/localization.md."""
 
-    Measured (10-12 goals on each of 4 maps; correct = the candidate's centre on the goal object;
-    session-3 probes of the selection pass alone): the classifier's top-1 regions 0.20 / 0.20 on two
-    maps of the evaluation (homes 100 and 101 as the real pipeline built them, 50-63k Gaussians) and
-    0.75 / 0.42 on the bench homes 0 and 3; every category's regions without prior or peaks 0.10 / 0.30
-    / 0.58 / 0.25 (regions of categories the image does not show draw attention: a prior is needed);
-    every category's regions with the prior (power 0.5) plus 4 peak regions (prior 0.2) 0.50 / 0.50 /
-    0.75 / 0.50 (power 1 with peak prior 0.35 the same). Peak regions alone: 0.40 / 0.50 / 0.58 / 0.25.
-    On the evaluation maps most goal objects are in no category's regions at all (the lifted field is
-    weak there): the peak regions are what finds them. Through the whole localizer, category not
-    given, correct instance on those 4 maps: the paper's path on the top-1 guess 0.20 / 0.10 / 0.83 /
-    0.67, this selection 0.40 / 0.50 / 0.83 / 0.50 (``no_global`` 0.20 / 0.20 / 0.67 / 0.33); in
-    ``gsm eval iin --preset fast`` on homes 100-103 (40 episodes) SR 0.68, correct 0.47 against
-    ``no_global``'s 0.60 / 0.35 in the same run (the 2026-12-13 run on those homes: 0.38 / 0.17)."""
-
-    enabled: bool = Field(True, description="with no category from the caller: every category's regions plus "
-                                            "attention-peak regions, scored together (False: the paper's path "
-                                            "on the classifier's top-1 category)")
-    with_category: bool = Field(True, description="a caller's category takes the open selection too: its regions "
-                                                  "(all, prior 1) beside the attention-peak regions; false: its "
-                                                  "regions alone (the paper)")
+    enabled: bool = Field(
+        True, description="with no category from the caller: every category's regions plus attention-peak regions")
+    with_category: bool = Field(
+        True, description="a caller's category takes the open selection too (its regions and the peaks)")
     categories: tuple[str, ...] | None = Field(None, description="the categories whose regions are candidates "
                                                                  "(None: the encoder's goal vocabulary)")
-    regions_per_category: int = Field(8, ge=1, description="best regions of each category that become candidates "
-                                                           "(6 categories x 8 = 48 at most; 4 and 8 measured the "
-                                                           "same, 2 lost a goal on bench home 3)")
+    regions_per_category: int = Field(8, ge=1, description="best regions of each category that become candidates")
     sparse_rays_total: int = Field(8192, ge=64, description="rays of the selection pass, split over the candidates "
                                                             "(the paper's path: 16 x 1024)")
     min_rays_per_region: int = Field(64, ge=8, description="never fewer rays per candidate than this")
-    fine_candidates: int = Field(0, ge=0, description="re-score the best this many candidates in a fine pass of "
-                                                      "fine_rays_per_region rays each, which decides (0: the coarse "
-                                                      "pass decides; off: measured worse)")
+    fine_candidates: int = Field(
+        0, ge=0, description="re-score the best this many candidates in a fine pass (0: the coarse pass decides)")
     fine_rays_per_region: int = Field(1024, ge=16, description="rays per candidate in the fine pass (the paper's "
                                                                "path: 1024)")
-    prior_power: float = Field(0.5, ge=0, description="candidate score = share x prior^power (0: the classifier is "
-                                                      "ignored, which lost a third of the goals on the bench homes; "
-                                                      "0.5 tempers a poorly calibrated classifier and measured as 1)")
-    semantic_power: float = Field(0.5, ge=0, description="a semantic candidate's score x (its mean semantic score / "
-                                                         "the best of its category's) ^ power (the open form of "
-                                                         "rays.region_semantic_power)")
-    size_power: float = Field(0.15, ge=0, description="a semantic candidate's score x (its Gaussians / its "
-                                                      "category's largest candidate's) ^ power, so that a fragment "
-                                                      "does not outrank the whole object")
-    peaks: int = Field(4, ge=0, description="class-agnostic candidates around the goal image's attention peaks over "
-                                            "the whole map (0: none; they took the evaluation maps from 0.2 to 0.5)")
+    prior_power: float = Field(
+        0.5, ge=0, description="candidate score = share x prior ^ power (0: the classifier is ignored)")
+    semantic_power: float = Field(
+        0.5, ge=0, description="semantic candidate x (mean score / its category's best) ^ power")
+    size_power: float = Field(
+        0.15, ge=0, description="semantic candidate x (its size / its category's largest) ^ power")
+    peaks: int = Field(4, ge=0, description="class-agnostic candidates at the goal image's attention peaks (0: none)")
     peak_rays: int = Field(8192, ge=64, description="rays of the whole-map pass that finds the peaks (see "
                                                     "sparse_rays_total for 16384 vs 8192)")
-    peak_quantile: float = Field(0.95, ge=0, lt=1, description="only whole-map ray scores above this quantile count "
-                                                               "towards a peak (0: every score, which lets walls "
-                                                               "and big furniture outweigh a small object)")
-    peak_cell_m: float = Field(0.5, gt=0, description="floor cells (m) in which the rays' centre-weighted attention "
-                                                      "above peak_quantile is summed (with their 8 neighbours)")
-    peak_radius_m: float = Field(0.6, gt=0, description="a peak region: the Gaussians within this distance (m) of "
-                                                        "the peak; peaks closer than twice this are one")
+    peak_quantile: float = Field(
+        0.95, ge=0, lt=1, description="only whole-map ray scores above this quantile count towards a peak")
+    peak_cell_m: float = Field(
+        0.5, gt=0, description="floor cells (m) in which the peak pass's attention is summed (with 8 neighbours)")
+    peak_radius_m: float = Field(
+        0.6, gt=0, description="a peak region: the Gaussians within this distance (m); closer peaks merge")
     peak_min_z_m: float = Field(0.05, description="Gaussians below this height (the floor) cast no peak rays and "
                                                   "join no peak region")
-    peak_prior: float = Field(0.2, gt=0, le=1, description="prior of a peak region (in place of p(category)); with "
-                                                           "power 0.5, 0.2 measured best of 0.1-0.5 (0.1 lost 2 goals "
-                                                           "of 44, 0.35 and 0.5 traded bench-home goals for eval ones)")
+    peak_prior: float = Field(0.2, gt=0, le=1, description="prior of a peak region (in place of p(category))")
     peak_min_gaussians: int = Field(20, ge=1, description="smaller peak regions are dropped")
 
 
@@ -275,16 +230,13 @@ class ScorerConfig(_Section):
     ray_direction: bool = Field(False, description="the ray encoder reads the direction's positional encoding (6DGS)")
     query_bearing: bool = Field(False, description="the patch queries read the 2-D positional encoding of their "
                                                    "bearing (6DGS)")
-    ray_features: bool = Field(True, description="rays carry their Gaussian's lifted token feature and the logits "
-                                                 "get a token-cosine prior (beyond the reference)")
+    ray_features: bool = Field(
+        True, description="rays carry their Gaussian's lifted token feature, logits a token-cosine prior")
     prior_init: float = Field(8.0, gt=0, description="initial weight of the token-cosine prior in the logits")
     patch_pe_freqs: int = Field(4, ge=0, description="2-D positional encoding of the patch grid")
-    patch_colour: bool = Field(True, description="add each patch's mean colour (encoded like the ray colours) to "
-                                                 "its query: the same signal the rays carry, beyond the reference")
+    patch_colour: bool = Field(True, description="add each patch's mean colour (encoded like the rays') to its query")
     keyframe_long_side: int = Field(320, ge=32, description="keyframes enter the backbone at this long side")
-    goal_long_side: int = Field(256, ge=32, description="goal images enter the backbone at this long side (goals "
-                                                        "are taken closer than the survey; 224-256 px matched the "
-                                                        "keyframe features' scale best)")
+    goal_long_side: int = Field(256, ge=32, description="goal images enter the backbone at this long side (px)")
     patch_blocks: tuple[int, ...] = Field((10,), description="EfficientNet-Lite blocks whose outputs are the patch "
                                                              "tokens (see backbone.EfficientNetMidLevel)")
 
@@ -292,10 +244,10 @@ class ScorerConfig(_Section):
 class TrainConfig(_Section):
     """Per-map fine-tuning (and pre-training) with the 6DGS loss."""
 
-    target_scale: float = Field(0.5, gt=0, description="t = 1 - tanh(d_perp / scale); 6DGS uses 1.0 m, a probe found "
-                                                       "0.5 m makes the network follow the image")
+    target_scale: float = Field(0.5, gt=0, description="t = 1 - tanh(d_perp / scale) (m; 6DGS: 1.0)")
     fov_limited: bool = Field(True, description="only rays whose origin the camera sees get a target")
-    occlusion_from_depth: bool = Field(True, description="use the keyframe depth to drop origins hidden from the camera")
+    occlusion_from_depth: bool = Field(
+        True, description="use the keyframe depth to drop origins hidden from the camera")
     iterations: int = Field(4000, ge=1)
     time_budget_s: float = Field(180.0, gt=0, description="stop fine-tuning after this many seconds")
     lr: float = Field(1e-3, gt=0)
@@ -310,20 +262,17 @@ class TrainConfig(_Section):
     patch_loss_weight: float = Field(1.0, ge=0, description="auxiliary per-patch attention target (each patch "
                                                              "attends to the rays whose origin it sees)")
     patch_target: Literal["sixdgs", "origin"] = Field(
-        "origin", description="per-patch target: rays from the patch's cell weighted by their 6DGS target, or by "
-                              "visibility of the origin alone (direction free)")
+        "origin", description="per-patch target: the patch cell's rays by 6DGS target, or by origin visibility alone")
     up_loss_weight: float = Field(0.2, ge=0)
     max_keyframes: int = Field(400, ge=1, description="keyframes used for training (evenly spaced)")
-    crops_per_keyframe: int = Field(1, ge=0, description="extra training views per keyframe: random zoomed crops "
-                                                         "(goal images are taken closer to objects than the survey)")
+    crops_per_keyframe: int = Field(1, ge=0, description="extra training views per keyframe: random zoomed crops")
     crop_scale: tuple[float, float] = Field((0.45, 0.8), description="crop side as a fraction of the keyframe's")
     lift_crops: bool = Field(True, description="the crops also feed the lifted token features (multi-scale)")
-    holdout_lifting: bool = Field(True, description="train each view against token features lifted from the other "
-                                                    "half of the keyframes (no view matches its own features)")
+    holdout_lifting: bool = Field(
+        True, description="train each view against features lifted from the other half of the keyframes")
     seed: int = 0
-    pretrained: str | None = Field("builtin", description="initial weights: 'builtin' (weights/scorer_pretrained.pt "
-                                                          "where present and made for this backbone and scorer, "
-                                                          "else random; none ship), a path, or None for random")
+    pretrained: str | None = Field(
+        "builtin", description="initial weights: 'builtin' (when present and matching), a path, or None (random)")
     torch_threads: int = Field(2, ge=1)
 
 
@@ -332,22 +281,17 @@ class RefineConfig(_Section):
 
     enabled: bool = False
     features: Literal["flow", "sift", "orb", "sift+flow", "orb+flow"] = Field(
-        "flow", description="correspondences goal -> render: dense optical flow (DIS, forward-backward checked), "
-                            "SIFT matches, or SIFT and, when it gives no correction, the flow")
+        "flow", description="goal -> render correspondences: dense optical flow, SIFT / ORB, or those then the flow")
     flow_step_px: int = Field(6, ge=1, description="grid spacing (render pixels) of the flow correspondences")
-    flow_blur_sigma_px: float = Field(2.0, ge=0, description="the goal image is blurred by this (render pixels) "
-                                                            "toward the render's softness before the flow (0 / 2 / 3: "
-                                                            "3.5 / 2.4 / 3.0 deg on bench home 0)")
+    flow_blur_sigma_px: float = Field(2.0, ge=0, description="blur of the goal image (render px) before the flow")
     ratio: float = Field(0.8, gt=0, lt=1)
     ransac_px: float = Field(5.0, gt=0)
     min_inliers: int = Field(8, ge=4)
     render_long_side: int = Field(320, ge=32)
     iterations: int = Field(4, ge=1)
     max_correction_m: float = Field(1.0, gt=0, description="corrections larger than this are rejected")
-    min_improvement: float = Field(0.7, gt=0, le=1, description="a correction must bring the inliers' median "
-                                                                "reprojection error below this fraction of the "
-                                                                "current pose's (unguarded corrections moved "
-                                                                "well-located frames)")
+    min_improvement: float = Field(
+        0.7, gt=0, le=1, description="a correction must bring the median reprojection error below this x the current")
 
 
 class GaussNavConfig(_Section):
@@ -360,17 +304,36 @@ class GaussNavConfig(_Section):
     ransac_px: float = Field(4.0, gt=0)
     pnp: bool = Field(True, description="pose of the goal camera by PnP on the best view's matches (its depth)")
     long_side: int = Field(320, ge=32)
-    region_link_factor: float | None = Field(3.0, gt=0, description="the peer's candidate instances use this "
-                                                                    "GlobalScoringConfig.link_factor (None: the "
-                                                                    "scorer's); 3 is the peer as measured")
+    region_link_factor: float | None = Field(
+        3.0, gt=0, description="the peer's candidates use this GlobalScoringConfig.link_factor (None: the scorer's)")
 
 
 class LocalizerConfig(_Section):
+    preset: Literal["default", "paper"] = Field("default", description="settings preset under the other values "
+                                                                       "(PRESETS; docs/localization.md)")
     method: Literal["gauscoremap", "gaussnav", "retrieval"] = "gauscoremap"
     seed: int = 0
-    prepare_regions: bool = Field(True, description="once a map is trained (and for trained maps the service finds), "
-                                                    "compute every goal category's global regions in the background "
-                                                    "(localizer.prepare_regions), so that no goal pays for them")
+    prepare_regions: bool = Field(
+        True, description="compute every category's regions in the background once a map is trained")
+
+
+#: the named presets (``GSM_LOCALIZATION_LOCALIZER__PRESET``): per section the values a preset sets.
+#: ``default``: ours, the options beyond the paper on; ``paper``: the paper's choices where ours differ
+#: (the scorer's architecture and training stay ours: a map's trained weights fit either).
+PRESETS: dict[str, dict[str, dict]] = {
+    "default": {},
+    "paper": {
+        "global_scoring": {"score": "cosine", "threshold": "otsu", "max_regions": 0},
+        "open_category": {"enabled": False, "with_category": False},
+        "rays": {"pose_solver": "rays", "orientation": "mean_direction", "recast_rounds": 0, "view_passes": 0,
+                 "region_semantic_power": 0.0, "region_centre_sigma": None, "target_centre_min_inliers": None,
+                 "verify_regions": 0},
+        "refine": {"enabled": False},
+        "keyframe_pose": {"enabled": False},
+        "focal": {"enabled": False},
+        "confidence": {"enabled": False},
+    },
+}
 
 
 class LocalizationSettings(BaseSettings):
@@ -390,6 +353,26 @@ class LocalizationSettings(BaseSettings):
     # sections defined at the end of this module (LocalizationSettings.model_rebuild() there)
     focal: FocalConfig = Field(default_factory=lambda: FocalConfig())
     confidence: ConfidenceConfig = Field(default_factory=lambda: ConfidenceConfig())
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data):
+        # the preset's values go under what the environment or the caller set (a section given as a
+        # model is taken as it is)
+        if not isinstance(data, dict):
+            return data
+        loc = data.get("localizer") or {}
+        name = loc.preset if isinstance(loc, BaseModel) else loc.get("preset", "default")
+        if name not in PRESETS:
+            return data  # the field's own validation names the choices
+        out = dict(data)
+        for section, values in PRESETS[name].items():
+            given = out.get(section)
+            if given is None:
+                out[section] = dict(values)
+            elif isinstance(given, dict):
+                out[section] = {**values, **given}
+        return out
 
 
 # ------------------------------------------------------------------ sections beyond the paper (appended)

@@ -337,3 +337,22 @@ def test_the_dense_pool_is_the_grown_box_and_the_region(ctx, oracle, backbone):
         inside = np.all((P >= r.bbox_min - m) & (P <= r.bbox_max + m), axis=1)
         want = np.union1d(np.flatnonzero(inside), r.gaussian_ids)
         assert np.array_equal(loc.scoring.dense_pool(r), want)
+
+
+def test_the_paper_preset_runs_the_papers_stages(ctx, oracle, backbone, goal_views, room_map):
+    """The ``paper`` preset on the same map: the category's regions by share alone, the 6DGS line
+    intersection for the pose, the region's part in view for the target, no final stages."""
+    from services.localization.config import PRESETS
+
+    s = room_map.settings.model_copy(deep=True)
+    for section, values in PRESETS["paper"].items():
+        for k, v in values.items():
+            setattr(getattr(s, section), k, v)
+    loc = make_localizer("gauscoremap", ctx, oracle, backbone, s)
+    assert not isinstance(loc, RefinedLocalizer) and loc.method == "gauscoremap"
+    rgb, _ = goal_views[2][0]
+    e = loc.localize(rgb, "chair", hfov_deg=HFOV)
+    assert e.details["pose_solver"] == "rays" and e.details["orientation"] == "mean_direction"
+    assert "view_passes" not in e.details and "recast" not in e.timings_ms and "pnp" not in e.timings_ms
+    assert e.details["target_rule"] in ("region_in_view", "region") and "winner_kind" not in e.details
+    assert e.region_id in {c.region_id for c in e.candidates} and all(c.kind == "semantic" for c in e.candidates)
