@@ -3,10 +3,9 @@
 ``gsm map train --map MAPDIR``                                  fine-tune the map's scorer (time budget, progress bar)
 ``gsm localize --map MAPDIR --goal IMAGE [--category C] [--method M] --json``   localize a goal image
 ``gsm localize calibrate [--seeds 21,22] [--work W]``             fit the confidence model on generated homes
-``gsm localize pretrain [--seeds 11,12] [--map DIR] [--out PT]``  pre-train one scorer on generated homes (and/or
-                                                                maps); fine-tuning starts from it (``--pretrained``)
 
-``gsm localize bench`` and ``gsm localize fovbench`` are the evaluation's (``services.eval.cli``).
+``gsm localize bench``, ``gsm localize fovbench`` and ``gsm localize pretrain`` (on generated homes) are the
+evaluation's (``services.eval.cli``).
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ from pathlib import Path
 
 from shared.cli_util import add_encoder_args, command_subparsers, encoder_settings, map_subparsers, parse_floats
 
-def _settings(args):
+def settings_from_args(args):
     from services.localization.config import LocalizationSettings
 
     s = LocalizationSettings()
@@ -31,7 +30,7 @@ def _settings(args):
     return s
 
 
-def _report(rep, json_path: str | None) -> int:
+def print_training_report(rep, json_path: str | None) -> int:
     """Print a training report's summary (and write it as JSON to ``json_path``); exit code 0."""
     print(rep.summary())
     if json_path:
@@ -45,7 +44,7 @@ def _train(args: argparse.Namespace) -> int:
     from shared.encoders import EncoderError
     from shared.mapdir import MapDirError
 
-    svc, mid = LocalizationService.for_map_dir(args.map, _settings(args), encoder_settings=encoder_settings(args),
+    svc, mid = LocalizationService.for_map_dir(args.map, settings_from_args(args), encoder_settings=encoder_settings(args),
                                                auto_train=False)
     try:
         if not (Path(args.map) / "meta.json").is_file():
@@ -55,7 +54,7 @@ def _train(args: argparse.Namespace) -> int:
     except (LocalizationError, EncoderError, MapDirError) as exc:
         print(f"gsm map train: {exc}", file=sys.stderr)
         return 2
-    return _report(rep, args.json)
+    return print_training_report(rep, args.json)
 
 
 def _localize(args: argparse.Namespace) -> int:
@@ -69,7 +68,7 @@ def _localize(args: argparse.Namespace) -> int:
     if args.map is None or args.goal is None:
         print("gsm localize: --map and --goal are required (or: gsm localize bench)", file=sys.stderr)
         return 2
-    svc, mid = LocalizationService.for_map_dir(args.map, _settings(args), encoder_settings=encoder_settings(args),
+    svc, mid = LocalizationService.for_map_dir(args.map, settings_from_args(args), encoder_settings=encoder_settings(args),
                                                auto_train=False)
     try:
         try:  # the encoded bytes: the service reads the EXIF focal length when --hfov is not given
@@ -106,50 +105,6 @@ def _calibrate(args: argparse.Namespace) -> int:
     from services.localization import calibrate
 
     return calibrate.main(args)
-
-
-#: the measured pre-training recipe (docs/benchmarks.md, Localization), ``gsm localize pretrain`` without arguments:
-#: generated homes (not the bench homes 0, 1, 3 nor the evaluation's 100-109) and survey frames per
-#: home; the 4000 steps end it inside the time budget, so the weights do not depend on the machine's speed
-DEFAULT_PRETRAIN_SEEDS = "11,12,13,14,15,16"
-DEFAULT_PRETRAIN_MAX_FRAMES = 150
-
-
-def _pretrain(args: argparse.Namespace) -> int:
-    import tempfile
-
-    from services.localization import pretrain
-    from services.localization.errors import LocalizationError
-    from services.localization.mapstate import load_backbone
-    from shared.encoders import EncoderError
-    from shared.mapdir import MapDirError
-
-    text = args.seeds if args.seeds is not None else ("" if args.map else DEFAULT_PRETRAIN_SEEDS)
-    try:
-        seeds = [int(round(v)) for v in parse_floats(text, tuple(range(1, 65)), "--seeds")] if text.strip() else []
-    except argparse.ArgumentTypeError as exc:
-        print(f"gsm localize pretrain: {exc}", file=sys.stderr)
-        return 2
-    if not seeds and not args.map:
-        print("gsm localize pretrain: give --seeds (generated homes) and/or --map DIR", file=sys.stderr)
-        return 2
-    s = _settings(args)
-    if args.max_keyframes is not None:
-        s.train.max_keyframes = int(args.max_keyframes)
-    try:
-        work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="gsm-pretrain-"))
-        maps = pretrain.prepare_homes(seeds, work, rooms=args.rooms, area=args.area, width=args.width,
-                                      height=args.height, max_frames=args.max_frames,
-                                      iters_per_keyframe=args.iters_per_keyframe) if seeds else []
-        maps += list(args.map)
-        backbone = load_backbone(encoder_settings(args), s.scorer.patch_blocks)
-        rep = pretrain.pretrain_on_maps(maps, args.out, s, backbone, seed=args.seed, progress=not args.quiet,
-                                        extra={"home_seeds": seeds, "home": {"rooms": args.rooms, "area_m2": args.area,
-                                                                            "width": args.width, "height": args.height}})
-    except (LocalizationError, EncoderError, MapDirError) as exc:
-        print(f"gsm localize pretrain: {exc}", file=sys.stderr)
-        return 2
-    return _report(rep, args.json)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -201,28 +156,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--out-of-map", type=Path, default=None, help="another recording: its frames are out-of-map goals")
     c.add_argument("--json", type=Path, default=None, help="also write the rows and the report here")
     c.set_defaults(func=_calibrate)
-
-    pp = lsub.add_parser("pretrain", help="pre-train one scorer on generated homes (and/or maps): the start of every "
-                                          "map's fine-tuning")
-    pp.add_argument("--seeds", default=None, help=f"generated home seeds, comma-separated (default {DEFAULT_PRETRAIN_SEEDS} "
-                                                  "without --map, none with it; not the bench homes 0, 1, 3 nor the evaluation's 100-109)")
-    pp.add_argument("--map", type=Path, action="append", default=[], metavar="DIR",
-                    help="also train on this existing map directory (repeatable)")
-    pp.add_argument("--work", type=Path, default=None, help="keep the homes here (home<seed>/; reused when present)")
-    pp.add_argument("--out", type=Path, default=None,
-                    help="checkpoint path (default: the builtin weights, services/localization/weights/scorer_pretrained.pt)")
-    pp.add_argument("--seed", type=int, default=0, help="training seed (init, rays, crops)")
-    pp.add_argument("--time-budget", type=float, default=1800.0,
-                    help="training seconds (after encoding); the steps end the default run first")
-    pp.add_argument("--iterations", type=int, default=None, help="steps at most (default GSM_LOCALIZATION_TRAIN__ITERATIONS)")
-    pp.add_argument("--max-keyframes", type=int, default=None, help="keyframes per map (evenly spaced)")
-    pp.add_argument("--rooms", type=int, default=2)
-    pp.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
-    pp.add_argument("--width", type=int, default=320)
-    pp.add_argument("--height", type=int, default=240)
-    pp.add_argument("--max-frames", type=int, default=DEFAULT_PRETRAIN_MAX_FRAMES, help="survey frames at most per home")
-    pp.add_argument("--iters-per-keyframe", type=int, default=None, help="mapping optimisation steps per keyframe")
-    add_encoder_args(pp)
-    pp.add_argument("--quiet", action="store_true", help="no progress bars")
-    pp.add_argument("--json", type=Path, default=None, help="write the report here")
-    pp.set_defaults(func=_pretrain)

@@ -465,7 +465,7 @@ def pnp_from_attention(sr: ScoredRays, pixels: np.ndarray, K: np.ndarray, *, cel
     in, which the network can only infer from the whole image like an absolute pose regressor and which
     fails on viewpoints far from the keyframes. On a generated home (24 goal images from the
     simulator's episodes, viewpoints no keyframe took) the top-ray intersection was 1.5-1.8 m off,
-    PnP on the same attention 0.2-0.35 m (median), see the README.
+    PnP on the same attention 0.2-0.35 m (median); docs/localization.md.
     """
     X, conf = patch_points(sr, top_m=top_m)
     X = X.astype(np.float64)

@@ -2,9 +2,8 @@
 
 The per-map fine-tuning (:func:`services.localization.mapstate.train_map`) starts from
 ``TrainConfig.pretrained``; this module makes those weights: ONE scorer trained on the keyframes of
-several maps -- generated homes by default (``services.sim`` home + survey, built by
-``services.mapping.build.build_map`` and lifted by ``services.lifting.pipeline.lift_map``, through
-:func:`services.eval.localization_bench.prepare_home`), or existing map directories.
+several maps -- generated homes by default (made by the evaluation,
+:func:`services.eval.localization_pretrain.prepare_homes`), or existing map directories.
 
 What is per map and what is shared:
 
@@ -188,18 +187,3 @@ def pretrain_on_maps(map_dirs: Sequence[str | os.PathLike], out: str | os.PathLi
     return PretrainReport(str(out), [d for _, _, d in maps], sum(len(d.views) for d in datasets), stats.steps,
                           round(t_prep, 2), round(stats.seconds, 2), stats.stopped_by, cfg.train.seed,
                           hist[0] if hist else {}, hist[-1] if hist else {}, out.stat().st_size)
-
-
-def prepare_homes(seeds: Sequence[int], work: str | os.PathLike, *, rooms: int = 2, area: float = 35.0,
-                  width: int = 320, height: int = 240, max_frames: int | None = None,
-                  iters_per_keyframe: int | None = None) -> list[Path]:
-    """The map directories of the generated homes ``seeds`` under ``work/home<seed>`` (made -- home,
-    survey, map, lifting -- by :func:`services.eval.localization_bench.prepare_home`, reused when there)."""
-    from services.eval.localization_bench import prepare_home
-
-    out = []
-    for s in seeds:
-        _, mdir, _ = prepare_home(Path(work) / f"home{int(s)}", int(s), rooms, area, width, height, max_frames,
-                                  iters_per_keyframe, 0.0)
-        out.append(Path(mdir))
-    return out
