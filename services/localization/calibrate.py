@@ -94,7 +94,7 @@ def collect_home(work: Path, seed: int, others: dict, episodes: int, train_budge
     :func:`_goals`) as out-of-map goals, as many as its own."""
     import torch
 
-    from services.eval.localization_bench import prepare_service, prepare_home
+    from services.eval.localization_bench import prepare_home, prepare_service as _prepare
     from services.localization.mapstate import readiness
     from services.localization.service import LocalizationService
     from services.sim.metrics import target_on_goal_object
@@ -107,7 +107,7 @@ def collect_home(work: Path, seed: int, others: dict, episodes: int, train_budge
     if not readiness(mdir).trained:
         _log(f"home {seed}: fine-tuning the scorer ({train_budget:.0f} s)")
         svc.train(mid, progress_bar=False)
-    prepare_service(svc, mid, settings)
+    _prepare(svc, mid, settings)
     _, goals = _goals(work, seed, rooms, area, episodes)
     rows = []
     t = time.perf_counter()

@@ -179,16 +179,17 @@ def render_correspondences(gmap, goal_rgb: np.ndarray, K: np.ndarray, T: np.ndar
     nothing of the map."""
     import cv2
 
-    from services.localization.refine import gray, render_at, render_frame, flow_matches, frustum_subset
+    from services.localization.refine import flow_matches, frustum_subset
+    from services.localization.refine import gray as _gray, render_at as _render, render_frame as _render_frame
 
     Hg, Wg = goal_rgb.shape[:2]
-    w, h, Ks = render_frame(goal_rgb, K, long_side)
+    w, h, Ks = _render_frame(goal_rgb, K, long_side)
     ids = frustum_subset(gmap, T, Ks, w, h)
     if ids.size < 50:
         return None
-    rgb_r, depth_r = render_at(gmap.subset(ids), np.asarray(T, np.float64), Ks, w, h)
-    goal_g = gray(cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA))
-    pg, pr = flow_matches(goal_g, gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8)), flow_step_px,
+    rgb_r, depth_r = _render(gmap.subset(ids), np.asarray(T, np.float64), Ks, w, h)
+    goal_g = _gray(cv2.resize(goal_rgb, (w, h), interpolation=cv2.INTER_AREA))
+    pg, pr = flow_matches(goal_g, _gray((np.clip(rgb_r, 0, 1) * 255).astype(np.uint8)), flow_step_px,
                           blur_sigma_px=blur_sigma_px)
     ui = np.clip(np.rint(pr[:, 0]).astype(int), 0, w - 1)
     vi = np.clip(np.rint(pr[:, 1]).astype(int), 0, h - 1)
@@ -197,7 +198,7 @@ def render_correspondences(gmap, goal_rgb: np.ndarray, K: np.ndarray, T: np.ndar
     pg, pr, z = pg[ok], pr[ok], z[ok]
     pc = np.stack([(pr[:, 0] - Ks[0, 2]) / Ks[0, 0] * z, (pr[:, 1] - Ks[1, 2]) / Ks[1, 1] * z, z], 1)
     Xw = pc @ np.asarray(T, np.float64)[:3, :3].T + np.asarray(T, np.float64)[:3, 3]
-    # render pixel centres -> the goal image's (the inverse of render_frame's scaling)
+    # render pixel centres -> the goal image's (the inverse of _render_frame's scaling)
     px = np.stack([(pg[:, 0] + 0.5) * Wg / w - 0.5, (pg[:, 1] + 0.5) * Hg / h - 0.5], 1)
     return px, Xw
 
