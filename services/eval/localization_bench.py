@@ -274,7 +274,7 @@ def print_summary(res: dict) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of ``gsm localize bench``."""
-    from services.localization.methods import METHODS
+    from services.localization.config import METHOD_NAMES as METHODS
 
     p.add_argument("--seed", type=int, default=0, help="home seed")
     p.add_argument("--rooms", type=int, default=2)

@@ -108,8 +108,8 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from services.localization.localizer import REFINE_SUFFIX
-    from services.localization.methods import METHODS
+    from services.localization.config import METHOD_NAMES as METHODS
+    from services.localization.config import REFINE_SUFFIX
 
     msub = map_subparsers(subparsers)
     p = msub.add_parser("train", help="fine-tune the map's ray/image scorer on its keyframes (once per map version)")

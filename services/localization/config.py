@@ -13,12 +13,20 @@ it is (with the measurements), is in ``docs/localization.md``; the descriptions 
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings
 
 from shared.settings import settings_config
+
+
+#: the user-facing localization method names; each is one stage composition of
+#: ``services.localization.methods.METHODS`` (which checks that it holds exactly these)
+MethodName = Literal["gauscoremap", "no_global", "no_local", "no_finetune", "gt_region", "gaussnav", "retrieval"]
+METHOD_NAMES: tuple[str, ...] = get_args(MethodName)
+#: ``<method>+refine``: that method's estimate refined by render-and-match
+REFINE_SUFFIX = "+refine"
 
 
 class _Section(BaseModel):

@@ -31,17 +31,13 @@ import time
 import numpy as np
 
 from services.localization.backbone import check_goal_rgb
-from services.localization.config import LocalizationSettings
+from services.localization.config import REFINE_SUFFIX, LocalizationSettings
 from services.localization.goal import goal_classification, goal_intrinsics, robot_xy
 from services.localization.interface import Estimate, Localizer, Timer
 from services.localization.raypass import RayScoring
 from services.localization.refine import refine_pose
 from services.localization.selection import Goal, SelectionStage
 from services.localization.target import RegionCentroid, heuristic_confidence
-
-
-#: ``<method>+refine``: that method's estimate refined by render-and-match (:class:`RefinedLocalizer`)
-REFINE_SUFFIX = "+refine"
 
 
 class StagedLocalizer(Localizer):

@@ -1,20 +1,14 @@
-"""The one table of localization method names: which stages each name runs (docs/localization.md,
-"Presets and stages").
+"""The one table of localization method names (:data:`METHODS`): which stages each name runs
+(docs/localization.md, "Presets and stages").
 
-=================  =================================  ===============  ================  ==========
-name               selection (:mod:`.selection`)      pose             target            scorer
-=================  =================================  ===============  ================  ==========
-``gauscoremap``    :class:`GoalRegions` (open or      :class:`RayPose` :class:`Visible   fine-tuned
-                   the category's regions)                             Target`
-``no_finetune``    :class:`GoalRegions`               :class:`RayPose` VisibleTarget     before the
-                                                                                         fine-tuning
-``no_global``      :class:`WholeMap`                  :class:`RayPose` VisibleTarget     fine-tuned
-``gt_region``      :class:`OracleRegion` (evaluation) :class:`RayPose` VisibleTarget     fine-tuned
-``no_local``       :class:`FirstRegion`               :class:`SideView RegionCentroid    none
-                                                      Pose`
-``gaussnav``       the GaussNav-style peer (:mod:`.peers`)
-``retrieval``      the retrieval floor (:mod:`.peers`)
-=================  =================================  ===============  ================  ==========
+* ``gauscoremap``: :class:`~.selection.GoalRegions` (the open selection or the category's regions),
+  :class:`~.pose_stages.RayPose`, :class:`~.target.VisibleTarget`, the fine-tuned scorer;
+* ``no_finetune``: the same with the scorer's weights before the fine-tuning;
+* ``no_global``: :class:`~.selection.WholeMap` (no regions), ``RayPose``, ``VisibleTarget``;
+* ``gt_region``: :class:`~.selection.OracleRegion` (evaluation only), ``RayPose``, ``VisibleTarget``;
+* ``no_local``: :class:`~.selection.FirstRegion`, :class:`~.pose_stages.SideViewPose`,
+  :class:`~.target.RegionCentroid`, no network;
+* ``gaussnav``, ``retrieval``: the peers (:mod:`.peers`).
 
 After the stages of a scorer method: the render-and-match refinement (``<name>+refine``, or
 ``RefineConfig.enabled``; :class:`~.localizer.RefinedLocalizer`) and the keyframe-matching pose
@@ -26,10 +20,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-from services.localization.config import LocalizationSettings
+from services.localization.config import REFINE_SUFFIX, LocalizationSettings
 from services.localization.interface import Localizer, UnknownMethodError
 from services.localization.keyframe_pose import KeyframePosedLocalizer
-from services.localization.localizer import REFINE_SUFFIX, RefinedLocalizer, StagedLocalizer
+from services.localization.localizer import RefinedLocalizer, StagedLocalizer
 from services.localization.peers import GaussNavLocalizer, RetrievalLocalizer
 from services.localization.pose_stages import RayPose, SideViewPose
 from services.localization.raypass import RayScoring
@@ -53,7 +47,7 @@ class Method:
 
 _SCORER = frozenset({"lifted", "trained"})
 
-#: method name -> composition (the module docstring's table)
+#: method name (``config.MethodName``, the same names in the same order) -> composition
 METHODS: dict[str, Method] = {
     "gauscoremap": Method(_SCORER, GoalRegions, RayPose, VisibleTarget),
     "no_global": Method(_SCORER, WholeMap, RayPose, VisibleTarget),

@@ -7,6 +7,7 @@ import pytest
 
 from services.localization.errors import InvalidInputError, UnknownCategoryError, UnreadableImageError
 from services.localization.candidates import category_scores, global_regions
+from services.localization.config import METHOD_NAMES
 from services.localization.goal import goal_intrinsics
 from services.localization.interface import Timer, UnknownMethodError
 from services.localization.localizer import RefinedLocalizer
@@ -60,6 +61,7 @@ def test_unknown_method_and_bad_inputs_are_typed_errors(ctx, oracle, backbone, g
     with pytest.raises(InvalidInputError):  # gt_region without its oracle
         make_localizer("gt_region", ctx, oracle, backbone).localize(rgb, "chair", hfov_deg=HFOV)
     assert set(METHODS) >= {"gauscoremap", "no_global", "no_local", "no_finetune", "gt_region", "gaussnav", "retrieval"}
+    assert tuple(METHODS) == METHOD_NAMES  # the user-facing names (config) are the table's
 
 
 def test_ablation_switches_select_different_paths(ctx, oracle, backbone, goal_views, room_map):
