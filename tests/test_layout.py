@@ -9,7 +9,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # still importing other services (their shared parts are moving to shared/)
 CROSS_IMPORTS_PENDING = {"services.localization"}
-CYCLES_PENDING = {"services.localization"}
+CYCLES_PENDING: set[str] = set()
 
 
 def _modules() -> dict[str, Path]:

@@ -4,7 +4,7 @@ Pure logic (no Zenoh): :mod:`.global_scoring`, :mod:`.rays`, :mod:`.scorer`, :mo
 (the research core); :mod:`.interface` (``Localizer``, ``Estimate``); the stages :mod:`.selection`,
 :mod:`.pose_stages`, :mod:`.target` over :mod:`.raypass` (the map's scorer) and :mod:`.candidates`,
 composed by :mod:`.localizer` from the one method table of :mod:`.methods` (the paper's ablations and
-the peers); :mod:`.peers` (GaussNav-style matching and the retrieval floor), :mod:`.mapstate` (per-map
+the peers); :mod:`.peers` (GaussNav-style matching), :mod:`.retrieval` (the retrieval floor), :mod:`.mapstate` (per-map
 state, artifacts and fine-tuning), :mod:`.service` (maps, readiness, typed errors, background
 training, score pictures). :mod:`.node` is the Zenoh wiring, :mod:`.cli` the ``gsm map train`` /
 ``gsm localize`` commands; the benchmarks live with the evaluation (``services.eval``).

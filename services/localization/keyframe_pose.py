@@ -388,7 +388,7 @@ class KeyframePosedLocalizer(Localizer):
         self.method = method or base.method
 
     def _descriptors(self):
-        from services.localization.peers import RetrievalLocalizer
+        from services.localization.retrieval import RetrievalLocalizer
 
         if not self.settings.keyframe_pose.retrieval_seeds:
             return None

@@ -509,7 +509,7 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
                           round(stats.seconds, 2), stats.stopped_by, pre_desc,
                           stats.history[0] if stats.history else {}, stats.history[-1] if stats.history else {})
         md.write_artifact_json(TRAINING_ARTIFACT, rep.to_dict())
-        from services.localization.peers import write_retrieval_artifact
+        from services.localization.retrieval import write_retrieval_artifact
 
         by_name = {v.name: v for v in data.views}  # the views also hold crops of the keyframes ("kfN/cropM")
         own = [(k.id, by_name[f"kf{k.id}"]) for k in kfs if f"kf{k.id}" in by_name]

@@ -8,7 +8,7 @@
 * ``gt_region``: :class:`~.selection.OracleRegion` (evaluation only), ``RayPose``, ``VisibleTarget``;
 * ``no_local``: :class:`~.selection.FirstRegion`, :class:`~.pose_stages.SideViewPose`,
   :class:`~.target.RegionCentroid`, no network;
-* ``gaussnav``, ``retrieval``: the peers (:mod:`.peers`).
+* ``gaussnav``, ``retrieval``: the GaussNav-style peer (:mod:`.peers`), the retrieval floor (:mod:`.retrieval`).
 
 After the stages of a scorer method: the render-and-match refinement (``<name>+refine``, or
 ``RefineConfig.enabled``; :class:`~.localizer.RefinedLocalizer`) and the keyframe-matching pose
@@ -24,7 +24,8 @@ from services.localization.config import REFINE_SUFFIX, LocalizationSettings
 from services.localization.interface import Localizer, UnknownMethodError
 from services.localization.keyframe_pose import KeyframePosedLocalizer
 from services.localization.localizer import RefinedLocalizer, StagedLocalizer
-from services.localization.peers import GaussNavLocalizer, RetrievalLocalizer
+from services.localization.peers import GaussNavLocalizer
+from services.localization.retrieval import RetrievalLocalizer
 from services.localization.pose_stages import RayPose, SideViewPose
 from services.localization.raypass import RayScoring
 from services.localization.selection import FirstRegion, GoalRegions, OracleRegion, WholeMap
