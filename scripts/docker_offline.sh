@@ -2,11 +2,15 @@
 # The inputs of an air-gapped image build, made once and cached under .cache/docker/:
 #   - a Debian bookworm base image (debootstrap + docker import) for hosts that cannot pull python:3.11-slim;
 #   - a wheelhouse of every Python dependency (the CPU torch included) for builds where pip has no index.
-# Prints the base image's name. Fast when both exist. Environment: GSM_BASE_IMAGE, GSM_WHEELHOUSE, PYTHON.
+# Prints the base image's name. Fast when both exist. Environment: GSM_BASE_IMAGE, GSM_WHEELHOUSE (a
+# folder inside the build context), GSM_WHEELHOUSE_STORE (optional: a folder outside the tree where the
+# wheelhouse is built once for several checkouts and hard-linked into GSM_WHEELHOUSE; the same bytes
+# keep docker's cached dependency layer valid from every checkout), PYTHON.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BASE_IMAGE=${GSM_BASE_IMAGE:-gsm-base:bookworm}
 WHEELHOUSE=${GSM_WHEELHOUSE:-.cache/docker/wheelhouse}
+STORE=${GSM_WHEELHOUSE_STORE:-}
 PY=${PYTHON:-.venv/bin/python}
 TORCH_PIN=$(grep -o 'torch==[0-9.]*' scripts/bootstrap.sh | head -1)
 log() { echo "[docker-offline] $*" >&2; }
@@ -28,13 +32,23 @@ fi
 
 # The wheelhouse is keyed by the dependency list: a change of pyproject.toml rebuilds it.
 key=$(cat pyproject.toml scripts/bootstrap.sh | sha256sum | cut -c1-16)
-if [ "$(cat "$WHEELHOUSE/.key" 2>/dev/null)" != "$key" ]; then
-  log "building the wheelhouse $WHEELHOUSE ($TORCH_PIN, the project's dependencies and build backend)"
-  rm -rf "$WHEELHOUSE" && mkdir -p "$WHEELHOUSE"
+build_wheelhouse() {  # $1: the folder
+  log "building the wheelhouse $1 ($TORCH_PIN, the project's dependencies and build backend)"
+  rm -rf "$1" && mkdir -p "$1"
   # pip wheel takes released wheels as they are and builds the sdists (scikit-fmm) here, where a
   # compiler is; the project's own wheel is left out (the image builds it from its source).
-  "$PY" -m pip wheel -q --wheel-dir "$WHEELHOUSE" "$TORCH_PIN" '.[hf]' 'setuptools>=68' wheel >&2
-  rm -f "$WHEELHOUSE"/gauscoremap-*.whl
-  echo "$key" > "$WHEELHOUSE/.key"
+  "$PY" -m pip wheel -q --wheel-dir "$1" "$TORCH_PIN" '.[hf]' 'setuptools>=68' wheel >&2
+  rm -f "$1"/gauscoremap-*.whl
+  echo "$key" > "$1/.key"
+}
+if [ "$(cat "$WHEELHOUSE/.key" 2>/dev/null)" != "$key" ]; then
+  if [ -n "$STORE" ]; then
+    [ "$(cat "$STORE/.key" 2>/dev/null)" = "$key" ] || build_wheelhouse "$STORE"
+    log "linking the wheelhouse $STORE into $WHEELHOUSE"
+    rm -rf "$WHEELHOUSE" && mkdir -p "$(dirname "$WHEELHOUSE")"
+    cp -al "$STORE" "$WHEELHOUSE" 2>/dev/null || cp -a "$STORE" "$WHEELHOUSE"
+  else
+    build_wheelhouse "$WHEELHOUSE"
+  fi
 fi
 echo "$BASE_IMAGE"

@@ -116,12 +116,17 @@ def image_size_bytes(image: str) -> int:
 def build_image(online: bool) -> dict:
     """The image of docker/Dockerfile: from the local base and wheelhouse, or (``online``) as users build it."""
     cmd = ["docker", "build", "--network", "host", "-f", "docker/Dockerfile", "-t", IMAGE]
+    times = {}
     if not online:
-        base = run(["bash", "scripts/docker_offline.sh"], capture=True).stdout.strip().splitlines()[-1]
-        cmd += ["--build-arg", f"BASE_IMAGE={base}", "--build-arg", "WHEELHOUSE=.cache/docker/wheelhouse"]
+        t = time.perf_counter()
+        wheelhouse = os.environ.get("GSM_WHEELHOUSE", ".cache/docker/wheelhouse")
+        base = run(["bash", "scripts/docker_offline.sh"], env={"PYTHON": sys.executable, **os.environ},
+                   capture=True).stdout.strip().splitlines()[-1]
+        times["offline_inputs_s"] = time.perf_counter() - t
+        cmd += ["--build-arg", f"BASE_IMAGE={base}", "--build-arg", f"WHEELHOUSE={wheelhouse}"]
     t = time.perf_counter()
     run(cmd + ["."], env={**os.environ, "DOCKER_BUILDKIT": os.environ.get("DOCKER_BUILDKIT", "0")})
-    return {"build_s": time.perf_counter() - t}
+    return {**times, "build_s": time.perf_counter() - t}
 
 
 # ----------------------------------------------------------------------------------------- compose
