@@ -5,12 +5,14 @@ only: ``dockerd --bridge=none``), the air-gapped inputs (``scripts/docker_offlin
 a wheelhouse, cached under ``.cache/docker``), the image, a generated home and goal image (the quick
 demo's), the secured bus's credentials (``gsm security init``), the stack of ``compose.yaml`` + ``docker/compose.host.yaml`` (every service on the host's network,
 loopback ports) + ``docker/compose.gsm-router.yaml`` (no registry here for ``eclipse/zenoh``) with the
-``sim`` profile; then: ready and healthy, explore, finalize (build, lift, train), a goal image through the
-gateway (pose within 1 m, a path), one localization replica killed (goals still answered), the whole stack
+``sim`` profile; then: ready and healthy, secured (the router refuses a plain client, one without a
+certificate and a wrong password; the gateway a request without an API key), explore, finalize (build,
+lift, train), goal images through the gateway (each pose within 1 m, a path; latency p50/p95), one
+localization replica killed (goals still answered), the whole stack
 restarted (the map persisted in the volume answers again), and everything torn down (no container,
 network or volume of the project left). Writes ``result.json`` and the services' logs under ``--work``.
 
-    python scripts/test_deploy.py [--work .cache/deploy-e2e] [--online] [--keep-image]
+    python scripts/test_deploy.py [--work .cache/deploy-e2e] [--online] [--goals 6]
 """
 
 from __future__ import annotations
@@ -273,6 +275,60 @@ def cold_starts(stack: Stack, router_port: int, creds: Path, timeout_s: float = 
     return {k.lstrip("/"): v for k, v in sorted(out.items())}
 
 
+def secured(stack: Stack, router_port: int, gateway_port: int, creds: Path) -> dict:
+    """The stack is the secured one: every node reaches the router over TLS with its own credentials
+    only, the router listens on TLS alone and refuses a plain client, a TLS client without a
+    certificate, and a wrong password; the gateway refuses a request without an API key."""
+    import zenoh
+
+    from shared.settings import CommonSettings, zenoh_config
+
+    cfg = yaml.safe_load(stack.file.read_text())["services"]
+    for name, svc in cfg.items():
+        mounts = [v if isinstance(v, str) else f"{v['source']}:{v['target']}{':ro' if v.get('read_only') else ''}"
+                  for v in svc.get("volumes", [])]
+        own = [m for m in mounts if m.startswith(str(creds))]
+        want = creds / ("router" if name == "router" else name)
+        if len(own) != 1 or not own[0].startswith(f"{want}:") or not own[0].endswith(":ro"):
+            raise DeployError(f"{name} does not mount exactly its own credentials read-only: {own}")
+        if name != "router" and not svc["environment"]["GSM_ZENOH_CONNECT"].startswith("tls/"):
+            raise DeployError(f"{name} connects without TLS: {svc['environment']['GSM_ZENOH_CONNECT']}")
+    refused = {}
+    plain = CommonSettings(zenoh_mode="client", zenoh_connect=[f"tcp/127.0.0.1:{router_port}"])
+    no_cert = zenoh_config(CommonSettings(zenoh_mode="client", zenoh_connect=[f"tls/127.0.0.1:{router_port}"]))
+    no_cert.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(creds / "ca" / "ca.pem")))
+    bad = json.loads((creds / "gateway" / "bus.json5").read_text())
+    bad["transport"]["auth"]["usrpwd"]["password"] = "not-the-password"
+    wrong = creds / "gateway" / "wrong-password.json5"
+    wrong.write_text(json.dumps(bad))
+    try:
+        for what, conf in (("plain tcp", zenoh_config(plain)), ("tls without a certificate", no_cert),
+                           ("a wrong password", zenoh_config(CommonSettings(zenoh_config_file=wrong)))):
+            try:
+                zenoh.open(conf).close()
+            except zenoh.ZError as exc:
+                refused[what] = str(exc)[:120]
+                continue
+            raise DeployError(f"the router accepted a client with {what}")
+    finally:
+        wrong.unlink()
+    r = httpx.get(f"http://127.0.0.1:{gateway_port}/v1/maps/{MAP_ID}", timeout=10)
+    if r.status_code != 401:
+        raise DeployError(f"the gateway answered {r.status_code} to a request without an API key")
+    refused["gateway without an API key"] = f"HTTP {r.status_code}"
+    for what, why in refused.items():
+        print(f"[deploy]   refused: {what} ({why})", flush=True)
+    return refused
+
+
+def percentile(xs: list[float], q: float) -> float:
+    """The ``q``-th percentile (0-100) of ``xs`` by linear interpolation between order statistics."""
+    ys = sorted(xs)
+    k = (len(ys) - 1) * q / 100
+    i = int(k)
+    return ys[i] + (ys[min(i + 1, len(ys) - 1)] - ys[i]) * (k - i)
+
+
 # ------------------------------------------------------------------------------------------- steps
 def goal(client: Client, png: bytes, ig, start: tuple[float, float, float], what: str) -> dict:
     t = time.perf_counter()
@@ -309,6 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=REPO / ".cache" / "deploy-e2e")
     ap.add_argument("--online", action="store_true", help="build as users do (registry base, package index)")
+    ap.add_argument("--goals", type=int, default=6, help="goal requests timed through the containers")
     args = ap.parse_args(argv)
     work = args.work.resolve()
     shutil.rmtree(work, ignore_errors=True)
@@ -350,25 +407,40 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[deploy]   {name:<32} ready {s:5.1f} s after its start", flush=True)
         with steps("healthy (docker health checks)"):
             result["healthy_after_s"] = wait_healthy(stack)
+        with steps("secured (TLS, mutual TLS, passwords, API keys)"):
+            result["refused"] = secured(stack, router_port, gateway_port, creds)
 
         with steps("explore"):
             result["exploration"] = client.explore(cfg.explore_steps)
         with steps("finalize (build, lift, train)"):
             info = client.finalize_and_wait()
             result["map"] = {k: info[k] for k in ("n_gaussians", "n_keyframes")}
-        with steps("goal through the gateway"):
-            result["goals"] = [goal(client, png, ig, start, f"goal {i + 1}") for i in range(3)]
+        with steps("goals through the gateway"):
+            result["goals"] = [goal(client, png, ig, start, f"goal {i + 1}") for i in range(args.goals)]
+            ms = [g["wall_ms"] for g in result["goals"]]
+            result["goal_ms"] = {"p50": percentile(ms, 50), "p95": percentile(ms, 95), "n": len(ms)}
+            print(f"[deploy]   goal latency through the containers: p50 {result['goal_ms']['p50']:.0f} ms, "
+                  f"p95 {result['goal_ms']['p95']:.0f} ms over {len(ms)} goals", flush=True)
 
         with steps("kill one localization replica"):
             victim = stack.containers("localization")[0]
             run(["docker", "kill", victim], capture=True)
-            result["goal_after_kill"] = goal(client, png, ig, start, "goal with one replica killed")
+            result["goals_after_kill"] = [goal(client, png, ig, start, f"goal {i + 1} with one replica killed")
+                                          for i in range(2)]
+            result["killed_replica"] = {"state": stack.inspect([victim])[0]["State"]["Status"],
+                                        "localization_alive": len(stack.containers("localization"))}
 
         with steps("restart the stack"):
+            restart = {}
+            t = time.perf_counter()
             stack("down")
+            restart["down_s"] = time.perf_counter() - t
             stack("up", "-d", "--no-build")
+            restart["up_s"] = time.perf_counter() - t - restart["down_s"]
             result["cold_start_after_restart_s"] = cold_starts(stack, router_port, creds)
             client.wait_ready(need)
+            restart["ready_s"] = time.perf_counter() - t - restart["down_s"]
+            result["restart"] = restart
         for name, s in result["cold_start_after_restart_s"].items():
             print(f"[deploy]   {name:<32} ready {s:5.1f} s after its restart", flush=True)
         with steps("map from the volume"):

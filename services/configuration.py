@@ -30,8 +30,9 @@ REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("shared", "services")
 #: Variables the processes read that no settings model owns (the test suite's own knobs).
 RESERVED_PREFIXES = ("GSM_TEST_",)
-#: Variables of the host's shell that compose.yaml reads, never a process (the bus credentials folder).
-HOST_ONLY = ("GSM_BUS_CREDENTIALS",)
+#: Variables of the host's shell that compose.yaml and the image's build read, never a process (the bus
+#: credentials folder, the host network's router port, scripts/docker_offline.sh's inputs).
+HOST_ONLY = ("GSM_BUS_CREDENTIALS", "GSM_ROUTER_PORT", "GSM_BASE_IMAGE", "GSM_WHEELHOUSE", "GSM_WHEELHOUSE_STORE")
 #: Variables that were renamed or removed: the start-up check says what took their place.
 RETIRED = {
     "GSM_MAPPING_MAPS_DIR": "renamed: GSM_MAPS_DIR",
