@@ -307,7 +307,7 @@ def secured(stack: Stack, router_port: int, gateway_port: int, creds: Path) -> d
             try:
                 zenoh.open(conf).close()
             except zenoh.ZError as exc:
-                refused[what] = str(exc)[:120]
+                refused[what] = str(exc).split("!", 1)[0][:120]  # zenoh's reason, without its source location
                 continue
             raise DeployError(f"the router accepted a client with {what}")
     finally:
@@ -348,7 +348,8 @@ def goal(client: Client, png: bytes, ig, start: tuple[float, float, float], what
 
 def overrides(work: Path, start: tuple[float, float, float], cfg: DemoConfig) -> dict:
     """The test's own settings on top of the compose files: the quick demo's budgets and home."""
-    env = {**cfg.service_env(), "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "120",
+    # a 2-core host shared with other work: mapping answered map info after the default 5 s while it built
+    env = {**cfg.service_env(), "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "120", "GSM_GATEWAY_INFO_TIMEOUT_S": "30",
            "GSM_GATEWAY_REQUIRED_SERVICES": "mapping,lifting,localization,planning,sim",
            # the simulated robot moves faster than real time: let fusion lag instead of dropping keyframes
            "GSM_MAPPING_QUEUE_SIZE": "256", "GSM_MAPPING_FUSION_QUEUE_SIZE": "4096"}
