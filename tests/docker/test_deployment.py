@@ -130,3 +130,14 @@ def test_router_config_and_dockerfiles():
     assert "download.pytorch.org/whl/cpu" in "".join(cpu)
     assert "gcc" not in cpu[0] and "gcc" not in cpu[-1], "a compiler in the runtime base or the final image"
     assert cpu[-1].startswith("python") and "COPY --from=deps /opt/venv /opt/venv" in cpu[-1]
+
+
+def test_host_variables_of_compose_and_the_build_pass_the_start_up_check():
+    """What a user exports for compose or scripts/docker_offline.sh never makes `gsm` refuse to start."""
+    from services.configuration import check_environment
+
+    texts = [(REPO / f).read_text() for f in ("compose.yaml", "docker/compose.host.yaml",
+                                              "docker/compose.gsm-router.yaml", "scripts/docker_offline.sh")]
+    host = set(re.findall(r"\$\{(GSM_\w+)", "".join(texts)))
+    assert {"GSM_BUS_CREDENTIALS", "GSM_ROUTER_PORT", "GSM_WHEELHOUSE", "GSM_WHEELHOUSE_STORE"} <= host
+    check_environment({name: "x" for name in host})
