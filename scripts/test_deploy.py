@@ -39,12 +39,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from services.eval.demo import DemoConfig, localization_errors, prepare  # noqa: E402
-from services.eval.pipeline import Deployment, PipelineError  # noqa: E402
+from services.eval.pipeline import Deployment, PipelineError, service_env  # noqa: E402
 
 IMAGE = "gauscoremap:cpu"
 COMPOSE_FILES = ["compose.yaml", "docker/compose.host.yaml", "docker/compose.gsm-router.yaml"]
 SERVICES = ["router", "mapping", "lifting", "localization", "planning", "gateway", "sim"]
 MAP_ID = "default"
+TRAIN_STEPS = 350  # the scorer's fine-tuning, as the end-to-end test of the services (tests/services/test_e2e.py)
 
 
 class DeployError(RuntimeError):
@@ -347,12 +348,15 @@ def goal(client: Client, png: bytes, ig, start: tuple[float, float, float], what
 
 
 def overrides(work: Path, start: tuple[float, float, float], cfg: DemoConfig) -> dict:
-    """The test's own settings on top of the compose files: the quick demo's budgets and home."""
-    # a 2-core host shared with other work: mapping answered map info after the default 5 s while it built
-    env = {**cfg.service_env(), "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "120", "GSM_GATEWAY_INFO_TIMEOUT_S": "30",
-           "GSM_GATEWAY_REQUIRED_SERVICES": "mapping,lifting,localization,planning,sim",
-           # the simulated robot moves faster than real time: let fusion lag instead of dropping keyframes
-           "GSM_MAPPING_QUEUE_SIZE": "256", "GSM_MAPPING_FUSION_QUEUE_SIZE": "4096"}
+    """The test's own settings on top of the compose files: the quick demo's home and keyframe spacing;
+    the map and the scorer independent of the host's load (a fixed number of training steps, no
+    wall-clock cap in the live mapper, no frame dropped: on the loaded 2-core host 30 s of training made
+    31 steps and a goal 1.4 m off)."""
+    env = {**service_env(1800.0, cfg.keyframe_translation_m, cfg.keyframe_rotation_deg, train_steps=TRAIN_STEPS,
+                         machine_independent=True),
+           # mapping answered map info after the default 5 s while it built on the loaded host
+           "GSM_GATEWAY_LOCALIZE_TIMEOUT_S": "120", "GSM_GATEWAY_INFO_TIMEOUT_S": "30",
+           "GSM_GATEWAY_REQUIRED_SERVICES": "mapping,lifting,localization,planning,sim"}
     sim_env = {"GSM_SIM_SCENE": "/scene", "GSM_SIM_START_X": str(start[0]), "GSM_SIM_START_Y": str(start[1]),
                "GSM_SIM_START_YAW": str(start[2]), "GSM_SIM_WIDTH": str(cfg.sim_size[0]),
                "GSM_SIM_HEIGHT": str(cfg.sim_size[1]), "GSM_SIM_HFOV_DEG": "79"}
