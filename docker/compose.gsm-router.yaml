@@ -7,6 +7,9 @@ services:
   router:
     image: gauscoremap:cpu
     command: ["router", "--config", "/etc/zenoh/zenohd.json5"]
+    # the image's VOLUME /data (the maps) is nothing to the router: a tmpfs there keeps docker from making
+    # an anonymous volume that each `down` without -v would leave behind
+    tmpfs: ["/data"]
     healthcheck:
       test: ["CMD", "gsm", "health", "router", "--timeout", "20"]
       interval: 15s

@@ -112,6 +112,10 @@ def compose_cmd() -> list[str] | None:
     return ["docker-compose"] if shutil.which("docker-compose") else None
 
 
+def volumes() -> list[str]:
+    return run(["docker", "volume", "ls", "-q"], capture=True).stdout.split()
+
+
 def image_size_bytes(image: str) -> int:
     return int(run(["docker", "image", "inspect", "-f", "{{.Size}}", image], capture=True).stdout.strip())
 
@@ -171,12 +175,13 @@ class Stack:
         return [c["Name"].lstrip("/") for c in self.inspect(self.containers(all_states=True))
                 if c["State"]["Status"] in ("exited", "dead")]
 
-    def leftovers(self) -> dict[str, list[str]]:
-        """Containers, networks and volumes of the project that still exist."""
+    def leftovers(self, volumes_before: set[str]) -> dict[str, list[str]]:
+        """Containers, networks and volumes of the project that still exist; volumes also without the
+        project's label (anonymous ones of an image's VOLUME) made since ``volumes_before``."""
         flt = ["--filter", f"label=com.docker.compose.project={self.project}"]
         return {"containers": run(["docker", "ps", "-aq", *flt], capture=True).stdout.split(),
                 "networks": run(["docker", "network", "ls", "-q", *flt], capture=True).stdout.split(),
-                "volumes": run(["docker", "volume", "ls", "-q", *flt], capture=True).stdout.split()}
+                "volumes": sorted(set(volumes()) - volumes_before)}
 
 
 class Client:
@@ -378,6 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     steps, result = Steps(), {"commit": run(["git", "rev-parse", "--short", "HEAD"], capture=True, check=False).stdout.strip()}
     dockerd = None
     stack: Stack | None = None
+    volumes_before: set[str] = set()
     try:
         with steps("docker daemon"):
             dockerd = ensure_docker(work)
@@ -403,6 +409,7 @@ def main(argv: list[str] | None = None) -> int:
         client = Client(gateway_port, api_key, stack)
         need = {"localization": 2, "mapping": 1, "lifting": 1, "planning": 1, "sim": 1}
 
+        volumes_before = set(volumes())
         with steps("up"):
             stack("up", "-d", "--no-build")
         with steps("ready (/readyz)"):
@@ -465,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
                     subprocess.run([*stack.compose, "-p", stack.project, "-f", str(stack.file), "--profile", "sim",
                                     "logs", "--no-color", "-t"], cwd=REPO, env=stack.env, stdout=f, stderr=f)
                 stack("down", "-v", "--remove-orphans", check=False)
-                left = stack.leftovers()
+                left = stack.leftovers(volumes_before)
                 if any(left.values()):
                     result.setdefault("error", f"left behind: {left}")
                     print(f"[deploy] FAILED: left behind {left}", file=sys.stderr, flush=True)

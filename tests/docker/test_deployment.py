@@ -141,3 +141,12 @@ def test_host_variables_of_compose_and_the_build_pass_the_start_up_check():
     host = set(re.findall(r"\$\{(GSM_\w+)", "".join(texts)))
     assert {"GSM_BUS_CREDENTIALS", "GSM_ROUTER_PORT", "GSM_WHEELHOUSE", "GSM_WHEELHOUSE_STORE"} <= host
     check_environment({name: "x" for name in host})
+
+
+def test_no_service_leaves_an_anonymous_volume():
+    """The image declares VOLUME /data: a service without a mount there gets an anonymous volume that a
+    `down` without -v leaves behind (seen after make test-deploy's restart)."""
+    for name, svc in COMPOSE["services"].items():
+        if svc.get("image") == "gauscoremap:cpu":
+            assert any(str(v).split(":")[1] == "/data" for v in svc["volumes"]), name
+    assert "/data" in GSM_ROUTER["services"]["router"]["tmpfs"]
