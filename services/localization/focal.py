@@ -222,6 +222,40 @@ def focal_by_render(gmap, goal_rgb: np.ndarray, fe: FocalEstimate, cfg) -> Focal
     return fr if fr is not None and fr.inliers >= cfg.render_min_share * fr.n else None
 
 
+def refine_focal(X: np.ndarray, px: np.ndarray, inliers: np.ndarray, T: np.ndarray, focal_px: float, width: int,
+                 height: int, threshold_px: float, min_inliers: int = 40) -> FocalEstimate | None:
+    """Pose and focal length together by Levenberg-Marquardt (robust, soft L1) on precise 2-D/3-D
+    matches: world points ``X [N, 3]`` (m) at goal pixels ``px [N, 2]`` of a ``width`` x ``height``
+    image, starting from world_from_camera ``T`` and ``focal_px`` on the matches ``inliers`` (indices);
+    the inliers re-selected among all ``N`` at ``threshold_px`` and solved again. None when fewer than
+    ``min_inliers`` stay or the focal runs off by more than 1.5x."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
+    px = np.ascontiguousarray(px, np.float64).reshape(-1, 2)
+    inl = np.asarray(inliers, np.int64).ravel()
+    if inl.size < min_inliers:
+        return None
+    Rcw = np.asarray(T, np.float64)[:3, :3].T
+    rvec, _ = cv2.Rodrigues(Rcw)
+    tvec = -Rcw @ np.asarray(T, np.float64)[:3, 3]
+    c = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+    p = np.concatenate([rvec.ravel(), tvec, [math.log(focal_px)]])
+    for _ in range(2):
+        p = least_squares(_residuals, p, args=(X[inl], px[inl], c), loss="soft_l1", f_scale=threshold_px / 2.0,
+                          method="trf", max_nfev=100).x
+        e = np.linalg.norm(_residuals(p, X, px, c).reshape(-1, 2), axis=1)
+        inl = np.flatnonzero(e < threshold_px)
+        if inl.size < min_inliers:
+            return None
+    f = math.exp(p[6])
+    if not (focal_px / 1.5 <= f <= focal_px * 1.5):
+        return None
+    return FocalEstimate(f, hfov_of_focal(width, f), int(inl.size), int(len(X)), float(np.median(e[inl])),
+                         _world_from_camera(p[:3], p[3:6]))
+
+
 # ------------------------------------------------------------------------------------ the localizer
 def _cell_px(pixels: np.ndarray) -> float:
     """The goal patches' grid spacing (px) from their pixel centres ``[P, 2]``."""
@@ -240,22 +274,35 @@ def focal_from_estimate(est, width: int, height: int, cfg, seed: int = 0) -> Foc
                           min_conf_quantile=cfg.min_conf_quantile, seed=seed)
 
 
+def _layers(loc):
+    """(keyframe stage or None, refinement or None, the base localizer) of a localizer as
+    ``localizer.make_localizer`` stacks them."""
+    from services.localization.keyframe_pose import KeyframePosedLocalizer
+    from services.localization.localizer import RefinedLocalizer
+
+    kp = loc if isinstance(loc, KeyframePosedLocalizer) else None
+    mid = loc.base if kp is not None else loc
+    ref = mid if isinstance(mid, RefinedLocalizer) else None
+    return kp, ref, (mid.base if ref is not None else mid)
+
+
 def localize_with_fov(loc, goal_rgb, category=None, robot_pose=None, hfov_deg: float | None = None,
                       hfov_source: str | None = None, cfg=None, *, oracle_position=None, gmap=None):
     """``loc.localize`` (any ``Localizer``) of a goal image whose field of view may be unknown.
 
     ``hfov_deg`` given: it is used (``hfov_source``: ``caller`` by default, or ``exif``). Unknown
     (``None``) and ``cfg.enabled`` (``FocalConfig``) with a localizer that reports its correspondences
-    (the scorer methods): the first pass at ``cfg.prior_hfov_deg`` without the refinement, the focal
-    length estimated from its correspondences (:func:`focal_from_estimate`) and, with the map ``gmap``
-    and ``cfg.render_refine``, sharpened on the map rendered there (:func:`focal_by_render`), another
-    pass with it and, while the estimate moves by more than ``cfg.rerun_change``, more, up to
-    ``cfg.max_passes`` after the first; the refinement (``+refine``) runs once, on the last. Otherwise the prior stands. Returns the
-    estimate with ``details["focal"]``: ``source`` (one of :data:`FOV_SOURCES`), ``hfov_deg`` used and,
-    for a search, each pass's estimate."""
+    (the scorer methods): the first pass of the base method (no refinement, no keyframe stage) at
+    ``cfg.prior_hfov_deg``, the focal length estimated from its correspondences
+    (:func:`focal_from_estimate`) and, with the map ``gmap`` and ``cfg.render_refine``, sharpened on
+    the map rendered there (:func:`focal_by_render`), another pass with it and, while the estimate
+    moves by more than ``cfg.rerun_change``, more, up to ``cfg.max_passes`` after the first. The
+    refinement (``+refine``) and the keyframe stage run once, on the last pass, the stage solving the
+    focal length with its pose (:func:`refine_focal` on the keyframes' matches; ``details["focal"]
+    ["keyframe_hfov_deg"]``, the ``hfov_deg`` reported then). Otherwise the prior stands. Returns the estimate with ``details["focal"]``:
+    ``source`` (one of :data:`FOV_SOURCES`), ``hfov_deg`` used and, for a search, each pass's estimate."""
     from services.localization.backbone import check_goal_rgb
     from services.localization.config import FocalConfig
-    from services.localization.localizer import RefinedLocalizer
 
     cfg = cfg or FocalConfig()
     if hfov_deg is not None:
@@ -264,7 +311,7 @@ def localize_with_fov(loc, goal_rgb, category=None, robot_pose=None, hfov_deg: f
         return est
     rgb = check_goal_rgb(goal_rgb)
     H, W = rgb.shape[:2]
-    inner = loc.base if isinstance(loc, RefinedLocalizer) else loc
+    kp, ref, inner = _layers(loc)
     hf = float(cfg.prior_hfov_deg)
     est = inner.localize(rgb, category, robot_pose, hf, oracle_position=oracle_position)
     info: dict = {"source": "prior", "prior_hfov_deg": hf, "passes": []}
@@ -304,10 +351,16 @@ def localize_with_fov(loc, goal_rgb, category=None, robot_pose=None, hfov_deg: f
     est.compute["localize_passes"] = passes
     info["hfov_deg"] = float(hf)
     est.details["focal"] = info
-    if inner is not loc:
-        est = loc.refine_estimate(est, rgb, hf)
+    if ref is not None:
+        est = ref.refine_estimate(est, rgb, hf)
+    if kp is not None:
+        est = kp.pose_estimate(est, rgb, hf, free_focal=info["source"] == "pose")
+        m = kp.last_matches
+        if info["source"] == "pose" and m is not None:  # the keyframes' matches pinned the focal length
+            info["keyframe_hfov_deg"] = round(hfov_of_focal(W, float(m.K[0, 0])), 3)
+            info["hfov_deg"] = hfov_of_focal(W, float(m.K[0, 0]))
     return est
 
 
 __all__ = ["FocalEstimate", "FOV_SOURCES", "estimate_focal", "focal_from_estimate", "focal_of_hfov", "hfov_of_focal",
-           "localize_with_fov"]
+           "refine_focal", "localize_with_fov"]

@@ -51,6 +51,17 @@ class KeyframeFeatures:
     X: np.ndarray
 
 
+@dataclass
+class PoseMatches:
+    """The 2D-3D matches a verified pose came from: goal pixels ``uv [M, 2]``, world points ``X [M, 3]``
+    (m), the final ``inliers`` (indices into them) and the goal intrinsics ``K`` it was verified with."""
+
+    uv: np.ndarray
+    X: np.ndarray
+    inliers: np.ndarray
+    K: np.ndarray
+
+
 def sift(rgb: np.ndarray, max_features: int, long_side: int) -> tuple[np.ndarray, np.ndarray]:
     """SIFT keypoints (pixels of ``rgb``, ``[n, 2]``) and RootSIFT descriptors (``[n, 128]`` float32, 0-255) of ``rgb``
     resized to ``long_side`` pixels on its longer side (never up)."""
@@ -62,6 +73,9 @@ def sift(rgb: np.ndarray, max_features: int, long_side: int) -> tuple[np.ndarray
     uv = (np.array([k.pt for k in kps], np.float64).reshape(-1, 2) + 0.5) / s - 0.5
     if desc is None:
         return uv, np.zeros((0, 128), np.float32)
+    # one order whatever OpenCV's threads did: the matches and the RANSAC's samples follow it
+    order = np.lexsort((uv[:, 0], uv[:, 1], -np.array([k.response for k in kps], np.float64)))
+    uv, desc = uv[order], desc[order]
     # RootSIFT (Arandjelovic & Zisserman 2012): L2 on sqrt(L1-normalised SIFT) is the Hellinger kernel,
     # scaled so it stores as uint8
     d = desc.astype(np.float32)
@@ -127,11 +141,15 @@ def keyframe_features(kf, cfg: KeyframePoseConfig) -> KeyframeFeatures:
 
 
 def solve_pose(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[int, int], cfg: KeyframePoseConfig,
-               seed: int = 0) -> tuple[np.ndarray | None, dict]:
+               seed: int = 0, out: dict | None = None, free_focal: bool = False) -> tuple[np.ndarray | None, dict]:
     """The goal camera's ``world_from_camera`` (optical) from 2D-3D matches: goal pixels ``uv [M, 2]``,
     world points ``X [M, 3]`` (m), intrinsics ``K``, image ``(W, H)``. PnP-RANSAC (EPnP minimal sets,
     ``ransac_px`` scaled to the image), then Levenberg-Marquardt on the inliers, the inliers re-found at
-    the refined pose and LM once more. Returns (pose or None when it is not well supported, info)."""
+    the refined pose and LM once more. ``free_focal`` (a focal length that was only estimated): the
+    RANSAC threshold doubled, and the first fits solve the focal length with the pose
+    (:func:`services.localization.focal.refine_focal`; ``info["focal_px"]``), the verification at it.
+    Returns (pose or None when it is not well supported, info); a verified pose's matches go to
+    ``out["matches"]`` (:class:`PoseMatches`) when ``out`` is given."""
     W, H = image_size
     px = cfg.ransac_px * max(W, H) / cfg.long_side
     info: dict[str, Any] = {"matches": int(len(uv))}
@@ -140,14 +158,35 @@ def solve_pose(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[i
     K = np.asarray(K, np.float64)
     cv2.setRNGSeed(int(seed))
     ok, rvec, tvec, inl = cv2.solvePnPRansac(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(uv, np.float64),
-                                             K, None, reprojectionError=px, iterationsCount=cfg.ransac_iterations,
-                                             confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
+                                             K, None, reprojectionError=px * (2.0 if free_focal else 1.0),
+                                             iterationsCount=cfg.ransac_iterations, confidence=0.9999,
+                                             flags=cv2.SOLVEPNP_EPNP)
     if not ok or inl is None or len(inl) < 6:
         return None, {**info, "result": "PnP-RANSAC found no pose"}
     idx = inl.ravel()
+    if free_focal:
+        from services.localization.focal import refine_focal
+
+        R, _ = cv2.Rodrigues(rvec)
+        fe = refine_focal(X, uv, idx, make_se3(R.T, -R.T @ tvec.ravel()), float(K[0, 0]), W, H, 2.0 * px, 6)
+        if fe is None:
+            return None, {**info, "result": "the focal length with the pose found no support"}
+        K = np.array([[fe.focal_px, 0.0, K[0, 2]], [0.0, fe.focal_px, K[1, 2]], [0.0, 0.0, 1.0]])
+        Rcw = fe.T[:3, :3].T
+        rvec, tvec = cv2.Rodrigues(Rcw)[0], (-Rcw @ fe.T[:3, 3]).reshape(3, 1)
+        idx = np.arange(len(uv))[np.linalg.norm(cv2.projectPoints(X, rvec, tvec, K, None)[0].reshape(-1, 2) - uv, axis=1) < px]
+        info["focal_px"] = round(float(fe.focal_px), 3)
+        if idx.size < 6:
+            return None, {**info, "result": "PnP pose lost its inliers"}
     # LM on the inliers, the inliers again at the refined pose, the threshold narrowing to
     # final_px: the last fit uses the matches that agree to a fraction of a pixel-scale noise
     for thr in np.geomspace(px, max(px * cfg.final_px / cfg.ransac_px, 1e-3), 3):
+        if free_focal:  # pose and focal length together
+            R, _ = cv2.Rodrigues(rvec)
+            fe = refine_focal(X, uv, idx, make_se3(R.T, -R.T @ tvec.ravel()), float(K[0, 0]), W, H, thr, 6)
+            if fe is not None:
+                K = np.array([[fe.focal_px, 0.0, K[0, 2]], [0.0, fe.focal_px, K[1, 2]], [0.0, 0.0, 1.0]])
+                info["focal_px"] = round(float(fe.focal_px), 3)
         rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
         proj, _ = cv2.projectPoints(X, rvec, tvec, K, None)
         err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
@@ -179,16 +218,19 @@ def solve_pose(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[i
         why = f"inliers cover {spread:.3f} of the image < {cfg.min_spread}"
     if why is not None:
         return None, {**info, "result": f"refused: {why}"}
+    if out is not None:
+        out["matches"] = PoseMatches(uv, X, idx, K)
     return T, {**info, "result": "verified"}
 
 
 def pose_from_keyframes(goal: tuple[np.ndarray, np.ndarray], feats: Sequence[KeyframeFeatures], K: np.ndarray,
-                        image_size: tuple[int, int], cfg: KeyframePoseConfig, matched: dict | None = None
-                        ) -> tuple[np.ndarray | None, dict]:
+                        image_size: tuple[int, int], cfg: KeyframePoseConfig, matched: dict | None = None,
+                        out: dict | None = None, free_focal: bool = False) -> tuple[np.ndarray | None, dict]:
     """The goal camera from its SIFT ``(uv [n, 2], desc [n, 128])`` matched against the lifted
     keypoints of several keyframes at once (:func:`mutual_matches` per keyframe, one
     :func:`solve_pose` over all). ``matched`` (keyframe id -> index pairs) keeps matches between
-    calls. Returns (verified pose or None, info with the matches per keyframe)."""
+    calls. Returns (verified pose or None, info with the matches per keyframe); ``out`` and
+    ``free_focal`` as in :func:`solve_pose`."""
     matched = {} if matched is None else matched
     uv, X, per_kf = [np.zeros((0, 2))], [np.zeros((0, 3))], {}
     for f in feats:
@@ -198,7 +240,7 @@ def pose_from_keyframes(goal: tuple[np.ndarray, np.ndarray], feats: Sequence[Key
         uv.append(goal[0][ia])
         X.append(f.X[ib])
         per_kf[str(f.keyframe_id)] = int(len(ia))
-    T, info = solve_pose(np.concatenate(uv), np.concatenate(X), K, image_size, cfg)
+    T, info = solve_pose(np.concatenate(uv), np.concatenate(X), K, image_size, cfg, out=out, free_focal=free_focal)
     return T, {"matches_per_keyframe": per_kf, **info}
 
 
@@ -249,6 +291,8 @@ class KeyframePoser:
 
     def __init__(self, ctx, cfg: KeyframePoseConfig):
         self.ctx, self.cfg = ctx, cfg
+        #: the matches of the last :meth:`run`'s verified pose (None when none verified)
+        self.last_matches: PoseMatches | None = None
 
     def _features(self, kf_id: int) -> KeyframeFeatures:
         c = self.cfg
@@ -287,7 +331,8 @@ class KeyframePoser:
         return pc @ T[:3, :3].T + T[:3, 3]
 
     def pose_place(self, goal: tuple[np.ndarray, np.ndarray], K: np.ndarray, size: tuple[int, int], T_place: np.ndarray,
-                   matched: dict, compute: dict, seen: np.ndarray | None = None) -> tuple[np.ndarray | None, dict]:
+                   matched: dict, compute: dict, seen: np.ndarray | None = None, free_focal: bool = False
+                   ) -> tuple[np.ndarray | None, dict]:
         """Pose the goal (its SIFT ``(uv, desc)``) at one candidate place ``T_place``: ``rounds`` of
         keyframe selection (the first from ``seen``, world points the place's camera sees, when given)
         -> matching (``matched``: keyframe id -> (goal idx, keyframe idx), shared by the places of one
@@ -306,7 +351,9 @@ class KeyframePoser:
                 break  # the same keyframes: the same pose
             used += new
             n0 = len(matched)
-            T, info = pose_from_keyframes(goal, [self._features(k) for k in used], K, (W, H), c, matched)
+            out: dict = {}
+            T, info = pose_from_keyframes(goal, [self._features(k) for k in used], K, (W, H), c, matched, out,
+                                          free_focal)
             compute["keyframes_matched"] = compute.get("keyframes_matched", 0) + len(matched) - n0
             info = {"round": rnd, "keyframes": {str(k): s for k, s in sel}, **info}
             if T is not None:
@@ -317,8 +364,9 @@ class KeyframePoser:
             if T is None:
                 break
             if best is None or info["inliers"] >= best[1]["inliers"]:  # a round that loses support is not kept
-                best = (T, info)
+                best = (T, info, out["matches"])
             T_from = T
+        self._place_matches = None if best is None else best[2]
         return (None if best is None else best[0]), {"rounds": rows, "inliers": 0 if best is None else best[1]["inliers"]}
 
     def places(self, T_ray: np.ndarray, goal_descriptor: np.ndarray | None, descriptors,
@@ -336,16 +384,18 @@ class KeyframePoser:
         return out
 
     def run(self, goal_rgb: np.ndarray, K: np.ndarray, T_ray: np.ndarray, goal_descriptor=None, descriptors=None,
-            compute: dict | None = None, extra_places: Sequence[tuple[str, np.ndarray]] = ()
+            compute: dict | None = None, extra_places: Sequence[tuple[str, np.ndarray]] = (), free_focal: bool = False
             ) -> tuple[np.ndarray | None, str | None, dict]:
         """(the verified pose with most inliers or None, its place, what happened); places as in
-        :meth:`places`."""
+        :meth:`places`; ``free_focal``: the focal length of ``K`` is solved with each pose
+        (:func:`solve_pose`; the winner's in :attr:`last_matches`)."""
         compute = {} if compute is None else compute
         H, W = goal_rgb.shape[:2]
         t0 = time.perf_counter()
         goal = sift(goal_rgb, self.cfg.max_features, self.cfg.long_side)
         compute["goal_sift"] = int(len(goal[0]))
         matched: dict = {}
+        self.last_matches = None
         results, best = {}, (None, None, 0)
         covered: set[str] = set()
         for name, Tp in self.places(T_ray, goal_descriptor, descriptors, extra_places):
@@ -354,11 +404,12 @@ class KeyframePoser:
                 continue
             kf = int(name.split(":")[1]) if name.startswith("retrieval:") else None
             T, info = self.pose_place(goal, K, (W, H), Tp, matched, compute,
-                                      None if kf is None else self._keyframe_points(kf))
+                                      None if kf is None else self._keyframe_points(kf), free_focal)
             results[name] = info
             covered |= {k for r in info["rounds"] for k in r.get("keyframes", {})}
             if T is not None and info["inliers"] > best[2]:
                 best = (T, name, info["inliers"])
+                self.last_matches = self._place_matches
         info = {"places": results, "ms": round((time.perf_counter() - t0) * 1e3, 1)}
         if best[0] is None:
             info["result"] = "kept the previous pose (no verified keyframe pose)"
@@ -386,6 +437,7 @@ class KeyframePosedLocalizer(Localizer):
     def __init__(self, base: Localizer, ctx, backbone, settings, method: str | None = None):
         self.base, self.ctx, self.backbone, self.settings = base, ctx, backbone, settings
         self.method = method or base.method
+        self.last_matches: PoseMatches | None = None
 
     def _descriptors(self):
         from services.localization.retrieval import RetrievalLocalizer
@@ -395,10 +447,16 @@ class KeyframePosedLocalizer(Localizer):
         return RetrievalLocalizer(self.ctx, None, self.backbone, self.settings).descriptors()
 
     def localize(self, goal_rgb, category=None, robot_pose=None, hfov_deg=None, *, oracle_position=None) -> Estimate:
+        est = self.base.localize(goal_rgb, category, robot_pose, hfov_deg, oracle_position=oracle_position)
+        return self.pose_estimate(est, goal_rgb, hfov_deg)
+
+    def pose_estimate(self, est: Estimate, goal_rgb, hfov_deg=None, free_focal: bool = False) -> Estimate:
+        """``est`` (the base localizer's estimate of ``goal_rgb``) posed by the stage in place; the
+        verified pose's matches (and intrinsics: ``free_focal`` solves the focal length with the pose,
+        for a field of view that was only estimated) stay in :attr:`last_matches`."""
         from services.localization.backbone import check_goal_rgb
         from services.localization.refine import centre_surface_point
 
-        est = self.base.localize(goal_rgb, category, robot_pose, hfov_deg, oracle_position=oracle_position)
         t = time.perf_counter()
         rgb = check_goal_rgb(goal_rgb)
         K = goal_intrinsics(rgb, hfov_deg)
@@ -411,8 +469,9 @@ class KeyframePosedLocalizer(Localizer):
         T0 = est.details.get("unrefined_world_from_camera")
         extra = [] if T0 is None else [("refined", est.world_from_camera)]
         T_ray = est.world_from_camera if T0 is None else np.asarray(T0, np.float64)
-        T, place, info = KeyframePoser(self.ctx, self.settings.keyframe_pose).run(
-            rgb, K, T_ray, desc, self._descriptors(), est.compute, extra)
+        poser = KeyframePoser(self.ctx, self.settings.keyframe_pose)
+        T, place, info = poser.run(rgb, K, T_ray, desc, self._descriptors(), est.compute, extra, free_focal)
+        self.last_matches = poser.last_matches
         if T is None and T0 is not None:
             est.world_from_camera = T_ray
             info["refine"] = "not confirmed: the ray stage's pose stands"
@@ -433,5 +492,5 @@ class KeyframePosedLocalizer(Localizer):
         return est
 
 
-__all__ = ["KeyframeFeatures", "KeyframePoser", "KeyframePosedLocalizer", "sift", "mutual_matches", "lift_keypoints", "keyframe_features",
+__all__ = ["KeyframeFeatures", "PoseMatches", "KeyframePoser", "KeyframePosedLocalizer", "sift", "mutual_matches", "lift_keypoints", "keyframe_features",
            "solve_pose", "pose_from_keyframes", "covisible_keyframes", "consistent", "small_keyframe_cameras"]

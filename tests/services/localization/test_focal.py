@@ -81,3 +81,32 @@ def test_the_localizer_estimates_an_unknown_focal(sr, room_map, oracle, backbone
     assert e_unknown <= 1.5 * e_given + 0.05, (e_unknown, e_given)
     off = localize_with_fov(loc, rgb, "chair", None, None, None, FocalConfig(enabled=False))
     assert off.details["focal"]["source"] == "prior" and off.details["focal"]["hfov_deg"] == 60.0
+
+
+def test_the_focal_search_runs_the_keyframe_stage_once_on_the_last_pass(room_map, oracle, backbone, goal_views):
+    """The search's passes are the bare scorer method's; the keyframe stage (and ``+refine``) run once,
+    at the chosen focal length."""
+    from services.localization.config import FocalConfig
+    from services.localization.keyframe_pose import KeyframePosedLocalizer
+    from services.localization.localizer import make_localizer
+    from services.localization.mapstate import MapContext
+
+    s = room_map.settings.model_copy(deep=True)
+    s.keyframe_pose.enabled = True
+    ctx = MapContext(room_map.path, s)
+    loc = make_localizer("gauscoremap+refine", ctx, oracle, backbone, s)
+    assert isinstance(loc, KeyframePosedLocalizer)
+    calls = []
+
+    class Counting(KeyframePosedLocalizer):  # the real stage, its calls counted
+        def pose_estimate(self, est, goal_rgb, hfov_deg=None):
+            calls.append(hfov_deg)
+            return super().pose_estimate(est, goal_rgb, hfov_deg)
+
+    loc.__class__ = Counting
+    rgb, _ = goal_views[1][0]
+    est = localize_with_fov(loc, rgb, "chair", None, None, None, FocalConfig(prior_hfov_deg=60.0), gmap=ctx.gmap)
+    foc = est.details["focal"]
+    assert est.compute["localize_passes"] >= 2 and foc["source"] == "pose"
+    assert len(calls) == 1 and calls[0] is not None and abs(calls[0] - foc["prior_hfov_deg"]) > 1e-6, calls
+    assert est.method == "gauscoremap+refine" and "refine" in est.details and "keyframe_pose" in est.details
