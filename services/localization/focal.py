@@ -41,10 +41,13 @@ class FocalEstimate:
     n: int
     reproj_px: float
     T: np.ndarray
+    #: the focal length's standard deviation over it, from the fit's Gauss-Newton covariance (nan: not computed)
+    rel_sigma: float = math.nan
 
     def to_dict(self) -> dict:
         return {"focal_px": round(self.focal_px, 2), "hfov_deg": round(self.hfov_deg, 3), "inliers": int(self.inliers),
-                "correspondences": int(self.n), "reproj_px": round(self.reproj_px, 3)}
+                "correspondences": int(self.n), "reproj_px": round(self.reproj_px, 3),
+                **({} if math.isnan(self.rel_sigma) else {"rel_sigma": round(self.rel_sigma, 5)})}
 
 
 def focal_of_hfov(width: int, hfov_deg: float) -> float:
@@ -228,7 +231,8 @@ def refine_focal(X: np.ndarray, px: np.ndarray, inliers: np.ndarray, T: np.ndarr
     matches: world points ``X [N, 3]`` (m) at goal pixels ``px [N, 2]`` of a ``width`` x ``height``
     image, starting from world_from_camera ``T`` and ``focal_px`` on the matches ``inliers`` (indices);
     the inliers re-selected among all ``N`` at ``threshold_px`` and solved again. None when fewer than
-    ``min_inliers`` stay or the focal runs off by more than 1.5x."""
+    ``min_inliers`` stay or the focal runs off by more than 1.5x. ``rel_sigma`` of the result: how well
+    the matches pin the focal length (a shallow scene trades focal length for distance)."""
     import cv2
     from scipy.optimize import least_squares
 
@@ -243,8 +247,9 @@ def refine_focal(X: np.ndarray, px: np.ndarray, inliers: np.ndarray, T: np.ndarr
     c = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
     p = np.concatenate([rvec.ravel(), tvec, [math.log(focal_px)]])
     for _ in range(2):
-        p = least_squares(_residuals, p, args=(X[inl], px[inl], c), loss="soft_l1", f_scale=threshold_px / 2.0,
-                          method="trf", max_nfev=100).x
+        r = least_squares(_residuals, p, args=(X[inl], px[inl], c), loss="soft_l1", f_scale=threshold_px / 2.0,
+                          method="trf", max_nfev=100)
+        p = r.x
         e = np.linalg.norm(_residuals(p, X, px, c).reshape(-1, 2), axis=1)
         inl = np.flatnonzero(e < threshold_px)
         if inl.size < min_inliers:
@@ -252,8 +257,14 @@ def refine_focal(X: np.ndarray, px: np.ndarray, inliers: np.ndarray, T: np.ndarr
     f = math.exp(p[6])
     if not (focal_px / 1.5 <= f <= focal_px * 1.5):
         return None
+    dof = max(r.fun.size - p.size, 1)
+    try:
+        cov = np.linalg.inv(r.jac.T @ r.jac) * (2.0 * r.cost / dof)
+        rel = float(math.sqrt(max(cov[6, 6], 0.0)))  # sigma of log f = relative sigma of f
+    except np.linalg.LinAlgError:
+        rel = math.inf
     return FocalEstimate(f, hfov_of_focal(width, f), int(inl.size), int(len(X)), float(np.median(e[inl])),
-                         _world_from_camera(p[:3], p[3:6]))
+                         _world_from_camera(p[:3], p[3:6]), rel)
 
 
 # ------------------------------------------------------------------------------------ the localizer

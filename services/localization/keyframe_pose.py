@@ -187,6 +187,7 @@ def solve_pose(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[i
             if fe is not None:
                 K = np.array([[fe.focal_px, 0.0, K[0, 2]], [0.0, fe.focal_px, K[1, 2]], [0.0, 0.0, 1.0]])
                 info["focal_px"] = round(float(fe.focal_px), 3)
+                info["focal_rel_sigma"] = round(fe.rel_sigma, 5)
         rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
         proj, _ = cv2.projectPoints(X, rvec, tvec, K, None)
         err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
