@@ -179,6 +179,7 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
         methods_needing(m)  # an unknown method fails before any work
     torch.set_num_threads(2)
     t_all = time.perf_counter()
+    commit = _commit()  # the code that runs, not the HEAD when the run ends
     ds, fmt_, mdir, times = prepare_map(recording, work, stride, stretch, mapping_config=mapping_config,
                                         encoder=encoder, fmt=fmt, progress=progress)
     mapped, near, far = split_frames(len(ds), stride, stretch, max_goals)
@@ -217,7 +218,7 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
     return {"dataset": Path(recording).name, "format": fmt_, "frames": len(ds), "stride": stride,
             "stretch": list(stretch), "mapped_frames": len(mapped), "near_goals": near, "far_goals": far,
             "map": {"gaussians": int(md.meta.get("num_gaussians", 0)), "keyframes": int(md.meta.get("num_keyframes", 0))},
-            "machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}", "commit": _commit(),
+            "machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}", "commit": commit,
             "category": "the encoder's classification of each goal image", "times_s": times, "summary": summary,
             "rows": rows}
 

@@ -99,9 +99,10 @@ def test_the_focal_search_runs_the_keyframe_stage_once_on_the_last_pass(room_map
     calls = []
 
     class Counting(KeyframePosedLocalizer):  # the real stage, its calls counted
-        def pose_estimate(self, est, goal_rgb, hfov_deg=None):
+        def pose_estimate(self, est, goal_rgb, hfov_deg=None, free_focal=False):
             calls.append(hfov_deg)
-            return super().pose_estimate(est, goal_rgb, hfov_deg)
+            assert free_focal  # the field of view was estimated: the stage solves it with its pose
+            return super().pose_estimate(est, goal_rgb, hfov_deg, free_focal)
 
     loc.__class__ = Counting
     rgb, _ = goal_views[1][0]
