@@ -443,6 +443,9 @@ class KeyframePoseConfig(_Section):
     ratio: float = Field(0.8, gt=0, lt=1, description="Lowe's ratio test")
     ransac_px: float = Field(4.0, gt=0, description="PnP-RANSAC threshold (pixels at long_side; 3 -> 4 on the 7-Scenes stretch protocol: far goals 0.97 -> 0.88 cm median, recall at 5 cm / 5 deg 0.93 -> 1.0)")
     ransac_iterations: int = Field(2000, ge=10)
+    ransac_restarts: int = Field(3, ge=1, le=8, description="PnP-RANSACs over differently ordered matches, each "
+                                                            "refined; the verified pose with most inliers wins (7-Scenes "
+                                                            "stretch: near goals 0.83 -> 0.67 cm, recall at 2 cm 0.81 -> 0.94)")
     final_px: float = Field(1.5, gt=0, description="the last Levenberg-Marquardt fit uses the matches within this "
                                                    "(pixels at long_side): the RANSAC threshold narrows to it")
     min_inliers: int = Field(40, ge=6, description="a pose needs this many inlier matches ...")

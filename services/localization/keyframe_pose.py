@@ -176,6 +176,30 @@ def _refine_weighted(X, uv, K, rvec, tvec, scale):
 def solve_pose(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[int, int], cfg: KeyframePoseConfig,
                seed: int = 0, out: dict | None = None, free_focal: bool = False, centres: np.ndarray | None = None
                ) -> tuple[np.ndarray | None, dict]:
+    """:func:`solve_once` ``cfg.ransac_restarts`` times, the matches in another (seeded) order each time
+    after the first: the verified pose with most inliers (ties: the smaller median error), else the
+    first attempt's refusal. Why: one RANSAC's consensus can settle on a pose centimetres off whose
+    support is nearly as large as the right one's (7-Scenes frame 90: 6.4 or 0.25 cm by the order of
+    the keypoints alone). Arguments as :func:`solve_once`."""
+    best, first = None, None
+    n = len(uv)
+    for r in range(int(cfg.ransac_restarts)):
+        o = np.arange(n) if r == 0 else np.random.default_rng([int(seed), r]).permutation(n)
+        got: dict = {}
+        T, info = solve_once(uv[o], X[o], K, image_size, cfg, seed, got, free_focal, None if centres is None else centres[o])
+        first = first or (T, info, got)
+        if T is not None and (best is None or (info["inliers"], -info["median_px"]) >
+                              (best[1]["inliers"], -best[1]["median_px"])):
+            best = (T, info, got)
+    T, info, got = best or first
+    if out is not None and "matches" in got:
+        out["matches"] = got["matches"]
+    return T, info
+
+
+def solve_once(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[int, int], cfg: KeyframePoseConfig,
+               seed: int = 0, out: dict | None = None, free_focal: bool = False, centres: np.ndarray | None = None
+               ) -> tuple[np.ndarray | None, dict]:
     """The goal camera's ``world_from_camera`` (optical) from 2D-3D matches: goal pixels ``uv [M, 2]``,
     world points ``X [M, 3]`` (m), intrinsics ``K``, image ``(W, H)``. PnP-RANSAC (EPnP minimal sets,
     ``ransac_px`` scaled to the image), then Levenberg-Marquardt on the inliers, the inliers re-found at
