@@ -80,9 +80,13 @@ def test_recovers_a_known_pose_to_a_millimetre():
     # lifted keypoints lie on the walls (the depth is exact here)
     f = feats[0]
     assert (np.minimum(np.abs(f.X - LO), np.abs(f.X - HI)).min(1) < 2e-3).all()
-    T, info = pose_from_keyframes(sift(goal, cfg.max_features, cfg.long_side), feats, K_, (W_, H_), cfg)
+    g = sift(goal, cfg.max_features, cfg.long_side)
+    T, info = pose_from_keyframes(g, feats, K_, (W_, H_), cfg)
     assert T is not None, info
     assert info["result"] == "verified" and info["inliers"] >= cfg.min_inliers
+    # the restarted RANSACs keep the fit with most inliers: never fewer than one RANSAC's
+    T1, one = pose_from_keyframes(g, feats, K_, (W_, H_), cfg.model_copy(update={"ransac_restarts": 1}))
+    assert cfg.ransac_restarts > 1 and T1 is not None and info["inliers"] >= one["inliers"]
     assert len([k for k, n in info["matches_per_keyframe"].items() if n > 20]) == 3  # all keyframes at once
     assert np.linalg.norm(T[:3, 3] - T_goal[:3, 3]) < 1e-3
     assert rotation_angle_deg(T[:3, :3], T_goal[:3, :3]) < 0.05
@@ -227,3 +231,17 @@ def test_a_wrong_ray_place_is_rescued_by_a_retrieval_place():
     T, place, info = KeyframePoser(ctx, cfg.model_copy(update={"retrieval_seeds": 0})).run(
         goal, K_, T_wrong, desc, (np.arange(5), D))
     assert T is None and list(info["places"]) == ["ray"] and info["result"].startswith("kept")
+
+
+def test_parallax_scales_trust_a_point_less_seen_from_aside_of_its_keyframe():
+    from services.localization.keyframe_pose import parallax_scales
+
+    X = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.0]])
+    C = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # the first keyframe on the goal's ray, the second aside
+    sc = parallax_scales(X, C, np.zeros(3), np.zeros(3), 500.0, 0.02, 1.0)
+    assert sc[0] == 1.0  # along the keyframe's ray a depth error does not move the image
+    # aside: 500 px x 0.02 x range sqrt(5) x sin(angle between the rays) / depth 2
+    expect = np.sqrt(1 + (500 * 0.02 * np.sqrt(5) * (1 / np.sqrt(5)) / 2.0) ** 2)
+    assert abs(sc[1] - expect) < 1e-9
+    assert np.all(parallax_scales(X, C, np.zeros(3), np.zeros(3), 500.0, 0.0, 1.0) == 1.0)
+
