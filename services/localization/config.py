@@ -466,10 +466,6 @@ class KeyframePoseConfig(_Section):
                                                           "(no edges: colour and depth of real sensors are offset)")
     edge_px: int = Field(0, ge=0, description="... and where no depth edge lies within this many pixels (of a "
                                               "640-wide keyframe; 0: the four neighbours only)")
-    depth_sigma: float = Field(0.0, ge=0, description="relative error of a keyframe's depth: a lifted point's "
-                                                      "reprojection in the goal is trusted less the more the goal "
-                                                      "sees it from aside of its keyframe (the depth error's "
-                                                      "projection, keyframe_pose.parallax_scales); 0: all alike")
 
 
 LocalizationSettings.model_rebuild()

@@ -310,8 +310,9 @@ def localize_with_fov(loc, goal_rgb, category=None, robot_pose=None, hfov_deg: f
     moves by more than ``cfg.rerun_change``, more, up to ``cfg.max_passes`` after the first. The
     refinement (``+refine``) and the keyframe stage run once, on the last pass, the stage solving the
     focal length with its pose (:func:`refine_focal` on the keyframes' matches; ``details["focal"]
-    ["keyframe_hfov_deg"]``, the ``hfov_deg`` reported then). Otherwise the prior stands. Returns the estimate with ``details["focal"]``:
-    ``source`` (one of :data:`FOV_SOURCES`), ``hfov_deg`` used and, for a search, each pass's estimate."""
+    ["keyframe_hfov_deg"]``, the ``hfov_deg`` reported then). Otherwise the prior stands. Returns the
+    estimate with ``details["focal"]``: ``source`` (one of :data:`FOV_SOURCES`), ``hfov_deg`` used and,
+    for a search, each pass's estimate."""
     from services.localization.backbone import check_goal_rgb
     from services.localization.config import FocalConfig
 

@@ -49,8 +49,6 @@ class KeyframeFeatures:
     uv: np.ndarray
     desc: np.ndarray
     X: np.ndarray
-    #: the keyframe camera's centre (world, m)
-    centre: np.ndarray | None = None
 
 
 @dataclass
@@ -139,43 +137,11 @@ def keyframe_features(kf, cfg: KeyframePoseConfig) -> KeyframeFeatures:
     uv, desc = sift(kf.rgb, cfg.max_features, cfg.long_side)
     X, ok = lift_keypoints(uv, kf.depth, kf.K, kf.world_from_camera, cfg.max_depth_step,
                            int(round(cfg.edge_px * kf.depth.shape[1] / 640.0)))
-    return KeyframeFeatures(int(kf.id), uv[ok], np.clip(desc[ok], 0, 255).astype(np.uint8), X,
-                            np.asarray(kf.world_from_camera, np.float64)[:3, 3].copy())
-
-
-def parallax_scales(X: np.ndarray, centres: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, focal_px: float,
-                    depth_sigma: float, pixel_sigma: float) -> np.ndarray:
-    """Each match's expected reprojection error over ``pixel_sigma`` (>= 1): a world point ``X [M, 3]``
-    lifted with the depth of the keyframe at ``centres [M, 3]`` is off along that keyframe's ray by
-    about ``depth_sigma`` x its range; seen by the goal camera (``rvec``, ``tvec``: camera_from_world)
-    that error moves its image by focal x error x sin(the angle between the two rays) / depth (px),
-    nothing when the goal looks along the keyframe's ray."""
-    R, _ = cv2.Rodrigues(np.asarray(rvec, np.float64))
-    t = np.asarray(tvec, np.float64).reshape(3)
-    Cg = -R.T @ t
-    dk = X - centres
-    rk = np.linalg.norm(dk, axis=1)
-    dg = X - Cg
-    sin = np.linalg.norm(np.cross(dk / np.maximum(rk, 1e-9)[:, None], dg / np.maximum(np.linalg.norm(dg, axis=1), 1e-9)[:, None]), axis=1)
-    zg = np.maximum((X @ R.T + t)[:, 2], 0.1)
-    return np.sqrt(1.0 + (focal_px * depth_sigma * rk * sin / zg / pixel_sigma) ** 2)
-
-
-def _refine_weighted(X, uv, K, rvec, tvec, scale):
-    """Levenberg-Marquardt of the pose on matches whose residuals are divided by ``scale [M]``."""
-    from scipy.optimize import least_squares
-
-    def res(p):
-        proj, _ = cv2.projectPoints(X, p[:3], p[3:], K, None)
-        return ((proj.reshape(-1, 2) - uv) / scale[:, None]).ravel()
-
-    p = least_squares(res, np.concatenate([np.ravel(rvec), np.ravel(tvec)]), method="lm", max_nfev=200).x
-    return p[:3].reshape(3, 1), p[3:].reshape(3, 1)
+    return KeyframeFeatures(int(kf.id), uv[ok], np.clip(desc[ok], 0, 255).astype(np.uint8), X)
 
 
 def solve_pose(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[int, int], cfg: KeyframePoseConfig,
-               seed: int = 0, out: dict | None = None, free_focal: bool = False, centres: np.ndarray | None = None
-               ) -> tuple[np.ndarray | None, dict]:
+               seed: int = 0, out: dict | None = None, free_focal: bool = False) -> tuple[np.ndarray | None, dict]:
     """:func:`solve_once` ``cfg.ransac_restarts`` times, the matches in another (seeded) order each time
     after the first: the verified pose with most inliers (ties: the smaller median error), else the
     first attempt's refusal. Why: one RANSAC's consensus can settle on a pose centimetres off whose
@@ -186,7 +152,7 @@ def solve_pose(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[i
     for r in range(int(cfg.ransac_restarts)):
         o = np.arange(n) if r == 0 else np.random.default_rng([int(seed), r]).permutation(n)
         got: dict = {}
-        T, info = solve_once(uv[o], X[o], K, image_size, cfg, seed, got, free_focal, None if centres is None else centres[o])
+        T, info = solve_once(uv[o], X[o], K, image_size, cfg, seed, got, free_focal)
         first = first or (T, info, got)
         if T is not None and (best is None or (info["inliers"], -info["median_px"]) >
                               (best[1]["inliers"], -best[1]["median_px"])):
@@ -198,16 +164,13 @@ def solve_pose(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[i
 
 
 def solve_once(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[int, int], cfg: KeyframePoseConfig,
-               seed: int = 0, out: dict | None = None, free_focal: bool = False, centres: np.ndarray | None = None
-               ) -> tuple[np.ndarray | None, dict]:
+               seed: int = 0, out: dict | None = None, free_focal: bool = False) -> tuple[np.ndarray | None, dict]:
     """The goal camera's ``world_from_camera`` (optical) from 2D-3D matches: goal pixels ``uv [M, 2]``,
     world points ``X [M, 3]`` (m), intrinsics ``K``, image ``(W, H)``. PnP-RANSAC (EPnP minimal sets,
     ``ransac_px`` scaled to the image), then Levenberg-Marquardt on the inliers, the inliers re-found at
     the refined pose and LM once more. ``free_focal`` (a focal length that was only estimated): the
     RANSAC threshold doubled, and the first fits solve the focal length with the pose
     (:func:`services.localization.focal.refine_focal`; ``info["focal_px"]``), the verification at it.
-    ``centres [M, 3]`` (each match's keyframe centre) with ``cfg.depth_sigma`` > 0: the fits and inlier
-    tests after the RANSAC weigh each match by :func:`parallax_scales`.
     Returns (pose or None when it is not well supported, info); a verified pose's matches go to
     ``out["matches"]`` (:class:`PoseMatches`) when ``out`` is given."""
     W, H = image_size
@@ -224,8 +187,6 @@ def solve_once(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[i
     if not ok or inl is None or len(inl) < 6:
         return None, {**info, "result": "PnP-RANSAC found no pose"}
     idx = inl.ravel()
-    weigh = centres is not None and cfg.depth_sigma > 0
-    sig0 = max(W, H) / cfg.long_side  # one pixel at long_side
     if free_focal:
         from services.localization.focal import refine_focal
 
@@ -250,24 +211,15 @@ def solve_once(uv: np.ndarray, X: np.ndarray, K: np.ndarray, image_size: tuple[i
                 K = np.array([[fe.focal_px, 0.0, K[0, 2]], [0.0, fe.focal_px, K[1, 2]], [0.0, 0.0, 1.0]])
                 info["focal_px"] = round(float(fe.focal_px), 3)
                 info["focal_rel_sigma"] = round(fe.rel_sigma, 5)
-        if weigh:
-            sc = parallax_scales(X, centres, rvec, tvec, float(K[0, 0]), cfg.depth_sigma, sig0)
-            rvec, tvec = _refine_weighted(X[idx], uv[idx], K, rvec, tvec, sc[idx])
-        else:
-            sc = 1.0
-            rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
+        rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
         proj, _ = cv2.projectPoints(X, rvec, tvec, K, None)
         err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
         R, _ = cv2.Rodrigues(rvec)
         front = (X @ R.T + tvec.reshape(1, 3))[:, 2] > 0.02
-        idx = np.flatnonzero((err / sc < thr) & front)
+        idx = np.flatnonzero((err < thr) & front)
         if idx.size < 6:
             return None, {**info, "inliers": int(idx.size), "result": "PnP pose lost its inliers"}
-    if weigh:
-        rvec, tvec = _refine_weighted(X[idx], uv[idx], K, rvec, tvec,
-                                      parallax_scales(X[idx], centres[idx], rvec, tvec, float(K[0, 0]), cfg.depth_sigma, sig0))
-    else:
-        rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
+    rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
     proj, _ = cv2.projectPoints(X, rvec, tvec, K, None)
     err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
     R, _ = cv2.Rodrigues(rvec)
@@ -304,18 +256,15 @@ def pose_from_keyframes(goal: tuple[np.ndarray, np.ndarray], feats: Sequence[Key
     calls. Returns (verified pose or None, info with the matches per keyframe); ``out`` and
     ``free_focal`` as in :func:`solve_pose`."""
     matched = {} if matched is None else matched
-    uv, X, C, per_kf = [np.zeros((0, 2))], [np.zeros((0, 3))], [np.zeros((0, 3))], {}
+    uv, X, per_kf = [np.zeros((0, 2))], [np.zeros((0, 3))], {}
     for f in feats:
         if f.keyframe_id not in matched:
             matched[f.keyframe_id] = mutual_matches(goal[1], f.desc, cfg.ratio)
         ia, ib = matched[f.keyframe_id]
         uv.append(goal[0][ia])
         X.append(f.X[ib])
-        C.append(np.tile(f.centre if f.centre is not None else np.full(3, np.nan), (len(ib), 1)))
         per_kf[str(f.keyframe_id)] = int(len(ia))
-    C = np.concatenate(C)
-    T, info = solve_pose(np.concatenate(uv), np.concatenate(X), K, image_size, cfg, out=out, free_focal=free_focal,
-                         centres=C if np.all(np.isfinite(C)) else None)
+    T, info = solve_pose(np.concatenate(uv), np.concatenate(X), K, image_size, cfg, out=out, free_focal=free_focal)
     return T, {"matches_per_keyframe": per_kf, **info}
 
 
@@ -568,4 +517,4 @@ class KeyframePosedLocalizer(Localizer):
 
 
 __all__ = ["KeyframeFeatures", "PoseMatches", "KeyframePoser", "KeyframePosedLocalizer", "sift", "mutual_matches", "lift_keypoints", "keyframe_features",
-           "solve_pose", "parallax_scales", "pose_from_keyframes", "covisible_keyframes", "consistent", "small_keyframe_cameras"]
+           "solve_pose", "solve_once", "pose_from_keyframes", "covisible_keyframes", "consistent", "small_keyframe_cameras"]

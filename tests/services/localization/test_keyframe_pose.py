@@ -231,17 +231,3 @@ def test_a_wrong_ray_place_is_rescued_by_a_retrieval_place():
     T, place, info = KeyframePoser(ctx, cfg.model_copy(update={"retrieval_seeds": 0})).run(
         goal, K_, T_wrong, desc, (np.arange(5), D))
     assert T is None and list(info["places"]) == ["ray"] and info["result"].startswith("kept")
-
-
-def test_parallax_scales_trust_a_point_less_seen_from_aside_of_its_keyframe():
-    from services.localization.keyframe_pose import parallax_scales
-
-    X = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.0]])
-    C = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # the first keyframe on the goal's ray, the second aside
-    sc = parallax_scales(X, C, np.zeros(3), np.zeros(3), 500.0, 0.02, 1.0)
-    assert sc[0] == 1.0  # along the keyframe's ray a depth error does not move the image
-    # aside: 500 px x 0.02 x range sqrt(5) x sin(angle between the rays) / depth 2
-    expect = np.sqrt(1 + (500 * 0.02 * np.sqrt(5) * (1 / np.sqrt(5)) / 2.0) ** 2)
-    assert abs(sc[1] - expect) < 1e-9
-    assert np.all(parallax_scales(X, C, np.zeros(3), np.zeros(3), 500.0, 0.0, 1.0) == 1.0)
-
