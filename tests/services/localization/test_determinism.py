@@ -11,7 +11,7 @@ import numpy as np
 
 def test_the_same_goal_twice_gives_the_same_pose(room_map, oracle, backbone, goal_views):
     from services.localization.focal import localize_with_fov
-    from services.localization.localizer import make_localizer
+    from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
     s = room_map.settings.model_copy(deep=True)

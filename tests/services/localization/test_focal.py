@@ -88,7 +88,7 @@ def test_the_focal_search_runs_the_keyframe_stage_once_on_the_last_pass(room_map
     at the chosen focal length."""
     from services.localization.config import FocalConfig
     from services.localization.keyframe_pose import KeyframePosedLocalizer
-    from services.localization.localizer import make_localizer
+    from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
     s = room_map.settings.model_copy(deep=True)
