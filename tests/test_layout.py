@@ -8,7 +8,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 # still importing other services (their shared parts are moving to shared/)
-CROSS_IMPORTS_PENDING = {"services.localization"}
+CROSS_IMPORTS_PENDING: set[str] = set()
 CYCLES_PENDING: set[str] = set()
 
 

@@ -1,6 +1,6 @@
 """``gsm demo`` and ``gsm eval``: the main job and the Instance ImageNav benchmark; and the commands of
 other services that need the simulator or the whole system (``gsm map bench``, ``gsm lift bench``,
-``gsm localize bench|fovbench|pretrain``,
+``gsm localize bench|fovbench|pretrain|calibrate``,
 ``gsm plan explore``, ``gsm plan bench``, ``gsm gateway bench``), added to those services' commands by
 :func:`register_service_benches` after every service has registered its own.
 """
@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
-    """``gsm map bench``, ``gsm lift bench``, ``gsm localize bench|fovbench|pretrain``, ``gsm plan explore|bench``,
+    """``gsm map bench``, ``gsm lift bench``, ``gsm localize bench|fovbench|pretrain|calibrate``, ``gsm plan explore|bench``,
     ``gsm gateway bench``."""
     from services.mapping.cli import add_budget_args
 
@@ -113,6 +113,11 @@ def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
 
     add_fovbench_arguments(b)
     b.set_defaults(func=_localize_fovbench)
+    b = loc.add_parser("calibrate", help="fit the confidence model on generated homes (or check it on a real map)")
+    from services.eval.localization_calibrate import add_arguments as add_calibrate_arguments
+
+    add_calibrate_arguments(b)
+    b.set_defaults(func=_localize_calibrate)
     b = loc.add_parser("pretrain", help="pre-train one scorer on generated homes (and/or maps): the start of every "
                                         "map's fine-tuning")
     from services.eval.localization_pretrain import add_arguments as add_pretrain_arguments
@@ -142,6 +147,12 @@ def _localize_bench(args: argparse.Namespace) -> int:
 
 def _localize_fovbench(args: argparse.Namespace) -> int:
     from services.eval.localization_fovbench import main
+
+    return main(args)
+
+
+def _localize_calibrate(args: argparse.Namespace) -> int:
+    from services.eval.localization_calibrate import main
 
     return main(args)
 

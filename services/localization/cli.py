@@ -2,10 +2,9 @@
 
 ``gsm map train --map MAPDIR``                                  fine-tune the map's scorer (time budget, progress bar)
 ``gsm localize --map MAPDIR --goal IMAGE [--category C] [--method M] --json``   localize a goal image
-``gsm localize calibrate [--seeds 21,22] [--work W]``             fit the confidence model on generated homes
 
-``gsm localize bench``, ``gsm localize fovbench`` and ``gsm localize pretrain`` (on generated homes) are the
-evaluation's (``services.eval.cli``).
+``gsm localize bench``, ``fovbench``, ``pretrain`` and ``calibrate`` (on generated homes) are the evaluation's
+(``services.eval.cli``).
 """
 
 from __future__ import annotations
@@ -101,12 +100,6 @@ def _localize(args: argparse.Namespace) -> int:
     return 0
 
 
-def _calibrate(args: argparse.Namespace) -> int:
-    from services.localization import calibrate
-
-    return calibrate.main(args)
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     from services.localization.config import METHOD_NAMES as METHODS
     from services.localization.config import REFINE_SUFFIX
@@ -136,23 +129,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_encoder_args(lp)
     lp.add_argument("--json", action="store_true", help="print the estimate as JSON")
     lp.set_defaults(func=_localize)
-    lsub = command_subparsers(subparsers, "localize", parser=lp, required=False)
-    c = lsub.add_parser("calibrate", help="fit the confidence model on generated homes (or check it on a real map)")
-    c.add_argument("--seeds", default="21,22", help="generated home seeds, comma-separated, two at least (not the bench "
-                                                   "homes 0, 1, 3, the pre-training's 11-16 nor the evaluation's 100-109)")
-    c.add_argument("--work", type=Path, default=Path("out/calibrate"), help="keep the homes here (home<seed>/; reused)")
-    c.add_argument("--episodes", type=int, default=12, help="distinct goal images per home")
-    c.add_argument("--train-budget", type=float, default=90.0, help="fine-tuning seconds per home")
-    c.add_argument("--rooms", type=int, default=2)
-    c.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
-    c.add_argument("--max-frames", type=int, default=120, help="survey frames at most per home")
-    c.add_argument("--l2", type=float, default=1.0, help="L2 penalty of the logistic regression")
-    c.add_argument("--fresh", action="store_true", help="localize every goal again (after a code change), not the "
-                                                        "rows kept in the work folder")
-    c.add_argument("--out", type=Path, default=None, help="model JSON (default: the package's confidence_model.json)")
-    c.add_argument("--check-map", type=Path, default=None, help="instead of fitting: check the model on this map")
-    c.add_argument("--check-recording", type=Path, default=None, help="--check-map's recording (goal frames)")
-    c.add_argument("--check-every", type=int, default=5, help="every N-th frame of it is a goal")
-    c.add_argument("--out-of-map", type=Path, default=None, help="another recording: its frames are out-of-map goals")
-    c.add_argument("--json", type=Path, default=None, help="also write the rows and the report here")
-    c.set_defaults(func=_calibrate)
+    command_subparsers(subparsers, "localize", parser=lp, required=False)  # calibrate, bench, ...: services.eval.cli

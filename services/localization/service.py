@@ -212,8 +212,8 @@ class LocalizationService:
         """Localize a goal image (RGB uint8 array or encoded PNG/JPEG bytes) in map ``map_id``. Its field
         of view: ``hfov_deg`` (``hfov_source`` says whose: ``caller`` by default, ``exif``), else the
         EXIF focal length of encoded bytes, else estimated with the pose
-        (:func:`services.localization.focal.localize_with_fov`)."""
-        from services.localization.focal import localize_with_fov
+        (:func:`services.localization.focal_search.localize_with_fov`)."""
+        from services.localization.focal_search import localize_with_fov
 
         method = method or self.settings.localizer.method
         methods_needing(method)  # unknown method -> typed error before any work

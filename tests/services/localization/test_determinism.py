@@ -10,7 +10,7 @@ import numpy as np
 
 
 def test_the_same_goal_twice_gives_the_same_pose(room_map, oracle, backbone, goal_views):
-    from services.localization.focal import localize_with_fov
+    from services.localization.focal_search import localize_with_fov
     from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 

@@ -10,7 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from services.localization.errors import InvalidInputError
-from services.localization.focal import estimate_focal, focal_of_hfov, localize_with_fov
+from services.localization.focal import estimate_focal, focal_of_hfov
+from services.localization.focal_search import localize_with_fov
 
 W, H = 640, 480
 

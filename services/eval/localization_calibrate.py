@@ -1,8 +1,8 @@
 """``gsm localize calibrate``: fit the confidence model (``services.localization.confidence``) on generated
 homes, and check it on a real recording.
 
-Fit: each home of ``--seeds`` is built as the bench builds its homes (``bench.prepare_home``, reused from
-``--work``), trained, its goals sampled (``bench.bench_episodes``); every goal image is localized in its
+Fit: each home of ``--seeds`` is built as the bench builds its homes (``localization_bench.prepare_home``, reused from
+``--work``), trained, its goals sampled (``localization_bench.bench_episodes``); every goal image is localized in its
 own home with its category and without (label: the goal camera within 0.5 m and the target on the goal
 instance) and in every *other* home without (out of map: label 0). The features of each estimate
 (``confidence_features``) and the labels fit a logistic regression; the reliability table and the
@@ -286,6 +286,27 @@ def check(args) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1, default=float) + "\n")
     return 0
+
+
+def add_arguments(c) -> None:
+    """The arguments of ``gsm localize calibrate``."""
+    c.add_argument("--seeds", default="21,22", help="generated home seeds, comma-separated, two at least (not the bench "
+                                                   "homes 0, 1, 3, the pre-training's 11-16 nor the evaluation's 100-109)")
+    c.add_argument("--work", type=Path, default=Path("out/calibrate"), help="keep the homes here (home<seed>/; reused)")
+    c.add_argument("--episodes", type=int, default=12, help="distinct goal images per home")
+    c.add_argument("--train-budget", type=float, default=90.0, help="fine-tuning seconds per home")
+    c.add_argument("--rooms", type=int, default=2)
+    c.add_argument("--area", type=float, default=35.0, help="home footprint (m^2)")
+    c.add_argument("--max-frames", type=int, default=120, help="survey frames at most per home")
+    c.add_argument("--l2", type=float, default=1.0, help="L2 penalty of the logistic regression")
+    c.add_argument("--fresh", action="store_true", help="localize every goal again (after a code change), not the "
+                                                        "rows kept in the work folder")
+    c.add_argument("--out", type=Path, default=None, help="model JSON (default: the package's confidence_model.json)")
+    c.add_argument("--check-map", type=Path, default=None, help="instead of fitting: check the model on this map")
+    c.add_argument("--check-recording", type=Path, default=None, help="--check-map's recording (goal frames)")
+    c.add_argument("--check-every", type=int, default=5, help="every N-th frame of it is a goal")
+    c.add_argument("--out-of-map", type=Path, default=None, help="another recording: its frames are out-of-map goals")
+    c.add_argument("--json", type=Path, default=None, help="also write the rows and the report here")
 
 
 def main(args) -> int:
