@@ -66,6 +66,13 @@ KEYS: dict[str, KeySpec] = {
                 "localize a goal image (any live replica answers)"),
         KeySpec("map.plan", "map/{map_id}/plan", "query", "PlanRequest", "PlannedPath", "planning",
                 "a collision-free path on the map's occupancy"),
+        KeySpec("map.localized", "map/{map_id}/localized", "publish", "GoalLocalized", None, "localization",
+                "each answered map.localize query: the goal image and its estimate (recorders, viewers)"),
+        KeySpec("map.planned", "map/{map_id}/planned", "publish", "PathPlanned", None, "planning",
+                "each path planned: answered map.plan queries and the driving loop's (re)plans"),
+        KeySpec("map.occupancy", "map/{map_id}/occupancy", "publish", "OccupancyGrid", None, "planning",
+                "the occupancy grid the planner plans on: with each plan when it changed, and while driving or "
+                "exploring (rate-limited)"),
         KeySpec("map.image", "map/{map_id}/image/{kind}", "query", "ImageRequest", "ImageReply",
                 "planning (topdown, occupancy) / localization (scores)",
                 "PNG pictures of a map; the kind chunk routes to the service that draws it"),

@@ -375,6 +375,18 @@ class TargetEstimate(Message):
     timings_ms: dict[str, float] = Field(default_factory=dict)
 
 
+class GoalLocalized(Message):
+    """Event: a goal image the localization service answered, with its estimate (for recorders and
+    viewers: the answer itself goes to the caller as a query reply)."""
+
+    stamp_ns: int = Field(ge=0, description="when the estimate was answered")
+    map_id: str = Field(max_length=128)
+    request_id: str = Field(max_length=64)
+    image: Annotated[np.ndarray, NdArray(("uint8",), (None, None, 3))]
+    robot_pose: Pose | None = None
+    estimate: TargetEstimate
+
+
 class PlanRequest(Message):
     """Plan from a start (x, y on the floor) to a goal point; ``goal_is_object`` plans to a viewpoint."""
 
@@ -396,6 +408,45 @@ class PlannedPath(Message):
     final_yaw_rad: float | None = None
     length_m: float = Field(0.0, ge=0)
     planning_ms: float = Field(0.0, ge=0)
+
+
+class PathPlanned(Message):
+    """Event: a path the planner answered (``plan``: a ``map.plan`` query) or the driving loop planned
+    (``navigate``), from ``start`` to ``goal`` (world metres)."""
+
+    stamp_ns: int = Field(ge=0)
+    source: Literal["plan", "navigate"]
+    start: Vec2
+    goal: Vec3
+    path: PlannedPath
+
+
+# the ROS convention of nav_msgs/OccupancyGrid cells
+CELL_UNKNOWN, CELL_FREE, CELL_OCCUPIED = -1, 0, 100
+
+
+class OccupancyGrid(Message):
+    """Event: the occupancy grid the planner plans on, in the REP-103 world (the ROS ``map`` frame), laid
+    out as ``nav_msgs/OccupancyGrid``: ``cells`` int8 ``[rows, cols]``, row-major from the origin (row
+    ``i`` covers world y in ``origin_xy[1] + [i, i + 1) * resolution_m``, column ``j`` world x alike),
+    100 occupied, 0 free, -1 unknown. Obstacles as observed, not inflated by the robot's radius."""
+
+    stamp_ns: int = Field(ge=0)
+    map_id: str = Field(max_length=128)
+    frame_id: str = Field("world", max_length=128)
+    resolution_m: float = Field(gt=0, le=10, description="side of a square cell (m)")
+    origin_xy: Vec2 = Field(description="world x, y (m) of the outer corner (min x, min y) of cell (0, 0)")
+    floor_z: float | None = Field(None, description="the floor's height (m), if known")
+    version: int = Field(0, ge=0, description="the occupancy's version: it grows with each change")
+    cells: Annotated[np.ndarray, NdArray(("int8",), (None, None))]
+
+    @field_validator("cells")
+    @classmethod
+    def _cell_values(cls, c: np.ndarray) -> np.ndarray:
+        bad = ~np.isin(c, (CELL_UNKNOWN, CELL_FREE, CELL_OCCUPIED))
+        if bad.any():
+            raise ValueError(f"{int(bad.sum())} cells are not -1 (unknown), 0 (free) or 100 (occupied)")
+        return c
 
 
 class NavigateCommand(Message):

@@ -149,7 +149,7 @@ def run(out: Path, cfg: DemoConfig, record: Path | None = None) -> dict:
         from services.ros.record import McapRecorder
 
         rec = McapRecorder(record)
-        attach_recorder(dep.bus, rec, "robot0")
+        attach_recorder(dep.bus, rec, "robot0", dep.map_id)  # goals, plans and grids come as bus events
     try:
         st.run("wait for services", dep.wait_ready)
         ex = st.run("explore", dep.explore, cfg.explore_steps,
@@ -165,11 +165,6 @@ def run(out: Path, cfg: DemoConfig, record: Path | None = None) -> dict:
         est = goal["estimate"]
         result["estimate"] = est
         result["localization"] = localization_errors(est, ig)
-        if rec is not None:
-            from shared.messages import PlannedPath, TargetEstimate
-
-            rec.goal(cv2.imdecode(np.frombuffer(goal_png, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1],
-                     TargetEstimate.model_validate(est), PlannedPath.model_validate(goal["path"]) if goal.get("path") else None)
         region = next((c for c in est["candidates"] if c["region_id"] == est.get("region_id")), None)
         p0 = st0.world_from_base.position
         dep.trajectory.start((float(p0[0]), float(p0[1])), st0.step)
@@ -184,7 +179,7 @@ def run(out: Path, cfg: DemoConfig, record: Path | None = None) -> dict:
         if rec is not None:
             from services.ros.node import record_gaussians
 
-            record_gaussians(dep.bus, rec, "demo", 200_000)
+            record_gaussians(dep.bus, rec, dep.map_id, 200_000)
             result["recording"] = str(rec.close())
     finally:
         if rec is not None and "recording" not in result:

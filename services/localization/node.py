@@ -24,7 +24,7 @@ from typing import Any
 from services.localization.config import LocalizationSettings
 from services.localization.errors import LocalizationError
 from services.localization.service import LocalizationService, error_code
-from shared import keys
+from shared import events, keys
 from shared.log import setup_logging
 from shared.messages import (
     Candidate, ErrorCode, GoalQuery, ImageReply, ImageRequest, MapUpdated, Pose, Progress, TargetEstimate, now_ns,
@@ -133,7 +133,8 @@ class LocalizationNode:
         svc = self.service.open()
         svc.subscribe(keys.key("map.updated", map_id="*"), MapUpdated, self._on_updated, queue_size=16, name="updated")
         svc.subscribe(keys.key("map.progress", map_id="*"), Progress, self._on_progress, queue_size=64, name="progress")
-        svc.queryable(keys.key("map.localize", map_id="*"), GoalQuery, self._on_localize, workers=1, name="localize")
+        svc.queryable(keys.key("map.localize", map_id="*"), GoalQuery, events.announcing_goals(svc, self._on_localize),
+                      workers=1, name="localize")  # each answer also on map.localized
         svc.queryable(keys.key("map.image", map_id="*", kind="scores"), ImageRequest, self._on_image, workers=1,
                       name="image-scores")
         svc.add_health_detail(lambda: {"maps_dir": str(self.core.maps_dir), "training": self.core.training_active(),

@@ -159,3 +159,5 @@ class PlanningSettings(BaseSettings):
     frame_wait_s: float = Field(0.5, ge=0, description="after a new state, wait this long for an RGB-D frame at "
                                                        "least as new (frame and state come on two keys) before "
                                                        "going on with the newest frame")
+    grid_period_s: float = Field(1.0, ge=0, description="the occupancy grid planned on is published "
+                                                        "(map.occupancy) when it changed, at most this often (s)")

@@ -14,6 +14,10 @@ Service ``planning`` (``shared.runtime.Service``), keys from ``shared.keys``:
   target; for the map being explored, the exploration's live occupancy and frontiers. ``scores`` is
   the localization service's picture: ``bad_request`` here;
 * subscribes ``map/*/updated``: that map's occupancy is brought up to date on the next request;
+* publishes, for recorders and viewers, every path it plans (:class:`~shared.messages.PathPlanned` on
+  ``map/<id>/planned``: answered plan queries and the driving loop's plans) and the occupancy grid it
+  plans on (:class:`~shared.messages.OccupancyGrid` on ``map/<id>/occupancy``) when it changed: with
+  each plan query, and from the driving and exploration loops at most every ``grid_period_s``;
 * answers ``robot/<GSM_ROBOT_ID>/explore`` (:class:`~shared.messages.ExploreCommand` start / stop /
   status -> :class:`~shared.messages.ExploreStatus`): frontier exploration that consumes
   ``robot/<id>/rgbd`` and ``robot/<id>/state`` and publishes
@@ -55,6 +59,8 @@ from shared.messages import (
     NavigateCommand,
     NavigateStatus,
     MapUpdated,
+    OccupancyGrid,
+    PathPlanned,
     PlannedPath,
     PlanRequest,
     Progress,
@@ -111,6 +117,10 @@ class PlanningNode:
         self._pub_progress = None
         self._nav_map: str | None = None
         self._nav_request: str | None = None
+        # map.planned / map.occupancy publishers per map, and the layers last published (with when)
+        self._event_pubs: dict[tuple[str, str], Any] = {}
+        self._grid_sent: dict[str, tuple[Any, float]] = {}
+        self._events_lock = threading.Lock()
 
     # ------------------------------------------------------------------------------ maps
     def _entry(self, map_id: str) -> _MapEntry:
@@ -185,14 +195,18 @@ class PlanningNode:
                 raise ServiceError(ErrorCode.bad_request, exc.reason) from None
             e.last_path, e.last_target, e.last_goal = None, goal, None
             self.service.counters.inc("plan.unreachable")
-            return PlannedPath(request_id=req.request_id, map_id=req.map_id, reachable=False,
-                               reason=f"{exc.code}: {exc.reason}", planning_ms=(time.perf_counter() - t0) * 1e3)
-        e.last_path, e.last_target, e.last_goal = p.waypoints, goal, p.goal_xy
-        self.service.counters.inc("plan.reachable")
-        return PlannedPath(request_id=req.request_id, map_id=req.map_id, reachable=True,
-                           waypoints=[[float(x), float(y)] for x, y in p.waypoints],
-                           final_yaw_rad=p.final_yaw, length_m=float(p.length_m),
-                           planning_ms=(time.perf_counter() - t0) * 1e3)
+            out = PlannedPath(request_id=req.request_id, map_id=req.map_id, reachable=False,
+                              reason=f"{exc.code}: {exc.reason}", planning_ms=(time.perf_counter() - t0) * 1e3)
+        else:
+            e.last_path, e.last_target, e.last_goal = p.waypoints, goal, p.goal_xy
+            self.service.counters.inc("plan.reachable")
+            out = PlannedPath(request_id=req.request_id, map_id=req.map_id, reachable=True,
+                              waypoints=[[float(x), float(y)] for x, y in p.waypoints],
+                              final_yaw_rad=p.final_yaw, length_m=float(p.length_m),
+                              planning_ms=(time.perf_counter() - t0) * 1e3)
+        self._announce_grid(req.map_id, L, rate_limited=False)
+        self._announce_path("plan", list(req.start), goal, out)
+        return out
 
     def _on_image(self, req: ImageRequest, ctx: Any) -> ImageReply:
         if req.kind == "scores":
@@ -331,7 +345,9 @@ class PlanningNode:
                 else:
                     res = ex.step(x, y, yaw, s.camera_pitch_rad)
                 if ex.map.grid is not None:
-                    self._explore_coverage_m2 = float(ex.map.layers().free.sum() * ex.map.config.cell_size**2)
+                    L = ex.map.layers()
+                    self._explore_coverage_m2 = float(L.free.sum() * ex.map.config.cell_size**2)
+                    self._announce_grid(self.common.map_id, L)
             last_step, last_stamp = s.step, s.stamp_ns
             if not res.running:
                 break
@@ -340,6 +356,8 @@ class PlanningNode:
             if ex.steps % 10 == 0:
                 self._progress("exploration", min(1.0, ex.steps / max(1, ex.config.budget_steps)),
                                f"{ex.steps} steps, {ex.num_frontiers} frontiers")
+        if ex.map.grid is not None:  # the explored map as it ends
+            self._announce_grid(self.common.map_id, ex.map.layers(), rate_limited=False)
         self._progress("exploration", 1.0, f"done: {ex.done_reason}")
 
     @staticmethod
@@ -405,8 +423,16 @@ class PlanningNode:
             pc = self.settings.planner
             goal = nav.goal
             nav.visibility = om.visibility(goal, pc.camera_height, None, pc.object_radius) if goal is not None else None
-            res = nav.step(x, y, yaw, om.layers(), collided=s.collided)
+            L = om.layers()
+            res = nav.step(x, y, yaw, L, collided=s.collided)
             last_step, last_stamp = s.step, s.stamp_ns
+            self._announce_grid(map_id, L)
+            if res.replanned and res.plan is not None:
+                p = res.plan
+                self._announce_path("navigate", [x, y], [float(v) for v in goal], PlannedPath(
+                    request_id=self._nav_request or "navigate", map_id=map_id, reachable=True,
+                    waypoints=[[float(a), float(b)] for a, b in p.waypoints], final_yaw_rad=p.final_yaw,
+                    length_m=float(p.length_m), planning_ms=float(p.planning_ms)))
             c = res.command
             if res.status == NavStatus.arrived:
                 self._send(0.0, 0.0, 0.0, stop=True)
@@ -443,6 +469,37 @@ class PlanningNode:
         if self._loop_kind == "navigate" and self.navigator is not None:
             self.navigator.cancel(reason)
         self._loop = None
+
+    # ------------------------------------------------------------------------------ events
+    def _event_pub(self, name: str, map_id: str, msg_type: type) -> Any:
+        with self._events_lock:
+            pub = self._event_pubs.get((name, map_id))
+            if pub is None:
+                pub = self._event_pubs[(name, map_id)] = self.service.publisher(keys.key(name, map_id=map_id),
+                                                                                msg_type, block=False)
+            return pub
+
+    def _announce_grid(self, map_id: str, L: Any, rate_limited: bool = True) -> None:
+        """Publish the layers planned on (``map.occupancy``) if they are not the ones last published for
+        this map; a driving loop's (``rate_limited``) at most every ``grid_period_s`` (a later step
+        publishes what changed meanwhile)."""
+        now = time.monotonic()
+        with self._events_lock:
+            last = self._grid_sent.get(map_id)
+            if last is not None and (last[0] is L or (rate_limited and now - last[1] < self.settings.grid_period_s)):
+                return
+            self._grid_sent[map_id] = (L, now)
+        try:
+            self._event_pub("map.occupancy", map_id, OccupancyGrid).put(L.message(map_id, now_ns()))
+        except Exception:  # noqa: BLE001 - events are best effort: planning goes on
+            log.debug("occupancy publish failed", exc_info=True)
+
+    def _announce_path(self, source: str, start: list[float], goal: list[float], path: PlannedPath) -> None:
+        try:
+            self._event_pub("map.planned", path.map_id, PathPlanned).put(
+                PathPlanned(stamp_ns=now_ns(), source=source, start=start[:2], goal=goal, path=path))
+        except Exception:  # noqa: BLE001 - events are best effort: planning goes on
+            log.debug("path publish failed", exc_info=True)
 
     def _progress(self, stage: str, fraction: float, message: str) -> None:
         if self._pub_progress is None:

@@ -67,6 +67,7 @@ from services.planning.config import OccupancyConfig
 from shared.floor import FloorError, estimate_floor_from_gaussians, estimate_floor_height, lowest_strong_mode  # noqa: F401
 from shared.grid import Grid2D, dilate_disk
 from shared.jit import numba
+from shared.messages import CELL_FREE, CELL_OCCUPIED, CELL_UNKNOWN, OccupancyGrid
 
 __all__ = [
     "UNKNOWN",
@@ -294,6 +295,16 @@ class OccupancyLayers:
         return OccupancyLayers(grid, self.floor_z, pad(self.state, UNKNOWN), pad(self.occupied, False),
                                pad(self.free, False), pad(self.inflated, False), self.version,
                                pad(self.driven, False))
+
+    def message(self, map_id: str, stamp_ns: int) -> OccupancyGrid:
+        """These layers as an :class:`~shared.messages.OccupancyGrid` (ROS cell values: unknown -1, free 0,
+        occupied 100; obstacles as observed, not inflated)."""
+        cells = np.full(self.grid.shape, CELL_UNKNOWN, dtype=np.int8)
+        cells[self.state == FREE] = CELL_FREE
+        cells[self.state == OCCUPIED] = CELL_OCCUPIED
+        return OccupancyGrid(stamp_ns=stamp_ns, map_id=map_id, resolution_m=self.grid.cell_size,
+                             origin_xy=list(self.grid.origin), version=self.version, cells=cells,
+                             floor_z=self.floor_z if math.isfinite(self.floor_z) else None)
 
     def speed(self, planner: Any, inflation_radius: float) -> np.ndarray:
         """The planner's speed field for these layers (cached per planner settings)."""

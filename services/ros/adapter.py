@@ -20,7 +20,8 @@ from pydantic import ValidationError
 
 from shared.gaussians import sh_dc_to_rgb
 from shared.geometry import yaw_from_quat_xyzw
-from shared.messages import CameraIntrinsics, GoalQuery, PlannedPath, Pose, RgbdFrame, RobotState, TargetEstimate, VelocityCommand
+from shared.messages import (CameraIntrinsics, GoalQuery, OccupancyGrid, PlannedPath, Pose, RgbdFrame, RobotState,
+                             TargetEstimate, VelocityCommand)
 from shared.ros import encode
 from shared.ros.msgs import (
     CAMERA_INFO,
@@ -181,6 +182,12 @@ def path_of(path: PlannedPath, stamp_ns: int) -> Any:
     """``nav_msgs/Path`` of a planned path (floor waypoints, each facing the next)."""
     return encode.path_msg(encode.waypoint_poses(np.asarray(path.waypoints, float).reshape(-1, 2),
                                                  final_yaw=path.final_yaw_rad), stamp_ns)
+
+
+def grid_of(g: OccupancyGrid) -> Any:
+    """``nav_msgs/OccupancyGrid`` in ``map`` of the planner's grid (same cells, origin at the floor)."""
+    return encode.occupancy_msg(g.cells, g.origin_xy, g.resolution_m, g.stamp_ns,
+                                origin_z=g.floor_z if g.floor_z is not None else 0.0)
 
 
 def robot_yaw(state: RobotState) -> float:

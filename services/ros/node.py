@@ -8,7 +8,8 @@
 * publishes :class:`~shared.messages.RgbdFrame` on ``robot.rgbd`` and :class:`~shared.messages.RobotState`
   on ``robot.state`` of ``GSM_ROBOT_ID``;
 * speaks back in ROS 2 types: ``cmd_vel`` Twist from ``robot.cmd_vel`` (repeated for the command's
-  duration, then zero), ``PointCloud2`` of the Gaussians after every ``map.updated``; a goal image
+  duration, then zero), ``PointCloud2`` of the Gaussians after every ``map.updated``,
+  ``OccupancyGrid`` of the planner's grid from every ``map.occupancy`` (latched); a goal image
   on the goal topic is localized (``map.localize``) and planned (``map.plan``) like a REST goal, and
   the goal camera, target (PoseStamped) and path (Path) are published, latched;
 * declares rmw_zenoh's liveliness tokens of its node, subscriptions and publishers;
@@ -30,13 +31,15 @@ import zenoh.ext
 
 from shared import keys, robotid
 from shared.log import setup_logging
-from shared.messages import GaussianSet, MapRequest, MapUpdated, PlannedPath, PlanRequest, RobotState, RgbdFrame, TargetEstimate, VelocityCommand
-from shared.ros.msgs import COMPRESSED_IMAGE, IMAGE, PATH, POINT_CLOUD2, POSE_STAMPED, TWIST, RosDecodeError, serialize
+from shared.messages import (GaussianSet, GoalLocalized, MapRequest, MapUpdated, OccupancyGrid, PathPlanned, PlannedPath,
+                             PlanRequest, RobotState, RgbdFrame, TargetEstimate, VelocityCommand)
+from shared.ros.msgs import (COMPRESSED_IMAGE, IMAGE, OCCUPANCY_GRID, PATH, POINT_CLOUD2, POSE_STAMPED, TWIST, RosDecodeError,
+                             serialize)
 from shared.runtime import BoundedQueue, RemoteError, Service, ServiceTimeout
 from shared.settings import CommonSettings
 
 from . import layout
-from .adapter import RosAdapter, cloud_of, goal_msgs, path_of, twist_of
+from .adapter import RosAdapter, cloud_of, goal_msgs, grid_of, path_of, twist_of
 from .config import RosConfig
 
 log = logging.getLogger("gsm.ros")
@@ -127,7 +130,7 @@ class RosNode:
                                               goal_type))
             eid += 1
         outs = {"cmd_vel": (TWIST, False), "plan": (PATH, True), "goal_camera": (POSE_STAMPED, True),
-                "target": (POSE_STAMPED, True), "gaussians": (POINT_CLOUD2, True)}
+                "target": (POSE_STAMPED, True), "occupancy": (OCCUPANCY_GRID, True), "gaussians": (POINT_CLOUD2, True)}
         for name, (msgtype, latched) in outs.items():
             topic = cfg.resolve(getattr(t, name))
             if topic:
@@ -141,6 +144,9 @@ class RosNode:
         if "gaussians" in self._pubs:
             svc.subscribe(keys.key("map.updated", map_id=self.map_id), MapUpdated, self._on_map_updated,
                           queue_size=1, name="map_updated")
+        if "occupancy" in self._pubs:
+            svc.subscribe(keys.key("map.occupancy", map_id=self.map_id), OccupancyGrid, self._on_grid, queue_size=1,
+                          name="occupancy")
         for target, name in ((self._work_inputs, "inputs"), (self._work_goals, "goals"), (self._drive, "cmd_vel")):
             threading.Thread(target=target, name=f"ros-{name}", daemon=True).start()
         svc.add_health_detail(lambda: {"ros": {**self.adapter.stats(), "layout": cfg.layout, **self._latency(),
@@ -318,6 +324,10 @@ class RosNode:
                 continue
             self._pubs["cmd_vel"].put(cmd[0] if time.monotonic() < cmd[1] else twist_msg(0.0, 0.0))
 
+    def _on_grid(self, g: OccupancyGrid) -> None:
+        self._pubs["occupancy"].put(grid_of(g))
+        self.service.counters.inc("occupancy.published")
+
     def _on_map_updated(self, ev: MapUpdated) -> None:
         try:
             g = self.service.query(keys.key("map.gaussians", map_id=self.map_id),
@@ -337,13 +347,15 @@ def main(cfg: RosConfig | None = None, common: CommonSettings | None = None) -> 
 
 
 # ------------------------------------------------------------------------------------- recording
-def attach_recorder(service: Service, rec, robot_id: str) -> None:
+def attach_recorder(service: Service, rec, robot_id: str, map_id: str) -> None:
     """Feed ``rec`` (:class:`~services.ros.record.McapRecorder`) from the bus: the robot's frames,
-    states and velocity commands."""
-    service.subscribe(keys.key("robot.rgbd", robot_id=robot_id), RgbdFrame, rec.frame, queue_size=64, name="rec_rgbd")
-    service.subscribe(keys.key("robot.state", robot_id=robot_id), RobotState, rec.state, queue_size=64, name="rec_state")
-    service.subscribe(keys.key("robot.cmd_vel", robot_id=robot_id), VelocityCommand, rec.command, queue_size=64,
-                      name="rec_cmd")
+    states and velocity commands; the map's answered goals, planned paths and occupancy grids."""
+    subs = [("robot.rgbd", RgbdFrame, rec.frame), ("robot.state", RobotState, rec.state),
+            ("robot.cmd_vel", VelocityCommand, rec.command), ("map.localized", GoalLocalized, rec.goal),
+            ("map.planned", PathPlanned, rec.plan), ("map.occupancy", OccupancyGrid, rec.occupancy)]
+    for name, msg_type, handler in subs:
+        service.subscribe(keys.key(name, robot_id=robot_id, map_id=map_id), msg_type, handler, queue_size=64,
+                          name=f"rec_{name.split('.')[1]}")
 
 
 def record_gaussians(service: Service, rec, map_id: str, max_points: int) -> bool:
@@ -366,7 +378,7 @@ def record_main(out, run_for: float | None = None, common: CommonSettings | None
     setup_logging(common.log_level, common.log_format, service="record")
     rec = McapRecorder(out)
     svc = Service("record", common).open()
-    attach_recorder(svc, rec, keys.check_chunk(common.robot_id, "robot_id"))
+    attach_recorder(svc, rec, keys.check_chunk(common.robot_id, "robot_id"), keys.check_chunk(common.map_id, "map_id"))
     svc.on_stop(lambda: (record_gaussians(svc, rec, common.map_id, 200_000), rec.close()))
     if run_for is not None:
         threading.Timer(run_for, svc.request_stop).start()

@@ -10,27 +10,30 @@ topic                       type                            from
 /tf                         tf2_msgs/TFMessage              map -> camera optical (frames), map -> base_link (states)
 /robot/path                 nav_msgs/Path                   the base positions so far (every 10 states, and at the end)
 /cmd_vel                    geometry_msgs/Twist             every VelocityCommand
-/gsm/goal_image             sensor_msgs/Image rgb8          each goal
-/gsm/goal_camera            geometry_msgs/PoseStamped       each goal's estimate
-/gsm/target                 geometry_msgs/PoseStamped       each goal's estimate
-/gsm/plan                   nav_msgs/Path                   each goal's planned path
-/gsm/gaussians              sensor_msgs/PointCloud2         the map's Gaussian centres, coloured
+/gsm/goal_image             sensor_msgs/Image rgb8          every GoalLocalized (each answered goal)
+/gsm/goal_camera            geometry_msgs/PoseStamped       every GoalLocalized: the goal camera
+/gsm/target                 geometry_msgs/PoseStamped       every GoalLocalized: the target object
+/gsm/plan                   nav_msgs/Path                   every reachable PathPlanned (queries, drives)
+/gsm/occupancy              nav_msgs/OccupancyGrid          every OccupancyGrid the planner published
+/gsm/gaussians              sensor_msgs/PointCloud2         the map's Gaussian centres, coloured (at the end)
 ==========================  ==============================  ==========================================
+
+Goals, plans and grids come from the bus events ``map.localized``, ``map.planned`` and
+``map.occupancy`` (the answers themselves are query replies, which only their callers see).
 """
 
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
 
-from shared.messages import PlannedPath, RgbdFrame, RobotState, TargetEstimate, VelocityCommand
+from shared.messages import GoalLocalized, OccupancyGrid, PathPlanned, RgbdFrame, RobotState, VelocityCommand
 from shared.ros import encode
 from shared.ros.bag import RosbagWriter
 
-from .adapter import cloud_of, goal_msgs, path_of, twist_of
+from .adapter import cloud_of, goal_msgs, grid_of, path_of, twist_of
 
 PATH_EVERY = 10
 
@@ -74,15 +77,22 @@ class McapRecorder:
         with self._lock:
             self._write("/cmd_vel", twist_of(c), c.stamp_ns)
 
-    def goal(self, image: np.ndarray, est: TargetEstimate, path: PlannedPath | None, stamp_ns: int | None = None) -> None:
-        t = stamp_ns or max(self._last_ns, time.time_ns())
-        cam, tgt = goal_msgs(est, t)
+    def goal(self, ev: GoalLocalized) -> None:
+        t = ev.stamp_ns
+        cam, tgt = goal_msgs(ev.estimate, t)
         with self._lock:
-            self._write("/gsm/goal_image", encode.image_msg(np.ascontiguousarray(image), t, "goal_camera"), t)
+            self._write("/gsm/goal_image", encode.image_msg(np.ascontiguousarray(ev.image), t, "goal_camera"), t)
             self._write("/gsm/goal_camera", cam, t)
             self._write("/gsm/target", tgt, t)
-            if path is not None and path.reachable:
-                self._write("/gsm/plan", path_of(path, t), t)
+
+    def plan(self, ev: PathPlanned) -> None:
+        if ev.path.reachable:
+            with self._lock:
+                self._write("/gsm/plan", path_of(ev.path, ev.stamp_ns), ev.stamp_ns)
+
+    def occupancy(self, g: OccupancyGrid) -> None:
+        with self._lock:
+            self._write("/gsm/occupancy", grid_of(g), g.stamp_ns)
 
     def gaussians(self, means: np.ndarray, sh_dc: np.ndarray, stamp_ns: int | None = None) -> None:
         with self._lock:
@@ -100,10 +110,11 @@ class McapRecorder:
 
 
 def draw(mcap: Path, out: Path, max_z: float = 1.8) -> Path:
-    """A picture of a recording as a viewer shows it: top-down, the Gaussians below ``max_z`` m (a floor
-    plan: the ceiling would hide the rest) as coloured points, the robot's path, the planned path, goal
-    camera and target; beside it the last colour image and the goal image. Read back through rosbags,
-    so the picture shows what the file holds."""
+    """A picture of a recording as a viewer shows it: top-down, the last occupancy grid (free light,
+    occupied dark, unknown white), over it the Gaussians below ``max_z`` m (a floor plan: the ceiling
+    would hide the rest) as coloured points, the robot's path, the last goal's planned path (the first
+    plan after it), goal camera and target; beside it the last colour image and the goal image. Read
+    back through rosbags, so the picture shows what the file holds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -115,14 +126,29 @@ def draw(mcap: Path, out: Path, max_z: float = 1.8) -> Path:
 
     last: dict[str, object] = {}
     n: dict[str, int] = {}
+    plans: list[tuple[int, object]] = []
+    goal_t = -1
     with Reader(Path(mcap)) as r:
-        for c, _, raw in r.messages():
+        for c, t, raw in r.messages():
             n[c.topic] = n.get(c.topic, 0) + 1
-            if c.topic in ("/camera/color/image_raw", "/gsm/goal_image", "/gsm/gaussians", "/robot/path", "/gsm/plan",
-                           "/gsm/goal_camera", "/gsm/target"):
+            if c.topic == "/gsm/plan":
+                plans.append((t, raw, c.msgtype))
+            elif c.topic in ("/camera/color/image_raw", "/gsm/goal_image", "/gsm/gaussians", "/robot/path",
+                             "/gsm/goal_camera", "/gsm/target", "/gsm/occupancy"):
                 last[c.topic] = deserialize(raw, c.msgtype)
+                goal_t = t if c.topic == "/gsm/goal_image" else goal_t
+    if plans:  # the goal's own plan, not the drive's last replan near the target
+        _, raw, ty = next((p for p in plans if p[0] >= goal_t), plans[-1])
+        last["/gsm/plan"] = deserialize(raw, ty)
     fig = plt.figure(figsize=(13, 6.5))
     ax = fig.add_axes([0.06, 0.08, 0.52, 0.82])
+    if "/gsm/occupancy" in last:
+        g = last["/gsm/occupancy"]
+        cells = np.asarray(g.data, dtype=np.int8).reshape(g.info.height, g.info.width)
+        shade = np.where(cells == 100, 0.35, np.where(cells == 0, 0.88, 1.0))
+        o, res = g.info.origin.position, g.info.resolution
+        ax.imshow(shade, cmap="gray", vmin=0, vmax=1, origin="lower", interpolation="nearest",
+                  extent=(o.x, o.x + res * g.info.width, o.y, o.y + res * g.info.height))
     if "/gsm/gaussians" in last:
         pc = last["/gsm/gaussians"]
         rec = np.frombuffer(np.asarray(pc.data).tobytes(), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
@@ -146,7 +172,8 @@ def draw(mcap: Path, out: Path, max_z: float = 1.8) -> Path:
     ax.set_ylabel("map y (m)")
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title(f"{Path(mcap).name} (top-down, map frame): {n.get('/camera/color/image_raw', 0)} images, "
-                 f"{n.get('/tf', 0)} TF messages, {n.get('/cmd_vel', 0)} Twists", fontsize=9)
+                 f"{n.get('/tf', 0)} TF messages, {n.get('/cmd_vel', 0)} Twists, {n.get('/gsm/plan', 0)} plans, "
+                 f"{n.get('/gsm/occupancy', 0)} occupancy grids", fontsize=9)
     for k, (topic, title) in enumerate((("/camera/color/image_raw", "last /camera/color/image_raw"),
                                         ("/gsm/goal_image", "/gsm/goal_image"))):
         a = fig.add_axes([0.62, 0.53 - 0.46 * k, 0.36, 0.4])

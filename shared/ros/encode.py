@@ -106,15 +106,16 @@ def waypoint_poses(xy: np.ndarray, z: float = 0.0, final_yaw: float | None = Non
     return out
 
 
-def occupancy_msg(occupied: np.ndarray, known: np.ndarray, origin_xy: Sequence[float], cell_m: float,
-                  stamp_ns: int, frame_id: str = MAP_FRAME) -> Any:
-    """``nav_msgs/OccupancyGrid`` of boolean ``[rows, cols]`` grids indexed ``[iy, ix]`` (row 0 at
-    ``origin_xy[1]``): 100 occupied, 0 free, -1 unknown."""
+def occupancy_msg(cells: np.ndarray, origin_xy: Sequence[float], cell_m: float, stamp_ns: int,
+                  frame_id: str = MAP_FRAME, origin_z: float = 0.0) -> Any:
+    """``nav_msgs/OccupancyGrid`` of int8 cells ``[rows, cols]`` (100 occupied, 0 free, -1 unknown)
+    indexed ``[iy, ix]``, row-major from the origin: ``origin_xy`` (m) is the outer corner of cell
+    ``(0, 0)``, rows run along +y and columns along +x (the origin pose has no rotation)."""
     ty = types()
-    data = np.where(known, np.where(occupied, 100, 0), -1).astype(np.int8)
+    data = np.ascontiguousarray(cells, dtype=np.int8)
     h, w = data.shape
     origin = np.eye(4)
-    origin[:2, 3] = origin_xy
+    origin[:3, 3] = [origin_xy[0], origin_xy[1], origin_z]
     info = ty["nav_msgs/msg/MapMetaData"](map_load_time=header(stamp_ns, frame_id).stamp, resolution=float(cell_m),
                                           width=w, height=h, origin=pose_msg(origin))
     return ty["nav_msgs/msg/OccupancyGrid"](header=header(stamp_ns, frame_id), info=info, data=data.reshape(-1))

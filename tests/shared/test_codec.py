@@ -131,6 +131,17 @@ STRATEGIES = {
                               queues=st.dictionaries(ident, st.integers(0, 100), max_size=3),
                               detail=st.dictionaries(ident, st.integers() | text | st.booleans(), max_size=3)),
 }
+STRATEGIES.update({  # the events of answers: they carry the answers' messages
+    "GoalLocalized": st.builds(m.GoalLocalized, stamp_ns=stamp, map_id=ident, request_id=ident, image=images,
+                               robot_pose=st.none() | poses, estimate=STRATEGIES["TargetEstimate"]),
+    "PathPlanned": st.builds(m.PathPlanned, stamp_ns=stamp, source=st.sampled_from(["plan", "navigate"]),
+                             start=st.lists(f, min_size=2, max_size=2), goal=vec3, path=STRATEGIES["PlannedPath"]),
+    "OccupancyGrid": st.builds(m.OccupancyGrid, stamp_ns=stamp, map_id=ident, frame_id=ident,
+                               resolution_m=st.floats(0.001, 10), origin_xy=st.lists(f, min_size=2, max_size=2),
+                               floor_z=st.none() | f, version=st.integers(0, 10**9),
+                               cells=hnp.arrays(np.int8, st.tuples(st.integers(1, 20), st.integers(1, 20)),
+                                                elements=st.sampled_from([-1, 0, 100]))),
+})
 
 
 def test_every_registered_message_has_a_strategy():

@@ -151,12 +151,10 @@ def test_geometry_messages_round_trip():
 
 
 def test_map_messages_round_trip():
-    occ = np.array([[True, False, False], [False, False, True]])
-    known = np.array([[True, True, False], [True, True, True]])
-    g = rt(encode.occupancy_msg(occ, known, (-1.0, 2.0), 0.05, 3))
+    g = rt(encode.occupancy_msg(np.array([[100, 0, -1], [0, 0, 100]], np.int8), (-1.0, 2.0), 0.05, 3, origin_z=0.1))
     assert (g.info.width, g.info.height, g.info.resolution) == (3, 2, pytest.approx(0.05))
-    assert g.data.reshape(2, 3).tolist() == [[100, 0, -1], [0, 0, 100]]
-    assert (g.info.origin.position.x, g.info.origin.position.y) == (-1.0, 2.0)
+    assert g.data.reshape(2, 3).tolist() == [[100, 0, -1], [0, 0, 100]] and g.header.frame_id == "map"
+    assert (g.info.origin.position.x, g.info.origin.position.y, g.info.origin.position.z) == (-1.0, 2.0, 0.1)
     xyz = RNG.normal(size=(5, 3)).astype(np.float32)
     col = RNG.integers(0, 255, (5, 3), dtype=np.uint8)
     pc = rt(encode.point_cloud_msg(xyz, col, 4))
