@@ -2,13 +2,18 @@
 topics on rmw_zenoh keys (CDR images, camera info, /tf, latched /tf_static); the adapter feeds the
 mapping service, lifting and localization prepare the map, and a goal image published on the ROS goal
 topic comes back as a PoseStamped of the goal camera (the same as the REST gateway answers for that
-image) and a Path planned from the robot's pose. Every service is its own process (``gsm up``'s
-launcher); nothing here imports a service's logic."""
+image) and a Path planned from the robot's pose, and the planner's grid as an OccupancyGrid. ``gsm
+record`` records the run: its MCAP holds the inputs and every output (goal images, goal cameras,
+targets, paths, grids, Gaussians) as ROS 2 messages that rosbags decodes. Every service is its own
+process (``gsm up``'s launcher); nothing here imports a service's logic."""
 
 from __future__ import annotations
 
 import os
 import secrets
+import signal
+import subprocess
+import sys
 import time
 
 import cv2
@@ -17,6 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 import zenoh.ext
+from rosbags.rosbag2 import Reader
 
 from services.eval.pipeline import free_ports
 from services.eval.gateway_bench import HomeSpec, prepare_home
@@ -65,10 +71,11 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
     robot = zenoh.open(zenoh_config(CommonSettings(zenoh_listen=[topo.launcher_endpoint], zenoh_connect=peers,
                                                    zenoh_timestamping=True)))
     http = httpx.Client(base_url=f"http://127.0.0.1:{http_port}", timeout=180.0, headers={"X-API-Key": key})
-    got: dict[str, list] = {"goal_camera": [], "target": [], "plan": []}
+    got: dict[str, list] = {"goal_camera": [], "target": [], "plan": [], "occupancy": []}
     subs = [robot.declare_subscriber(layout.rmw_key(DOMAIN, f"/gsm/{name}", ty, "*"),
                                      lambda s, n=name, t=ty: got[n].append(msgs.deserialize(s.payload.to_bytes(), t)))
-            for name, ty in (("goal_camera", msgs.POSE_STAMPED), ("target", msgs.POSE_STAMPED), ("plan", msgs.PATH))]
+            for name, ty in (("goal_camera", msgs.POSE_STAMPED), ("target", msgs.POSE_STAMPED), ("plan", msgs.PATH),
+                             ("occupancy", msgs.OCCUPANCY_GRID))]
     topics = {"colour": ("/camera/color/image_raw", msgs.IMAGE), "depth": ("/camera/aligned_depth_to_color/image_raw", msgs.IMAGE),
               "camera_info": ("/camera/color/camera_info", msgs.CAMERA_INFO), "tf": ("/tf", msgs.TF_MESSAGE),
               "goal": ("/gsm/goal_image", msgs.IMAGE)}
@@ -76,6 +83,10 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
             for r, (t, ty) in topics.items()}
     static = zenoh.ext.declare_advanced_publisher(robot, layout.rmw_key(DOMAIN, "/tf_static", msgs.TF_MESSAGE),
                                                   cache=zenoh.ext.CacheConfig(max_samples=1))
+    run_mcap = tmp_path / "run.mcap"
+    recorder = subprocess.Popen([sys.executable, "-m", "services.cli", "record", "--out", str(run_mcap)],
+                                env={**os.environ, **env, "GSM_ZENOH_CONNECT": ",".join(peers)},
+                                stdout=subprocess.PIPE, stderr=open(tmp_path / "logs" / "record.log", "ab"))
     gid = {r: os.urandom(16) for r in topics}
     seq = {r: 0 for r in topics}
 
@@ -86,12 +97,12 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
     try:
         deadline = time.monotonic() + 240
         while True:
-            dead = [s for s, p in topo.procs.items() if p.poll() is not None]
+            dead = [s for s, p in [*topo.procs.items(), ("record", recorder)] if p.poll() is not None]
             assert not dead and time.monotonic() < deadline, f"services exited or not ready: {dead}"
             try:
-                if http.get("/readyz", timeout=5).status_code == 200 and any(
-                        "alive/ros/" in str(r.ok.key_expr) for r in robot.liveliness().get("gsm/v1/alive/ros/*", timeout=1)
-                        if r.ok):
+                alive = [str(r.ok.key_expr) for r in robot.liveliness().get("gsm/v1/alive/*/*", timeout=1) if r.ok]
+                if http.get("/readyz", timeout=5).status_code == 200 and all(
+                        any(f"alive/{n}/" in k for k in alive) for n in ("ros", "record")):
                     break
             except httpx.HTTPError:
                 pass
@@ -127,9 +138,9 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
         t_goal = time.time_ns()
         put("goal", encode.image_msg(np.ascontiguousarray(rgb), t_goal, "goal_camera"))
         deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and not (got["goal_camera"] and got["plan"]):
+        while time.monotonic() < deadline and not (got["goal_camera"] and got["plan"] and got["occupancy"]):
             time.sleep(0.5)
-        assert got["goal_camera"] and got["target"] and got["plan"], got
+        assert got["goal_camera"] and got["target"] and got["plan"] and got["occupancy"], got
         cam, path = got["goal_camera"][0], got["plan"][0]
         assert cam.header.frame_id == "map" and path.header.frame_id == "map" and msgs.stamp_ns(cam.header) > t_goal
         pos = [cam.pose.position.x, cam.pose.position.y, cam.pose.position.z]
@@ -146,12 +157,35 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
         assert np.linalg.norm(np.subtract([tgt.x, tgt.y, tgt.z], est["target_position"])) < 0.25
         wps = np.array([[p.pose.position.x, p.pose.position.y] for p in path.poses])
         assert len(wps) >= 2 and np.allclose(wps[0], [x, y], atol=0.1)  # planned from the robot's pose
+        grid = got["occupancy"][-1]  # the grid the plan was made on, from the planner through the adapter
+        assert grid.header.frame_id == "map" and grid.info.width * grid.info.height == len(grid.data) > 0
+        cells = np.asarray(grid.data).reshape(grid.info.height, grid.info.width)
+        o, res = grid.info.origin.position, grid.info.resolution
+        assert cells[int((y - o.y) // res), int((x - o.x) // res)] == 0  # the robot stands on free floor
         print("ros live: goal camera", np.round(pos, 3).tolist(), "truth", np.round(goal.camera_position, 3).tolist(),
               f"error {np.linalg.norm(np.subtract(pos, goal.camera_position)):.2f} m, path {len(wps)} waypoints")
+        recorder.send_signal(signal.SIGINT)  # it records the Gaussians as it stops
+        assert recorder.wait(timeout=120) == 0
     finally:
         for s in subs:
             s.undeclare()
         http.close()
         robot.close()
+        if recorder.poll() is None:
+            recorder.kill()
         codes = topo.stop(grace_s=20.0)
     assert all(c == 0 for c in codes.values()), codes
+    with Reader(run_mcap) as r:  # the recording of the run, every message decoded by rosbags
+        rec = {c.topic: (c.msgtype, [msgs.deserialize(raw, c.msgtype) for _, _, raw in r.messages([c])])
+               for c in r.connections}
+    want = {"/camera/color/image_raw": msgs.IMAGE, "/camera/depth/image_raw": msgs.IMAGE,
+            "/camera/color/camera_info": msgs.CAMERA_INFO, "/tf": msgs.TF_MESSAGE, "/robot/path": msgs.PATH,
+            "/gsm/goal_image": msgs.IMAGE, "/gsm/goal_camera": msgs.POSE_STAMPED, "/gsm/target": msgs.POSE_STAMPED,
+            "/gsm/plan": msgs.PATH, "/gsm/occupancy": msgs.OCCUPANCY_GRID, "/gsm/gaussians": msgs.POINT_CLOUD2}
+    assert {t: rec[t][0] for t in want if t in rec} == want, sorted(rec)
+    assert len(rec["/camera/color/image_raw"][1]) == len(ds)
+    assert len(rec["/gsm/goal_image"][1]) == 2  # the ROS goal and the REST goal
+    assert np.array_equal(rec["/gsm/goal_image"][1][0].data, np.ascontiguousarray(rgb).reshape(-1))
+    assert np.allclose([rec["/gsm/goal_camera"][1][0].pose.position.x, rec["/gsm/goal_camera"][1][0].pose.position.y,
+                        rec["/gsm/goal_camera"][1][0].pose.position.z], pos)
+    assert rec["/gsm/gaussians"][1][-1].width > 0
