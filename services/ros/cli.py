@@ -7,8 +7,9 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("record", help="record the robot's frames, states, commands and the map as ROS 2 "
-                                             "messages in one MCAP file (Foxglove, Rerun)")
+    p = subparsers.add_parser("record", help="record the robot's frames, states and commands, the answered goals, "
+                                             "planned paths, occupancy grids and the map as ROS 2 messages in one "
+                                             "MCAP file (Foxglove, Rerun)")
     p.add_argument("--out", type=Path, required=True, help="the .mcap file to write (a folder: a rosbag2 folder)")
     p.add_argument("--for", dest="run_for", type=float, default=None, help="stop after this many seconds")
     p.set_defaults(func=lambda a: __import__("services.ros.node", fromlist=["record_main"]).record_main(a.out, a.run_for))

@@ -126,7 +126,7 @@ def draw(mcap: Path, out: Path, max_z: float = 1.8) -> Path:
 
     last: dict[str, object] = {}
     n: dict[str, int] = {}
-    plans: list[tuple[int, object]] = []
+    plans: list[tuple[int, bytes, str]] = []  # (time, CDR, type) of every path
     goal_t = -1
     with Reader(Path(mcap)) as r:
         for c, t, raw in r.messages():
