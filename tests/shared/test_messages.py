@@ -81,3 +81,14 @@ def test_goal_and_command_limits():
         VelocityCommand(stamp_ns=0, linear_mps=100.0)
     with pytest.raises(ValidationError, match="Extra inputs"):
         VelocityCommand(stamp_ns=0, speed=1.0)
+
+
+def test_occupancy_grid_takes_only_ros_cell_values():
+    from shared.messages import OccupancyGrid
+
+    ok = OccupancyGrid(stamp_ns=1, map_id="m", resolution_m=0.05, origin_xy=[0, 0], cells=np.array([[-1, 0, 100]], np.int8))
+    assert ok.frame_id == "world" and ok.cells.shape == (1, 3)
+    with pytest.raises(ValidationError, match="1 cells are not -1"):
+        OccupancyGrid(stamp_ns=1, map_id="m", resolution_m=0.05, origin_xy=[0, 0], cells=np.array([[50, 0]], np.int8))
+    with pytest.raises(ValidationError):  # a grid of another dtype is refused, not converted
+        OccupancyGrid(stamp_ns=1, map_id="m", resolution_m=0.05, origin_xy=[0, 0], cells=np.zeros((2, 2), np.uint8))
