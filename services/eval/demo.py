@@ -141,14 +141,15 @@ def run(out: Path, cfg: DemoConfig, record: Path | None = None) -> dict:
           file=sys.stderr)
     start = (float(ep.start_position[0]), float(ep.start_position[1]), float(ep.start_yaw))
     result: dict = {"seed": cfg.seed, "episode_id": ep.episode_id, "category": ep.object_category}
-    dep = st.run("start services", Deployment, out, out / "scene", "demo", start, sim_size=cfg.sim_size,
-                 extra_env=cfg.service_env())
     rec = None
     if record is not None:  # what the system saw and produced, as ROS 2 messages (docs/ros2.md)
         from services.ros.node import attach_recorder
         from services.ros.record import McapRecorder
 
-        rec = McapRecorder(record)
+        rec = McapRecorder(record)  # before the services start: a file that exists stops the demo here
+    dep = st.run("start services", Deployment, out, out / "scene", "demo", start, sim_size=cfg.sim_size,
+                 extra_env=cfg.service_env())
+    if rec is not None:
         attach_recorder(dep.bus, rec, "robot0", dep.map_id)  # goals, plans and grids come as bus events
     try:
         st.run("wait for services", dep.wait_ready)
