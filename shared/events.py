@@ -1,6 +1,6 @@
 """Answers made observable: a query's reply goes to its caller only, so what recorders and viewers
-should see of it is published as an event as well (``map.localized``; the planner publishes its
-``map.planned`` and ``map.occupancy`` itself)."""
+should see of it is published as an event as well (``map.localized`` here; the planner publishes its
+``map.planned`` and ``map.occupancy`` through :class:`MapEvents` too)."""
 
 from __future__ import annotations
 
@@ -9,32 +9,44 @@ import threading
 from typing import Any, Callable
 
 from shared import keys
-from shared.messages import GoalLocalized, GoalQuery, TargetEstimate, now_ns
+from shared.messages import GoalLocalized, GoalQuery, Message, TargetEstimate, now_ns
 
 log = logging.getLogger("gsm.events")
+
+
+class MapEvents:
+    """Best-effort publication of one per-map event key (``name`` in :data:`shared.keys.KEYS`, with a
+    ``map_id`` field) of ``service`` (a :class:`shared.runtime.Service`): a publisher per map, declared
+    on first use; a publication that fails, or finds the bus congested, is logged and dropped, so the
+    work it reports never fails for it."""
+
+    def __init__(self, service: Any, name: str, msg_type: type[Message]):
+        self.service, self.name, self.msg_type = service, name, msg_type
+        self._pubs: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    def put(self, map_id: str, msg: Message) -> None:
+        try:
+            with self._lock:
+                pub = self._pubs.get(map_id)
+                if pub is None:
+                    pub = self._pubs[map_id] = self.service.publisher(keys.key(self.name, map_id=map_id),
+                                                                      self.msg_type, block=False)
+            pub.put(msg)
+        except Exception:  # noqa: BLE001 - the answer matters more than its event
+            log.debug("event not published", extra={"key": self.name}, exc_info=True)
 
 
 def announcing_goals(service: Any, handler: Callable[[GoalQuery, Any], TargetEstimate]
                      ) -> Callable[[GoalQuery, Any], TargetEstimate]:
     """``handler`` of ``map.localize`` queries that also publishes each estimate it returns, with the
-    goal image, as :class:`~shared.messages.GoalLocalized` on ``map.localized`` of the query's map
-    (``service``: a :class:`shared.runtime.Service`). Best effort: a publication that fails (or finds
-    the bus congested) never fails the answer."""
-    pubs: dict[str, Any] = {}
-    lock = threading.Lock()
+    goal image, as :class:`~shared.messages.GoalLocalized` on ``map.localized`` of the query's map."""
+    events = MapEvents(service, "map.localized", GoalLocalized)
 
     def wrapped(req: GoalQuery, ctx: Any) -> TargetEstimate:
         est = handler(req, ctx)
-        try:
-            with lock:
-                pub = pubs.get(req.map_id)
-                if pub is None:
-                    pub = pubs[req.map_id] = service.publisher(keys.key("map.localized", map_id=req.map_id),
-                                                               GoalLocalized, block=False)
-            pub.put(GoalLocalized(stamp_ns=now_ns(), map_id=req.map_id, request_id=req.request_id, image=req.image,
-                                  robot_pose=req.robot_pose, estimate=est))
-        except Exception:  # noqa: BLE001 - the caller's answer matters more than its event
-            log.debug("goal event not published", exc_info=True)
+        events.put(req.map_id, GoalLocalized(stamp_ns=now_ns(), map_id=req.map_id, request_id=req.request_id,
+                                             image=req.image, robot_pose=req.robot_pose, estimate=est))
         return est
 
     return wrapped

@@ -49,6 +49,7 @@ from services.planning.occupancy import OccupancyError, OccupancyMap
 from services.planning.planner import PlanningFailure, plan
 from services.planning.render import encode_png, topdown_image
 from shared import geometry, keys
+from shared.events import MapEvents
 from shared.log import setup_logging
 from shared.messages import (
     ErrorCode,
@@ -117,10 +118,10 @@ class PlanningNode:
         self._pub_progress = None
         self._nav_map: str | None = None
         self._nav_request: str | None = None
-        # map.planned / map.occupancy publishers per map, and the layers last published (with when)
-        self._event_pubs: dict[tuple[str, str], Any] = {}
-        self._grid_sent: dict[str, tuple[Any, float]] = {}
-        self._events_lock = threading.Lock()
+        self._paths = MapEvents(self.service, "map.planned", PathPlanned)
+        self._grids = MapEvents(self.service, "map.occupancy", OccupancyGrid)
+        self._grid_sent: dict[str, tuple[Any, float]] = {}  # map id -> (layers last published, when)
+        self._grid_lock = threading.Lock()
 
     # ------------------------------------------------------------------------------ maps
     def _entry(self, map_id: str) -> _MapEntry:
@@ -471,35 +472,21 @@ class PlanningNode:
         self._loop = None
 
     # ------------------------------------------------------------------------------ events
-    def _event_pub(self, name: str, map_id: str, msg_type: type) -> Any:
-        with self._events_lock:
-            pub = self._event_pubs.get((name, map_id))
-            if pub is None:
-                pub = self._event_pubs[(name, map_id)] = self.service.publisher(keys.key(name, map_id=map_id),
-                                                                                msg_type, block=False)
-            return pub
-
     def _announce_grid(self, map_id: str, L: Any, rate_limited: bool = True) -> None:
         """Publish the layers planned on (``map.occupancy``) if they are not the ones last published for
         this map; a driving loop's (``rate_limited``) at most every ``grid_period_s`` (a later step
         publishes what changed meanwhile)."""
         now = time.monotonic()
-        with self._events_lock:
+        with self._grid_lock:
             last = self._grid_sent.get(map_id)
             if last is not None and (last[0] is L or (rate_limited and now - last[1] < self.settings.grid_period_s)):
                 return
             self._grid_sent[map_id] = (L, now)
-        try:
-            self._event_pub("map.occupancy", map_id, OccupancyGrid).put(L.message(map_id, now_ns()))
-        except Exception:  # noqa: BLE001 - events are best effort: planning goes on
-            log.debug("occupancy publish failed", exc_info=True)
+        self._grids.put(map_id, L.message(map_id, now_ns()))
 
     def _announce_path(self, source: str, start: list[float], goal: list[float], path: PlannedPath) -> None:
-        try:
-            self._event_pub("map.planned", path.map_id, PathPlanned).put(
-                PathPlanned(stamp_ns=now_ns(), source=source, start=start[:2], goal=goal, path=path))
-        except Exception:  # noqa: BLE001 - events are best effort: planning goes on
-            log.debug("path publish failed", exc_info=True)
+        self._paths.put(path.map_id, PathPlanned(stamp_ns=now_ns(), source=source, start=start[:2], goal=goal,
+                                                 path=path))
 
     def _progress(self, stage: str, fraction: float, message: str) -> None:
         if self._pub_progress is None:
