@@ -147,8 +147,13 @@ def run(out: Path, cfg: DemoConfig, record: Path | None = None) -> dict:
         from services.ros.record import McapRecorder
 
         rec = McapRecorder(record)  # before the services start: a file that exists stops the demo here
-    dep = st.run("start services", Deployment, out, out / "scene", "demo", start, sim_size=cfg.sim_size,
-                 extra_env=cfg.service_env())
+    try:
+        dep = st.run("start services", Deployment, out, out / "scene", "demo", start, sim_size=cfg.sim_size,
+                     extra_env=cfg.service_env())
+    except BaseException:
+        if rec is not None:
+            rec.close()
+        raise
     if rec is not None:
         attach_recorder(dep.bus, rec, "robot0", dep.map_id)  # goals, plans and grids come as bus events
     try:
