@@ -130,7 +130,8 @@ def test_navigate_drives_a_robot_to_the_object_over_the_bus(tmp_path, box_map_fa
 
     from services.planning.node import PlanningNode
     from shared import geometry, keys
-    from shared.messages import ErrorCode, NavigateCommand, NavigateStatus, Pose, RobotState, VelocityCommand, now_ns
+    from shared.messages import (ErrorCode, NavigateCommand, NavigateStatus, OccupancyGrid, PathPlanned, Pose, RobotState,
+                                 VelocityCommand, now_ns)
     from shared.runtime import RemoteError, Service
     from shared.settings import CommonSettings
 
@@ -165,6 +166,9 @@ def test_navigate_drives_a_robot_to_the_object_over_the_bus(tmp_path, box_map_fa
     try:
         with Service("client", CommonSettings(zenoh_connect=[f"tcp/127.0.0.1:{p_plan}"])) as cli:
             _wait_alive(cli, "planning")
+            paths, grids = [], []  # the drive's plans and grid are on the bus for recorders
+            cli.subscribe(keys.key("map.planned", map_id="home"), PathPlanned, paths.append, name="planned")
+            cli.subscribe(keys.key("map.occupancy", map_id="home"), OccupancyGrid, grids.append, name="grid")
             key = keys.key("robot.navigate", robot_id="robot0")
             with pytest.raises(RemoteError) as ei:
                 cli.query(key, NavigateCommand(map_id="attic", action="go", goal=[0, 0, 0]), NavigateStatus, timeout=30)
@@ -183,6 +187,9 @@ def test_navigate_drives_a_robot_to_the_object_over_the_bus(tmp_path, box_map_fa
             assert st.state == "arrived", st
             assert pose["stopped"] and st.steps > 0 and st.path_length_m > 0.3
             assert np.hypot(pose["x"] - 0.77, pose["y"] - 0.0) <= 1.0 + 0.1
+            assert paths and all(p.source == "navigate" and p.path.request_id == "g1" for p in paths), paths
+            assert np.allclose(paths[0].start, [-1.5, 0.3]) and paths[0].goal == [0.77, 0.0, 0.3]
+            assert len(grids) == 1 and grids[0].map_id == "home"  # the map did not change during the drive
     finally:
         robot.shutdown()
         node.close()
