@@ -13,6 +13,7 @@ from shared.events import announcing_goals
 from shared.messages import ErrorCode, GoalLocalized, GoalQuery, Pose, TargetEstimate
 from shared.runtime import RemoteError, Service, ServiceError
 from shared.settings import CommonSettings
+from tests.conftest import wait_until
 
 
 def answer(req: GoalQuery, ctx) -> TargetEstimate:
@@ -31,10 +32,7 @@ def test_each_answered_goal_is_published_with_its_image(port):
         loc.queryable(keys.key("map.localize", map_id="*"), GoalQuery, announcing_goals(loc, answer), name="localize")
         seen: list[GoalLocalized] = []
         cli.subscribe(keys.key("map.localized", map_id="*"), GoalLocalized, seen.append, name="localized")
-        deadline = time.monotonic() + 10
-        while not cli.alive("localization"):
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        assert wait_until(lambda: cli.alive("localization"))
         time.sleep(0.3)
         t0 = time.time_ns()
         est = cli.query(keys.key("map.localize", map_id="room"),
@@ -43,10 +41,7 @@ def test_each_answered_goal_is_published_with_its_image(port):
         with pytest.raises(RemoteError):
             cli.query(keys.key("map.localize", map_id="room"),
                       GoalQuery(request_id="g2", map_id="room", image=img, category="spaceship"), TargetEstimate, timeout=10)
-        deadline = time.monotonic() + 5
-        while not seen:
-            assert time.monotonic() < deadline, "no GoalLocalized"
-            time.sleep(0.05)
+        assert wait_until(lambda: seen), "no GoalLocalized"
         time.sleep(0.3)
     assert len(seen) == 1  # the refused query published nothing
     ev = seen[0]

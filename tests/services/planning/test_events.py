@@ -13,13 +13,7 @@ import zenoh
 from rosbags.rosbag2 import Reader
 
 from services.planning.config import PlanningSettings
-
-
-def _wait(cond, timeout=10.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
+from tests.conftest import wait_until
 
 
 def test_a_plan_publishes_its_path_and_grid_which_the_adapter_and_recorder_speak_as_ros(tmp_path, box_map_factory,
@@ -30,7 +24,7 @@ def test_a_plan_publishes_its_path_and_grid_which_the_adapter_and_recorder_speak
     from services.ros.node import RosNode, attach_recorder
     from services.ros.record import McapRecorder
     from shared import keys
-    from shared.messages import OccupancyGrid, PathPlanned, PlannedPath, PlanRequest
+    from shared.messages import Empty, HealthStatus, OccupancyGrid, PathPlanned, PlannedPath, PlanRequest
     from shared.ros import msgs
     from shared.runtime import Service
     from shared.settings import CommonSettings, zenoh_config
@@ -56,14 +50,22 @@ def test_a_plan_publishes_its_path_and_grid_which_the_adapter_and_recorder_speak
             cli.subscribe(keys.key("map.occupancy", map_id="home"), OccupancyGrid, grids.append, name="grid")
             cli.subscribe(keys.key("map.planned", map_id="home"), PathPlanned, paths.append, name="planned")
             attach_recorder(rec_svc, rec, "bot3", "home")
-            _wait(lambda: cli.alive("planning") and cli.alive("ros"), what="planning and ros")
-            time.sleep(0.5)  # the subscriptions reach the planner's session
+            assert wait_until(lambda: cli.alive("planning") and cli.alive("ros")), "planning and ros"
+
+            def ready(svc, name):  # an answer travels behind its sender's earlier declarations
+                h = svc.query(keys.key("service.health", service=name, instance="*"), Empty(), HealthStatus, timeout=5)
+                return h.state == "ready"
+
+            # the adapter's, the client's and the recorder's subscriptions have reached the planner
+            assert wait_until(lambda: ready(planning.service, "ros") and ready(cli, "planning")
+                              and ready(rec_svc, "planning"))
+            time.sleep(0.2)
 
             key = keys.key("map.plan", map_id="home")
             p = cli.query(key, PlanRequest(request_id="r1", map_id="home", start=[-1.2, 0.0], goal=[0.77, 0.0, 0.3]),
                           PlannedPath, timeout=30)
             assert p.reachable
-            _wait(lambda: grids and paths and cdr, what="the grid, the path and the CDR grid")
+            assert wait_until(lambda: grids and paths and cdr), "the grid, the path and the CDR grid"
             ev = paths[0]
             assert ev.source == "plan" and ev.start == [-1.2, 0.0] and ev.goal == [0.77, 0.0, 0.3]
             assert ev.path.request_id == "r1" and ev.path.waypoints == p.waypoints
@@ -97,10 +99,10 @@ def test_a_plan_publishes_its_path_and_grid_which_the_adapter_and_recorder_speak
             # the same map again: a new path, no new grid (the grid is sent when it changed)
             cli.query(key, PlanRequest(request_id="r2", map_id="home", start=[-1.0, 1.3], goal=[0.77, 0.0, 0.3]),
                       PlannedPath, timeout=30)
-            _wait(lambda: len(paths) == 2, what="the second path")
+            assert wait_until(lambda: len(paths) == 2), "the second path"
             time.sleep(0.3)
             assert len(grids) == 1 and paths[1].path.request_id == "r2"
-            _wait(lambda: rec.counts.get("/gsm/plan") == 2, what="the recorder")
+            assert wait_until(lambda: rec.counts.get("/gsm/plan") == 2), "the recorder"
             assert ros.service.counters.get("occupancy.published") == 1
     finally:
         sub.undeclare()
