@@ -15,26 +15,35 @@ log = logging.getLogger("gsm.events")
 
 
 class MapEvents:
-    """Best-effort publication of one per-map event key (``name`` in :data:`shared.keys.KEYS`, with a
-    ``map_id`` field) of ``service`` (a :class:`shared.runtime.Service`): a publisher per map, declared
-    on first use; a publication that fails, or finds the bus congested, is logged and dropped, so the
-    work it reports never fails for it."""
+    """Publication of one per-map event key (``name`` in :data:`shared.keys.KEYS`, with a ``map_id``
+    field) of ``service`` (a :class:`shared.runtime.Service`): a reliable, blocking publisher per map,
+    declared by :meth:`prepare` before the work it reports (on a busy machine one goal event of two was
+    lost when it was put, dropping on congestion, by a publisher declared a moment before); a
+    publication that fails is logged, so the work it reports never fails for it."""
 
     def __init__(self, service: Any, name: str, msg_type: type[Message]):
         self.service, self.name, self.msg_type = service, name, msg_type
         self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
 
+    def prepare(self, map_id: str) -> Any:
+        """The map's publisher, declared now if it is not yet (None when the map id is not a key chunk)."""
+        with self._lock:
+            pub = self._pubs.get(map_id)
+            if pub is None:
+                try:
+                    pub = self._pubs[map_id] = self.service.publisher(keys.key(self.name, map_id=map_id), self.msg_type)
+                except Exception:  # noqa: BLE001 - a bad map id is the query's to refuse
+                    return None
+            return pub
+
     def put(self, map_id: str, msg: Message) -> None:
         try:
-            with self._lock:
-                pub = self._pubs.get(map_id)
-                if pub is None:
-                    pub = self._pubs[map_id] = self.service.publisher(keys.key(self.name, map_id=map_id),
-                                                                      self.msg_type, block=False)
-            pub.put(msg)
+            pub = self.prepare(map_id)
+            if pub is not None:
+                pub.put(msg)
         except Exception:  # noqa: BLE001 - the answer matters more than its event
-            log.debug("event not published", extra={"key": self.name}, exc_info=True)
+            log.warning("event not published", extra={"key": self.name}, exc_info=True)
 
 
 def announcing_goals(service: Any, handler: Callable[[GoalQuery, Any], TargetEstimate]
@@ -44,6 +53,7 @@ def announcing_goals(service: Any, handler: Callable[[GoalQuery, Any], TargetEst
     events = MapEvents(service, "map.localized", GoalLocalized)
 
     def wrapped(req: GoalQuery, ctx: Any) -> TargetEstimate:
+        events.prepare(req.map_id)
         est = handler(req, ctx)
         events.put(req.map_id, GoalLocalized(stamp_ns=now_ns(), map_id=req.map_id, request_id=req.request_id,
                                              image=req.image, robot_pose=req.robot_pose, estimate=est))

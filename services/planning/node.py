@@ -179,6 +179,7 @@ class PlanningNode:
     # ------------------------------------------------------------------------------ planning
     def _on_plan(self, req: PlanRequest, ctx: Any) -> PlannedPath:
         t0 = time.perf_counter()
+        self._prepare_events(req.map_id)
         om = self.occupancy(req.map_id)
         L = om.layers()
         oc, pc = self.settings.occupancy, self.settings.planner
@@ -326,6 +327,7 @@ class PlanningNode:
     def _explore_loop(self) -> None:
         ex = self.explorer
         assert ex is not None
+        self._prepare_events(self.common.map_id)
         last_step = last_stamp = None
         waited = 0
         while not self._loop_stop.is_set() and ex.running:
@@ -409,6 +411,7 @@ class PlanningNode:
     def _navigate_loop(self, map_id: str) -> None:
         nav = self.navigator
         assert nav is not None
+        self._prepare_events(map_id)
         last_step = last_stamp = None
         while not self._loop_stop.is_set() and nav.status == NavStatus.driving:
             obs = self._next_observation(last_step, last_stamp)
@@ -472,6 +475,10 @@ class PlanningNode:
         self._loop = None
 
     # ------------------------------------------------------------------------------ events
+    def _prepare_events(self, map_id: str) -> None:
+        self._paths.prepare(map_id)
+        self._grids.prepare(map_id)
+
     def _announce_grid(self, map_id: str, L: Any, rate_limited: bool = True) -> None:
         """Publish the layers planned on (``map.occupancy``) if they are not the ones last published for
         this map; a driving loop's (``rate_limited``) at most every ``grid_period_s`` (a later step
