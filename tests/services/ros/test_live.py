@@ -145,7 +145,8 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
         assert cam.header.frame_id == "map" and path.header.frame_id == "map" and msgs.stamp_ns(cam.header) > t_goal
         pos = [cam.pose.position.x, cam.pose.position.y, cam.pose.position.z]
         # the REST gateway answers the same image alike: two localizations of one image on the fixed map
-        # were bit-equal once, and differed by 7 cm after later localization changes (not investigated)
+        # were bit-equal once; 7.7 cm apart still after localization became deterministic per call (the
+        # two queries' robot poses differ: the adapter's full state, REST's x, y, yaw; not investigated)
         x, y = last_base[:2, 3]
         rest = http.post(f"/v1/maps/{MAP_ID}/goals", files={"image": ("goal.png", goal.png, "image/png")},
                          data={"robot_x": str(x), "robot_y": str(y),
@@ -163,7 +164,8 @@ def test_goal_image_on_the_ros_topic_comes_back_as_pose_and_path(tmp_path):
         o, res = grid.info.origin.position, grid.info.resolution
         assert cells[int((y - o.y) // res), int((x - o.x) // res)] == 0  # the robot stands on free floor
         print("ros live: goal camera", np.round(pos, 3).tolist(), "truth", np.round(goal.camera_position, 3).tolist(),
-              f"error {np.linalg.norm(np.subtract(pos, goal.camera_position)):.2f} m, path {len(wps)} waypoints")
+              f"error {np.linalg.norm(np.subtract(pos, goal.camera_position)):.2f} m, path {len(wps)} waypoints, "
+              f"ROS - REST {np.linalg.norm(np.subtract(pos, est['goal_camera']['position'])):.2e} m")
         recorder.send_signal(signal.SIGINT)  # it records the Gaussians as it stops
         assert recorder.wait(timeout=120) == 0
     finally:
