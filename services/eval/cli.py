@@ -51,6 +51,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("out/eval-iin"),
                    help="results folder; a rerun with the same folder skips the homes already finished")
     p.set_defaults(func=lambda a: __import__("services.eval.iin", fromlist=["main"]).main(a))
+    p = esub.add_parser("mapgap", help="correct instance on exploration-built vs survey-built maps of the same "
+                                       "iin-preset homes, with each lost episode's cause (docs/eval-iin.md)")
+    p.add_argument("--seeds", default="102,104", help="comma-separated home seeds (rooms as gsm eval iin draws them)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per home")
+    p.add_argument("--maps", default="exploration,survey", help="which maps to build: exploration, survey")
+    p.add_argument("--out", type=Path, default=Path("out/mapgap"), help="work folder (recordings and maps reused)")
+    p.set_defaults(func=lambda a: __import__("services.eval.mapgap", fromlist=["main"]).main(a))
     __import__("services.eval.localize_real", fromlist=["register"]).register(esub)
 
 

@@ -140,6 +140,10 @@ class ExplorationConfig(_Section):
                                 "close to it are drivable unless inflated (m); None: from the camera (where its "
                                 "lowest ray comes down to free_ray_max_height) + 0.2 m")
     min_gain_m2: float = Field(0.05, ge=0, description="frontiers that can reveal less unknown area are ignored")
+    look_around_m: float | None = Field(
+        None, gt=0, description="turn a full circle again after driving this far (m) since the last one, as a "
+                                "survey does at its waypoints: a narrow camera that only looks along its path "
+                                "sees the objects beside it from few keyframes; None: only the initial turn")
 
 
 class PlanningSettings(BaseSettings):

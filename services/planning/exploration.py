@@ -19,7 +19,7 @@ The cluster with the highest utility wins; goal cells near places where the robo
 arrived without uncovering the frontier, are blacklisted (the cluster keeps its other goal cells). :class:`Explorer` turns this into a driving loop: it integrates every depth frame into
 the :class:`~services.planning.occupancy.OccupancyMap` (depth back-projection, see that module: this
 is how occupancy exists before any Gaussian map), marks the robot's footprint free, looks around once
-at the start, holds the camera at ``camera_pitch`` (so that the floor near the robot is in view),
+at the start (and again after every ``look_around_m`` metres driven, when set), holds the camera at ``camera_pitch`` (so that the floor near the robot is in view),
 re-selects a frontier whenever the map changed (keeping the current one unless it vanished or another
 is clearly better), follows the path with the :class:`~services.planning.controller.PathFollower`, and
 stops when no reachable frontier is left (``explored``) or the step budget is spent (``budget``).
@@ -178,7 +178,9 @@ class Explorer:
         self.blacklist: list[np.ndarray] = []
         self.done_reason: str | None = None
         self.trail: list[tuple[float, float]] = []
-        self._spin_left = int(math.ceil(2 * math.pi / self.controller_config.max_angular)) if self.config.initial_spin else 0
+        self._spin_steps = int(math.ceil(2 * math.pi / self.controller_config.max_angular))
+        self._spin_left = self._spin_steps if self.config.initial_spin else 0
+        self._driven_m = 0.0  # since the last full turn (look_around_m)
         self._planned_version = -1
         self._blind = 1.0
         self._best_dist: float | None = None
@@ -226,6 +228,8 @@ class Explorer:
                 raise ValueError("a depth frame needs K and world_from_camera")
             self.observe(depth, K, world_from_camera)
         self.map.mark_robot(x, y)
+        if self.trail:
+            self._driven_m += math.hypot(x - self.trail[-1][0], y - self.trail[-1][1])
         self.trail.append((float(x), float(y)))
         if self.done_reason is not None:
             return ExploreStep(Command(), False, self.done_reason)
@@ -234,8 +238,11 @@ class Explorer:
             self.done_reason = "budget"
             return ExploreStep(Command(), False, self.done_reason)
         pitch = self._pitch_cmd(camera_pitch)
+        if self.config.look_around_m is not None and self._spin_left == 0 and self._driven_m >= self.config.look_around_m:
+            self._spin_left, self._driven_m = self._spin_steps, 0.0
         if self._spin_left > 0:
             self._spin_left -= 1
+            self._progress_step = self.steps  # turning in place is not being stuck on the way to the goal
             return ExploreStep(Command(angular=self.controller_config.max_angular, pitch=pitch), True)
         layers = self.map.layers()
         xy = np.array([x, y])
