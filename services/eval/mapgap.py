@@ -7,7 +7,8 @@ draws them, its episodes, the v3 camera 360x640 HFOV 42 for every observation):
 1. two recordings of the same camera, every step's RGB-D frame in the ``gsm`` format: the frontier
    exploration (:class:`services.planning.exploration.Explorer` in-process, from the first episode's
    start, as the planning service runs it; the frames the mapping service would get) and the coverage
-   survey (:func:`services.sim.survey.record_survey`: a full turn every 1.4 m at pitch 0);
+   survey (:func:`services.sim.survey.record_survey`: a full turn every 2 m at pitch 0); with ``look``,
+   the exploration again with ``look_around_m`` (a full turn after every 1.5 m driven);
 2. each one built into a map offline (``build_map``, the preset's 180 px optimisation width, the same
    keyframe rule as the live mapper), lifted, its scorer fine-tuned for the preset's 600 steps;
 3. every episode's goal image localized without its category (as ``gsm eval iin`` asks), and per
@@ -34,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.eval.iin import LOOK_AROUND_M
+
 MIN_PX = 20  # an object is "seen" by a keyframe with at least this many pixels at 1/4 of its size
 RENDER_SCALE = 0.25
 
@@ -45,7 +48,10 @@ def _explorations() -> dict:
     return {"exploration": ex, "look": ex.model_copy(update={"look_around_m": LOOK_AROUND_M})}
 
 
-LOOK_AROUND_M = 1.5  # the ``look`` map's exploration turns a full circle after every 1.5 m driven
+# The survey: a full turn at pitch 0 every 2 m, in steps of 40 deg (about the 42 deg camera's width). The
+# bench's 1.4 m / 30 deg survey records ~3x the exploration's frames, too many to map in a bounded run
+# on this CPU; this one records about as many as the exploration.
+SURVEY_SPACING_M, SURVEY_TURN_DEG = 2.0, 40.0
 EXPLORATIONS = _explorations()  # map kind -> the ExplorationConfig of its recording (``survey`` is not one)
 
 
@@ -81,6 +87,29 @@ def record_exploration(scene, out: Path, rc, start_xyyaw, budget: int, explorati
             robot.move(c.linear, c.angular, c.pitch)
     return {"steps": explorer.steps, "done_reason": explorer.done_reason or "budget", "frames": w.n,
             "path_m": float(robot.path_length)}
+
+
+def downscaled(rec: Path, out: Path, factor: int) -> Path:
+    """The ``gsm`` recording ``rec`` at 1/``factor`` of its size in ``out`` (colour area-averaged, depth
+    the nearest sample, intrinsics scaled): the same trajectory, a cheaper map."""
+    import cv2
+
+    from shared.datasets import Frame, GsmWriter, open_dataset
+
+    if (out / "meta.json").is_file() and json.loads((out / "meta.json").read_text()).get("complete"):
+        return out
+    ds = open_dataset(rec, "gsm")
+    f0 = ds[0]
+    w, h = f0.width // factor, f0.height // factor
+    K = f0.K.copy()
+    K[:2] *= np.array([[w / f0.width], [h / f0.height]])
+    with GsmWriter(out, K, w, h, source=f"{rec.name} at 1/{factor} size", overwrite=True) as wr:
+        for i in range(len(ds)):
+            f = ds[i]
+            wr.write(Frame(rgb=cv2.resize(f.rgb, (w, h), interpolation=cv2.INTER_AREA),
+                           depth=cv2.resize(f.depth, (w, h), interpolation=cv2.INTER_NEAREST), K=K,
+                           world_from_camera=f.world_from_camera, stamp_ns=f.stamp_ns, seq=i))
+    return out
 
 
 def object_views(scene, mdir: Path, object_ids) -> dict[str, dict]:
@@ -203,8 +232,9 @@ def localize_rows(svc, mid: str, scene, eps, views: dict, on_obj: dict, method: 
 
 
 def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploration", "survey"),
-             budget: int = 1200, opt_width: int = 180, train_steps: int = 600) -> dict:
-    """One home (see the module docstring); its work under ``out/home<seed>``, reused when there."""
+             budget: int = 1200, opt_width: int = 180, train_steps: int = 600, factor: int = 1) -> dict:
+    """One home (see the module docstring); its work under ``out/home<seed>``, reused when there.
+    ``factor`` > 1 maps the recordings at 1/factor of the camera's size (the same trajectories)."""
     from services.eval.iin import EvalConfig, make_home
     from services.sim import RobotConfig, SurveyConfig, record_survey
 
@@ -218,7 +248,8 @@ def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploratio
     goal_ids = sorted({str(e.goal_object_id) for e in eps.episodes})
     res: dict = {"seed": seed, "rooms": rooms, "objects": len(scene.objects), "episodes": len(eps.episodes), "maps": {}}
     for kind in kinds:
-        rec, mdir, done = hdir / f"rec_{kind}", hdir / f"map_{kind}", hdir / f"mapgap_{kind}.json"
+        tag = kind if factor == 1 else f"{kind}_1of{factor}"
+        rec, mdir, done = hdir / f"rec_{kind}", hdir / f"map_{tag}", hdir / f"mapgap_{tag}.json"
         if done.is_file():  # measured by an earlier run
             res["maps"][kind] = json.loads(done.read_text())
             continue
@@ -229,10 +260,12 @@ def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploratio
             if kind in EXPLORATIONS:
                 info = record_exploration(scene, rec, rc, start, budget, EXPLORATIONS[kind])
             else:
-                record_survey(scene, rec, rc, SurveyConfig(ids=False), overwrite=True, progress=False)
+                record_survey(scene, rec, rc, SurveyConfig(spacing=SURVEY_SPACING_M, turn_step_deg=SURVEY_TURN_DEG,
+                                                           ids=False), overwrite=True, progress=False)
         info["record_s"] = time.perf_counter() - t
-        _log(f"home {seed}: building / lifting / training the {kind} map")
-        svc, mid, times = build_and_prepare(rec, mdir, opt_width, train_steps)
+        _log(f"home {seed}: building / lifting / training the {tag} map")
+        src = rec if factor == 1 else downscaled(rec, hdir / f"rec_{tag}", factor)
+        svc, mid, times = build_and_prepare(src, mdir, opt_width // factor, train_steps)
         views = object_views(scene, mdir, goal_ids)
         on_obj = gaussians_on(scene, mdir, goal_ids)
         rows = localize_rows(svc, mid, scene, eps, views, on_obj)
@@ -243,7 +276,7 @@ def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploratio
              "keyframes": int(md.meta.get("num_keyframes", 0)), "gaussians": int(md.meta.get("num_gaussians", 0)),
              "correct_instance": float(np.mean([r["correct_instance"] for r in rows])), "rows": rows}
         res["maps"][kind] = m
-        _log(f"home {seed} {kind}: correct instance {m['correct_instance']:.2f} ({m['keyframes']} keyframes)")
+        _log(f"home {seed} {tag}: correct instance {m['correct_instance']:.2f} ({m['keyframes']} keyframes)")
         done.write_text(json.dumps(m, indent=2, default=float) + "\n")
     return res
 
@@ -267,7 +300,7 @@ def main(args: argparse.Namespace) -> int:
     rooms = dict(home_plan(EvalConfig.iin(homes=max(seeds) - 99, episodes_per_home=args.episodes)))
     out = Path(args.out)
     kinds = tuple(k.strip() for k in args.maps.split(","))
-    results = [run_home(out, s, rooms.get(s, 3), args.episodes, kinds) for s in seeds]
+    results = [run_home(out, s, rooms.get(s, 3), args.episodes, kinds, factor=args.factor) for s in seeds]
     (out / "mapgap.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
     print_table(results)
     return 0

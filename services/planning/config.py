@@ -144,6 +144,8 @@ class ExplorationConfig(_Section):
         None, gt=0, description="turn a full circle again after driving this far (m) since the last one, as a "
                                 "survey does at its waypoints: a narrow camera that only looks along its path "
                                 "sees the objects beside it from few keyframes; None: only the initial turn")
+    look_around_pitch: float = Field(0.0, description="camera pitch held during those turns (rad): level, as a "
+                                                      "survey turns, to see objects as a person photographs them")
 
 
 class PlanningSettings(BaseSettings):

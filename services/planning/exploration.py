@@ -19,7 +19,8 @@ The cluster with the highest utility wins; goal cells near places where the robo
 arrived without uncovering the frontier, are blacklisted (the cluster keeps its other goal cells). :class:`Explorer` turns this into a driving loop: it integrates every depth frame into
 the :class:`~services.planning.occupancy.OccupancyMap` (depth back-projection, see that module: this
 is how occupancy exists before any Gaussian map), marks the robot's footprint free, looks around once
-at the start (and again after every ``look_around_m`` metres driven, when set), holds the camera at ``camera_pitch`` (so that the floor near the robot is in view),
+at the start (and again after every ``look_around_m`` metres driven, when set, with the camera at
+``look_around_pitch``), holds the camera at ``camera_pitch`` (so that the floor near the robot is in view),
 re-selects a frontier whenever the map changed (keeping the current one unless it vanished or another
 is clearly better), follows the path with the :class:`~services.planning.controller.PathFollower`, and
 stops when no reachable frontier is left (``explored``) or the step budget is spent (``budget``).
@@ -181,6 +182,7 @@ class Explorer:
         self._spin_steps = int(math.ceil(2 * math.pi / self.controller_config.max_angular))
         self._spin_left = self._spin_steps if self.config.initial_spin else 0
         self._driven_m = 0.0  # since the last full turn (look_around_m)
+        self._looking = False  # the current full turn is a look-around (not the initial one)
         self._planned_version = -1
         self._blind = 1.0
         self._best_dist: float | None = None
@@ -215,8 +217,8 @@ class Explorer:
             return 3.0
         return float(min(3.0, max(0.0, h / down) + 0.2))
 
-    def _pitch_cmd(self, pitch: float) -> float:
-        err = self.config.camera_pitch - pitch
+    def _pitch_cmd(self, pitch: float, target: float | None = None) -> float:
+        err = (self.config.camera_pitch if target is None else target) - pitch
         lim = self.controller_config.max_angular
         return float(np.clip(err, -lim, lim)) if abs(err) > math.radians(1.0) else 0.0
 
@@ -239,9 +241,12 @@ class Explorer:
             return ExploreStep(Command(), False, self.done_reason)
         pitch = self._pitch_cmd(camera_pitch)
         if self.config.look_around_m is not None and self._spin_left == 0 and self._driven_m >= self.config.look_around_m:
-            self._spin_left, self._driven_m = self._spin_steps, 0.0
+            self._spin_left, self._driven_m, self._looking = self._spin_steps, 0.0, True
         if self._spin_left > 0:
             self._spin_left -= 1
+            if self._looking:  # a look-around turns at its own pitch (the first step tilts and turns at once)
+                pitch = self._pitch_cmd(camera_pitch, self.config.look_around_pitch)
+                self._looking = self._spin_left > 0
             self._progress_step = self.steps  # turning in place is not being stuck on the way to the goal
             return ExploreStep(Command(angular=self.controller_config.max_angular, pitch=pitch), True)
         layers = self.map.layers()

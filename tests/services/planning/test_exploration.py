@@ -111,38 +111,40 @@ def test_a_blacklisted_goal_at_a_doorway_keeps_the_frontier_beyond_it():
     assert np.linalg.norm(beyond2[0].goal_xy - door_goal) >= cfg.blacklist_radius
 
 
-def _turns_in_place(box_scene_factory, look_around_m, steps: int = 40) -> list[int]:
-    """Lengths of the runs of pure full-rate turns after the initial one, in the first ``steps`` steps
-    of exploring the two-room scene, and the metres driven."""
+def _turns_in_place(box_scene_factory, look_around_m, steps: int = 20) -> list[int]:
+    """(length, camera level all along) of the runs of pure full-rate turns after the initial one, in
+    the first ``steps`` steps of exploring the two-room scene."""
     scene, gt_grid, gt_free = _two_rooms(box_scene_factory)
     K = intrinsics_from_hfov(64, 48, 79.0)
     ex = Explorer(exploration=ExplorationConfig(look_around_m=look_around_m))
     x, y, yaw, pitch = -2.0, -1.0, 0.0, 0.0
-    kinds = []
+    kinds, pitches = [], []
     for _ in range(steps):
         T = camera_pose_from_base(x, y, yaw, 1.31, pitch)
         st = ex.step(x, y, yaw, pitch, scene.render_depth(K, 64, 48, T, max_depth=5.0), K, T)
         if not st.running:
             break
         c = st.command
-        kinds.append("turn" if c.linear == 0 and abs(c.angular - math.radians(60)) < 1e-9 else "drive")
         pitch += c.pitch
+        kinds.append("turn" if c.linear == 0 and abs(c.angular - math.radians(60)) < 1e-9 else "drive")
+        pitches.append(pitch)
         nx, ny, yaw = unicycle_step(x, y, yaw, c.linear, c.angular)
         r, cc = gt_grid.world_to_cell(np.array([nx, ny]))
         if gt_grid.contains(r, cc) and gt_free[r, cc]:
             x, y = nx, ny
     runs, n = [], 0
-    for k in kinds[6:] + ["drive"]:  # after the initial full turn (6 x 60 deg)
+    for k, p in zip(kinds[6:] + ["drive"], pitches[6:] + [None]):  # after the initial full turn (6 x 60 deg)
         if k == "turn":
             n += 1
+            level = level and abs(p) < 1e-9 if n > 1 else abs(p) < 1e-9
         elif n:
-            runs.append(n)
+            runs.append((n, level))
             n = 0
     return runs
 
 
 def test_look_around_turns_a_full_circle_after_the_set_distance(box_scene_factory):
     """A narrow camera sees the objects beside its path only from few keyframes: with look_around_m the
-    explorer turns a full circle (6 x 60 deg) again after that distance, as a survey does."""
-    assert 6 in _turns_in_place(box_scene_factory, 0.6)
-    assert 6 not in _turns_in_place(box_scene_factory, None)
+    explorer turns a full circle (6 x 60 deg) again after that distance, camera level, as a survey does."""
+    assert (6, True) in _turns_in_place(box_scene_factory, 0.6)  # level while it turns (look_around_pitch 0)
+    assert not [r for r in _turns_in_place(box_scene_factory, None) if r[0] == 6]
