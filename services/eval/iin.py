@@ -81,7 +81,6 @@ class EvalConfig:
     map_opt_width: int | None = None  # mapping optimises keyframes downscaled to this width; None: its default
     stage_timeout_s: float = 1800.0  # a stage (exploration, map preparation) that takes longer has failed
     mesh_homes: tuple[str, ...] = ()  # scanned meshes (z-up) evaluated as extra homes, each in its own row
-    look_around_m: float | None = None  # exploration turns a full circle after this many metres driven
 
     @classmethod
     def quick(cls) -> "EvalConfig":
@@ -104,10 +103,10 @@ class EvalConfig:
         observation, 3-5 rooms, and only counted budgets (:func:`counted_env`): 1200 exploration
         steps, 500 steps per drive, the mapper's steps per keyframe on keyframes downscaled to 180 px
         wide (half the camera's width), 600 fine-tuning steps (about the service's 180 s on a 2-core
-        CPU); the exploration turns a full circle after every :data:`LOOK_AROUND_M` metres. The goal images keep the benchmark's statistics (512x512, HFOV 60-120 deg)."""
+        CPU). The goal images keep the benchmark's statistics (512x512, HFOV 60-120 deg)."""
         return cls(homes=homes, episodes_per_home=episodes_per_home, rooms=(3, 5), explore_steps=1200,
                    sim_size=(360, 640), sim_hfov=42.0, nav_max_steps=500, train_steps=600, counted=True,
-                   map_opt_width=180, stage_timeout_s=4 * 3600.0, look_around_m=LOOK_AROUND_M)
+                   map_opt_width=180, stage_timeout_s=4 * 3600.0)
 
     def service_env(self) -> dict[str, str]:
         """Settings of the services for this configuration (environment of their processes)."""
@@ -117,11 +116,6 @@ class EvalConfig:
         else:  # the step count is the budget; the time budget stays only as a guard against a hang
             env = {**service_env(COUNTED_GUARD_S, self.keyframe_translation_m, self.keyframe_rotation_deg,
                                  train_steps=self.train_steps, machine_independent=True), **counted_env()}
-        if self.look_around_m is not None:
-            from services.configuration import settings_env
-            from services.planning.config import PlanningSettings
-
-            env.update(settings_env(PlanningSettings, {"exploration.look_around_m": self.look_around_m}))
         if self.map_opt_width is not None:
             from services.configuration import settings_env
             from services.mapping.config import MappingConfig
@@ -130,10 +124,6 @@ class EvalConfig:
         return env
 
 
-# The narrow camera sees what stands beside the exploration's path from few frames; a full turn after
-# every 1.5 m driven (about a survey's 1.4 m spacing) adds views of it (docs/eval-iin.md, "The
-# exploration-map gap").
-LOOK_AROUND_M = 1.5
 COUNTED_GUARD_S = 86400.0  # wall-clock limits that stay in a counted run only guard against a hang
 # The wall-clock limits of the exploration / mapping / training path beside the fine-tuning's time
 # budget, made guards (never reached on a working machine) so that counts decide: the mapper's CPU
@@ -244,7 +234,7 @@ def _repair(path: Path) -> None:
             f.truncate(data.rfind(b"\n") + 1)
 
 
-_LATER_FIELDS = ("sim_hfov", "train_steps", "counted", "map_opt_width", "stage_timeout_s", "mesh_homes", "look_around_m")
+_LATER_FIELDS = ("sim_hfov", "train_steps", "counted", "map_opt_width", "stage_timeout_s", "mesh_homes")
 
 
 def _config_json(cfg: EvalConfig) -> dict:

@@ -35,10 +35,17 @@ from pathlib import Path
 
 import numpy as np
 
-from services.eval.iin import LOOK_AROUND_M
-
 MIN_PX = 20  # an object is "seen" by a keyframe with at least this many pixels at 1/4 of its size
 RENDER_SCALE = 0.25
+
+
+# The ``look`` map's exploration turns a full circle, camera level, after every 1.5 m driven (about the
+# survey's spacing): what the narrow camera's exploration adds to see the objects beside its path.
+LOOK_AROUND_M = 1.5
+# The survey: a full turn at pitch 0 every 2 m, in steps of 40 deg (about the 42 deg camera's width). The
+# bench's 1.4 m / 30 deg survey records ~3x the exploration's frames, too many to map in a bounded run
+# on this CPU; this one records about as many as the exploration.
+SURVEY_SPACING_M, SURVEY_TURN_DEG = 2.0, 40.0
 
 
 def _explorations() -> dict:
@@ -48,10 +55,6 @@ def _explorations() -> dict:
     return {"exploration": ex, "look": ex.model_copy(update={"look_around_m": LOOK_AROUND_M})}
 
 
-# The survey: a full turn at pitch 0 every 2 m, in steps of 40 deg (about the 42 deg camera's width). The
-# bench's 1.4 m / 30 deg survey records ~3x the exploration's frames, too many to map in a bounded run
-# on this CPU; this one records about as many as the exploration.
-SURVEY_SPACING_M, SURVEY_TURN_DEG = 2.0, 40.0
 EXPLORATIONS = _explorations()  # map kind -> the ExplorationConfig of its recording (``survey`` is not one)
 
 

@@ -31,7 +31,6 @@ def test_the_preset_is_the_v3_camera_with_counted_budgets_the_services_read(monk
     assert mapping.queue_size >= 10**6 and mapping.fusion_queue_size >= 10**6  # no frame dropped
     assert mapping.optim.max_opt_width == 180  # the lower internal resolution the docs state
     assert plan.frame_wait_s >= 10 and plan.step_timeout_s >= 10
-    assert plan.exploration.look_around_m == 1.5  # the narrow camera turns to look (docs: the exploration-map gap)
     assert EvalConfig.fast().service_env().get("GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S") == "60.0"  # fast stays timed
 
 
