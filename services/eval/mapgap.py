@@ -115,24 +115,36 @@ def downscaled(rec: Path, out: Path, factor: int) -> Path:
     return out
 
 
-def object_views(scene, mdir: Path, object_ids) -> dict[str, dict]:
-    """Per object id: how the map's keyframes saw it, from their stored poses rendered in the true
-    scene at :data:`RENDER_SCALE` (``keyframes``: those with >= :data:`MIN_PX` pixels of it;
-    ``max_px_share``: the largest share of a frame it filled; ``dist_m``: the nearest and median
-    camera-to-object distance of those keyframes; ``elev_deg``: the median elevation of the object's
-    centre in those views, above the optical axis)."""
+def cameras(src: Path) -> list[tuple[np.ndarray, np.ndarray, int, int]]:
+    """``(K, world_from_camera, width, height)`` of every keyframe of the map directory ``src``, or of
+    every frame of the ``gsm`` recording ``src`` (read from its poses, no image loaded)."""
+    src = Path(src)
+    if (src / "poses.jsonl").is_file():
+        from shared.geometry import pose_to_matrix
+
+        intr = json.loads((src / "intrinsics.json").read_text())
+        K = np.asarray(intr["K"], np.float64)
+        rows = [json.loads(x) for x in (src / "poses.jsonl").read_text().splitlines() if x.strip()]
+        return [(K, pose_to_matrix(r["position"], r["orientation"]), int(intr["width"]), int(intr["height"]))
+                for r in rows]
     from shared.mapdir import MapDir
 
-    md = MapDir.open(mdir)
-    infos = md.keyframe_infos()
+    return [(kf.K, kf.world_from_camera, kf.width, kf.height) for kf in MapDir.open(src).keyframe_infos()]
+
+
+def object_views(scene, src: Path, object_ids) -> dict[str, dict]:
+    """Per object id: how the :func:`cameras` of ``src`` (a map's keyframes or a recording's frames) saw
+    it, rendered in the true scene at :data:`RENDER_SCALE` (``keyframes``: those with >=
+    :data:`MIN_PX` pixels of it; ``max_px_share``: the largest share of a frame it filled; ``dist_m``:
+    the nearest and median camera-to-object distance of those views; ``elev_deg``: the median elevation
+    of the object's centre in those views, above the optical axis)."""
     want = {int(i) for i in object_ids}
     objs = {o.id: o for o in scene.objects if o.id in want}
     rows = {i: {"keyframes": 0, "px": [], "dist": [], "elev": []} for i in want}
-    for kf in infos:
-        w, h = max(8, int(round(kf.width * RENDER_SCALE))), max(8, int(round(kf.height * RENDER_SCALE)))
-        K = kf.K.copy()
-        K[:2] *= np.array([[w / kf.width], [h / kf.height]])
-        T = kf.world_from_camera
+    for K0, T, width, height in cameras(src):
+        w, h = max(8, int(round(width * RENDER_SCALE))), max(8, int(round(height * RENDER_SCALE)))
+        K = K0.copy()
+        K[:2] *= np.array([[w / width], [h / height]])
         rr = scene.render(K, w, h, T, ids=True, rgb=False, max_depth=8.0)
         inst = rr.instance[(rr.depth > 0)]
         counts = np.bincount(inst[inst >= 0], minlength=max(want) + 1) if inst.size else np.zeros(max(want) + 1)
@@ -234,12 +246,66 @@ def localize_rows(svc, mid: str, scene, eps, views: dict, on_obj: dict, method: 
     return rows
 
 
+def record(scene, rec: Path, kind: str, rc, start_xyyaw, budget: int = 1200) -> dict:
+    """The ``kind`` recording (``exploration``, ``look`` or ``survey``) of ``scene`` at ``rec`` with the
+    camera ``rc``, unless a complete one is there."""
+    from services.sim import SurveyConfig, record_survey
+
+    if (rec / "meta.json").is_file() and json.loads((rec / "meta.json").read_text()).get("complete"):
+        return {}
+    _log(f"recording the {kind} of {scene.name}")
+    if kind in EXPLORATIONS:
+        return record_exploration(scene, rec, rc, start_xyyaw, budget, EXPLORATIONS[kind])
+    if kind != "survey":
+        raise ValueError(f"unknown map kind {kind!r} (exploration, look, survey)")
+    record_survey(scene, rec, rc, SurveyConfig(spacing=SURVEY_SPACING_M, turn_step_deg=SURVEY_TURN_DEG, ids=False),
+                  overwrite=True, progress=False)
+    return {}
+
+
+def home_views(out: Path, seed: int, rooms: int, episodes: int, kinds, budget: int = 1200) -> dict:
+    """Only the recordings of one home and how each saw the goal objects (:func:`object_views` of every
+    frame; no map): ``{kind: {"frames", "views"}}``, and the objects' categories and heights."""
+    from services.eval.iin import EvalConfig, make_home
+    from services.sim import RobotConfig
+
+    cfg = EvalConfig.iin(homes=1, episodes_per_home=episodes)
+    hdir = out / f"home{seed}"
+    hdir.mkdir(parents=True, exist_ok=True)
+    scene, eps = make_home(hdir, cfg, seed, rooms)
+    rc = RobotConfig(image_width=cfg.sim_size[0], image_height=cfg.sim_size[1], hfov_deg=cfg.sim_hfov)
+    first = eps.episodes[0]
+    start = (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw))
+    goal_ids = sorted({str(e.goal_object_id) for e in eps.episodes}, key=int)
+    objs = {str(o.id): o for o in scene.objects}
+    res = {"seed": seed, "rooms": rooms, "objects": {i: {"category": objs[i].category, "height_m": round(
+        float(objs[i].bbox_max[2] - objs[i].bbox_min[2]), 2)} for i in goal_ids}, "kinds": {}}
+    for kind in kinds:
+        rec = hdir / f"rec_{kind}"
+        record(scene, rec, kind, rc, start, budget)
+        res["kinds"][kind] = {"frames": len(cameras(rec)), "views": object_views(scene, rec, goal_ids)}
+    return res
+
+
+def print_views(r: dict) -> None:
+    kinds = list(r["kinds"])
+    print(f"home {r['seed']} ({r['rooms']} rooms): frames seeing each goal object, median elevation above the axis")
+    print("| goal object (height) | " + " | ".join(f"{k}: {r['kinds'][k]['frames']} frames" for k in kinds) + " |")
+    print("|---|" + "---|" * len(kinds))
+    for i, o in r["objects"].items():
+        cells = []
+        for k in kinds:
+            v = r["kinds"][k]["views"][i]
+            cells.append(f"{v['keyframes']}, {v['elev_deg_median']:+.0f} deg" if v["keyframes"] else "not seen")
+        print(f"| {o['category']} ({o['height_m']:.2f} m) | " + " | ".join(cells) + " |")
+
+
 def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploration", "survey"),
              budget: int = 1200, opt_width: int = 180, train_steps: int = 600, factor: int = 1) -> dict:
     """One home (see the module docstring); its work under ``out/home<seed>``, reused when there.
     ``factor`` > 1 maps the recordings at 1/factor of the camera's size (the same trajectories)."""
     from services.eval.iin import EvalConfig, make_home
-    from services.sim import RobotConfig, SurveyConfig, record_survey
+    from services.sim import RobotConfig
 
     cfg = EvalConfig.iin(homes=1, episodes_per_home=episodes)
     hdir = out / f"home{seed}"
@@ -257,18 +323,12 @@ def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploratio
             res["maps"][kind] = json.loads(done.read_text())
             continue
         t = time.perf_counter()
-        info: dict = {}
-        if not (rec / "meta.json").is_file() or not json.loads((rec / "meta.json").read_text()).get("complete"):
-            _log(f"home {seed}: recording the {kind}")
-            if kind in EXPLORATIONS:
-                info = record_exploration(scene, rec, rc, start, budget, EXPLORATIONS[kind])
-            else:
-                record_survey(scene, rec, rc, SurveyConfig(spacing=SURVEY_SPACING_M, turn_step_deg=SURVEY_TURN_DEG,
-                                                           ids=False), overwrite=True, progress=False)
+        info = record(scene, rec, kind, rc, start, budget)
         info["record_s"] = time.perf_counter() - t
         _log(f"home {seed}: building / lifting / training the {tag} map")
         src = rec if factor == 1 else downscaled(rec, hdir / f"rec_{tag}", factor)
         svc, mid, times = build_and_prepare(src, mdir, opt_width // factor, train_steps)
+        frame_views = object_views(scene, rec, goal_ids)  # every frame of the recording
         views = object_views(scene, mdir, goal_ids)
         on_obj = gaussians_on(scene, mdir, goal_ids)
         rows = localize_rows(svc, mid, scene, eps, views, on_obj)
@@ -277,7 +337,8 @@ def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploratio
         md = MapDir.open(mdir)
         m = {**info, **times, "frames": json.loads((rec / "meta.json").read_text()).get("frames"),
              "keyframes": int(md.meta.get("num_keyframes", 0)), "gaussians": int(md.meta.get("num_gaussians", 0)),
-             "correct_instance": float(np.mean([r["correct_instance"] for r in rows])), "rows": rows}
+             "correct_instance": float(np.mean([r["correct_instance"] for r in rows])), "rows": rows,
+             "frame_views": frame_views}
         res["maps"][kind] = m
         _log(f"home {seed} {tag}: correct instance {m['correct_instance']:.2f} ({m['keyframes']} keyframes)")
         done.write_text(json.dumps(m, indent=2, default=float) + "\n")
@@ -303,6 +364,12 @@ def main(args: argparse.Namespace) -> int:
     rooms = dict(home_plan(EvalConfig.iin(homes=max(seeds) - 99, episodes_per_home=args.episodes)))
     out = Path(args.out)
     kinds = tuple(k.strip() for k in args.maps.split(","))
+    if args.views_only:
+        views = [home_views(out, s, rooms.get(s, 3), args.episodes, kinds) for s in seeds]
+        (out / "views.json").write_text(json.dumps(views, indent=2, default=float) + "\n")
+        for r in views:
+            print_views(r)
+        return 0
     results = [run_home(out, s, rooms.get(s, 3), args.episodes, kinds, factor=args.factor) for s in seeds]
     (out / "mapgap.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
     print_table(results)
