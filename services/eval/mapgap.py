@@ -263,9 +263,9 @@ def record(scene, rec: Path, kind: str, rc, start_xyyaw, budget: int = 1200) -> 
     return {}
 
 
-def home_views(out: Path, seed: int, rooms: int, episodes: int, kinds, budget: int = 1200) -> dict:
-    """Only the recordings of one home and how each saw the goal objects (:func:`object_views` of every
-    frame; no map): ``{kind: {"frames", "views"}}``, and the objects' categories and heights."""
+def _home(out: Path, seed: int, rooms: int, episodes: int):
+    """``(folder, scene, episodes, robot camera, start)`` of home ``seed`` as the ``iin`` preset makes it
+    (the exploration starts at its first episode's start)."""
     from services.eval.iin import EvalConfig, make_home
     from services.sim import RobotConfig
 
@@ -275,7 +275,13 @@ def home_views(out: Path, seed: int, rooms: int, episodes: int, kinds, budget: i
     scene, eps = make_home(hdir, cfg, seed, rooms)
     rc = RobotConfig(image_width=cfg.sim_size[0], image_height=cfg.sim_size[1], hfov_deg=cfg.sim_hfov)
     first = eps.episodes[0]
-    start = (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw))
+    return hdir, scene, eps, rc, (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw))
+
+
+def home_views(out: Path, seed: int, rooms: int, episodes: int, kinds, budget: int = 1200) -> dict:
+    """Only the recordings of one home and how each saw the goal objects (:func:`object_views` of every
+    frame; no map): ``{kind: {"frames", "views"}}``, and the objects' categories and heights."""
+    hdir, scene, eps, rc, start = _home(out, seed, rooms, episodes)
     goal_ids = sorted({str(e.goal_object_id) for e in eps.episodes}, key=int)
     objs = {str(o.id): o for o in scene.objects}
     res = {"seed": seed, "rooms": rooms, "objects": {i: {"category": objs[i].category, "height_m": round(
@@ -304,17 +310,8 @@ def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploratio
              budget: int = 1200, opt_width: int = 180, train_steps: int = 600, factor: int = 1) -> dict:
     """One home (see the module docstring); its work under ``out/home<seed>``, reused when there.
     ``factor`` > 1 maps the recordings at 1/factor of the camera's size (the same trajectories)."""
-    from services.eval.iin import EvalConfig, make_home
-    from services.sim import RobotConfig
-
-    cfg = EvalConfig.iin(homes=1, episodes_per_home=episodes)
-    hdir = out / f"home{seed}"
-    hdir.mkdir(parents=True, exist_ok=True)
-    scene, eps = make_home(hdir, cfg, seed, rooms)
-    rc = RobotConfig(image_width=cfg.sim_size[0], image_height=cfg.sim_size[1], hfov_deg=cfg.sim_hfov)
-    first = eps.episodes[0]
-    start = (float(first.start_position[0]), float(first.start_position[1]), float(first.start_yaw))
-    goal_ids = sorted({str(e.goal_object_id) for e in eps.episodes})
+    hdir, scene, eps, rc, start = _home(out, seed, rooms, episodes)
+    goal_ids = sorted({str(e.goal_object_id) for e in eps.episodes}, key=int)
     res: dict = {"seed": seed, "rooms": rooms, "objects": len(scene.objects), "episodes": len(eps.episodes), "maps": {}}
     for kind in kinds:
         tag = kind if factor == 1 else f"{kind}_1of{factor}"
