@@ -195,7 +195,7 @@ def failure_cause(correct: float, views: int, category_ok: bool, candidate_rank:
 def build_and_prepare(rec: Path, mdir: Path, opt_width: int, train_steps: int):
     """The map of recording ``rec`` at ``mdir`` (built, lifted; reused when there), and its trained
     localization service: ``(service, map id, times)``."""
-    from services.localization.bench import lift_if_needed, trained_service
+    from services.eval.localization_bench import lift_if_needed, trained_service
     from services.localization.config import LocalizationSettings
     from services.mapping.build import build_map
     from services.mapping.config import MappingConfig
