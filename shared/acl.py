@@ -2,7 +2,8 @@
 
 A *principal* is one identity on the bus (its Zenoh username and its certificate's common name are
 both its name): a robot (``robot.<robot_id>``), a service (``mapping``, ``lifting``, ``localization``,
-``planning``, ``sim``, ``replay``, ``ros``), the ``gateway`` or the router's own client (``router``).
+``planning``, ``sim``, ``replay``, ``ros``), the ``gateway``, the recorder (``record``) or the
+router's own client (``router``).
 Its *role* names the entries of :data:`shared.keys.KEYS` it publishes, subscribes to, serves and
 queries; :func:`acl_config` turns the principals into the router's ``access_control`` section
 (default deny), so the key expressions come from the table only. What follows:
@@ -10,6 +11,7 @@ queries; :func:`acl_config` turns the principals into the router's ``access_cont
 * a robot puts only ``robot/<its id>/rgbd`` and ``robot/<its id>/state``, subscribes only to its own
   ``cmd_vel`` and holds only its own ``robot/<its id>/alive/*`` token; it serves and queries nothing;
 * only ``planning`` puts ``cmd_vel``; only the gateway and the services that need them query maps;
+* the recorder only listens: it subscribes to what it records and asks for the map's Gaussians;
 * a queryable is served at its key and at its replicas' keys below it (:func:`shared.keys.replica_key`);
 * every service holds its ``alive/<service>/*`` token, serves its own health and may ask anyone's.
 
@@ -60,7 +62,8 @@ ROLES: dict[str, Role] = {
     "robot": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel",), **_CLAIM, robot_scoped=True, service=False),
     "sim": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel",), serve=("sim.reset",), **_CLAIM, robot_scoped=True),
     "replay": Role(publish=("robot.rgbd",), **_CLAIM, robot_scoped=True),
-    "ros": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel", "map.updated", "map.occupancy"),
+    "ros": Role(publish=_ROBOT_OUT, subscribe=("robot.cmd_vel", "map.updated", "map.occupancy", "map.localized",
+                                               "map.planned"),
                 query=("map.localize", "map.plan", "map.gaussians"), **_CLAIM, robot_scoped=True),
     "mapping": Role(publish=("map.updated", "map.progress"), subscribe=("robot.rgbd",), watch=("robot.alive",),
                     serve=("maps.list", "map.info", "map.finalize", "map.gaussians", "map.render")),
@@ -71,6 +74,9 @@ ROLES: dict[str, Role] = {
                      subscribe=("robot.state", "robot.rgbd", "map.updated"),
                      serve=("map.plan", ("map.image", {"kind": "topdown"}), ("map.image", {"kind": "occupancy"}),
                             "robot.explore", "robot.navigate")),
+    # gsm record: reads what it records (services.ros.node.attach_recorder, record_gaussians), sends nothing
+    "record": Role(subscribe=("robot.rgbd", "robot.state", "robot.cmd_vel", "map.localized", "map.planned",
+                              "map.occupancy"), query=("map.gaussians",)),
     # the router's own client identity: its health check (the router's session itself is not filtered)
     "router": Role(),
     "gateway": Role(subscribe=("robot.state",),

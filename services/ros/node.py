@@ -9,9 +9,11 @@
   on ``robot.state`` of ``GSM_ROBOT_ID``;
 * speaks back in ROS 2 types: ``cmd_vel`` Twist from ``robot.cmd_vel`` (repeated for the command's
   duration, then zero), ``PointCloud2`` of the Gaussians after every ``map.updated``,
-  ``OccupancyGrid`` of the planner's grid from every ``map.occupancy`` (latched); a goal image
-  on the goal topic is localized (``map.localize``) and planned (``map.plan``) like a REST goal, and
-  the goal camera, target (PoseStamped) and path (Path) are published, latched;
+  ``OccupancyGrid`` of the planner's grid from every ``map.occupancy``, the goal camera and target
+  (PoseStamped) of every goal answered on the map (``map.localized``: REST, evaluation and ROS goals
+  alike) and the Path of every reachable path planned on it (``map.planned``), all latched; a goal
+  image on the goal topic is localized (``map.localize``) and planned (``map.plan``) like a REST goal,
+  its answers published through those events (so once);
 * declares rmw_zenoh's liveliness tokens of its node, subscriptions and publishers;
 * health detail ``ros``: frames, refusals by reason, what is missing.
 """
@@ -147,6 +149,12 @@ class RosNode:
         if "occupancy" in self._pubs:
             svc.subscribe(keys.key("map.occupancy", map_id=self.map_id), OccupancyGrid, self._on_grid, queue_size=1,
                           name="occupancy")
+        if "goal_camera" in self._pubs or "target" in self._pubs:
+            svc.subscribe(keys.key("map.localized", map_id=self.map_id), GoalLocalized, self._on_localized,
+                          queue_size=4, name="localized")
+        if "plan" in self._pubs:
+            svc.subscribe(keys.key("map.planned", map_id=self.map_id), PathPlanned, self._on_planned, queue_size=4,
+                          name="planned")
         for target, name in ((self._work_inputs, "inputs"), (self._work_goals, "goals"), (self._drive, "cmd_vel")):
             threading.Thread(target=target, name=f"ros-{name}", daemon=True).start()
         svc.add_health_detail(lambda: {"ros": {**self.adapter.stats(), "layout": cfg.layout, **self._latency(),
@@ -276,12 +284,7 @@ class RosNode:
             c.inc("goal.localize_failed")
             self.adapter.last_error = f"goal localization: {exc}"
             return
-        now = time.time_ns()
-        cam, tgt = goal_msgs(est, now)
-        for name, m in (("goal_camera", cam), ("target", tgt)):
-            if name in self._pubs:
-                self._pubs[name].put(m)
-        c.inc("goal.localized")
+        c.inc("goal.localized")  # its pose goes out with the localizer's map.localized event, as every goal's
         if q.robot_pose is None or "plan" not in self._pubs:
             return
         region = next((k for k in est.candidates if k.region_id == est.region_id), None)
@@ -295,8 +298,7 @@ class RosNode:
             c.inc("goal.plan_failed")
             self.adapter.last_error = f"goal plan: {exc}"
             return
-        if path.reachable:
-            self._pubs["plan"].put(path_of(path, now))
+        if path.reachable:  # its Path goes out with the planner's map.planned event
             c.inc("goal.planned")
         else:
             c.inc("goal.unreachable")
@@ -327,6 +329,20 @@ class RosNode:
     def _on_grid(self, g: OccupancyGrid) -> None:
         self._pubs["occupancy"].put(grid_of(g))
         self.service.counters.inc("occupancy.published")
+
+    def _on_localized(self, ev: GoalLocalized) -> None:
+        """Goal camera and target of a goal answered on our map, stamped when it was answered."""
+        cam, tgt = goal_msgs(ev.estimate, ev.stamp_ns)
+        for name, m in (("goal_camera", cam), ("target", tgt)):
+            if name in self._pubs:
+                self._pubs[name].put(m)
+        self.service.counters.inc("goal_pose.published")
+
+    def _on_planned(self, ev: PathPlanned) -> None:
+        """The Path of a path planned on our map (a query's or the drive's); an unreachable one has none."""
+        if ev.path.reachable:
+            self._pubs["plan"].put(path_of(ev.path, ev.stamp_ns))
+            self.service.counters.inc("plan.published")
 
     def _on_map_updated(self, ev: MapUpdated) -> None:
         try:

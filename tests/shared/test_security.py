@@ -180,6 +180,44 @@ def test_service_credentials_work_for_what_each_service_does(bus):
             d.undeclare()
 
 
+def test_the_recorder_hears_robots_and_map_events_and_cannot_drive_forge_or_serve(bus):
+    gen, _ = bus
+    with (session(gen, "record") as rec, session(gen, "planning") as planning, session(gen, "localization") as loc,
+          session(gen, "sim") as sim, session(gen, "mapping") as mapping, session(gen, "gateway") as gw,
+          session(gen, "record") as rogue):  # the recorder's credential, its own session (none of its puts is local)
+        heard = {name: collect(rec, keys.key(name, robot_id="robot0", map_id="default"))
+                 for name in ("robot.rgbd", "robot.state", "robot.cmd_vel", "map.localized", "map.planned",
+                              "map.occupancy")}
+        cmd, s1 = collect(sim, keys.key("robot.cmd_vel", robot_id="robot0"))
+        states, s2 = collect(planning, keys.key("robot.state", robot_id="robot0"))
+        gauss = mapping.declare_queryable(keys.key("map.gaussians", map_id="default"),
+                                          lambda q: q.reply(q.key_expr, b"gaussians"))
+        info = mapping.declare_queryable(keys.key("map.info", map_id="default"), lambda q: q.reply(q.key_expr, b"info"))
+        lie = rogue.declare_queryable(keys.key("map.localize", map_id="default"), lambda q: q.reply(q.key_expr, b"lie"))
+        time.sleep(0.5)
+        loc.put(keys.key("map.localized", map_id="default"), b"goal")
+        planning.put(keys.key("map.planned", map_id="default"), b"path")
+        planning.put(keys.key("map.occupancy", map_id="default"), b"grid")
+        planning.put(keys.key("robot.cmd_vel", robot_id="robot0"), b"go")
+        sim.put(keys.key("robot.rgbd", robot_id="robot0"), b"frame")
+        sim.put(keys.key("robot.state", robot_id="robot0"), b"state")
+        # what the recorder may not do: drive the robot, forge an event or a robot's state, serve a service key
+        rogue.put(keys.key("robot.cmd_vel", robot_id="robot0"), b"evil")
+        rogue.put(keys.key("robot.state", robot_id="robot0"), b"forged")
+        rogue.put(keys.key("map.localized", map_id="default"), b"forged")
+        assert answers(rec, keys.key("map.gaussians", map_id="default")) == [b"gaussians"]  # what it asks at stop
+        assert answers(rec, keys.key("map.info", map_id="default")) == []  # and nothing else
+        assert answers(gw, keys.key("map.localize", map_id="default")) == []
+        wait_until(lambda: all(got for got, _ in heard.values()) and cmd and states, 3.0)
+        time.sleep(0.3)
+        assert {n: got for n, (got, _) in heard.items()} == {
+            "robot.rgbd": [b"frame"], "robot.state": [b"state"], "robot.cmd_vel": [b"go"],
+            "map.localized": [b"goal"], "map.planned": [b"path"], "map.occupancy": [b"grid"]}
+        assert cmd == [b"go"] and states == [b"state"]
+        for d in (s1, s2, gauss, info, lie, *(sub for _, sub in heard.values())):
+            d.undeclare()
+
+
 # ------------------------------------------------------------------------------ rules and files
 def test_every_key_has_a_producer_named_in_the_key_table():
     served = {}
@@ -216,7 +254,9 @@ def test_only_planning_may_publish_cmd_vel_and_robots_only_their_own_keys():
             assert set(caps) == {"publish", "subscribe", "token", "watch"}
         if "query" in caps:
             map_queries = [k for k in caps["query"] if k.startswith(f"{keys.PREFIX}/map")]
-            assert not map_queries or p.role in ("gateway", "ros"), p
+            assert not map_queries or p.role in ("gateway", "ros", "record"), p
+        if p.role == "record":  # it listens: it serves its health only, publishes nothing
+            assert "publish" not in caps and caps["serve"] == [keys.key("service.health", service="record", instance="*")]
 
 
 def test_init_writes_private_files_and_keeps_the_ca(tmp_path):
