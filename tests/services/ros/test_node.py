@@ -217,3 +217,96 @@ def test_a_second_adapter_of_one_robot_id_is_refused_with_the_reason(port):
         other.service.shutdown()
     finally:
         first.service.shutdown()
+
+
+def test_every_goal_and_plan_on_the_robots_map_comes_out_as_pose_stamped_and_path(ports):
+    """The map events (what localization publishes of each answered goal, planning of each path) come
+    out on the robot's ``gsm/goal_camera``, ``gsm/target`` and ``gsm/plan`` as CDR in ``map``, stamped
+    when answered: a goal from the ROS goal topic once, a REST goal's (an event only) too; another
+    map's events and an unreachable path do not."""
+    from services.ros.config import RosConfig
+    from services.ros.node import RosNode
+    from shared.events import announcing_goals
+    from shared.messages import GoalLocalized, GoalQuery, PathPlanned, PlannedPath, Pose, TargetEstimate
+    from shared.runtime import Service
+    from tests.conftest import wait_until
+
+    ep_robot, ep_ros = (f"tcp/127.0.0.1:{p}" for p in ports(2))
+    robot = zenoh.open(zenoh_config(CommonSettings(zenoh_listen=[ep_robot])))
+    out = {"goal_camera": msgs.POSE_STAMPED, "target": msgs.POSE_STAMPED, "plan": msgs.PATH}
+    got: dict[str, list] = {n: [] for n in out}
+    subs = [robot.declare_subscriber(layout.rmw_key(6, f"/gsm/{n}", ty, "*"),
+                                     lambda s, n=n, ty=ty: got[n].append(msgs.deserialize(s.payload.to_bytes(), ty)))
+            for n, ty in out.items()]
+    goal_pub = robot.declare_publisher(layout.rmw_key(6, "/gsm/goal_image", msgs.IMAGE))
+    # the goal camera looks along world +y (optical z), so the target faces +y: yaw pi/2
+    cam = Pose.from_matrix(np.array([[1, 0, 0, 1.0], [0, 0, 1, 2.0], [0, -1, 0, 1.3], [0, 0, 0, 1]]))
+
+    def answer(req: GoalQuery, ctx) -> TargetEstimate:  # a localizer's reply; announcing_goals publishes its event
+        return TargetEstimate(request_id=req.request_id, map_id=req.map_id, method="gauscoremap", category="chair",
+                              goal_camera=cam, target_position=[1.0, 3.5, 0.4], confidence=0.7)
+
+    ros = RosNode(RosConfig(layout="rmw_zenoh", domain_id=6),
+                  CommonSettings(zenoh_listen=[ep_ros], zenoh_connect=[ep_robot], map_id="home", robot_id="bot4"))
+    ros.start()
+    try:
+        with Service("localization", CommonSettings(zenoh_connect=[ep_ros])) as loc, \
+                Service("planning", CommonSettings(zenoh_connect=[ep_ros])) as plan:
+            events: list[GoalLocalized] = []
+            loc.subscribe(keys.key("map.localized", map_id="home"), GoalLocalized, events.append, name="localized")
+            loc.queryable(keys.key("map.localize", map_id="*"), GoalQuery, announcing_goals(loc, answer), name="localize")
+
+            def ready(svc, name):  # an answer travels behind its sender's earlier declarations
+                h = svc.query(keys.key("service.health", service=name, instance="*"), Empty(), HealthStatus, timeout=5)
+                return h.state == "ready" or name != "ros"
+
+            assert wait_until(lambda: loc.alive("ros") and ready(loc, "ros") and ready(plan, "ros")
+                              and ready(ros.service, "localization"))
+            time.sleep(0.2)
+            # a goal photo on the ROS goal topic: localized, its pose published once (through the event)
+            rgb = np.random.default_rng(1).integers(0, 255, (24, 32, 3), dtype=np.uint8)
+            goal_pub.put(msgs.serialize(encode.image_msg(rgb, T0, "goal_camera")))
+            assert wait_until(lambda: got["goal_camera"] and got["target"] and events), got
+            time.sleep(0.5)
+            assert (len(got["goal_camera"]), len(got["target"])) == (1, 1), got
+            assert ros.service.counters.get("goal.localized") == 1 and np.array_equal(events[0].image, rgb)
+            c, t = got["goal_camera"][0], got["target"][0]
+            assert c.header.frame_id == t.header.frame_id == "map"
+            assert msgs.stamp_ns(c.header) == msgs.stamp_ns(t.header) == events[0].stamp_ns
+            assert np.allclose(msgs.pose_matrix(c.pose), cam.matrix(), atol=1e-12)
+            T = msgs.pose_matrix(t.pose)
+            assert np.allclose(T[:3, 3], [1.0, 3.5, 0.4]) and np.allclose(T[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+
+            # a REST goal (or the evaluation's): only its event reaches the adapter
+            est = TargetEstimate(request_id="rest1", map_id="home", method="gauscoremap", category="sofa",
+                                 goal_camera=Pose(position=[-1.0, 0.5, 1.2]), target_position=[-2.0, 0.5, 0.3],
+                                 confidence=0.6)
+            pub_loc = {m: loc.publisher(keys.key("map.localized", map_id=m), GoalLocalized) for m in ("home", "other")}
+            pub_plan = {m: plan.publisher(keys.key("map.planned", map_id=m), PathPlanned) for m in ("home", "other")}
+            time.sleep(0.3)
+            for m in ("other", "home"):  # another robot's map first: not ours
+                pub_loc[m].put(GoalLocalized(stamp_ns=T0 + 5, map_id=m, request_id="rest1", image=rgb, estimate=est))
+            path = PlannedPath(request_id="rest1", map_id="home", reachable=True, waypoints=[[0, 0], [-1.0, 0.0], [-1.5, 0.5]],
+                               final_yaw_rad=np.pi)
+            pub_plan["other"].put(PathPlanned(stamp_ns=T0 + 6, source="plan", start=[0, 0], goal=[-2, 0.5, 0.3], path=path))
+            pub_plan["home"].put(PathPlanned(stamp_ns=T0 + 7, source="plan", start=[0, 0], goal=[9, 9, 0.3],
+                                             path=PlannedPath(request_id="u", map_id="home", reachable=False,
+                                                              reason="unreachable: walled")))
+            pub_plan["home"].put(PathPlanned(stamp_ns=T0 + 8, source="navigate", start=[0, 0], goal=[-2, 0.5, 0.3],
+                                             path=path))
+            assert wait_until(lambda: len(got["goal_camera"]) >= 2 and got["plan"]), got
+            time.sleep(0.5)
+            assert [len(got[n]) for n in out] == [2, 2, 1], got
+            c, t, p = got["goal_camera"][1], got["target"][1], got["plan"][0]
+            assert msgs.stamp_ns(c.header) == msgs.stamp_ns(t.header) == T0 + 5
+            assert np.allclose(msgs.pose_matrix(c.pose)[:3, 3], [-1.0, 0.5, 1.2])
+            assert np.allclose(msgs.pose_matrix(t.pose)[:3, 3], [-2.0, 0.5, 0.3])
+            assert p.header.frame_id == "map" and msgs.stamp_ns(p.header) == T0 + 8
+            xy = [[q.pose.position.x, q.pose.position.y] for q in p.poses]
+            assert np.allclose(xy, path.waypoints) and all(msgs.stamp_ns(q.header) == T0 + 8 for q in p.poses)
+            assert np.allclose(msgs.pose_matrix(p.poses[-1].pose)[:2, :2], [[-1, 0], [0, -1]])  # final yaw pi
+    finally:
+        for s in subs:
+            s.undeclare()
+        ros.service.shutdown()
+        robot.close()
