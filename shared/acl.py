@@ -74,7 +74,7 @@ ROLES: dict[str, Role] = {
                      subscribe=("robot.state", "robot.rgbd", "map.updated"),
                      serve=("map.plan", ("map.image", {"kind": "topdown"}), ("map.image", {"kind": "occupancy"}),
                             "robot.explore", "robot.navigate")),
-    # gsm record: reads what it records (services.ros.node.attach_recorder, record_gaussians), sends nothing
+    # gsm record: hears what it records (the ROS adapter's RECORDED), asks for the Gaussians, sends nothing
     "record": Role(subscribe=("robot.rgbd", "robot.state", "robot.cmd_vel", "map.localized", "map.planned",
                               "map.occupancy"), query=("map.gaussians",)),
     # the router's own client identity: its health check (the router's session itself is not filtered)

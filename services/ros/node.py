@@ -363,15 +363,19 @@ def main(cfg: RosConfig | None = None, common: CommonSettings | None = None) -> 
 
 
 # ------------------------------------------------------------------------------------- recording
+# what a recording hears: (key table name, message, McapRecorder method); the ``record`` role of
+# shared/acl.py lets exactly these through a secured bus (and the map.gaussians query)
+RECORDED = (("robot.rgbd", RgbdFrame, "frame"), ("robot.state", RobotState, "state"),
+            ("robot.cmd_vel", VelocityCommand, "command"), ("map.localized", GoalLocalized, "goal"),
+            ("map.planned", PathPlanned, "plan"), ("map.occupancy", OccupancyGrid, "occupancy"))
+
+
 def attach_recorder(service: Service, rec, robot_id: str, map_id: str) -> None:
     """Feed ``rec`` (:class:`~services.ros.record.McapRecorder`) from the bus: the robot's frames,
     states and velocity commands; the map's answered goals, planned paths and occupancy grids."""
-    subs = [("robot.rgbd", RgbdFrame, rec.frame), ("robot.state", RobotState, rec.state),
-            ("robot.cmd_vel", VelocityCommand, rec.command), ("map.localized", GoalLocalized, rec.goal),
-            ("map.planned", PathPlanned, rec.plan), ("map.occupancy", OccupancyGrid, rec.occupancy)]
-    for name, msg_type, handler in subs:
-        service.subscribe(keys.key(name, robot_id=robot_id, map_id=map_id), msg_type, handler, queue_size=64,
-                          name=f"rec_{name.split('.')[1]}")
+    for name, msg_type, method in RECORDED:
+        service.subscribe(keys.key(name, robot_id=robot_id, map_id=map_id), msg_type, getattr(rec, method),
+                          queue_size=64, name=f"rec_{name.split('.')[1]}")
 
 
 def record_gaussians(service: Service, rec, map_id: str, max_points: int) -> bool:

@@ -114,3 +114,12 @@ def test_recorder_writes_every_output_and_draws(tmp_path):
     assert (g.info.width, g.info.height) == (60, 40) and np.array_equal(np.asarray(g.data), cells.reshape(-1))
     pic = draw(path, tmp_path / "run.png")
     assert pic.stat().st_size > 10_000
+
+
+def test_the_record_role_lets_through_what_the_recorder_reads():
+    from services.ros.node import RECORDED
+    from shared import acl
+
+    role = acl.ROLES["record"]
+    assert sorted(role.subscribe) == sorted(name for name, _, _ in RECORDED) and role.query == ("map.gaussians",)
+    assert not (role.publish or role.serve or role.token)  # a recorder sends nothing
