@@ -187,7 +187,7 @@ class Stack:
 class Client:
     """The gateway of the containers, driven by the demo's own stages (services.eval.pipeline)."""
 
-    _check = Deployment._check
+    check = Deployment.check
     explore = Deployment.explore
     finalize_and_wait = Deployment.finalize_and_wait
     localize = Deployment.localize
@@ -196,7 +196,7 @@ class Client:
         self.map_id, self.stack = MAP_ID, stack
         self.http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=180.0, headers={"X-API-Key": api_key})
 
-    def _dead(self) -> list[str]:
+    def dead(self) -> list[str]:
         return self.stack.dead()
 
     def wait_ready(self, need: dict[str, int], timeout_s: float = 600.0) -> dict:
@@ -210,8 +210,8 @@ class Client:
                 if (r.status_code == 200 and all(len(body["alive"].get(s, [])) >= n for s, n in need.items())
                         and self.http.get("/v1/robots/robot0/state", timeout=5).status_code == 200):
                     return body
-            if self._dead():
-                raise DeployError(f"containers exited before ready: {', '.join(self._dead())}")
+            if self.dead():
+                raise DeployError(f"containers exited before ready: {', '.join(self.dead())}")
             time.sleep(1.0)
         raise DeployError(f"not ready within {timeout_s:.0f} s: {body}")
 
@@ -456,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, s in result["cold_start_after_restart_s"].items():
             print(f"[deploy]   {name:<32} ready {s:5.1f} s after its restart", flush=True)
         with steps("map from the volume"):
-            info = client._check(client.http.get(f"/v1/maps/{MAP_ID}"), "map info")
+            info = client.check(client.http.get(f"/v1/maps/{MAP_ID}"), "map info")
             if not all(info["status"][k] == "ready" for k in ("mapping", "lifting")):
                 raise DeployError(f"the map did not come back from the volume: {info['status']}")
             result["goal_after_restart"] = goal(client, png, ig, start, "goal after the restart")

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
+# what ``ArgumentParser.add_subparsers()`` returns: argparse names its type only privately (_SubParsersAction)
+SubParsers = Any
 _COMMANDS_ATTR = "_gsm_commands"
 
 
-def command_subparsers(subparsers: argparse._SubParsersAction, name: str, help: str | None = None, *,
+def command_subparsers(subparsers: SubParsers, name: str, help: str | None = None, *,
                        parser: argparse.ArgumentParser | None = None, required: bool = True
-                       ) -> argparse._SubParsersAction:
+                       ) -> SubParsers:
     """The sub-commands of ``gsm <name>``, made once and shared: the services add theirs, and the
     evaluation adds the commands that need the simulator (``gsm lift bench``, ``gsm plan explore``, ...).
     ``parser``: a ``gsm <name>`` parser the caller made itself (with arguments of its own)."""
@@ -21,7 +24,7 @@ def command_subparsers(subparsers: argparse._SubParsersAction, name: str, help: 
     return made[name]
 
 
-def map_subparsers(subparsers: argparse._SubParsersAction) -> argparse._SubParsersAction:
+def map_subparsers(subparsers: SubParsers) -> SubParsers:
     """The sub-subparsers of ``gsm map``, where mapping, lifting and localization add ``build``, ``lift``
     and ``train`` (and the evaluation ``bench``)."""
     return command_subparsers(subparsers, "map", "build, lift and train maps offline")

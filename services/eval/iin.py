@@ -199,7 +199,7 @@ DONE_HOMES = "progress/homes.jsonl"  # one line per finished home (its stage tim
 DONE_EPISODES = "progress/episodes.jsonl"  # one line per (episode, method) of the finished homes
 
 
-def _append_lines(path: Path, rows: list[dict]) -> None:
+def append_lines(path: Path, rows: list[dict]) -> None:
     """Append JSON lines and make them durable (a crash later keeps them)."""
     import os
 
@@ -247,7 +247,8 @@ def _config_json(cfg: EvalConfig) -> dict:
     return d
 
 
-def _check_resume(out: Path, cfg: EvalConfig) -> None:
+def check_resume(out: Path, cfg: EvalConfig) -> None:
+    """Record ``cfg`` in ``out`` on a first run; on a resume, a ResumeError where it differs from the recorded one."""
     from shared.fsutil import atomic_write_json
 
     path = out / RUN_FILE
@@ -446,7 +447,7 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
                     r = _failed(ep, method)
                 r.timings_ms["episode"] = (time.perf_counter() - t_ep) * 1e3
                 results.append(r)
-                _append_lines(partial, [dataclasses.asdict(r)])
+                append_lines(partial, [dataclasses.asdict(r)])
                 log(f"[eval]   {ep.episode_id} {method:<12} success {r.success:.0f} SPL {r.spl:.2f} "
                     f"DTG {r.distance_to_goal_m:.2f} m, loc err {r.loc_position_error_m:.2f} m, "
                     f"{r.num_steps} steps, {r.timings_ms['episode'] / 1e3:.0f} s")
@@ -482,7 +483,7 @@ def run(out: Path, cfg: EvalConfig, log=None) -> dict:
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out.mkdir(parents=True, exist_ok=True)
-    _check_resume(out, cfg)
+    check_resume(out, cfg)
     for f in (DONE_EPISODES, DONE_HOMES):
         _repair(out / f)
     done_homes = {int(h["seed"]): h for h in _read_lines(out / DONE_HOMES)}
@@ -502,8 +503,8 @@ def run(out: Path, cfg: EvalConfig, log=None) -> dict:
             continue
         # the home's results first, then the home: a crash in between redoes the home, and the
         # report keeps only episodes of homes listed as done
-        _append_lines(out / DONE_EPISODES, [dataclasses.asdict(r) for r in results])
-        _append_lines(out / DONE_HOMES, [home])
+        append_lines(out / DONE_EPISODES, [dataclasses.asdict(r) for r in results])
+        append_lines(out / DONE_HOMES, [home])
         done_homes[seed] = home
         el = time.perf_counter() - t0
         left = len(todo) - k - 1

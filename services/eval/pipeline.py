@@ -133,19 +133,21 @@ class Deployment:
                            queue_size=256)
 
     # -------------------------------------------------------------------------------- helpers
-    def _check(self, r, what: str) -> Any:
+    def check(self, r, what: str) -> Any:
+        """The body of response ``r`` (JSON decoded where it is JSON); a PipelineError naming ``what`` on HTTP >= 400."""
         if r.status_code >= 400:
             raise PipelineError(f"{what}: HTTP {r.status_code} {r.text[:500]}")
         return r.json() if r.headers.get("content-type", "").startswith("application/json") else r.content
 
-    def _dead(self) -> list[str]:
+    def dead(self) -> list[str]:
+        """The services whose process has exited."""
         return [s for s, p in self.topology.procs.items() if p.poll() is not None]
 
     def wait_ready(self, timeout_s: float = 180.0) -> None:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            if self._dead():
-                raise PipelineError(f"services exited: {', '.join(self._dead())} (logs in {self.out / 'logs'})")
+            if self.dead():
+                raise PipelineError(f"services exited: {', '.join(self.dead())} (logs in {self.out / 'logs'})")
             with contextlib.suppress(Exception):
                 if self.http.get("/readyz", timeout=5).status_code == 200 and self.trajectory.last is not None:
                     return
@@ -156,17 +158,17 @@ class Deployment:
     def explore(self, budget_steps: int, progress: Callable[[dict], None] | None = None,
                 timeout_s: float = 1800.0) -> dict:
         url = "/v1/robots/robot0/explore"
-        self._check(self.http.post(url, json={"robot_id": "robot0", "action": "start", "budget_steps": budget_steps}),
+        self.check(self.http.post(url, json={"robot_id": "robot0", "action": "start", "budget_steps": budget_steps}),
                     "start exploration")
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            st = self._check(self.http.post(url, json={"robot_id": "robot0", "action": "status"}), "exploration status")
+            st = self.check(self.http.post(url, json={"robot_id": "robot0", "action": "status"}), "exploration status")
             if progress:
                 progress(st)
             if not st["running"] and st["steps"] > 0:
                 return st
-            if self._dead():
-                raise PipelineError(f"services exited during exploration: {', '.join(self._dead())}")
+            if self.dead():
+                raise PipelineError(f"services exited during exploration: {', '.join(self.dead())}")
             time.sleep(1.0)
         self.http.post(url, json={"robot_id": "robot0", "action": "stop"})
         raise PipelineError(f"exploration did not finish within {timeout_s:.0f} s")
@@ -174,10 +176,10 @@ class Deployment:
     def finalize_and_wait(self, progress: Callable[[dict], None] | None = None, timeout_s: float = 1800.0,
                           need_training: bool = True) -> dict:
         """Finalize the map, then wait for mapping and lifting (and the scorer's training, if needed)."""
-        self._check(self.http.post(f"/v1/maps/{self.map_id}/finalize"), "finalize map")
+        self.check(self.http.post(f"/v1/maps/{self.map_id}/finalize"), "finalize map")
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            info = self._check(self.http.get(f"/v1/maps/{self.map_id}"), "map info")
+            info = self.check(self.http.get(f"/v1/maps/{self.map_id}"), "map info")
             if progress:
                 progress(info)
             st = info["status"]
@@ -186,8 +188,8 @@ class Deployment:
                 raise PipelineError(f"map {self.map_id} failed: {st}")
             if all(st[k] == "ready" for k in stages):
                 return info
-            if self._dead():
-                raise PipelineError(f"services exited while the map was prepared: {', '.join(self._dead())}")
+            if self.dead():
+                raise PipelineError(f"services exited while the map was prepared: {', '.join(self.dead())}")
             time.sleep(1.0)
         raise PipelineError(f"map not ready within {timeout_s:.0f} s")
 
@@ -217,17 +219,17 @@ class Deployment:
             data.update(robot_x=str(robot_xyyaw[0]), robot_y=str(robot_xyyaw[1]), robot_yaw=str(robot_xyyaw[2]))
         r = self.http.post(f"/v1/maps/{self.map_id}/goals", files={"image": ("goal.png", image_png, "image/png")},
                            data=data)
-        return self._check(r, f"goal request ({method})")
+        return self.check(r, f"goal request ({method})")
 
     def navigate(self, goal: list[float], extent: list[float] | None, max_steps: int = 500,
                  timeout_s: float = 900.0) -> dict:
         url = "/v1/robots/robot0/navigate"
         body = {"robot_id": "robot0", "map_id": self.map_id, "action": "go", "goal": goal, "goal_is_object": True,
                 "target_extent": extent, "max_steps": max_steps}
-        self._check(self.http.post(url, json=body), "navigate")
+        self.check(self.http.post(url, json=body), "navigate")
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            st = self._check(self.http.post(url, json={"robot_id": "robot0", "map_id": self.map_id,
+            st = self.check(self.http.post(url, json={"robot_id": "robot0", "map_id": self.map_id,
                                                        "action": "status"}), "navigation status")
             if st["state"] != "driving":
                 time.sleep(0.5)  # the last state message (after STOP) lands
@@ -241,7 +243,7 @@ class Deployment:
         return r.content if r.status_code == 200 else None
 
     def download_ply(self, path: Path) -> Path:
-        path.write_bytes(self._check(self.http.get(f"/v1/maps/{self.map_id}/gaussians.ply"), "PLY download"))
+        path.write_bytes(self.check(self.http.get(f"/v1/maps/{self.map_id}/gaussians.ply"), "PLY download"))
         return path
 
     def close(self) -> dict[str, int]:

@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from shared.cli_util import add_encoder_args, command_subparsers, encoder_settings, map_subparsers
+from shared.cli_util import SubParsers, add_encoder_args, command_subparsers, encoder_settings, map_subparsers
 
 
 def _lift(args: argparse.Namespace) -> int:
@@ -103,7 +103,7 @@ def _relevancy(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: SubParsers) -> None:
     msub = map_subparsers(subparsers)
     p = msub.add_parser("lift", help="lift keyframe features onto the map's Gaussians (incremental)")
     p.add_argument("--map", required=True, type=Path, help="map directory")

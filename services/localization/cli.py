@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from shared.cli_util import add_encoder_args, command_subparsers, encoder_settings, map_subparsers, parse_floats
+from shared.cli_util import SubParsers, add_encoder_args, command_subparsers, encoder_settings, map_subparsers, parse_floats
 
 def settings_from_args(args):
     from services.localization.config import LocalizationSettings
@@ -100,7 +100,7 @@ def _localize(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: SubParsers) -> None:
     from services.localization.config import METHOD_NAMES as METHODS
     from services.localization.config import REFINE_SUFFIX
 

@@ -254,6 +254,11 @@ class MapContext:
     def map_id(self) -> str:
         return self.md.map_id
 
+    def cached_names(self) -> list[str]:
+        """The names of what this map version keeps computed (the ``x:...`` entries among them)."""
+        with self._lock:
+            return list(self._cache)
+
     def _get(self, name: str, make: Callable[[], Any]) -> Any:
         with self._lock:
             if name not in self._cache:

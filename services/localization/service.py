@@ -400,12 +400,22 @@ class LocalizationService:
             t.join(None if end is None else max(0.0, end - time.monotonic()))
         return not self.training_active()
 
-    def close(self, timeout: float = 10.0) -> None:
-        self._stop.set()
+    def preparing(self, map_id: str) -> bool:
+        """Whether the regions of ``map_id`` are being prepared in the background."""
+        with self._guard:
+            t = self._preparing.get(map_id)
+        return t is not None and t.is_alive()
+
+    def wait_background(self, timeout: float = 10.0) -> None:
+        """Wait up to ``timeout`` s in all for the background trainings, then the region preparations."""
         end = time.monotonic() + timeout
         self.wait_training(timeout)
         for t in list(self._preparing.values()):
             t.join(max(0.0, end - time.monotonic()))
+
+    def close(self, timeout: float = 10.0) -> None:
+        self._stop.set()
+        self.wait_background(timeout)
 
     # ------------------------------------------------------------------------------------ pictures
     def _last_or_error(self, map_id: str) -> tuple[Estimate, MapContext]:

@@ -3,12 +3,11 @@ lives in ``services/eval/mapping_bench.py``)."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
-from shared.cli_util import map_subparsers
+from shared.cli_util import SubParsers, map_subparsers
 
 
 def config_from_args(args):
@@ -95,7 +94,7 @@ def add_budget_args(q):
     q.add_argument("--device", default=None, help="cpu (numba renderer, default) or cuda (gsplat's rasteriser)")
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: SubParsers) -> None:
     sub = map_subparsers(subparsers)
     q = sub.add_parser("build", help="build a Gaussian map directory from an RGB-D recording or dataset")
     q.add_argument("--input", type=Path, required=True, help="dataset / recording folder")

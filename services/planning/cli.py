@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from shared.cli_util import command_subparsers, parse_floats, print_report
+from shared.cli_util import SubParsers, command_subparsers, parse_floats, print_report
 
 
 def _xy(text: str) -> list[float]:
@@ -34,7 +34,7 @@ def _xyz(text: str) -> list[float]:
     return parse_floats(text, (2, 3), "goal")
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: SubParsers) -> None:
     p = subparsers.add_parser("plan", help="plan a collision-free path on a map (Fast Marching); explore; bench",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     # "-1.2,0.5" is a coordinate list, not an option (argparse only knows plain negative numbers);

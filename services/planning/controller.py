@@ -105,6 +105,11 @@ class PathFollower:
         return self._path is not None
 
     @property
+    def aligning(self) -> bool:
+        """Whether the robot stands at the path's end, turning to the final heading."""
+        return self._aligning
+
+    @property
     def goal(self) -> np.ndarray | None:
         return None if self._path is None else self._path[-1].copy()
 

@@ -229,10 +229,10 @@ class Navigator:
             or layers.version != self._planned_version
             or self._since_plan >= cfg.replan_every
             or collided
-            or (self.follower.has_path and not self.follower._aligning
+            or (self.follower.has_path and not self.follower.aligning
                 and self.follower.deviation(x, y) > cfg.max_deviation)
         )
-        if need and not self.follower._aligning:
+        if need and not self.follower.aligning:
             try:
                 self.plan = self._replan(x, y, layers)
                 self.follower.set_path(self.plan.waypoints, self.plan.final_yaw)

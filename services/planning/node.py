@@ -176,6 +176,11 @@ class PlanningNode:
             if msg.map_id in self._maps:
                 self._maps[msg.map_id].dirty = True
 
+    def is_stale(self, map_id: str) -> bool:
+        """Whether the cached occupancy of ``map_id`` waits for a rebuild (a map.updated came since it was built)."""
+        with self._maps_lock:
+            return map_id in self._maps and self._maps[map_id].dirty
+
     # ------------------------------------------------------------------------------ planning
     def _on_plan(self, req: PlanRequest, ctx: Any) -> PlannedPath:
         t0 = time.perf_counter()
@@ -236,14 +241,16 @@ class PlanningNode:
         return ImageReply(png=encode_png(img), width=int(img.shape[1]), height=int(img.shape[0]))
 
     # ------------------------------------------------------------------------------ robot input
-    def _on_state(self, msg: RobotState) -> None:
+    def on_state(self, msg: RobotState) -> None:
+        """The robot's latest state (the ``robot.state`` subscription)."""
         if msg.robot_id != self.robot_id:
             return
         with self._cv:
             self._state = msg
             self._cv.notify_all()
 
-    def _on_frame(self, msg: RgbdFrame) -> None:
+    def on_frame(self, msg: RgbdFrame) -> None:
+        """Queue one of the robot's RGB-D frames (the ``robot.rgbd`` subscription)."""
         if msg.robot_id != self.robot_id:
             return
         with self._cv:
@@ -257,7 +264,7 @@ class PlanningNode:
         p = s.world_from_base
         return (float(p.position[0]), float(p.position[1]), geometry.yaw_from_quat_xyzw(p.orientation))
 
-    def _next_observation(self, after_step: int | None, after_stamp: int | None) -> tuple[RobotState, RgbdFrame | None] | None:
+    def next_observation(self, after_step: int | None, after_stamp: int | None) -> tuple[RobotState, RgbdFrame | None] | None:
         """The robot's state after the last command (a higher step count, or a newer stamp after
         ``step_timeout_s``) and the frame published with it (same stamp; else the newest one, after
         waiting up to ``frame_wait_s`` for one at least as new as the state)."""
@@ -331,7 +338,7 @@ class PlanningNode:
         last_step = last_stamp = None
         waited = 0
         while not self._loop_stop.is_set() and ex.running:
-            obs = self._next_observation(last_step, last_stamp)
+            obs = self.next_observation(last_step, last_stamp)
             if obs is None:
                 waited += 1
                 if waited * self.settings.step_timeout_s > 30.0:
@@ -414,7 +421,7 @@ class PlanningNode:
         self._prepare_events(map_id)
         last_step = last_stamp = None
         while not self._loop_stop.is_set() and nav.status == NavStatus.driving:
-            obs = self._next_observation(last_step, last_stamp)
+            obs = self.next_observation(last_step, last_stamp)
             if obs is None:
                 continue
             s, _ = obs
@@ -512,8 +519,8 @@ class PlanningNode:
         self._pub_cmd = svc.publisher(keys.key("robot.cmd_vel", robot_id=rid), VelocityCommand)
         self._pub_progress = svc.publisher(keys.key("map.progress", map_id=keys.check_chunk(self.common.map_id)),
                                            Progress, block=False)
-        svc.subscribe(keys.key("robot.state", robot_id=rid), RobotState, self._on_state, queue_size=4, name="state")
-        svc.subscribe(keys.key("robot.rgbd", robot_id=rid), RgbdFrame, self._on_frame, queue_size=2, name="rgbd")
+        svc.subscribe(keys.key("robot.state", robot_id=rid), RobotState, self.on_state, queue_size=4, name="state")
+        svc.subscribe(keys.key("robot.rgbd", robot_id=rid), RgbdFrame, self.on_frame, queue_size=2, name="rgbd")
         svc.subscribe(keys.key("map.updated", map_id="*"), MapUpdated, self._on_updated, queue_size=16, name="updated")
         svc.queryable(keys.key("map.plan", map_id="*"), PlanRequest, self._on_plan, workers=1, name="plan")
         for kind in ("topdown", "occupancy"):  # "scores" pictures come from localization

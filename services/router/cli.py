@@ -15,8 +15,10 @@ import os
 import sys
 from pathlib import Path
 
+from shared.cli_util import SubParsers
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+
+def register(subparsers: SubParsers) -> None:
     p = subparsers.add_parser("router", help="run a Zenoh router (router mode, the project's config) until SIGTERM",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--listen", default=None, help="comma-separated endpoints (default: GSM_ZENOH_LISTEN, "

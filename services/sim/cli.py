@@ -22,10 +22,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from shared.cli_util import parse_floats
+from shared.cli_util import SubParsers, parse_floats
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: SubParsers) -> None:
     p = subparsers.add_parser("sim", help="simulator: generate homes, record surveys, make IIN episodes, run the robot",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="sim_command", required=True, metavar="COMMAND")

@@ -3,15 +3,21 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 import services
 from services import cli
 
 
-def test_parser_has_core_and_service_commands():
+def test_parser_has_core_and_service_commands(capsys):
     parser = cli.build_parser()
-    choices = parser._subparsers._group_actions[0].choices  # noqa: SLF001 - argparse has no public accessor
     for name in ("up", "node", "schemas", "bench"):
-        assert name in choices
+        with pytest.raises(SystemExit) as ei:  # a known sub-command prints its help and exits 0 (unknown: 2)
+            parser.parse_args([name, "--help"])
+        assert ei.value.code == 0 and f"gsm {name}" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as ei:
+        parser.parse_args(["no-such-command"])
+    assert ei.value.code == 2
     for svc in services.service_names():
         assert svc.isidentifier()
 

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from services.eval.iin import (MESH_SEED0, EvalConfig, ResumeError, _check_resume, exploration_coverage, home_plan,
+from services.eval.iin import (MESH_SEED0, EvalConfig, ResumeError, check_resume, exploration_coverage, home_plan,
                                make_home)
 from services.eval.report import EpisodeResult, homes_markdown
 
@@ -41,9 +41,9 @@ def test_runs_made_before_the_new_fields_resume_and_the_preset_is_a_new_run(tmp_
     for k in ("homes", "sim_hfov", "train_steps", "counted", "map_opt_width", "stage_timeout_s", "mesh_homes"):
         old.pop(k)
     (tmp_path / "run.json").write_text(json.dumps(old))
-    _check_resume(tmp_path, EvalConfig())  # the same configuration as before
+    check_resume(tmp_path, EvalConfig())  # the same configuration as before
     with pytest.raises(ResumeError, match="counted"):
-        _check_resume(tmp_path, EvalConfig.iin())
+        check_resume(tmp_path, EvalConfig.iin())
 
 
 def test_mesh_homes_follow_the_generated_ones_and_get_episodes(tmp_path, shelf):

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from services.eval.iin import (DONE_EPISODES, DONE_HOMES, EvalConfig, ResumeError, _append_lines, _check_resume,
+from services.eval.iin import (DONE_EPISODES, DONE_HOMES, EvalConfig, ResumeError, append_lines, check_resume,
                                real_methods, run, write_final_report)
 from services.eval.report import EpisodeResult
 
@@ -22,10 +22,10 @@ def _cfg(**kw):
 
 
 def _finished_run(out, cfg):
-    _check_resume(out, cfg)
+    check_resume(out, cfg)
     for seed, scene in ((100, "home_000100"), (101, "home_000101")):
-        _append_lines(out / DONE_EPISODES, [_ep(scene, i, m, float(i == 0)) for i in range(2) for m in cfg.methods])
-        _append_lines(out / DONE_HOMES, [{"seed": seed, "scene_id": scene, "rooms": 3, "explore_s": 60.0,
+        append_lines(out / DONE_EPISODES, [_ep(scene, i, m, float(i == 0)) for i in range(2) for m in cfg.methods])
+        append_lines(out / DONE_HOMES, [{"seed": seed, "scene_id": scene, "rooms": 3, "explore_s": 60.0,
                                           "map_lift_train_s": 100.0, "episodes_s": 40.0,
                                           "per_method_episode_s": 10.0, "total_s": 210.0}])
 
@@ -45,7 +45,7 @@ def test_a_rerun_skips_finished_homes_and_rebuilds_the_report(tmp_path):
 def test_episodes_of_an_unfinished_home_and_a_cut_line_are_ignored(tmp_path):
     cfg = _cfg()
     _finished_run(tmp_path, cfg)
-    _append_lines(tmp_path / DONE_EPISODES, [_ep("home_000102", 0, "gt_global", 1.0)])  # home 102 never finished
+    append_lines(tmp_path / DONE_EPISODES, [_ep("home_000102", 0, "gt_global", 1.0)])  # home 102 never finished
     with open(tmp_path / DONE_EPISODES, "a") as f:
         f.write('{"method": "gt_glo')  # a crash in the middle of a line
     rep = write_final_report(tmp_path, cfg, [100, 101])
@@ -55,10 +55,10 @@ def test_episodes_of_an_unfinished_home_and_a_cut_line_are_ignored(tmp_path):
 
 
 def test_another_configuration_in_the_same_folder_is_refused(tmp_path):
-    _check_resume(tmp_path, _cfg())
-    _check_resume(tmp_path, dataclasses.replace(_cfg(), homes=10))  # more homes extend the run
+    check_resume(tmp_path, _cfg())
+    check_resume(tmp_path, dataclasses.replace(_cfg(), homes=10))  # more homes extend the run
     with pytest.raises(ResumeError, match="explore_steps"):
-        _check_resume(tmp_path, _cfg(explore_steps=300))
+        check_resume(tmp_path, _cfg(explore_steps=300))
 
 
 def test_real_recordings_get_the_localization_methods_only():

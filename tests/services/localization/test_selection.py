@@ -164,10 +164,10 @@ def test_cached_selection_pass_gives_the_fresh_result(room_map, oracle, backbone
     fresh = make_localizer("gauscoremap", fresh_ctx, oracle, backbone)
     (rgb1, _), (rgb2, _) = goal_views[1][0], goal_views[2][0]
     cached.localize(rgb1, "chair", hfov_deg=HFOV)  # fills the cache
-    assert any(k.startswith("x:sparse:chair:") for k in cached_ctx._cache)
+    assert any(k.startswith("x:sparse:chair:") for k in cached_ctx.cached_names())
     a = cached.localize(rgb2, "chair", hfov_deg=HFOV)
     b = fresh.localize(rgb2, "chair", hfov_deg=HFOV)
-    assert not any(k.startswith("x:sparse:") for k in fresh_ctx._cache)
+    assert not any(k.startswith("x:sparse:") for k in fresh_ctx.cached_names())
     assert [c.geometric_score for c in a.candidates] == pytest.approx([c.geometric_score for c in b.candidates], rel=1e-6)
     assert a.region_id == b.region_id
     assert np.allclose(a.world_from_camera, b.world_from_camera, atol=1e-6)
@@ -199,11 +199,11 @@ def test_cached_peak_pass_gives_the_fresh_result(room_map, oracle, backbone, goa
     fresh = make_localizer("gauscoremap", fresh_ctx, enc, backbone, s_fresh)
     (rgb1, _), (rgb2, _) = goal_views[1][0], goal_views[2][0]
     cached.localize(rgb1, None, hfov_deg=HFOV)
-    assert any(k.startswith("x:peaks:") for k in cached_ctx._cache)
+    assert any(k.startswith("x:peaks:") for k in cached_ctx.cached_names())
     # the semantic candidates' selection rays too (one entry per category set and ray budget)
-    assert sum(k.startswith("x:opensparse:") for k in cached_ctx._cache) == 1
+    assert sum(k.startswith("x:opensparse:") for k in cached_ctx.cached_names()) == 1
     a, b = cached.localize(rgb2, None, hfov_deg=HFOV), fresh.localize(rgb2, None, hfov_deg=HFOV)
-    assert not any(k.startswith(("x:peaks:", "x:opensparse:")) for k in fresh_ctx._cache)
+    assert not any(k.startswith(("x:peaks:", "x:opensparse:")) for k in fresh_ctx.cached_names())
     assert a.compute["regions_peak"] == b.compute["regions_peak"] >= 1
     assert [c.geometric_score for c in a.candidates] == pytest.approx([c.geometric_score for c in b.candidates], rel=1e-6)
     assert a.region_id == b.region_id and a.category == b.category

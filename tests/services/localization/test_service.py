@@ -112,21 +112,20 @@ def test_a_restarted_service_prepares_a_trained_maps_regions_in_the_background(s
     with pytest.raises(NotLiftedError):
         s.prepare("raw")
     assert s.on_map_event("copy") is False  # trained already: nothing to train ...
-    s.close(120)  # ... but its regions were prepared
+    s.wait_background(120)  # ... but its regions were prepared
     e = s.localize("copy", goal_views[1][0][0], "chair", hfov_deg=HFOV)
     assert "global_cached" in e.timings_ms and "semantic_scores" not in e.timings_ms
     secs = s.prepare("copy")  # cached now: every category of the vocabulary and the keys, at no cost
     assert set(secs) == set(oracle.vocabulary) | {"gaussian_keys"} and "chair" in secs and max(secs.values()) < 0.05
     gk = RayScoring(s.context("copy"), backbone, room_map.settings).gaussian_keys()
     assert gk.filled == int(s.context("copy").ray_source().valid.sum())  # every Gaussian's key, kept per map version
-    s._stop.clear()
-    assert s.on_map_event("copy") is False and not s._preparing["copy"].is_alive()
+    assert s.on_map_event("copy") is False and not s.preparing("copy")
     # switched off: the first goal of a category computes its regions
     off = room_map.settings.model_copy(deep=True)
     off.localizer.prepare_regions = False
     s2 = LocalizationService(root, off, text_encoder=oracle, backbone=backbone)
     s2.on_map_event("copy")
-    assert not s2._preparing
+    assert not s2.preparing("copy")
     assert "semantic_scores" in s2.localize("copy", goal_views[1][0][0], "chair", hfov_deg=HFOV).timings_ms
 
 

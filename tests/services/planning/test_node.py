@@ -62,9 +62,9 @@ def test_node_plans_draws_and_answers_typed_errors(tmp_path, box_map_factory, po
             pub = cli.publisher(keys.key("map.updated", map_id="home"), MapUpdated)
             pub.put(MapUpdated(map_id="home", stamp_ns=1, n_gaussians=1, n_keyframes=18))
             deadline = time.monotonic() + 5
-            while not node._maps["home"].dirty and time.monotonic() < deadline:
+            while not node.is_stale("home") and time.monotonic() < deadline:
                 time.sleep(0.05)
-            assert node._maps["home"].dirty
+            assert node.is_stale("home")
             p = cli.query(key, PlanRequest(request_id="r5", map_id="home", start=[-1.2, 0.0], goal=[0.77, 0.0, 0.3]),
                           PlannedPath, timeout=30)
             assert p.reachable
@@ -212,13 +212,13 @@ def test_a_state_that_arrives_before_its_frame_waits_for_it(tmp_path):
         return rgbd_message(np.zeros((6, 8, 3), np.uint8), np.ones((6, 8), np.float32), K, np.eye(4), stamp, 0,
                             node.robot_id)
 
-    node._on_frame(frame(100))  # step 0's frame
-    node._on_state(RobotState(stamp_ns=200, robot_id=node.robot_id, world_from_base=Pose.from_matrix(np.eye(4)),
+    node.on_frame(frame(100))  # step 0's frame
+    node.on_state(RobotState(stamp_ns=200, robot_id=node.robot_id, world_from_base=Pose.from_matrix(np.eye(4)),
                               step=1))
-    late = threading.Timer(0.3, node._on_frame, args=(frame(200),))
+    late = threading.Timer(0.3, node.on_frame, args=(frame(200),))
     late.start()
     t0 = time.monotonic()
-    s, f = node._next_observation(0, 100)
+    s, f = node.next_observation(0, 100)
     late.join()
     assert s.step == 1 and f is not None and f.stamp_ns == 200
     assert time.monotonic() - t0 < 4.0  # returned when the frame came, not at the deadline
