@@ -8,21 +8,23 @@ other services that need the simulator or the whole system (``gsm map bench``, `
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
+from typing import Callable
 
-from shared.cli_util import add_encoder_args, command_subparsers, map_subparsers, print_report
+from shared.cli_util import SubParsers, add_encoder_args, command_subparsers, map_subparsers, print_report
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: SubParsers) -> None:
     p = subparsers.add_parser("demo", help="the main job: generate a home, explore, map, localize a goal image, drive")
     p.add_argument("--quick", action="store_true", help="a smaller home and budget (about 3 minutes)")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--record", type=Path, default=None, metavar="RUN.mcap",
                    help="also record the run as ROS 2 messages in MCAP (Foxglove, Rerun; docs/ros2.md)")
-    p.set_defaults(func=lambda a: __import__("services.eval.demo", fromlist=["main"]).main(a))
+    p.set_defaults(func=_main_of("demo"))
 
     ev = subparsers.add_parser("eval", help="benchmarks of the whole system")
     esub = ev.add_subparsers(dest="eval_command", required=True, metavar="WHAT")
@@ -50,7 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="every N-th frame of a recording is a goal image, not mapped (2 for 5-frame recordings)")
     p.add_argument("--out", type=Path, default=Path("out/eval-iin"),
                    help="results folder; a rerun with the same folder skips the homes already finished")
-    p.set_defaults(func=lambda a: __import__("services.eval.iin", fromlist=["main"]).main(a))
+    p.set_defaults(func=_main_of("iin"))
     p = esub.add_parser("mapgap", help="correct instance on exploration-built vs survey-built maps of the same "
                                        "iin-preset homes, with each lost episode's cause (docs/eval-iin.md)")
     p.add_argument("--seeds", default="102,104", help="comma-separated home seeds (rooms as gsm eval iin draws them)")
@@ -60,11 +62,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--views-only", action="store_true",
                    help="only the recordings and how often each saw the goal objects (no map: minutes, not hours)")
     p.add_argument("--out", type=Path, default=Path("out/mapgap"), help="work folder (recordings and maps reused)")
-    p.set_defaults(func=lambda a: __import__("services.eval.mapgap", fromlist=["main"]).main(a))
-    __import__("services.eval.localize_real", fromlist=["register"]).register(esub)
+    p.set_defaults(func=_main_of("mapgap"))
+    importlib.import_module("services.eval.localize_real").register(esub)
 
 
-def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
+def register_service_benches(subparsers: SubParsers) -> None:
     """``gsm map bench``, ``gsm lift bench``, ``gsm localize bench|fovbench|pretrain|calibrate``, ``gsm plan explore|bench``,
     ``gsm gateway bench``."""
     from services.mapping.cli import add_budget_args
@@ -81,7 +83,7 @@ def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     q.add_argument("--work", type=Path, default=None, help="where bench maps are written (default: a temp dir)")
     add_budget_args(q)
-    q.set_defaults(func=_map_bench)
+    q.set_defaults(func=_main_of("mapping_bench"))
 
     lift = command_subparsers(subparsers, "lift", "feature lifting: scores, relevancy images, benchmark")
     p = lift.add_parser("bench", help="encoder ms/keyframe, lifting time, field memory, per-category AUROC")
@@ -93,7 +95,7 @@ def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
     add_encoder_args(p, "permit the oracle (ground-truth AUROC check)")
     p.add_argument("--skip-auroc", action="store_true")
     p.add_argument("--json", type=Path, default=None)
-    p.set_defaults(func=_lift_bench)
+    p.set_defaults(func=_main_of("lifting_bench"))
 
     plans = command_subparsers(subparsers, "plan", "plan a collision-free path on a map; explore; bench",
                                required=False)
@@ -113,76 +115,25 @@ def register_service_benches(subparsers: argparse._SubParsersAction) -> None:
     b.set_defaults(func=_plan_bench)
 
     loc = command_subparsers(subparsers, "localize")  # made by services.localization.cli
-    b = loc.add_parser("bench", help="gauscoremap vs gaussnav vs retrieval on a small generated home (printed)")
-    from services.eval.localization_bench import add_arguments as add_bench_arguments
-
-    add_bench_arguments(b)
-    b.set_defaults(func=_localize_bench)
-    b = loc.add_parser("fovbench", help="goal frames of a real recording with and without their field of view")
-    from services.eval.localization_fovbench import add_arguments as add_fovbench_arguments
-
-    add_fovbench_arguments(b)
-    b.set_defaults(func=_localize_fovbench)
-    b = loc.add_parser("calibrate", help="fit the confidence model on generated homes (or check it on a real map)")
-    from services.eval.localization_calibrate import add_arguments as add_calibrate_arguments
-
-    add_calibrate_arguments(b)
-    b.set_defaults(func=_localize_calibrate)
-    b = loc.add_parser("pretrain", help="pre-train one scorer on generated homes (and/or maps): the start of every "
-                                        "map's fine-tuning")
-    from services.eval.localization_pretrain import add_arguments as add_pretrain_arguments
-
-    add_pretrain_arguments(b)
-    b.set_defaults(func=_localize_pretrain)
-
     gw = command_subparsers(subparsers, "gateway", "REST gateway tools: load benchmark")
-    b = gw.add_parser("bench", help="goal requests under load (1/4/16 clients) against a ready map")
-    from services.eval.gateway_bench import add_arguments
-
-    add_arguments(b)
-    b.set_defaults(func=_gateway_bench)
-
-
-def _map_bench(args: argparse.Namespace) -> int:
-    from services.eval.mapping_bench import main
-
-    return main(args)
-
-
-def _localize_bench(args: argparse.Namespace) -> int:
-    from services.eval.localization_bench import main
-
-    return main(args)
+    for sub, name, module, help_ in (
+            (loc, "bench", "localization_bench", "gauscoremap vs gaussnav vs retrieval on a small generated home "
+                                                 "(printed)"),
+            (loc, "fovbench", "localization_fovbench", "goal frames of a real recording with and without their field "
+                                                       "of view"),
+            (loc, "calibrate", "localization_calibrate", "fit the confidence model on generated homes (or check it on "
+                                                         "a real map)"),
+            (loc, "pretrain", "localization_pretrain", "pre-train one scorer on generated homes (and/or maps): the "
+                                                       "start of every map's fine-tuning"),
+            (gw, "bench", "gateway_bench", "goal requests under load (1/4/16 clients) against a ready map")):
+        b = sub.add_parser(name, help=help_)
+        importlib.import_module(f"services.eval.{module}").add_arguments(b)
+        b.set_defaults(func=_main_of(module))
 
 
-def _localize_fovbench(args: argparse.Namespace) -> int:
-    from services.eval.localization_fovbench import main
-
-    return main(args)
-
-
-def _localize_calibrate(args: argparse.Namespace) -> int:
-    from services.eval.localization_calibrate import main
-
-    return main(args)
-
-
-def _localize_pretrain(args: argparse.Namespace) -> int:
-    from services.eval.localization_pretrain import main
-
-    return main(args)
-
-
-def _lift_bench(args: argparse.Namespace) -> int:
-    from services.eval.lifting_bench import main
-
-    return main(args)
-
-
-def _gateway_bench(args: argparse.Namespace) -> int:
-    from services.eval.gateway_bench import main
-
-    return main(args)
+def _main_of(module: str) -> Callable[[argparse.Namespace], int]:
+    """A sub-command's ``func``: ``services.eval.<module>.main(args)``, imported when the command runs."""
+    return lambda args: importlib.import_module(f"services.eval.{module}").main(args)
 
 
 def _plan_fail(msg: str) -> int:

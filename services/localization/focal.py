@@ -19,8 +19,8 @@ focal length), so they pin the focal length.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -105,7 +105,6 @@ def estimate_focal(X: np.ndarray, px: np.ndarray, width: int, height: int, *, hf
     starts a robust Levenberg-Marquardt of pose and log focal on its inliers, whose inliers are
     re-selected at the threshold and solved again. ``conf [N]`` with ``min_conf_quantile``: the least
     confident correspondences are left out first; ``seed``: the RANSAC's. None with fewer than ``min_inliers`` inliers."""
-    from scipy.optimize import least_squares
 
     X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
     px = np.ascontiguousarray(px, np.float64).reshape(-1, 2)
@@ -138,15 +137,7 @@ def estimate_focal(X: np.ndarray, px: np.ndarray, width: int, height: int, *, hf
     _, f, rvec, tvec, inl = best
     c = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
     p = np.concatenate([np.ravel(rvec), np.ravel(tvec), [math.log(f)]])
-    for _ in range(2):  # solve on the inliers, re-select them at the threshold, solve again
-        r = least_squares(_residuals, p, args=(X[inl], px[inl], c), loss="soft_l1", f_scale=threshold_px / 2.0,
-                          method="trf", max_nfev=200)
-        p = r.x
-        e = np.linalg.norm(_residuals(p, X, px, c).reshape(-1, 2), axis=1)
-        new = np.flatnonzero(e < threshold_px)
-        if new.size < min_inliers:
-            break
-        inl = new
+    p = _solve_twice(p, X, px, c, inl, threshold_px, min_inliers, max_nfev=200)[0]
     f = math.exp(p[6])
     if not (f_lo / 1.5 <= f <= f_hi * 1.5):  # the least squares ran off: keep the grid's focal
         f = best[1]
@@ -155,6 +146,26 @@ def estimate_focal(X: np.ndarray, px: np.ndarray, width: int, height: int, *, hf
     inl = np.flatnonzero(e < threshold_px)
     return FocalEstimate(f, hfov_of_focal(width, f), int(inl.size), n, float(np.median(e[inl])) if inl.size else math.inf,
                          _world_from_camera(p[:3], p[3:6]))
+
+
+def _solve_twice(p: np.ndarray, X: np.ndarray, px: np.ndarray, c: np.ndarray, inl: np.ndarray, threshold_px: float,
+                 min_inliers: int, max_nfev: int) -> tuple[np.ndarray, Any, np.ndarray, np.ndarray]:
+    """Robust Levenberg-Marquardt (soft L1) of rotation vector, translation and log focal ``p [7]``
+    (principal point ``c [2]``) on the matches ``inl`` of ``X [N, 3]`` / ``px [N, 2]``; the inliers
+    re-selected among all N at ``threshold_px`` and solved again. Stops early where fewer than
+    ``min_inliers`` are re-selected. Returns (p, the last least-squares result, the last re-selected
+    inliers, the reprojection errors [N] in px)."""
+    from scipy.optimize import least_squares
+
+    for _ in range(2):
+        r = least_squares(_residuals, p, args=(X[inl], px[inl], c), loss="soft_l1", f_scale=threshold_px / 2.0,
+                          method="trf", max_nfev=max_nfev)
+        p = r.x
+        e = np.linalg.norm(_residuals(p, X, px, c).reshape(-1, 2), axis=1)
+        inl = np.flatnonzero(e < threshold_px)
+        if inl.size < min_inliers:
+            break
+    return p, r, inl, e
 
 
 def _reproj(X, px, K, rvec, tvec) -> np.ndarray:
@@ -235,7 +246,6 @@ def refine_focal(X: np.ndarray, px: np.ndarray, inliers: np.ndarray, T: np.ndarr
     ``min_inliers`` stay or the focal runs off by more than 1.5x. ``rel_sigma`` of the result: how well
     the matches pin the focal length (a shallow scene trades focal length for distance)."""
     import cv2
-    from scipy.optimize import least_squares
 
     X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
     px = np.ascontiguousarray(px, np.float64).reshape(-1, 2)
@@ -247,14 +257,9 @@ def refine_focal(X: np.ndarray, px: np.ndarray, inliers: np.ndarray, T: np.ndarr
     tvec = -Rcw @ np.asarray(T, np.float64)[:3, 3]
     c = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
     p = np.concatenate([rvec.ravel(), tvec, [math.log(focal_px)]])
-    for _ in range(2):
-        r = least_squares(_residuals, p, args=(X[inl], px[inl], c), loss="soft_l1", f_scale=threshold_px / 2.0,
-                          method="trf", max_nfev=100)
-        p = r.x
-        e = np.linalg.norm(_residuals(p, X, px, c).reshape(-1, 2), axis=1)
-        inl = np.flatnonzero(e < threshold_px)
-        if inl.size < min_inliers:
-            return None
+    p, r, inl, e = _solve_twice(p, X, px, c, inl, threshold_px, min_inliers, max_nfev=100)
+    if inl.size < min_inliers:
+        return None
     f = math.exp(p[6])
     if not (focal_px / 1.5 <= f <= focal_px * 1.5):
         return None
