@@ -97,3 +97,28 @@ def test_the_checks_see_a_cycle_and_a_leak():
     g = {"shared.a": {"shared.b"}, "shared.b": {"shared.a", "services.x.y"}, "services.x.y": set()}
     assert cycles(g) == [["shared.a", "shared.b"]]
     assert _service("services.x.y") == "services.x" and _service("services.cli") is None
+
+
+def test_no_private_name_is_imported_from_another_module():
+    """``from m import _x`` only where ``_x`` is a module private to the importer's own package
+    (tests and scripts included: they use public names)."""
+    mods = _modules()
+    found = []
+    for p in sorted([*ROOT.glob("services/**/*.py"), *ROOT.glob("shared/**/*.py"), *ROOT.glob("tests/**/*.py"),
+                     *ROOT.glob("scripts/**/*.py")]):
+        me = ".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+        for n in ast.walk(ast.parse(p.read_text())):
+            if not isinstance(n, ast.ImportFrom):
+                continue
+            base = n.module or ""
+            if n.level:
+                pkg = me.split(".") if p.name == "__init__.py" else me.split(".")[:-1]
+                base = ".".join(pkg[:len(pkg) - n.level + 1] + ([n.module] if n.module else []))
+            if base.split(".")[0] not in ("services", "shared"):
+                continue
+            for a in n.names:
+                if a.name.startswith("_") and not a.name.startswith("__"):
+                    own_module = f"{base}.{a.name}" in mods and me.startswith(base + ".")
+                    if not own_module:
+                        found.append(f"{p.relative_to(ROOT)}:{n.lineno} {base}.{a.name}")
+    assert not found, found

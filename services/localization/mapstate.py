@@ -408,7 +408,8 @@ class TrainReport:
                 f"{self.seconds_prepare:.1f} s, from {self.pretrained}; final {fl}")
 
 
-def _even(ids: list[int], n: int) -> list[int]:
+def evenly_spaced(ids: list[int], n: int) -> list[int]:
+    """At most ``n`` of ``ids``, evenly spread over the list (first and last kept); all of them when fewer."""
     if len(ids) <= n:
         return list(ids)
     pick = np.linspace(0, len(ids) - 1, n).round().astype(int)
@@ -456,7 +457,7 @@ def train_map(path: str | os.PathLike, settings: LocalizationSettings | None = N
         if callback:
             callback(0.0, "loading keyframes")
         gmap = md.load_gaussians(version)  # (set_status re-read meta.json: md.version may be newer now)
-        kfs = [md.keyframe(i) for i in _even(kf_ids, cfg.train.max_keyframes)]
+        kfs = [md.keyframe(i) for i in evenly_spaced(kf_ids, cfg.train.max_keyframes)]
         cams = [CameraView(k.world_from_camera, k.K, k.width, k.height, k.depth) for k in kfs]
         src = ray_source_from_map(gmap, cams, cfg.rays)
         ck, pre_desc = resolve_pretrained(cfg.train.pretrained)

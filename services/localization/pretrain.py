@@ -42,7 +42,7 @@ import numpy as np
 from services.localization.config import LocalizationSettings
 from services.localization.errors import InvalidInputError, NoMapError, NotTrainedError
 from services.localization.mapstate import (
-    BUILTIN_WEIGHTS, SCORER_FORMAT, SCORER_FORMAT_VERSION, Backbone, _even, load_backbone,
+    BUILTIN_WEIGHTS, SCORER_FORMAT, SCORER_FORMAT_VERSION, Backbone, evenly_spaced, load_backbone,
 )
 from shared.fsutil import atomic_output
 
@@ -113,7 +113,7 @@ def _map_frames(path: Path, settings: LocalizationSettings):
     kf_ids = md.keyframe_ids()
     if not kf_ids:
         raise NotTrainedError(f"map {md.map_id!r} at {path} has no keyframes to train on")
-    kfs = [md.keyframe(i) for i in _even(kf_ids, settings.train.max_keyframes)]
+    kfs = [md.keyframe(i) for i in evenly_spaced(kf_ids, settings.train.max_keyframes)]
     cams = [CameraView(k.world_from_camera, k.K, k.width, k.height, k.depth) for k in kfs]
     src = ray_source_from_map(md.load_gaussians(), cams, settings.rays)
     frames = [(k.rgb, k.depth, k.K, k.world_from_camera, f"kf{k.id}") for k in kfs]
