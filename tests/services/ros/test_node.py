@@ -21,6 +21,7 @@ from shared.messages import Empty, HealthStatus, RgbdFrame, RobotState, Velocity
 from shared.ros import encode, msgs
 from shared.runtime import encoding_of, query
 from shared.settings import CommonSettings, zenoh_config
+from tests.conftest import wait_until
 
 CAM = "camera_color_optical_frame"
 W, H = 64, 48
@@ -181,8 +182,9 @@ def test_adapter_turns_ros_topics_into_frames_and_commands_into_twist(kind, port
         assert got["twists"], "no Twist on cmd_vel"
         tw = got["twists"][0]
         assert (tw.linear.x, tw.angular.z) == (0.25, -0.5)
-        time.sleep(0.6)
-        assert got["twists"][-1].linear.x == 0.0 and got["twists"][-1].angular.z == 0.0  # stopped after 0.3 s
+        # a zero Twist stops the robot once the command's 0.3 s are over (a command repeated while the first
+        # Twist was in flight gets its own stop, so wait for the last one rather than a fixed time)
+        assert wait_until(lambda: got["twists"][-1].linear.x == 0.0 and got["twists"][-1].angular.z == 0.0, 5.0)
 
         h = query(robot.s, health_key, Empty(), HealthStatus, timeout=5.0)
         rej = h.detail["ros"]["rejected"]
