@@ -11,7 +11,7 @@ from services.eval.iin import EvalConfig, run
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(900)  # a guard against hangs: the whole chain with two lifts of the map (~5.5 min alone here)
+@pytest.mark.timeout(900)  # a guard against hangs: the whole chain with two lifts of the map (past 5 min in a fresh clone, numba cold; 171 s warm)
 def test_smoke_evaluation_runs_end_to_end_and_its_metrics_are_consistent(tmp_path, monkeypatch):
     monkeypatch.setenv("GSM_LOCALIZATION_TRAIN__TIME_BUDGET_S", "20")
     cfg = EvalConfig(homes=1, episodes_per_home=1, rooms=(2, 2), explore_steps=150, sim_size=(160, 120),
