@@ -361,6 +361,25 @@ class PoseRecorder:
             return np.asarray(self.rows, np.float64).reshape(-1, 4)
 
 
+class StageCpu:
+    """CPU seconds of a home's processes by stage: ``stages[stage][process]`` (user + system) spent
+    since the previous :meth:`mark`; the services are counted from their start. Counts, unlike the
+    wall seconds of the stages, do not grow with what else runs on the machine (idle loops aside)."""
+
+    def __init__(self, read) -> None:
+        self.read = read  # () -> {process: CPU seconds so far} (Deployment.cpu_seconds)
+        now = read()
+        self.last = {k: (v if k == "eval" else 0.0) for k, v in now.items()}
+        self.stages: dict[str, dict[str, float]] = {}
+
+    def mark(self, stage: str) -> None:
+        now = self.read()
+        spent = {k: round(v - self.last.get(k, 0.0), 2) for k, v in now.items()}
+        if any(v > 0 for v in spent.values()):
+            self.stages[stage] = spent
+        self.last = now
+
+
 def make_home(home_dir: Path, cfg: EvalConfig, seed: int, rooms: int):
     """The scene and episodes of home ``seed``: a generated home of ``rooms`` rooms, or for a seed from
     :data:`MESH_SEED0` on the scanned mesh ``cfg.mesh_homes[seed - MESH_SEED0]`` with goal objects
@@ -403,6 +422,7 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
     dep = Deployment(home_dir, home_dir / "scene", f"home{seed}", start, sim_size=cfg.sim_size,
                      sim_hfov=cfg.sim_hfov, extra_env=env)
     stage: dict[str, float] = {}
+    cpu = StageCpu(dep.cpu_seconds)
     results: list[EpisodeResult] = []
     ex = info = cov = None
     partial = home_dir / "episodes.partial.jsonl"  # progress of this home, episode by episode
@@ -418,6 +438,7 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
             raise PipelineError("no robot state heard on the bus within 30 s")
         ex = dep.explore(cfg.explore_steps, timeout_s=cfg.stage_timeout_s)
         stage["explore_s"] = time.perf_counter() - t
+        cpu.mark("explore")
         rec.wait_for(int(ex.get("steps") or 0), timeout_s=5.0)
         poses = rec.poses()
         np.save(home_dir / "exploration_poses.npy", poses)  # x, y, yaw, pitch per step (coverage can be redone)
@@ -430,6 +451,7 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
         info = dep.finalize_and_wait(need_training=bool(set(cfg.methods) & TRAINED_METHODS),
                                      timeout_s=cfg.stage_timeout_s)
         stage["map_lift_train_s"] = time.perf_counter() - t
+        cpu.mark("map_lift_train")
         log(f"[eval]   map ready: {info['n_gaussians']} Gaussians, explore {stage['explore_s']:.0f} s, "
             f"map/lift/train {stage['map_lift_train_s']:.0f} s")
         t = time.perf_counter()
@@ -452,13 +474,16 @@ def run_home(out: Path, cfg: EvalConfig, seed: int, rooms: int, log=None) -> tup
                     f"DTG {r.distance_to_goal_m:.2f} m, loc err {r.loc_position_error_m:.2f} m, "
                     f"{r.num_steps} steps, {r.timings_ms['episode'] / 1e3:.0f} s")
         stage["episodes_s"] = time.perf_counter() - t
+        cpu.mark("episodes")
     finally:
+        if "episodes" not in cpu.stages:
+            cpu.mark("failed")  # what a failed home had spent, up to here
         dep.close()
     home = {"seed": seed, "scene_id": first.scene_id, "rooms": rooms, "kind": scene.meta.get("kind", "generated"),
             "exploration": ex, **(cov if ex is not None else {}), "n_gaussians": info["n_gaussians"] if info else None,
             # the counted cost of the map (a counted run drops no frame)
             **({k: info.get(k) for k in ("n_keyframes", "frames_received", "frames_dropped")} if info else {}),
-            **stage, "total_s": time.perf_counter() - t_home, "episodes": len(eps.episodes),
+            **stage, "cpu_s": cpu.stages, "total_s": time.perf_counter() - t_home, "episodes": len(eps.episodes),
             "method_episodes": len(results)}
     if results:
         home["per_method_episode_s"] = stage.get("episodes_s", math.nan) / len(results)

@@ -57,6 +57,21 @@ class PipelineError(RuntimeError):
     """A stage of the pipeline failed or timed out (the message says which and why)."""
 
 
+def process_cpu_seconds(pids: dict[str, int]) -> dict[str, float]:
+    """CPU seconds (user + system, with the children they waited for) that each named process has used
+    so far; a process that has exited is left out (its time cannot be read any more)."""
+    import psutil
+
+    out: dict[str, float] = {}
+    for name, pid in pids.items():
+        try:
+            t = psutil.Process(pid).cpu_times()
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+        out[name] = float(t.user + t.system + t.children_user + t.children_system)
+    return out
+
+
 def free_ports(n: int) -> list[int]:
     socks, ports = [], []
     for _ in range(n):
@@ -142,6 +157,13 @@ class Deployment:
     def dead(self) -> list[str]:
         """The services whose process has exited."""
         return [s for s, p in self.topology.procs.items() if p.poll() is not None]
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU seconds used so far by every service process and by this process (``eval``: the bus
+        observer, goal images, coverage renders)."""
+        import os
+
+        return process_cpu_seconds({**{s: p.pid for s, p in self.topology.procs.items()}, "eval": os.getpid()})
 
     def wait_ready(self, timeout_s: float = 180.0) -> None:
         end = time.monotonic() + timeout_s
