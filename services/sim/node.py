@@ -4,7 +4,9 @@ Simulated robot (service ``sim``), on the keys a real robot uses (``shared.keys`
 
 * publishes :class:`~shared.messages.RgbdFrame` on ``robot.rgbd`` (stamped at render time, the
   robot's reported camera pose) and :class:`~shared.messages.RobotState` on ``robot.state`` after every
-  command, and every ``1 / idle_rate_hz`` s while no command comes;
+  command, and every ``1 / idle_rate_hz`` s while no command comes; an idle frame is the last render
+  sent again with a new stamp, as a still camera streams (the scene is static, so a new render of an
+  unchanged pose would be the same image: at 360x640 a render costs ~100x its message);
 * obeys :class:`~shared.messages.VelocityCommand` on ``robot.cmd_vel``: one command = one robot step
   of ``min(duration_s, max_command_s)`` at the commanded velocities, clamped to the embodiment's
   per-step limits (0.35 m, 60 deg); ``stop`` calls STOP (the next motion command resumes).
@@ -61,13 +63,24 @@ class SimNode:
         self._lock = threading.Lock()
         self._last_pub = 0.0
         self._collided = False
+        self._last_obs = None  # the last render, sent again by idle publishing while the robot stays put
+        self.renders = 0
 
     # ------------------------------------------------------------------------------ handlers
-    def publish(self) -> None:
+    def publish(self, idle: bool = False) -> None:
+        """Send the robot's frame and state: rendered now, or with ``idle`` the last render again
+        (only commands and resets move the robot, and both render anew)."""
         with self._lock:
-            obs = self.robot.observe(ids=False)
+            obs = self._last_obs if idle else None
+            if obs is None:
+                obs = self._last_obs = self.robot.observe(ids=False)
+                self.renders += 1
+                seq = obs.seq
+            else:
+                seq = self.robot.seq  # every frame sent has its own number
+                self.robot.seq += 1
             stamp = time.time_ns()
-            frame = rgbd_message(obs.rgb, obs.depth, obs.K, obs.world_from_camera, stamp, obs.seq, self.robot_id)
+            frame = rgbd_message(obs.rgb, obs.depth, obs.K, obs.world_from_camera, stamp, seq, self.robot_id)
             state = RobotState(stamp_ns=stamp, robot_id=self.robot_id,
                                world_from_base=Pose.from_matrix(self.robot.world_from_base(reported=True)),
                                camera_pitch_rad=self.robot.odom.pitch, step=self.robot.steps, collided=self._collided)
@@ -115,7 +128,7 @@ class SimNode:
     def _detail(self) -> dict:
         s = self.robot.state
         return {"scene": self.scene.name, "x": round(s.x, 3), "y": round(s.y, 3), "yaw": round(s.yaw, 4),
-                "steps": self.robot.steps, "collisions": self.robot.collisions}
+                "steps": self.robot.steps, "collisions": self.robot.collisions, "renders": self.renders}
 
     def _idle(self) -> None:
         period = 1.0 / self.settings.idle_rate_hz if self.settings.idle_rate_hz > 0 else math.inf
@@ -123,7 +136,7 @@ class SimNode:
             time.sleep(min(0.05, period))
             if time.monotonic() - self._last_pub >= period:
                 try:
-                    self.publish()
+                    self.publish(idle=True)
                 except Exception:  # noqa: BLE001 - keep publishing; the bus may be shutting down
                     log.exception("idle publish failed")
 

@@ -76,6 +76,32 @@ def test_sim_robot_publishes_frames_and_obeys_velocity_commands(port):
         node.close()
 
 
+def test_idle_frames_send_the_last_render_again_and_a_command_renders_anew(port):
+    ep = f"tcp/127.0.0.1:{port}"
+    node = SimNode(SimSettings(width=32, height=24, hfov_deg=79.0, idle_rate_hz=20.0, start_x=0.0, start_y=0.0),
+                   CommonSettings(zenoh_listen=[ep]), scene=_room())
+    frames: list[RgbdFrame] = []
+    node.open()
+    try:
+        with Service("tester", CommonSettings(zenoh_connect=[ep])) as cli:
+            cli.subscribe(keys.key("robot.rgbd", robot_id="robot0"), RgbdFrame, frames.append, queue_size=64)
+            assert wait_until(lambda: len(frames) >= 4)
+            idle = list(frames)
+            assert node.renders == 1  # the frame of the start, sent again while the robot stands
+            assert all(np.array_equal(f.rgb, idle[0].rgb) and np.array_equal(f.depth, idle[0].depth) for f in idle)
+            assert all(b.stamp_ns > a.stamp_ns and b.seq > a.seq for a, b in zip(idle, idle[1:]))
+            pub = cli.publisher(keys.key("robot.cmd_vel", robot_id="robot0"), VelocityCommand)
+            pub.put(VelocityCommand(stamp_ns=time.time_ns(), angular_radps=1.0, duration_s=1.0))
+            assert wait_until(lambda: node.renders == 2)
+            n = len(frames)
+            assert wait_until(lambda: len(frames) >= n + 3)
+            turned = frames[-1]
+            assert node.renders == 2 and not np.array_equal(turned.rgb, idle[0].rgb)
+            assert turned.world_from_camera.orientation != idle[0].world_from_camera.orientation
+    finally:
+        node.close()
+
+
 def test_replay_publishes_the_recorded_frames_with_their_poses(port, shelf):
     nyu = shelf("nyu-dining-5")
     from shared.datasets import open_dataset
