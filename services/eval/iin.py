@@ -116,8 +116,13 @@ class EvalConfig:
         else:  # the step count is the budget; the time budget stays only as a guard against a hang
             env = {**service_env(COUNTED_GUARD_S, self.keyframe_translation_m, self.keyframe_rotation_deg,
                                  train_steps=self.train_steps, machine_independent=True), **counted_env()}
+        from services.configuration import settings_env
+        from services.lifting.config import LiftingSettings
+
+        # no goal is asked before the map is final, whose lifting is a full pass of its own: the live
+        # previews would only cost CPU (their keyframes are encoded ahead, which the final lift reuses)
+        env.update(settings_env(LiftingSettings, {"live": False}))
         if self.map_opt_width is not None:
-            from services.configuration import settings_env
             from services.mapping.config import MappingConfig
 
             env.update(settings_env(MappingConfig, {"optim.max_opt_width": self.map_opt_width}))

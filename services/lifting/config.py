@@ -29,6 +29,13 @@ class LiftingSettings(BaseSettings):
     feature_cache_mb: float = Field(512.0, ge=0, description="node: keep the keyframes' encoder features (fp16) of "
                                                             "maps being mapped, up to this many MB, so that the final "
                                                             "full lift does not encode them again (0: off)")
+    live: bool = Field(True, description="node: lift maps still being mapped (live previews for goals asked during "
+                                         "exploration); False: only final maps are lifted, live keyframes are "
+                                         "only encoded ahead into the feature cache")
+    live_interval_s: float = Field(30.0, ge=0, description="node: a map still being mapped is lifted at most once per "
+                                                            "this many seconds after its last live lift (its newest "
+                                                            "snapshot; the updates in between coalesce); a final map "
+                                                            "at once")
     keep_state: bool = Field(True, description="store the running sums (float32) for incremental lifting")
     numba_threads: int | None = Field(None, ge=1, description="numba threads of the renderer (default: numba's)")
     torch_threads: int = Field(1, ge=1, description="torch threads while lifting (numba renders beside it)")

@@ -1,7 +1,9 @@
 """Zenoh wiring of the lifting service (no logic here: :class:`services.lifting.worker.LiftingWorker`).
 
-* subscribes ``map.updated`` (:class:`~shared.messages.MapUpdated`, any map): lifts that map
-  incrementally; updates that arrive meanwhile are coalesced;
+* subscribes ``map.updated`` (:class:`~shared.messages.MapUpdated`, any map): one lifting thread lifts
+  that map incrementally, when :class:`~services.lifting.schedule.LiftSchedule` says (a final map at
+  once, a live one at most every ``live_interval_s``, or only encoded ahead with ``live`` off); the
+  updates that arrive meanwhile coalesce into one pending lift of the newest snapshot, none is lost;
 * at start, lifts the maps whose field is missing or stale (updates sent while it was down are gone);
 * publishes :class:`~shared.messages.Progress` on ``map.progress`` while lifting;
 * answers ``map.score`` (:class:`~shared.messages.ScoreRequest` -> :class:`~shared.messages.ScoreReply`):
@@ -19,6 +21,7 @@ import threading
 
 from services.lifting.config import LiftingSettings
 from services.lifting.errors import FieldMismatchError, FieldNotFoundError, LiftInputError, LiftingError
+from services.lifting.schedule import LiftSchedule
 from services.lifting.worker import LiftingWorker
 from shared import keys
 from shared.encoders import EncoderError, EncoderSettings, UnknownCategoryError
@@ -38,6 +41,7 @@ class LiftingNode:
         self.service = Service("lifting", self.common)
         self._pubs: dict[str, object] = {}
         self._plock = threading.Lock()
+        self.schedule = LiftSchedule(self.settings.live, self.settings.live_interval_s)
         self.worker = LiftingWorker(self.common.maps_path, encoder=encoder, encoder_settings=encoder_settings,
                                     settings=self.settings, progress=self._progress)
 
@@ -51,7 +55,32 @@ class LiftingNode:
                          message=message[:500], stamp_ns=now_ns()))
 
     def _on_updated(self, msg: MapUpdated) -> None:
-        self._lift(msg.map_id)
+        self._request(msg.map_id)
+
+    def _request(self, map_id: str) -> None:
+        try:
+            self.worker.map_path(map_id)
+        except LiftInputError as exc:
+            self.service.counters.inc("lift_errors")
+            log.warning("update refused", extra={"map_id": map_id, "reason": str(exc)})
+            return
+        self.schedule.request(map_id, final=self.worker.map_final(map_id))
+
+    def _lifting(self) -> None:
+        """The lifting thread: serve the schedule until the service stops."""
+        while not self.service.stopping:
+            item = self.schedule.next(timeout=0.5)
+            if item is None:
+                continue
+            map_id, action = item
+            if action == "encode":
+                try:
+                    self.worker.encode_ahead(map_id)
+                except (LiftingError, EncoderError) as exc:
+                    log.warning("encoding ahead failed", extra={"map_id": map_id, "reason": str(exc)})
+                continue
+            self._lift(map_id)
+            self.schedule.lifted(map_id, final=self.worker.map_final(map_id))
 
     def _lift(self, map_id: str) -> None:
         try:
@@ -77,7 +106,12 @@ class LiftingNode:
         svc = self.service.open()
         svc.subscribe(keys.key("map.updated", map_id="*"), MapUpdated, self._on_updated, queue_size=8, name="updated")
         svc.queryable(keys.key("map.score", map_id="*"), ScoreRequest, self._on_score, workers=1, name="score")
-        svc.add_health_detail(lambda: {"lifts": self.worker.lifts, "maps_dir": str(self.worker.maps_dir)})
+        svc.add_health_detail(lambda: {"lifts": self.worker.lifts, "maps_dir": str(self.worker.maps_dir),
+                                       "pending": self.schedule.pending(), "coalesced": self.schedule.coalesced})
+        self.lifter = threading.Thread(target=self._lifting, name="lifting", daemon=True)
+        self.lifter.start()
+        svc.on_stopping(self.schedule.close)  # the lift in progress ends, the next one is not started
+        svc.on_stop(lambda: self.lifter.join(timeout=self.common.shutdown_grace_s))
         svc.ready()
         self.catch_up = threading.Thread(target=self._catch_up, name="lifting-catch-up", daemon=True)
         self.catch_up.start()
@@ -87,7 +121,7 @@ class LiftingNode:
         """Lift the maps left unlifted or stale while this service was down (restart, crash)."""
         for map_id in self.worker.maps_needing_lift():
             log.info("catching up", extra={"map_id": map_id})
-            self._lift(map_id)
+            self._request(map_id)
 
 
 def main() -> int:

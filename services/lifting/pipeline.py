@@ -31,7 +31,7 @@ from shared.encoders.base import DenseFeatures, ImageEncoder
 from shared.encoders.errors import EncoderMismatchError
 from shared.geometry import scaled_K
 
-__all__ = ["STATE_ARTIFACT", "LiftReport", "lift_map", "render_size", "default_contributions_fn"]
+__all__ = ["STATE_ARTIFACT", "LiftReport", "lift_map", "encode_ahead", "render_size", "default_contributions_fn"]
 
 log = logging.getLogger(__name__)
 
@@ -132,6 +132,9 @@ class FeatureCache:
             return None
         return DenseFeatures(d.features.astype(np.float32), d.xs, d.ys, d.image_hw)
 
+    def has(self, map_key: str, kf_key: tuple, encoder_id: str) -> bool:
+        return (kf_key, encoder_id) in self._maps.get(map_key, {})
+
     def put(self, map_key: str, kf_key: tuple, encoder_id: str, d: DenseFeatures) -> None:
         f16 = d.features.astype(np.float16)
         with self._guard:
@@ -161,6 +164,22 @@ def _dense(encoder: ImageEncoder, md, info, cache: FeatureCache | None = None) -
         # field does not depend on which keyframes the live passes happened to see
         d = DenseFeatures(d.features.astype(np.float16).astype(np.float32), d.xs, d.ys, d.image_hw)
     return d
+
+
+def encode_ahead(mapdir, encoder: ImageEncoder, feature_cache: FeatureCache) -> int:
+    """Encode the keyframes of the map at ``mapdir`` that ``feature_cache`` does not hold yet (the
+    final lift then reads them from there); returns how many were encoded. No field is written."""
+    md = _open(mapdir)
+    key, enc_id, n = str(md.path), encoder.identity.describe(), 0
+    for k in md.keyframe_ids():
+        info = md.keyframe_info(k)
+        if feature_cache.has(key, (info.id, info.stamp_ns), enc_id):
+            continue
+        _dense(encoder, md, info, feature_cache)
+        n += 1
+        if not feature_cache.has(key, (info.id, info.stamp_ns), enc_id):
+            break  # the cache is full: the final lift encodes the rest
+    return n
 
 
 def _encode(encoder: ImageEncoder, md, info) -> DenseFeatures:

@@ -21,7 +21,7 @@ import numpy as np
 from services.lifting.config import LiftingSettings
 from services.lifting.errors import FieldNotFoundError, LiftInputError
 from shared.field import FIELD_ARTIFACT, FeatureField, load_field, score_gaussians
-from services.lifting.pipeline import FeatureCache, LiftReport, lift_map
+from services.lifting.pipeline import FeatureCache, LiftReport, encode_ahead, lift_map
 from shared.encoders import EncoderSettings, ImageEncoder, load_encoder
 
 log = logging.getLogger("gsm.lifting")
@@ -72,6 +72,25 @@ class LiftingWorker:
             return map_id in self._pending
 
     # ------------------------------------------------------------------ lifting
+    def map_final(self, map_id: str) -> bool:
+        """Whether the mapping of ``map_id`` is done (its next lift is the final, full one)."""
+        from shared.mapdir import MapDir, MapDirError
+
+        try:
+            return MapDir.open(self.map_path(map_id)).status("mapping") == "done"
+        except (MapDirError, OSError, ValueError):
+            return False
+
+    def encode_ahead(self, map_id: str) -> int:
+        """Encode the keyframes of ``map_id`` that the feature cache lacks, without lifting (a live map
+        whose final lift will read them); returns how many. Nothing without a feature cache."""
+        if self.feature_cache is None:
+            return 0
+        n = encode_ahead(self.map_path(map_id), self.encoder, self.feature_cache)
+        if n:
+            log.info("encoded ahead", extra={"map_id": map_id, "keyframes": n})
+        return n
+
     def maps_needing_lift(self) -> list[str]:
         """Ids of the maps in ``maps_dir`` that have Gaussians and keyframes but no up-to-date field
         (lifting ``absent``, ``stale``, ``failed`` or left ``running`` by a process that died): the

@@ -13,6 +13,7 @@ from services.eval.report import EpisodeResult, homes_markdown
 
 
 def test_the_preset_is_the_v3_camera_with_counted_budgets_the_services_read(monkeypatch):
+    from services.lifting.config import LiftingSettings
     from services.localization.config import LocalizationSettings
     from services.mapping.config import MappingConfig
     from services.planning.config import PlanningSettings
@@ -24,7 +25,8 @@ def test_the_preset_is_the_v3_camera_with_counted_budgets_the_services_read(monk
     assert cfg.sim_size == (360, 640) and cfg.sim_hfov == 42.0 and cfg.rooms == (3, 5) and cfg.counted
     for k, v in cfg.service_env().items():
         monkeypatch.setenv(k, v)
-    loc, mapping, plan = LocalizationSettings(), MappingConfig(), PlanningSettings()
+    loc, mapping, plan, lift = LocalizationSettings(), MappingConfig(), PlanningSettings(), LiftingSettings()
+    assert not lift.live  # only the final map is lifted (no goal is asked during exploration)
     assert loc.train.iterations == 600 and loc.train.time_budget_s >= 86400  # steps decide, time only guards
     assert mapping.optim.cpu_budget_per_keyframe_s >= 86400 and mapping.finalize_drain_s >= 86400
     assert mapping.optim.live_backlog_keyframes >= 10**9  # the live wall-clock cap never applies

@@ -113,3 +113,73 @@ def test_node_catches_up_on_maps_left_unlifted_or_stale_while_it_was_down(tmp_pa
         assert {MapDir.open(tmp_path / "maps" / m).status("lifting") for m in ("never", "stale")} == {"done"}
     finally:
         node.service.shutdown()
+
+
+def _node_and_client(tmp_path, oracle, port, settings):
+    from services.lifting.node import LiftingNode
+    from shared.runtime import Service
+    from shared.settings import CommonSettings
+
+    ep = f"tcp/127.0.0.1:{port}"
+    node = LiftingNode(settings, CommonSettings(zenoh_listen=[ep], maps_dir=tmp_path / "maps"), encoder=oracle)
+    node.start()
+    node.catch_up.join(30)
+    cli = Service("client", CommonSettings(zenoh_connect=[ep])).open()
+    deadline = time.monotonic() + 10
+    while not cli.alive("lifting") and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return node, cli
+
+
+def _updates(cli, map_id, g, n):
+    from shared import keys
+    from shared.messages import MapUpdated
+
+    pub = cli.publisher(keys.key("map.updated", map_id=map_id), MapUpdated)
+    for i in range(n):
+        pub.put(MapUpdated(map_id=map_id, stamp_ns=i + 1, n_gaussians=len(g), n_keyframes=2))
+
+
+def test_node_lifts_a_live_map_once_per_interval_and_the_final_map_at_once(tmp_path, oracle, map_kit, port):
+    from shared.mapdir import MapDir
+    from tests.conftest import wait_until
+
+    node, cli = _node_and_client(tmp_path, oracle, port, CFG.model_copy(update={"live_interval_s": 3600.0}))
+    md, g, _ = map_kit.make_map(tmp_path / "maps" / "live", n_keyframes=2)
+    try:
+        _updates(cli, "live", g, 6)  # snapshots of a map still being mapped, faster than a lift
+        assert wait_until(lambda: node.worker.lifts == 1 and node.schedule.pending() == {"live": False}, timeout_s=30)
+        time.sleep(1.0)
+        assert node.worker.lifts == 1  # the rest coalesced into one lift that waits for the interval
+        assert node.service.counters.get("sub.updated.dropped") == 0
+        md.set_status("mapping", "done")
+        _updates(cli, "live", g, 1)  # the final snapshot: lifted now, in full
+        assert wait_until(lambda: node.worker.lifts == 2 and not node.schedule.pending(), timeout_s=30)
+        assert node.worker.last_reports["live"].full_lift
+        assert MapDir.open(md.path).status("lifting") == "done"
+    finally:
+        cli.shutdown()
+        node.service.shutdown()
+
+
+def test_node_with_live_lifting_off_encodes_a_live_map_ahead_and_lifts_it_when_final(tmp_path, oracle, map_kit, port):
+    from tests.conftest import wait_until
+
+    node, cli = _node_and_client(tmp_path, oracle, port, CFG.model_copy(update={"live": False}))
+    md, g, _ = map_kit.make_map(tmp_path / "maps" / "live", n_keyframes=2)
+    try:
+        _updates(cli, "live", g, 3)
+        assert wait_until(lambda: node.worker.feature_cache.nbytes > 0 and not node.schedule.pending(), timeout_s=30)
+        cached = node.worker.feature_cache.nbytes
+        with pytest.raises(FieldNotFoundError):
+            node.worker.field("live")  # a live map is not lifted
+        assert node.worker.lifts == 0
+        md.set_status("mapping", "done")
+        _updates(cli, "live", g, 1)
+        assert wait_until(lambda: node.worker.lifts == 1, timeout_s=30)
+        rep = node.worker.last_reports["live"]
+        assert rep.keyframes_lifted == 2 and cached > 0
+        assert node.worker.feature_cache.nbytes == 0  # the final lift took the features and forgot the map
+    finally:
+        cli.shutdown()
+        node.service.shutdown()
