@@ -50,7 +50,7 @@ import numpy as np
 
 from services.eval.demo import localization_errors
 from services.eval.pipeline import Deployment, PipelineError, service_env
-from services.eval.report import EpisodeResult, homes_markdown, write_report
+from services.eval.report import EpisodeResult, cpu_markdown, homes_markdown, write_report
 
 METHODS = ["gauscoremap", "gaussnav", "retrieval", "no_global", "no_local", "no_finetune", "gt_region", "gt_global"]
 TRAINED_METHODS = {"gauscoremap", "no_global", "no_finetune", "gt_region"}  # they read the map's trained scorer
@@ -570,7 +570,7 @@ def write_final_report(out: Path, cfg: EvalConfig, seeds: list[int] | None = Non
                                  "failed_homes": failed_homes or []}, real=real)
     from shared.fsutil import atomic_write_bytes
 
-    md = (out / "report.md").read_text() + "\n" + homes_markdown(homes, results, order)
+    md = (out / "report.md").read_text() + "\n" + homes_markdown(homes, results, order) + "\n" + cpu_markdown(homes)
     atomic_write_bytes(out / "report.md", md.encode())
     return report
 

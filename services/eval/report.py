@@ -210,6 +210,27 @@ def homes_markdown(homes: Sequence[dict], results: Sequence[EpisodeResult], orde
     return "\n".join(lines) + "\n"
 
 
+CPU_PROCESSES = ("sim", "mapping", "lifting", "localization", "planning", "gateway", "eval")
+
+
+def cpu_markdown(homes: Sequence[dict]) -> str:
+    """CPU seconds (user + system) of each home's processes, by stage and by process (``cpu_s`` of
+    its record); homes recorded without them are left out."""
+    rows = [h for h in homes if h.get("cpu_s")]
+    if not rows:
+        return ""
+    stages = list(dict.fromkeys(k for h in rows for k in h["cpu_s"]))
+    lines = ["### CPU seconds per home", "", "| home | " + " | ".join(stages) + " | " + " | ".join(CPU_PROCESSES)
+             + " | total |", "|---|" + "---|" * (len(stages) + len(CPU_PROCESSES) + 1)]
+    for h in rows:
+        c = h["cpu_s"]
+        by_stage = [sum(c.get(st, {}).values()) for st in stages]
+        by_proc = [sum(c[st].get(p, 0.0) for st in c) for p in CPU_PROCESSES]
+        lines.append(f"| {h.get('scene_id')} | " + " | ".join(f"{v:.0f}" for v in by_stage) + " | "
+                     + " | ".join(f"{v:.0f}" for v in by_proc) + f" | {sum(by_stage):.0f} |")
+    return "\n".join(lines) + "\n"
+
+
 # The paper's ablations: each removes one part of GauScoreMap, so each should score a lower SR
 ABLATIONS = ("no_global", "no_local", "no_finetune")
 

@@ -9,7 +9,7 @@ import pytest
 
 from services.eval.iin import (MESH_SEED0, EvalConfig, ResumeError, check_resume, exploration_coverage, home_plan,
                                make_home)
-from services.eval.report import EpisodeResult, homes_markdown
+from services.eval.report import EpisodeResult, cpu_markdown, homes_markdown
 
 
 def test_the_preset_is_the_v3_camera_with_counted_budgets_the_services_read(monkeypatch):
@@ -105,3 +105,13 @@ def test_a_scan_without_goal_objects_is_a_failed_home_and_the_run_goes_on(tmp_pa
     cfg = dataclasses.replace(EvalConfig.iin(homes=0, episodes_per_home=1), mesh_homes=(str(box_room_ply),))
     rep = run(tmp_path / "out", cfg, log=lambda m: None)
     assert [f["seed"] for f in rep["failed_homes"]] == [MESH_SEED0] and "no object" in rep["failed_homes"][0]["error"]
+
+
+def test_the_cpu_table_sums_each_home_by_stage_and_by_process():
+    homes = [{"scene_id": "home_000101", "cpu_s": {"explore": {"sim": 30.0, "mapping": 200.0, "eval": 5.0},
+                                                   "map_lift_train": {"mapping": 60.0, "lifting": 90.0}}},
+             {"scene_id": "home_000102"}]  # recorded before the CPU seconds: left out
+    md = cpu_markdown(homes)
+    rows = [l for l in md.splitlines() if l.startswith("| home_")]
+    assert rows == ["| home_000101 | 235 | 150 | 30 | 260 | 90 | 0 | 0 | 0 | 5 | 385 |"]
+    assert cpu_markdown([{"scene_id": "x"}]) == ""
