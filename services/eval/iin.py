@@ -118,10 +118,12 @@ class EvalConfig:
                                  train_steps=self.train_steps, machine_independent=True), **counted_env()}
         from services.configuration import settings_env
         from services.lifting.config import LiftingSettings
+        from services.sim.config import SimSettings
 
         # no goal is asked before the map is final, whose lifting is a full pass of its own: the live
         # previews would only cost CPU (their keyframes are encoded ahead, which the final lift reuses)
         env.update(settings_env(LiftingSettings, {"live": False}))
+        env.update(settings_env(SimSettings, {"idle_rate_hz": SIM_IDLE_RATE_HZ}))
         if self.map_opt_width is not None:
             from services.mapping.config import MappingConfig
 
@@ -129,6 +131,10 @@ class EvalConfig:
         return env
 
 
+# A standing robot's frames while the map is prepared and between episodes: every service decodes
+# each one (360x640 RGB-D, 1.6 MB), ~6 CPU-s per minute at 2 Hz across the processes; 0.5 Hz still
+# beats the planner's shortest wait for a state (3 s), and every command or reset publishes at once.
+SIM_IDLE_RATE_HZ = 0.5
 COUNTED_GUARD_S = 86400.0  # wall-clock limits that stay in a counted run only guard against a hang
 # The wall-clock limits of the exploration / mapping / training path beside the fine-tuning's time
 # budget, made guards (never reached on a working machine) so that counts decide: the mapper's CPU

@@ -17,6 +17,7 @@ def test_the_preset_is_the_v3_camera_with_counted_budgets_the_services_read(monk
     from services.localization.config import LocalizationSettings
     from services.mapping.config import MappingConfig
     from services.planning.config import PlanningSettings
+    from services.sim.config import SimSettings
 
     from services.configuration import unknown_variables
 
@@ -27,6 +28,7 @@ def test_the_preset_is_the_v3_camera_with_counted_budgets_the_services_read(monk
         monkeypatch.setenv(k, v)
     loc, mapping, plan, lift = LocalizationSettings(), MappingConfig(), PlanningSettings(), LiftingSettings()
     assert not lift.live  # only the final map is lifted (no goal is asked during exploration)
+    assert SimSettings().idle_rate_hz == 0.5  # a standing robot's frames at a low rate
     assert loc.train.iterations == 600 and loc.train.time_budget_s >= 86400  # steps decide, time only guards
     assert mapping.optim.cpu_budget_per_keyframe_s >= 86400 and mapping.finalize_drain_s >= 86400
     assert mapping.optim.live_backlog_keyframes >= 10**9  # the live wall-clock cap never applies
