@@ -187,6 +187,7 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
     svc, mid, svc_times = trained_service(mdir, settings=settings, methods=methods, train_budget_s=train_budget_s,
                                           encoder=encoder, progress=progress)
     times.update(svc_times)
+    colour = _colour_model(svc, mid, settings)
     goals = [(kind, i) for kind, ids in (("near", near), ("far", far)) for i in ids]
     frames = {i: ds[i] for _, i in goals}
     rows: dict[str, list[dict]] = {m: [] for m in methods}
@@ -219,8 +220,18 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
             "stretch": list(stretch), "mapped_frames": len(mapped), "near_goals": near, "far_goals": far,
             "map": {"gaussians": int(md.meta.get("num_gaussians", 0)), "keyframes": int(md.meta.get("num_keyframes", 0))},
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}", "commit": commit,
-            "category": "the encoder's classification of each goal image", "times_s": times, "summary": summary,
+            "category": "the encoder's classification of each goal image", "colour_model": colour, "times_s": times, "summary": summary,
             "rows": rows}
+
+
+def _colour_model(svc, mid: str, settings) -> dict | None:
+    """How well the map's keyframe colour images agree with their poses and intrinsics: the epipolar
+    residual of neighbouring keyframes' matches under the recorded camera and under a self-calibrated
+    colour camera (``services.localization.colour_model``): what bounds any keyframe-based pose."""
+    from services.localization.keyframe_pose import KeyframePoser
+
+    c = KeyframePoser(svc.context(mid), settings.keyframe_pose).colour_model()
+    return None if c is None else c.as_dict()
 
 
 def _stage_summary(details: dict) -> dict:
@@ -248,6 +259,12 @@ def print_table(res: dict) -> None:
           f"outside {res['stretch'][0]}:{res['stretch'][1]}: {res['mapped_frames']} frames, {res['map']['keyframes']} "
           f"keyframes, {res['map']['gaussians']} Gaussians); {len(res['near_goals'])} near / {len(res['far_goals'])} "
           f"far goals; {res['machine']}, commit {res['commit']}")
+    c = res.get("colour_model")
+    if c:
+        print(f"  keyframe colour vs poses: epipolar residual median {c['epipolar_px_recorded']:.2f} px with the "
+              f"recorded K, {c['epipolar_px_calibrated']:.2f} px with a self-calibrated colour camera (focal "
+              f"{c['focal_px']:.1f} px, principal point {c['cx']:.1f}, {c['cy']:.1f}, rotated {c['rotation_deg']:.2f} deg; "
+              f"{c['pairs']} keyframe pairs, {c['matches']} matches)")
     print("  prep: " + ", ".join(f"{k} {v:.1f}" for k, v in res["times_s"].items()))
     rk = [f"recall_{cm:g}cm_{deg:g}deg" for cm, deg in RECALL_AT]
     print(f"  {'method':<22} {'set':<4} {'n':>3} {'pos cm':>8} {'rot deg':>8} " +

@@ -318,7 +318,8 @@ class KeyframePoser:
         #: the matches of the last :meth:`run`'s verified pose (None when none verified)
         self.last_matches: PoseMatches | None = None
 
-    def _features(self, kf_id: int) -> KeyframeFeatures:
+    def features(self, kf_id: int) -> KeyframeFeatures:
+        """The lifted SIFT of keyframe ``kf_id`` (cached per map version)."""
         c = self.cfg
         return self.ctx.cached(f"kfpose:{c.max_features}:{c.long_side}:{c.max_depth_step}:{c.edge_px}:{kf_id}",
                                lambda: keyframe_features(self.ctx.md.keyframe(kf_id), c))
@@ -328,9 +329,26 @@ class KeyframePoser:
         how many keyframes."""
         infos = list(self.ctx.keyframe_infos)
         for info in infos:
-            self._features(int(info.id))
+            self.features(int(info.id))
         small_keyframe_cameras(self.ctx)
         return len(infos)
+
+    def colour_model(self):
+        """How well the keyframes' colour images agree with their poses and intrinsics
+        (:func:`services.localization.colour_model.calibrate_colour_camera` over neighbouring keyframes'
+        matches; cached per map version), or None with too few keyframe pairs. A diagnosis of what limits
+        the stage's precision on a recording (module ``colour_model``), not used to pose."""
+        from services.localization.colour_model import calibrate_colour_camera, keyframe_pair_matches
+
+        def make():
+            infos = list(self.ctx.keyframe_infos)
+            if not infos:
+                return None
+            pairs = keyframe_pair_matches([self.features(int(i.id)) for i in infos],
+                                          {int(i.id): i.world_from_camera for i in infos}, ratio=self.cfg.ratio)
+            return calibrate_colour_camera(pairs, infos[0].K) if pairs else None
+
+        return self.ctx.cached(f"kfpose:colour_model:{self.cfg.max_features}:{self.cfg.long_side}", make)
 
     def _seen_points(self, T: np.ndarray, K: np.ndarray, W: int, H: int, n: int = 600) -> np.ndarray:
         from services.localization.refine import visible_gaussians
@@ -376,7 +394,7 @@ class KeyframePoser:
             used += new
             n0 = len(matched)
             out: dict = {}
-            T, info = pose_from_keyframes(goal, [self._features(k) for k in used], K, (W, H), c, matched, out,
+            T, info = pose_from_keyframes(goal, [self.features(k) for k in used], K, (W, H), c, matched, out,
                                           free_focal)
             compute["keyframes_matched"] = compute.get("keyframes_matched", 0) + len(matched) - n0
             info = {"round": rnd, "keyframes": {str(k): s for k, s in sel}, **info}

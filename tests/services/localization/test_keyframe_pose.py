@@ -231,3 +231,54 @@ def test_a_wrong_ray_place_is_rescued_by_a_retrieval_place():
     T, place, info = KeyframePoser(ctx, cfg.model_copy(update={"retrieval_seeds": 0})).run(
         goal, K_, T_wrong, desc, (np.arange(5), D))
     assert T is None and list(info["places"]) == ["ray"] and info["result"].startswith("kept")
+
+
+def _colour_keyframes(K_colour, rotvec):
+    """Keyframes of the box room whose colour camera is not the posed one: rendered with ``K_colour``
+    and rotated by ``rotvec`` from the recorded pose; returns (features, recorded poses)."""
+    from services.localization.keyframe_pose import KeyframeFeatures
+
+    R = cv2.Rodrigues(np.asarray(rotvec, np.float64).reshape(3, 1))[0]
+    feats, poses = [], {}
+    for i, (e, t) in enumerate([((0.0, 0.5, 1.2), (-2.0, -1.0, 1.0)), ((0.25, 0.3, 1.25), (-2.0, -1.3, 1.1)),
+                                ((0.5, 0.1, 1.3), (-2.0, -1.6, 1.2)), ((0.15, 0.8, 1.15), (-2.0, -0.4, 0.95))]):
+        T = look_at(np.array(e), np.array(t))
+        colour = T.copy()
+        colour[:3, :3] = T[:3, :3] @ R
+        rgb, _ = render(colour, K_colour, W_, H_)
+        uv, desc = sift(rgb, 1000, 640)
+        feats.append(KeyframeFeatures(i, uv, np.clip(desc, 0, 255).astype(np.uint8), np.zeros((len(uv), 3))))
+        poses[i] = T
+    return feats, poses
+
+
+def test_the_colour_camera_model_is_recovered_from_the_keyframes_alone():
+    """Keyframes recorded with K 585 whose colour camera has focal 530, its principal point 12 px
+    off and a 2 deg rotation (a depth-tracked sensor with a second colour camera): the recorded model
+    leaves pixels of epipolar residual, the self-calibration recovers the colour camera; a consistent
+    sensor calibrates to its recorded model."""
+    from services.localization.colour_model import calibrate_colour_camera, keyframe_pair_matches
+
+    K_rec = np.array([[585.0, 0, 319.5], [0, 585.0, 239.5], [0, 0, 1]])
+    K_col = np.array([[530.0, 0, 319.5], [0, 530.0, 227.5], [0, 0, 1]])
+    rv = np.radians(2.0) * np.array([0.8, 0.6, 0.0])
+    feats, poses = _colour_keyframes(K_col, rv)
+    pairs = keyframe_pair_matches(feats, poses)
+    assert len(pairs) >= 3
+    c = calibrate_colour_camera(pairs, K_rec)
+    assert c.recorded_px > 1.0 and c.calibrated_px < 0.3, c.as_dict()
+    assert abs(c.focal_px - 530.0) < 5.0 and c.rotation_deg > 1.0, c.as_dict()
+    # a rotation about an image axis and a principal point shift nearly trade off: the rays tell
+    ray = lambda Kc, r, uv: (cv2.Rodrigues(r.reshape(3, 1))[0] @ np.linalg.inv(Kc) @ uv.T).T  # noqa: E731
+    uv = np.c_[np.mgrid[0:640:80, 0:480:80].reshape(2, -1).T, np.ones(48)]
+    K_est = np.array([[c.focal_px, 0, c.cx], [0, c.focal_px, c.cy], [0, 0, 1]])
+    ang = lambda a, b: np.degrees(np.arccos(np.clip((a * b).sum(1) / np.linalg.norm(a, axis=1)  # noqa: E731
+                                                    / np.linalg.norm(b, axis=1), -1, 1))).max()
+    truth = ray(K_col, rv, uv)
+    off = ang(ray(K_rec, np.zeros(3), uv), truth)  # the recorded model: degrees off at the corners
+    assert off > 3.0 and ang(ray(K_est, c.rotvec, uv), truth) < 0.1 * off, c.as_dict()
+    feats, poses = _colour_keyframes(K_rec, np.zeros(3))
+    c = calibrate_colour_camera(keyframe_pair_matches(feats, poses), K_rec)
+    # nearly parallel keyframes leave a small rotation / principal point trade-off: the residual tells
+    assert c.recorded_px < 0.3 and c.calibrated_px > 0.5 * c.recorded_px, c.as_dict()
+    assert abs(c.focal_px - 585.0) < 5.0 and c.rotation_deg < 0.5, c.as_dict()
