@@ -10,6 +10,8 @@ agree with one goal camera. This module measures that from the map alone:
 * :func:`keyframe_pair_matches`: SIFT matches between neighbouring keyframes (known poses, a baseline);
 * :func:`epipolar_residuals`: each match's distance (pixels) to its epipolar line under a colour camera
   model (intrinsics, a rotation to the posed camera);
+* :func:`matching_pair_share`: how many neighbouring keyframes match each other at all (the keyframe
+  stage's gate: on a map whose images give SIFT little to match, it verifies nothing);
 * :func:`calibrate_colour_camera`: the model (focal length, principal point, rotation) that minimizes
   them (robust least squares), beside the residual of the recorded model. A consistent sensor (or a
   simulator) estimates the recorded model and a residual near zero.
@@ -117,6 +119,18 @@ def epipolar_residuals(pairs: Sequence[PairMatches], focal_px: float, cx: float,
     return np.concatenate(out) if out else np.zeros(0)
 
 
+def matching_pair_share(pairs: Sequence[PairMatches], K: np.ndarray, px: float, min_matches: int) -> float:
+    """The share of keyframe ``pairs`` with at least ``min_matches`` matches within ``px`` pixels of
+    their epipolar lines under the recorded intrinsics ``K`` (nan without pairs): whether the map's
+    keyframes can be posed against each other by their SIFT matches at all."""
+    if not pairs:
+        return float("nan")
+    K = np.asarray(K, np.float64)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    return float(np.mean([int((np.abs(epipolar_residuals([p], f, K[0, 2], K[1, 2])) < px).sum()) >= min_matches
+                          for p in pairs]))
+
+
 def calibrate_colour_camera(pairs: Sequence[PairMatches], K: np.ndarray, scale_px: float = 1.0
                             ) -> ColourCalibration | None:
     """The colour camera model (one focal length, principal point, rotation to the posed camera) that
@@ -139,4 +153,5 @@ def calibrate_colour_camera(pairs: Sequence[PairMatches], K: np.ndarray, scale_p
                              {"focal_px": round(float(f0), 2), "cx": round(float(K[0, 2]), 2), "cy": round(float(K[1, 2]), 2)})
 
 
-__all__ = ["PairMatches", "ColourCalibration", "keyframe_pair_matches", "epipolar_residuals", "calibrate_colour_camera"]
+__all__ = ["PairMatches", "ColourCalibration", "keyframe_pair_matches", "epipolar_residuals", "matching_pair_share",
+           "calibrate_colour_camera"]

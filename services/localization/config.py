@@ -432,6 +432,10 @@ class KeyframePoseConfig(_Section):
     keyframes: int = Field(4, ge=1, le=32, description="keyframes matched per candidate place (most co-visible)")
     min_covisible: float = Field(0.1, ge=0, le=1, description="a keyframe must see this share of the points the "
                                                              "candidate camera sees")
+    min_matching_pairs: float = Field(0.2, ge=0, le=1, description="the stage runs on a map where at least this "
+                                      "share of neighbouring keyframe pairs share min_inliers matches consistent "
+                                      "with their poses (7-Scenes 0.78; generated homes 0.04, where it verified "
+                                      "no goal); computed once per map version")
     rounds: int = Field(2, ge=1, le=4, description="keyframe selections: the first from the candidate's pose, "
                                                    "each further one from the last solved pose")
     retrieval_seeds: int = Field(2, ge=0, le=8, description="candidate places besides the ray stage's pose: the "

@@ -331,24 +331,52 @@ class KeyframePoser:
         for info in infos:
             self.features(int(info.id))
         small_keyframe_cameras(self.ctx)
+        self.matchable()
         return len(infos)
+
+    def _pairs(self):
+        """Matches between neighbouring keyframes (``colour_model.keyframe_pair_matches``, every pair
+        kept), cached per map version."""
+        from services.localization.colour_model import keyframe_pair_matches
+
+        def make():
+            infos = list(self.ctx.keyframe_infos)
+            return keyframe_pair_matches([self.features(int(i.id)) for i in infos],
+                                         {int(i.id): i.world_from_camera for i in infos}, ratio=self.cfg.ratio,
+                                         min_matches=0)
+
+        return self.ctx.cached(f"kfpose:pairs:{self.cfg.max_features}:{self.cfg.long_side}:{self.cfg.ratio}", make)
+
+    def matchable(self) -> tuple[bool, float]:
+        """(whether the stage can verify a goal on this map, the share of neighbouring keyframe pairs that
+        share ``min_inliers`` matches consistent with their poses): a map whose keyframes do not match
+        each other gives a goal image nothing to verify against (the generated homes' surfaces: 0.04 of
+        the pairs; 7-Scenes: 0.78), so the stage stops there before the goal's SIFT. A map of one
+        keyframe has no pairs and is not gated."""
+        from services.localization.colour_model import matching_pair_share
+
+        infos = list(self.ctx.keyframe_infos)
+        if not infos:
+            return False, float("nan")
+        share = self.ctx.cached(f"kfpose:pair_share:{self.cfg.max_features}:{self.cfg.long_side}:{self.cfg.ratio}:"
+                                f"{self.cfg.ransac_px}:{self.cfg.min_inliers}",
+                                lambda: matching_pair_share(self._pairs(), infos[0].K,
+                                                            self.cfg.ransac_px * max(infos[0].width, infos[0].height)
+                                                            / self.cfg.long_side, self.cfg.min_inliers))
+        return bool(not np.isfinite(share) or share >= self.cfg.min_matching_pairs), share
 
     def colour_model(self):
         """How well the keyframes' colour images agree with their poses and intrinsics
         (:func:`services.localization.colour_model.calibrate_colour_camera` over neighbouring keyframes'
-        matches; cached per map version), or None with too few keyframe pairs. A diagnosis of what limits
-        the stage's precision on a recording (module ``colour_model``), not used to pose."""
-        from services.localization.colour_model import calibrate_colour_camera, keyframe_pair_matches
+        matches, pairs with 30 or more; cached per map version), or None without such pairs. A diagnosis
+        of what limits the stage's precision on a recording (module ``colour_model``), not used to pose."""
+        from services.localization.colour_model import calibrate_colour_camera
 
         def make():
-            infos = list(self.ctx.keyframe_infos)
-            if not infos:
-                return None
-            pairs = keyframe_pair_matches([self.features(int(i.id)) for i in infos],
-                                          {int(i.id): i.world_from_camera for i in infos}, ratio=self.cfg.ratio)
-            return calibrate_colour_camera(pairs, infos[0].K) if pairs else None
+            pairs = [p for p in self._pairs() if len(p.uv_a) >= 30]
+            return calibrate_colour_camera(pairs, next(iter(self.ctx.keyframe_infos)).K) if pairs else None
 
-        return self.ctx.cached(f"kfpose:colour_model:{self.cfg.max_features}:{self.cfg.long_side}", make)
+        return self.ctx.cached(f"kfpose:colour_model:{self.cfg.max_features}:{self.cfg.long_side}:{self.cfg.ratio}", make)
 
     def _seen_points(self, T: np.ndarray, K: np.ndarray, W: int, H: int, n: int = 600) -> np.ndarray:
         from services.localization.refine import visible_gaussians
@@ -434,6 +462,12 @@ class KeyframePoser:
         compute = {} if compute is None else compute
         H, W = goal_rgb.shape[:2]
         t0 = time.perf_counter()
+        self.last_matches = None
+        ok, share = self.matchable()
+        if not ok:
+            return None, None, {"result": f"skipped: {share:.2f} of the map's neighbouring keyframe pairs match each "
+                                          f"other (< {self.cfg.min_matching_pairs}): nothing to verify a goal against",
+                                "places": {}, "ms": round((time.perf_counter() - t0) * 1e3, 1)}
         goal = sift(goal_rgb, self.cfg.max_features, self.cfg.long_side)
         compute["goal_sift"] = int(len(goal[0]))
         matched: dict = {}

@@ -146,8 +146,8 @@ def test_a_real_goal_between_two_real_keyframes(shelf):
 
 
 def test_the_stage_follows_the_scorer_methods_and_confirms_refinements(room_map, oracle, backbone, goal_views):
-    """On the synthetic room's map: the stage wraps the scorer methods (not the peers), keeps the
-    method's name, reports per place, never leaves a pose worse than the ray stage's by more than
+    """On the synthetic room's map: the stage wraps the scorer methods (not the peers), stops at once
+    on this map (its keyframes do not match each other), and ungated keeps the method's name, reports per place, never leaves a pose worse than the ray stage's by more than
     noise, and after ``+refine`` the ray stage's pose stands unless a place verifies."""
     from services.localization.keyframe_pose import KeyframePosedLocalizer
     from services.localization.methods import make_localizer
@@ -162,6 +162,12 @@ def test_the_stage_follows_the_scorer_methods_and_confirms_refinements(room_map,
     assert not isinstance(make_localizer("gauscoremap", ctx, oracle, backbone, room_map.settings), KeyframePosedLocalizer)
     rgb, T = goal_views[1][0]
     base = make_localizer("gauscoremap", ctx, oracle, backbone, room_map.settings).localize(rgb, "chair", hfov_deg=75.0)
+    # the simulator's keyframes do not match each other: the stage stops before the goal's SIFT
+    e = loc.localize(rgb, "chair", hfov_deg=75.0)
+    assert e.details["keyframe_pose"]["result"].startswith("skipped") and "goal_sift" not in e.compute
+    assert np.array_equal(e.world_from_camera, base.world_from_camera)
+    s.keyframe_pose.min_matching_pairs = 0.0  # the stage's wiring, ungated
+    loc = make_localizer("gauscoremap", ctx, oracle, backbone, s)
     e = loc.localize(rgb, "chair", hfov_deg=75.0)
     kp = e.details["keyframe_pose"]
     assert "keyframe_pose" in e.timings_ms and "ray" in kp["places"] and e.method == "gauscoremap"
@@ -179,7 +185,8 @@ def test_the_stage_follows_the_scorer_methods_and_confirms_refinements(room_map,
 
 class _Info:
     def __init__(self, kf):
-        self.kf, self.id, self.world_from_camera = kf, kf.id, kf.world_from_camera
+        self.kf, self.id, self.world_from_camera, self.K = kf, kf.id, kf.world_from_camera, kf.K
+        self.width, self.height = kf.rgb.shape[1], kf.rgb.shape[0]
 
     def load(self):
         return self.kf
@@ -282,3 +289,24 @@ def test_the_colour_camera_model_is_recovered_from_the_keyframes_alone():
     # nearly parallel keyframes leave a small rotation / principal point trade-off: the residual tells
     assert c.recorded_px < 0.3 and c.calibrated_px > 0.5 * c.recorded_px, c.as_dict()
     assert abs(c.focal_px - 585.0) < 5.0 and c.rotation_deg < 0.5, c.as_dict()
+
+
+def test_the_stage_stops_on_a_map_whose_keyframes_do_not_match_each_other():
+    """The box room's textured keyframes match their neighbours (the stage runs); the same room with
+    flat walls gives SIFT nothing: the stage stops before the goal's SIFT, the ray pose stands."""
+    from services.localization.keyframe_pose import KeyframePoser
+
+    kfs, T_goal, goal = _scene()
+    for k in kfs:
+        k.width, k.height = W_, H_
+    poser = KeyframePoser(_Ctx(kfs), KeyframePoseConfig(retrieval_seeds=0))
+    ok, share = poser.matchable()
+    assert ok and share == 1.0
+    T, _, info = poser.run(goal, K_, T_goal)
+    assert T is not None and info["result"] == "accepted"
+    for k in kfs:
+        k.rgb = np.full_like(k.rgb, 128)
+    poser = KeyframePoser(_Ctx(kfs), KeyframePoseConfig(retrieval_seeds=0))
+    compute: dict = {}
+    T, _, info = poser.run(goal, K_, T_goal, compute=compute)
+    assert T is None and info["result"].startswith("skipped") and "goal_sift" not in compute, info
