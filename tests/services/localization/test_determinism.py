@@ -16,6 +16,7 @@ def test_the_same_goal_twice_gives_the_same_pose(room_map, oracle, backbone, goa
 
     s = room_map.settings.model_copy(deep=True)
     s.keyframe_pose.enabled = True
+    s.keyframe_pose.min_matching_pairs = 0.0  # the stage itself, not its gate (the room's keyframes barely match)
     ctx = MapContext(room_map.path, s)  # fresh: nothing cached yet
     loc = make_localizer("gauscoremap", ctx, oracle, backbone, s)
     rgb, _ = goal_views[2][0]

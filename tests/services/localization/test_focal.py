@@ -94,6 +94,7 @@ def test_the_focal_search_runs_the_keyframe_stage_once_on_the_last_pass(room_map
 
     s = room_map.settings.model_copy(deep=True)
     s.keyframe_pose.enabled = True
+    s.keyframe_pose.min_matching_pairs = 0.0  # the stage itself, not its gate (the room's keyframes barely match)
     ctx = MapContext(room_map.path, s)
     loc = make_localizer("gauscoremap+refine", ctx, oracle, backbone, s)
     assert isinstance(loc, KeyframePosedLocalizer)
