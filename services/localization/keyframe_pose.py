@@ -4,6 +4,10 @@ The ray stage's pose (PnP on the scorer's attention, patch-sized correspondences
 and degrees off on real recordings; the keyframes the map was built from are real images with real
 depth. This stage, run last on the scorer methods (``KeyframePoseConfig``, on by default):
 
+0. **the map's gate** (once per map version, :meth:`KeyframePoser.matchable`): where the keyframes do not
+   match their neighbours (fewer than ``min_matching_pairs`` of the pairs share ``min_inliers`` matches
+   consistent with their poses: a simulator's surfaces), no goal can verify against them and the stage
+   stops before the goal's SIFT;
 1. **candidate places**: the previous stage's pose, and the poses of the ``retrieval_seeds`` keyframes
    nearest to the goal image by the backbone's global descriptor (the retrieval floor's), so a goal
    the ray scoring put in the wrong room is still posed where retrieval would place it;
