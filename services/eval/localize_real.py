@@ -220,8 +220,8 @@ def run(recording: Path, work: Path, methods: Sequence[str], stretch: tuple[int,
             "stretch": list(stretch), "mapped_frames": len(mapped), "near_goals": near, "far_goals": far,
             "map": {"gaussians": int(md.meta.get("num_gaussians", 0)), "keyframes": int(md.meta.get("num_keyframes", 0))},
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}", "commit": commit,
-            "category": "the encoder's classification of each goal image", "colour_model": colour, "times_s": times, "summary": summary,
-            "rows": rows}
+            "category": "the encoder's classification of each goal image", "colour_model": colour, "times_s": times,
+            "summary": summary, "rows": rows}
 
 
 def _colour_model(svc, mid: str, settings) -> dict | None:

@@ -99,13 +99,13 @@ def _rotation(rotvec: np.ndarray) -> np.ndarray:
 
 
 def epipolar_residuals(pairs: Sequence[PairMatches], focal_px: float, cx: float, cy: float,
-                       rotvec: np.ndarray = np.zeros(3)) -> np.ndarray:
+                       rotvec: np.ndarray | None = None) -> np.ndarray:
     """Signed distance (pixels, ``[sum m]``) of each ``uv_b`` to the epipolar line of its ``uv_a`` when
     the colour images come from a camera with intrinsics (``focal_px``, ``cx``, ``cy``) rotated by
     ``rotvec`` (axis-angle, rad) from the posed camera: colour ``world_from_camera`` = pose @ R."""
     K = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
     Ki = np.linalg.inv(K)
-    R = _rotation(rotvec)
+    R = np.eye(3) if rotvec is None else _rotation(rotvec)
     out = []
     for p in pairs:
         Ra, Rb = p.T_a[:3, :3] @ R, p.T_b[:3, :3] @ R
