@@ -434,7 +434,7 @@ class KeyframePoseConfig(_Section):
                                                              "candidate camera sees")
     min_matching_pairs: float = Field(0.2, ge=0, le=1, description="the stage runs on a map where at least this "
                                       "share of neighbouring keyframe pairs share min_inliers matches consistent "
-                                      "with their poses (7-Scenes 0.78; generated homes 0.04, where it verified "
+                                      "with their poses (7-Scenes 0.78; a generated home 0.04, where it verified "
                                       "no goal); computed once per map version")
     rounds: int = Field(2, ge=1, le=4, description="keyframe selections: the first from the candidate's pose, "
                                                    "each further one from the last solved pose")

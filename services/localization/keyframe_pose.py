@@ -354,7 +354,7 @@ class KeyframePoser:
     def matchable(self) -> tuple[bool, float]:
         """(whether the stage can verify a goal on this map, the share of neighbouring keyframe pairs that
         share ``min_inliers`` matches consistent with their poses): a map whose keyframes do not match
-        each other gives a goal image nothing to verify against (the generated homes' surfaces: 0.04 of
+        each other gives a goal image nothing to verify against (a generated home's surfaces: 0.04 of
         the pairs; 7-Scenes: 0.78), so the stage stops there before the goal's SIFT. A map of one
         keyframe has no pairs and is not gated."""
         from services.localization.colour_model import matching_pair_share
