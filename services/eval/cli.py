@@ -59,6 +59,8 @@ def register(subparsers: SubParsers) -> None:
     p.add_argument("--episodes", type=int, default=10, help="episodes per home")
     p.add_argument("--maps", default="exploration,survey", help="which maps to build: exploration, look, survey")
     p.add_argument("--factor", type=int, default=1, help="map the recordings at 1/factor of the camera's size")
+    p.add_argument("--relocalize", action="store_true",
+                   help="localize the episodes again on the maps in --out (the localizer's settings from the environment)")
     p.add_argument("--views-only", action="store_true",
                    help="only the recordings and how often each saw the goal objects (no map: minutes, not hours)")
     p.add_argument("--out", type=Path, default=Path("out/mapgap"), help="work folder (recordings and maps reused)")

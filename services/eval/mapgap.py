@@ -20,7 +20,8 @@ draws them, its episodes, the v3 camera 360x640 HFOV 42 for every observation):
 The cause of a wrong instance is read from that evidence (:func:`failure_cause`): ``not seen`` (no
 keyframe sees the object), ``category`` (no candidate region lies on it, and the goal image was read
 as another category), ``no region`` (seen, category right, but no candidate region lies on it),
-``ranked`` (a region on it exists but another one won). Printed, and written as JSON; docs/eval-iin.md has the
+``ranked`` (a region on it exists but another one won), ``target`` (the winning region lies on it,
+the reported target does not). Printed, and written as JSON; docs/eval-iin.md has the
 numbers. Heavy (minutes per map): a benchmark, never a test.
 """
 
@@ -181,12 +182,15 @@ def gaussians_on(scene, mdir: Path, object_ids, margin: float = 0.05) -> dict[st
     return out
 
 
-def failure_cause(correct: float, views: int, category_ok: bool, candidate_rank: int | None) -> str:
+def failure_cause(correct: float, views: int, category_ok: bool, candidate_rank: int | None,
+                  winner_on_goal: bool = False) -> str:
     """Why an episode's instance was lost (see the module docstring); ``ok`` when it was not."""
     if correct >= 0.5:
         return "ok"
     if views == 0:
         return "not seen"
+    if winner_on_goal:
+        return "target"
     if candidate_rank is None:
         return "no region" if category_ok else "category"
     return "ranked"
@@ -222,9 +226,24 @@ def build_and_prepare(rec: Path, mdir: Path, opt_width: int, train_steps: int):
     return svc, mid, times
 
 
+def candidate_rows(scene, ep, est) -> list[dict]:
+    """The candidates of estimate ``est``, best selection score first: kind, category, size, mean
+    semantic score, selection score, whether its centroid lies on ``ep``'s goal object, whether it won."""
+    from services.sim.metrics import target_on_goal_object
+
+    rows = [{"id": int(c.region_id), "kind": c.kind, "category": c.category, "n": int(c.n_gaussians),
+             "semantic": round(float(c.semantic_score), 4),
+             "score": None if c.geometric_score is None else round(float(c.geometric_score), 5),
+             "on_goal": bool(target_on_goal_object(scene, ep, c.centroid) > 0),
+             "winner": est.region_id is not None and int(c.region_id) == int(est.region_id)}
+            for c in est.candidates]
+    return sorted(rows, key=lambda r: -(r["score"] if r["score"] is not None else -1.0))
+
+
 def localize_rows(svc, mid: str, scene, eps, views: dict, on_obj: dict, method: str = "gauscoremap") -> list[dict]:
     """Every episode of ``eps`` localized without its category, with the evidence of
-    :func:`failure_cause`."""
+    :func:`failure_cause`: ``goal_candidate_rank`` is the rank, by selection score, of the best
+    candidate lying on the goal object (None: none does)."""
     from services.sim.metrics import target_on_goal_object
 
     rows = []
@@ -233,16 +252,22 @@ def localize_rows(svc, mid: str, scene, eps, views: dict, on_obj: dict, method: 
         rgb = ig.render(scene).rgb
         est = svc.localize(mid, rgb, None, np.array(ep.start_position[:2]), ig.hfov, method)
         correct = target_on_goal_object(scene, ep, est.target_position)
-        rank = next((k for k, c in enumerate(est.candidates) if target_on_goal_object(scene, ep, c.centroid) > 0), None)
+        cands = candidate_rows(scene, ep, est)
+        rank = next((k for k, c in enumerate(cands) if c["on_goal"]), None)
+        win = next((c for c in cands if c["winner"]), None)
         gid = str(ep.goal_object_id)
         v = views.get(gid, {})
         rows.append({"episode": ep.episode_id, "category": ep.object_category, "goal_object": gid,
                      "correct_instance": correct, "estimated_category": est.category,
-                     "candidates": len(est.candidates), "goal_candidate_rank": rank,
+                     "classifier_category": est.details.get("classifier_category"),
+                     "candidates": len(cands), "goal_candidate_rank": rank,
+                     "winner": win, "target_rule": est.details.get("target_rule"),
                      "goal_keyframes": v.get("keyframes", 0), "goal_dist_m_min": v.get("dist_m_min"),
                      "goal_elev_deg": v.get("elev_deg_median"), "goal_px_share": v.get("max_px_share"),
                      "goal_gaussians": on_obj.get(gid, 0),
-                     "cause": failure_cause(correct, v.get("keyframes", 0), est.category == ep.object_category, rank)})
+                     "cause": failure_cause(correct, v.get("keyframes", 0), est.category == ep.object_category, rank,
+                                            bool(win and win["on_goal"])),
+                     "top_candidates": cands[:8] + ([cands[rank]] if rank is not None and rank >= 8 else [])})
     return rows
 
 
@@ -307,21 +332,28 @@ def print_views(r: dict) -> None:
 
 
 def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploration", "survey"),
-             budget: int = 1200, opt_width: int = 180, train_steps: int = 600, factor: int = 1) -> dict:
+             budget: int = 1200, opt_width: int = 180, train_steps: int = 600, factor: int = 1,
+             relocalize: bool = False) -> dict:
     """One home (see the module docstring); its work under ``out/home<seed>``, reused when there.
-    ``factor`` > 1 maps the recordings at 1/factor of the camera's size (the same trajectories)."""
+    ``factor`` > 1 maps the recordings at 1/factor of the camera's size (the same trajectories).
+    ``relocalize``: the episodes localized again on the maps there (the localizer's settings as the
+    environment gives them now), not read from an earlier run's results."""
     hdir, scene, eps, rc, start = _home(out, seed, rooms, episodes)
     goal_ids = sorted({str(e.goal_object_id) for e in eps.episodes}, key=int)
     res: dict = {"seed": seed, "rooms": rooms, "objects": len(scene.objects), "episodes": len(eps.episodes), "maps": {}}
     for kind in kinds:
         tag = kind if factor == 1 else f"{kind}_1of{factor}"
         rec, mdir, done = hdir / f"rec_{kind}", hdir / f"map_{tag}", hdir / f"mapgap_{tag}.json"
-        if done.is_file():  # measured by an earlier run
+        if done.is_file() and not relocalize:  # measured by an earlier run
             res["maps"][kind] = json.loads(done.read_text())
             continue
+        # a relocalized map keeps its recording's and its build's numbers from the first run
+        prev = {k: v for k, v in json.loads(done.read_text()).items() if k not in ("rows", "correct_instance")} \
+            if done.is_file() else {}
         t = time.perf_counter()
         info = record(scene, rec, kind, rc, start, budget)
-        info["record_s"] = time.perf_counter() - t
+        if not prev:
+            info["record_s"] = time.perf_counter() - t
         _log(f"home {seed}: building / lifting / training the {tag} map")
         src = rec if factor == 1 else downscaled(rec, hdir / f"rec_{tag}", factor)
         svc, mid, times = build_and_prepare(src, mdir, opt_width // factor, train_steps)
@@ -331,8 +363,11 @@ def run_home(out: Path, seed: int, rooms: int, episodes: int, kinds=("exploratio
         rows = localize_rows(svc, mid, scene, eps, views, on_obj)
         from shared.mapdir import MapDir
 
+        from services.localization.config import LocalizationSettings
+
         md = MapDir.open(mdir)
-        m = {**info, **times, "frames": json.loads((rec / "meta.json").read_text()).get("frames"),
+        m = {**times, **prev, **info, "localization_settings": LocalizationSettings().model_dump(mode="json"),
+             "frames": json.loads((rec / "meta.json").read_text()).get("frames"),
              "keyframes": int(md.meta.get("num_keyframes", 0)), "gaussians": int(md.meta.get("num_gaussians", 0)),
              "correct_instance": float(np.mean([r["correct_instance"] for r in rows])), "rows": rows,
              "frame_views": frame_views}
@@ -367,7 +402,8 @@ def main(args: argparse.Namespace) -> int:
         for r in views:
             print_views(r)
         return 0
-    results = [run_home(out, s, rooms.get(s, 3), args.episodes, kinds, factor=args.factor) for s in seeds]
+    results = [run_home(out, s, rooms.get(s, 3), args.episodes, kinds, factor=args.factor,
+                        relocalize=args.relocalize) for s in seeds]
     (out / "mapgap.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
     print_table(results)
     return 0

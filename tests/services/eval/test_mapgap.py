@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.eval.mapgap import failure_cause, object_views
+from services.eval.mapgap import candidate_rows, failure_cause, object_views
 
 
 def test_object_views_count_the_keyframes_that_see_the_goal_and_from_how_far(tmp_path):
@@ -40,3 +40,24 @@ def test_the_cause_of_a_lost_instance():
     assert failure_cause(0.0, 5, False, None) == "category"
     assert failure_cause(0.0, 5, True, None) == "no region"
     assert failure_cause(0.0, 5, True, 2) == "ranked"
+    assert failure_cause(0.0, 5, True, 0, winner_on_goal=True) == "target"
+
+
+def test_candidate_rows_rank_by_selection_score_and_mark_the_goal_and_the_winner():
+    from services.localization.interface import CandidateScore, Estimate
+    from services.sim import HomeConfig, generate_home, sample_episodes
+
+    scene = generate_home(11, HomeConfig(rooms=2, area_m2=30.0))
+    ep = sample_episodes(scene, count=1, seed=11).episodes[0]
+    obj = next(o for o in scene.objects if str(o.id) == str(ep.goal_object_id))
+    on = (np.asarray(obj.bbox_min) + np.asarray(obj.bbox_max)) / 2
+    off = on + np.array([5.0, 5.0, 0.0])
+    cands = [CandidateScore(region_id=i, centroid=c, extent=np.ones(3), n_gaussians=10 * (i + 1), semantic_score=0.5,
+                            geometric_score=s, category="chair", kind="semantic")
+             for i, (c, s) in enumerate([(off, 0.2), (on, 0.5), (off, 0.3)])]
+    est = Estimate(method="gauscoremap", category="chair", world_from_camera=np.eye(4), target_position=off,
+                   confidence=0.5, region_id=1, candidates=cands)
+    rows = candidate_rows(scene, ep, est)
+    assert [r["id"] for r in rows] == [1, 2, 0]  # best selection score first
+    assert [r["on_goal"] for r in rows] == [True, False, False]
+    assert [r["winner"] for r in rows] == [True, False, False]
