@@ -262,6 +262,7 @@ def localize_rows(svc, mid: str, scene, eps, views: dict, on_obj: dict, method: 
                      "classifier_category": est.details.get("classifier_category"),
                      "candidates": len(cands), "goal_candidate_rank": rank,
                      "winner": win, "target_rule": est.details.get("target_rule"),
+                     "pnp_inliers": est.details.get("pnp_inliers"), "support": est.details.get("support"),
                      "goal_keyframes": v.get("keyframes", 0), "goal_dist_m_min": v.get("dist_m_min"),
                      "goal_elev_deg": v.get("elev_deg_median"), "goal_px_share": v.get("max_px_share"),
                      "goal_gaussians": on_obj.get(gid, 0),

@@ -218,6 +218,10 @@ class OpenCategoryConfig(_Section):
                                                   "join no peak region")
     peak_prior: float = Field(0.2, gt=0, le=1, description="prior of a peak region (in place of p(category))")
     peak_min_gaussians: int = Field(20, ge=1, description="smaller peak regions are dropped")
+    support_min_inliers: int | None = Field(
+        None, ge=1, description="the sparse pass's winner needs this many PnP inliers in a quick pose, else the next "
+                                "candidates are posed in turn (None: the sparse pass decides)")
+    support_candidates: int = Field(4, ge=2, description="candidates posed at most by the support check")
     merge_overlap: float | None = Field(
         None, gt=0, le=1, description="candidates sharing this share of the smaller one's Gaussians are one: the "
                                       "best-weighted is kept (None: every candidate competes)")

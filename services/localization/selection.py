@@ -269,6 +269,8 @@ class OpenSelection(SelectionStage):
             raise NoCandidatesError(f"no candidate region for the goal image in map {self.ctx.map_id!r} "
                                     f"(no category region of {cats} and no attention peak)")
         best, shares = self.sparse_pass(goal, net, q, w, cands)
+        if oc.support_min_inliers is not None and self.pose is not None and len(cands) > 1:
+            best = self.supported(goal, net, q, patches, cands, best)
         if best.kind == "semantic":
             cat, cat_src = best.category, "regions"
         else:
@@ -278,6 +280,35 @@ class OpenSelection(SelectionStage):
         sem = self.regions(goal, cat)[0] if cat in cats else None
         same = [c for c in cands if c.kind == "semantic" and c.category == cat]
         return Selection(cat, cands, best, goal.scoring.dense_pool(best.region), sem, snap=same)
+
+    def supported(self, goal: Goal, net, q, patches, cands: list[Candidate], best: Candidate) -> Candidate:
+        """The pose-support check (``OpenCategoryConfig.support_min_inliers``, beyond the paper): the
+        winner of the sparse pass is posed quickly (a dense pass from its pool and one PnP,
+        ``RayPose.pose(quick=True)``); with fewer PnP inliers than ``support_min_inliers`` the next
+        candidates by score (up to ``support_candidates`` in all) are posed in turn, and the first one
+        that reaches it wins (none: the sparse pass's winner stays). ``details["support"]`` lists them."""
+        oc = self.settings.open_category
+        order = [best] + [c for c in sorted(cands, key=lambda c: -(c.score or 0.0)) if c is not best]
+        rows, chosen = [], best
+        with goal.timer.stage("support"):
+            for k, c in enumerate(order[: oc.support_candidates]):
+                # its own generator: the main one stays where the selection left it
+                vr = np.random.default_rng([self.settings.localizer.seed, 11, k])
+                vc: dict = {}
+                try:
+                    _, _, info = self.pose.pose(Timer(), net, q, patches, goal.scoring.dense_pool(c.region), vr, vc,
+                                                c.region.centroid, goal.size, quick=True)
+                    n = int(info.get("pnp_inliers", 0) or 0)
+                except DegenerateRaysError:
+                    n = 0
+                goal.compute["rays_scored"] = goal.compute.get("rays_scored", 0) + vc.get("rays_scored", 0)
+                rows.append({"region_id": int(c.region.id), "kind": c.kind, "inliers": n})
+                if n >= oc.support_min_inliers:
+                    chosen = c
+                    break
+        goal.details["support"] = rows
+        goal.compute["regions_posed"] = len(rows)
+        return chosen
 
     def distinct(self, cands: list[Candidate]) -> list[Candidate]:
         """One candidate of each group sharing most of its Gaussians (``OpenCategoryConfig.merge_overlap``,
@@ -404,7 +435,7 @@ class GoalRegions(SelectionStage):
 
     def __init__(self, ctx, encoder, settings: LocalizationSettings, pose: RayPose | None = None):
         super().__init__(ctx, encoder, settings, pose)
-        self.open = OpenSelection(ctx, encoder, settings)
+        self.open = OpenSelection(ctx, encoder, settings, pose)
         self.category = CategorySelection(ctx, encoder, settings, pose)
 
     def select(self, goal: Goal) -> Selection:

@@ -229,3 +229,32 @@ def test_a_callers_category_can_take_the_open_selection(room_map, oracle, backbo
     assert {c.category for c in est.candidates if c.kind == "semantic"} == {"chair"}
     assert est.category == "chair" and est.details["category_source"] in ("regions", "caller")
     assert est.details["open_categories"] == ["chair"]
+
+
+def test_the_support_check_poses_the_next_candidates_only_when_the_winner_is_weakly_supported(room_map, oracle, backbone,
+                                                                                             goal_views):
+    """``OpenCategoryConfig.support_min_inliers``: a winner with enough PnP inliers stays after one quick
+    pose; with an unreachable count every candidate up to ``support_candidates`` is posed and the sparse
+    pass's winner stays; overlapping candidates (``merge_overlap``) are kept once."""
+    from services.localization.methods import make_localizer
+    from services.localization.mapstate import MapContext
+
+    rgb, _ = goal_views[1][0]
+
+    def run(**upd):
+        s = room_map.settings.model_copy(deep=True)
+        s.open_category.categories = ("chair", "table")
+        s.open_category.with_category = True
+        for k, v in upd.items():
+            setattr(s.open_category, k, v)
+        return make_localizer("gauscoremap", MapContext(room_map.path, s), oracle, backbone, s).localize(
+            rgb, "chair", hfov_deg=75.0)
+
+    plain = run()
+    easy = run(support_min_inliers=1)
+    assert len(easy.details["support"]) == 1 and easy.region_id == plain.region_id
+    hard = run(support_min_inliers=10 ** 6, support_candidates=3)
+    assert len(hard.details["support"]) == min(3, len(plain.candidates)) and hard.region_id == plain.region_id
+    assert hard.details["support"][0]["region_id"] == plain.region_id
+    merged = run(merge_overlap=0.5)
+    assert merged.compute["regions"] + merged.compute["regions_merged"] == len(plain.candidates)
