@@ -218,10 +218,11 @@ class OpenCategoryConfig(_Section):
                                                   "join no peak region")
     peak_prior: float = Field(0.2, gt=0, le=1, description="prior of a peak region (in place of p(category))")
     peak_min_gaussians: int = Field(20, ge=1, description="smaller peak regions are dropped")
+    # docs/eval-iin.md, "The ranking": exploration home 102 0.70 -> 0.90, bench home 0 without a category 0.67 -> 0.83
     support_min_inliers: int | None = Field(
-        None, ge=1, description="the sparse pass's winner needs this many PnP inliers in a quick pose, else the next "
-                                "candidates are posed in turn (None: the sparse pass decides)")
-    support_candidates: int = Field(4, ge=2, description="candidates posed at most by the support check")
+        30, ge=1, description="the sparse pass's winner needs this many PnP inliers in a quick pose, else the best "
+                                "candidates are posed and score x inliers decides (None: the sparse pass decides)")
+    support_candidates: int = Field(6, ge=2, description="candidates posed by the support check when the winner falls short")
     merge_overlap: float | None = Field(
         None, gt=0, le=1, description="candidates sharing this share of the smaller one's Gaussians are one: the "
                                       "best-weighted is kept (None: every candidate competes)")

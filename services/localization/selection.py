@@ -284,12 +284,17 @@ class OpenSelection(SelectionStage):
     def supported(self, goal: Goal, net, q, patches, cands: list[Candidate], best: Candidate) -> Candidate:
         """The pose-support check (``OpenCategoryConfig.support_min_inliers``, beyond the paper): the
         winner of the sparse pass is posed quickly (a dense pass from its pool and one PnP,
-        ``RayPose.pose(quick=True)``); with fewer PnP inliers than ``support_min_inliers`` the next
-        candidates by score (up to ``support_candidates`` in all) are posed in turn, and the first one
-        that reaches it wins (none: the sparse pass's winner stays). ``details["support"]`` lists them."""
+        ``RayPose.pose(quick=True)``) and stays with at least ``support_min_inliers`` PnP inliers; else
+        the next candidates by score are posed too (``support_candidates`` in all) and the one with the
+        best selection score x inliers wins (none with an inlier: the winner stays). ``details["support"]``
+        lists the poses.
+
+        Why: the sparse pass's shares of a 0.6 m peak ball of mixed surfaces and of a small object's
+        region are not comparable; whether the goal image's patches find a consistent camera in a
+        candidate's Gaussians is (docs/eval-iin.md, "The ranking")."""
         oc = self.settings.open_category
         order = [best] + [c for c in sorted(cands, key=lambda c: -(c.score or 0.0)) if c is not best]
-        rows, chosen = [], best
+        rows, vote = [], []
         with goal.timer.stage("support"):
             for k, c in enumerate(order[: oc.support_candidates]):
                 # its own generator: the main one stays where the selection left it
@@ -303,12 +308,14 @@ class OpenSelection(SelectionStage):
                     n = 0
                 goal.compute["rays_scored"] = goal.compute.get("rays_scored", 0) + vc.get("rays_scored", 0)
                 rows.append({"region_id": int(c.region.id), "kind": c.kind, "inliers": n})
-                if n >= oc.support_min_inliers:
-                    chosen = c
+                vote.append(float(c.score or 0.0) * n)
+                if k == 0 and n >= oc.support_min_inliers:
                     break
         goal.details["support"] = rows
         goal.compute["regions_posed"] = len(rows)
-        return chosen
+        if len(rows) == 1 or max(vote) <= 0:
+            return best
+        return order[int(np.argmax(vote))]
 
     def distinct(self, cands: list[Candidate]) -> list[Candidate]:
         """One candidate of each group sharing most of its Gaussians (``OpenCategoryConfig.merge_overlap``,

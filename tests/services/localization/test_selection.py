@@ -234,8 +234,8 @@ def test_a_callers_category_can_take_the_open_selection(room_map, oracle, backbo
 def test_the_support_check_poses_the_next_candidates_only_when_the_winner_is_weakly_supported(room_map, oracle, backbone,
                                                                                              goal_views):
     """``OpenCategoryConfig.support_min_inliers``: a winner with enough PnP inliers stays after one quick
-    pose; with an unreachable count every candidate up to ``support_candidates`` is posed and the sparse
-    pass's winner stays; overlapping candidates (``merge_overlap``) are kept once."""
+    pose; with an unreachable count the best ``support_candidates`` are posed and selection score x
+    inliers decides among them; overlapping candidates (``merge_overlap``) are kept once."""
     from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
@@ -254,7 +254,9 @@ def test_the_support_check_poses_the_next_candidates_only_when_the_winner_is_wea
     easy = run(support_min_inliers=1)
     assert len(easy.details["support"]) == 1 and easy.region_id == plain.region_id
     hard = run(support_min_inliers=10 ** 6, support_candidates=3)
-    assert len(hard.details["support"]) == min(3, len(plain.candidates)) and hard.region_id == plain.region_id
-    assert hard.details["support"][0]["region_id"] == plain.region_id
+    posed = hard.details["support"]
+    assert len(posed) == min(3, len(plain.candidates)) and posed[0]["region_id"] == plain.region_id
+    score = {c.region_id: c.geometric_score for c in plain.candidates}
+    assert hard.region_id == max(posed, key=lambda r: score[r["region_id"]] * r["inliers"])["region_id"]
     merged = run(merge_overlap=0.5)
     assert merged.compute["regions"] + merged.compute["regions_merged"] == len(plain.candidates)
