@@ -285,8 +285,9 @@ class OpenSelection(SelectionStage):
         """The pose-support check (``OpenCategoryConfig.support_min_inliers``, beyond the paper): the
         winner of the sparse pass is posed quickly (a dense pass from its pool and one PnP,
         ``RayPose.pose(quick=True)``) and stays with at least ``support_min_inliers`` PnP inliers; else
-        the next candidates by score are posed too (``support_candidates`` in all) and the one with the
-        best selection score x inliers wins (none with an inlier: the winner stays). ``details["support"]``
+        the next candidates by score are posed too (``support_candidates`` in all), and among the winner
+        and those that reach ``support_min_inliers`` the best selection score x inliers wins (none
+        with an inlier: the winner stays). ``details["support"]``
         lists the poses.
 
         Why: the sparse pass's shares of a 0.6 m peak ball of mixed surfaces and of a small object's
@@ -308,7 +309,8 @@ class OpenSelection(SelectionStage):
                     n = 0
                 goal.compute["rays_scored"] = goal.compute.get("rays_scored", 0) + vc.get("rays_scored", 0)
                 rows.append({"region_id": int(c.region.id), "kind": c.kind, "inliers": n})
-                vote.append(float(c.score or 0.0) * n)
+                # a rival competes only with a supported pose: a quick pose's count is noisy
+                vote.append(float(c.score or 0.0) * n if k == 0 or n >= oc.support_min_inliers else 0.0)
                 if k == 0 and n >= oc.support_min_inliers:
                     break
         goal.details["support"] = rows

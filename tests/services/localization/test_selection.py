@@ -234,8 +234,9 @@ def test_a_callers_category_can_take_the_open_selection(room_map, oracle, backbo
 def test_the_support_check_poses_the_next_candidates_only_when_the_winner_is_weakly_supported(room_map, oracle, backbone,
                                                                                              goal_views):
     """``OpenCategoryConfig.support_min_inliers``: a winner with enough PnP inliers stays after one quick
-    pose; with an unreachable count the best ``support_candidates`` are posed and selection score x
-    inliers decides among them; overlapping candidates (``merge_overlap``) are kept once."""
+    pose; with an unreachable count the best ``support_candidates`` are posed and the winner stays; with
+    a count that some rival reaches, selection score x inliers decides among the winner and those
+    rivals; overlapping candidates (``merge_overlap``) are kept once."""
     from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
@@ -256,7 +257,12 @@ def test_the_support_check_poses_the_next_candidates_only_when_the_winner_is_wea
     hard = run(support_min_inliers=10 ** 6, support_candidates=3)
     posed = hard.details["support"]
     assert len(posed) == min(3, len(plain.candidates)) and posed[0]["region_id"] == plain.region_id
+    assert hard.region_id == plain.region_id  # no rival reaches the count: the sparse pass's winner stays
+    some = run(support_min_inliers=max(r["inliers"] for r in posed), support_candidates=3)
     score = {c.region_id: c.geometric_score for c in plain.candidates}
-    assert hard.region_id == max(posed, key=lambda r: score[r["region_id"]] * r["inliers"])["region_id"]
+    top = max(r["inliers"] for r in posed)
+    rivals = [r for r in posed if r is posed[0] or r["inliers"] >= top]
+    if posed[0]["inliers"] < top:  # the winner falls short of the best pose: the supported ones vote
+        assert some.region_id == max(rivals, key=lambda r: score[r["region_id"]] * r["inliers"])["region_id"]
     merged = run(merge_overlap=0.5)
     assert merged.compute["regions"] + merged.compute["regions_merged"] == len(plain.candidates)
