@@ -223,9 +223,6 @@ class OpenCategoryConfig(_Section):
         30, ge=1, description="the sparse pass's winner needs this many PnP inliers in a quick pose, else the best "
                                 "candidates are posed and score x inliers decides (None: the sparse pass decides)")
     support_candidates: int = Field(6, ge=2, description="candidates posed by the support check when the winner falls short")
-    merge_overlap: float | None = Field(
-        None, gt=0, le=1, description="candidates sharing this share of the smaller one's Gaussians are one: the "
-                                      "best-weighted is kept (None: every candidate competes)")
 
 
 class ScorerConfig(_Section):

@@ -11,14 +11,11 @@ attention over the whole map peaks, and they all compete in one sparse-ray pass
   the best cells, far enough apart, give the peak centres (weight-weighted means of their points).
 * :func:`ball_region_ids`: the Gaussians (above the floor) within a radius of a centre.
 * :func:`combined_scores`: share x prior^power, renormalised to sum to 1.
-* :func:`overlap_groups`: candidates that share most of their Gaussians, grouped (one kept per group).
 """
 
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from services.localization.errors import InvalidInputError
 
@@ -127,33 +124,4 @@ def combined_scores(shares: np.ndarray, priors: np.ndarray, power: float) -> np.
     return v / t if t > 0 else np.full(len(v), 1.0 / max(len(v), 1))
 
 
-def overlap_groups(id_lists, n_gaussians: int, min_overlap: float) -> np.ndarray:
-    """Group label ``[K]`` of each of ``K`` candidate regions (``id_lists``: Gaussian indices below
-    ``n_gaussians``): two regions are linked when they share at least ``min_overlap`` (in (0, 1]) of
-    the smaller one's Gaussians; a group is a connected set of links.
-
-    Why: the sparse pass scores every candidate's rays in one softmax, so candidates on the same
-    surfaces (a plant found by the plant, chair and couch queries and by an attention peak) split the
-    goal image's attention between them, while a distractor found once keeps all of its own."""
-    if not 0.0 < min_overlap <= 1.0:
-        raise InvalidInputError(f"min_overlap must be in (0, 1], got {min_overlap}")
-    k = len(id_lists)
-    if k == 0:
-        return np.zeros(0, np.int64)
-    rows = np.concatenate([np.full(len(ids), i, np.int64) for i, ids in enumerate(id_lists)])
-    cols = np.concatenate([np.asarray(ids, np.int64).reshape(-1) for ids in id_lists])
-    if cols.size and (cols.min() < 0 or cols.max() >= n_gaussians):
-        raise InvalidInputError(f"Gaussian ids must lie in [0, {n_gaussians})")
-    M = sp.csr_matrix((np.ones(len(cols), np.float32), (rows, cols)), shape=(k, n_gaussians))
-    M.data[:] = 1.0  # a region listing a Gaussian twice counts it once
-    M.sum_duplicates()
-    M.data[:] = 1.0
-    inter = (M @ M.T).toarray()
-    size = np.diag(inter).copy()
-    smaller = np.minimum(size[:, None], size[None, :])
-    link = (inter >= min_overlap * np.maximum(smaller, 1)) & (smaller > 0)
-    _, labels = connected_components(sp.csr_matrix(link), directed=False)
-    return labels.astype(np.int64)
-
-
-__all__ = ["attention_peaks", "excess_weights", "ball_region_ids", "combined_scores", "overlap_groups"]
+__all__ = ["attention_peaks", "excess_weights", "ball_region_ids", "combined_scores"]

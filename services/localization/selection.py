@@ -30,8 +30,7 @@ from services.localization.config import LocalizationSettings
 from services.localization.errors import DegenerateRaysError, InvalidInputError, NoCandidatesError, UnknownCategoryError
 from services.localization.global_scoring import region_from_ids
 from services.localization.interface import Timer
-from services.localization.open_category import (attention_peaks, ball_region_ids, combined_scores, excess_weights,
-                                                 overlap_groups)
+from services.localization.open_category import attention_peaks, ball_region_ids, combined_scores, excess_weights
 from services.localization.pose import centre_weights, concat_keys, region_scores, score_rays, score_region_sets, semantic_weighted
 from services.localization.pose_stages import RayPose
 from services.localization.raypass import RayScoring
@@ -257,10 +256,6 @@ class OpenSelection(SelectionStage):
         w = centre_weights(patches.bearings, self.settings.rays.region_centre_sigma)
         if oc.peaks > 0:
             cands += self.peak_candidates(goal, net, q, w, start_id=len(cands))
-        if oc.merge_overlap is not None:
-            n0 = len(cands)
-            cands = self.distinct(cands)
-            compute["regions_merged"] = n0 - len(cands)
         compute["regions"] = len(cands)
         compute["regions_semantic"] = sum(c.kind == "semantic" for c in cands)
         compute["regions_peak"] = sum(c.kind == "peak" for c in cands)
@@ -318,22 +313,6 @@ class OpenSelection(SelectionStage):
         if len(rows) == 1 or max(vote) <= 0:
             return best
         return order[int(np.argmax(vote))]
-
-    def distinct(self, cands: list[Candidate]) -> list[Candidate]:
-        """One candidate of each group sharing most of its Gaussians (``OpenCategoryConfig.merge_overlap``,
-        ``open_category.overlap_groups``): the one the selection would weigh most before rays
-        (prior ^ ``prior_power`` x the relative semantic factor); the order and ids of those kept stay."""
-        oc = self.settings.open_category
-        if len(cands) < 2:
-            return cands
-        labels = overlap_groups([c.region.gaussian_ids for c in cands], len(self.ctx.means), oc.merge_overlap)
-        weight = np.array([c.prior for c in cands]) ** oc.prior_power * relative_semantic(cands, oc.semantic_power,
-                                                                                          oc.size_power)
-        keep = {}
-        for i, g in enumerate(labels):
-            if g not in keep or weight[i] > weight[keep[g]]:
-                keep[g] = i
-        return [cands[i] for i in sorted(keep.values())]
 
     def semantic_candidates(self, goal: Goal, cats, probs: dict, cap: int | None) -> list[Candidate]:
         """The best ``cap`` (None: all) global regions of every category (cached per map version and

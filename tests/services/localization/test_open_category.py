@@ -197,20 +197,3 @@ def test_ball_region_ids_from_a_tree_equal_the_scan():
         for kw in ({}, {"min_z": 0.0}, {"valid": valid}):
             a = ball_region_ids(P, c, 0.7, **kw)
             assert a.size > 0 and np.array_equal(a, ball_region_ids(P, c, 0.7, tree=tree, **kw))
-
-
-def test_overlap_groups_join_candidates_that_share_most_of_the_smaller_ones_gaussians():
-    from services.localization.open_category import overlap_groups
-
-    a = np.arange(0, 100)
-    b = np.arange(40, 90)  # inside a
-    c = np.arange(80, 200)  # shares 20 of a's 100 and 10 of b's 50
-    d = np.arange(300, 310)
-    g = overlap_groups([a, b, c, d], 400, 0.5)
-    assert g[0] == g[1] and len({g[0], g[2], g[3]}) == 3
-    g = overlap_groups([a, b, c, d], 400, 0.2)  # c-b share 10 / 50: a-b-c one chain
-    assert g[0] == g[1] == g[2] != g[3]
-    with pytest.raises(InvalidInputError):
-        overlap_groups([a], 50, 0.5)
-    with pytest.raises(InvalidInputError):
-        overlap_groups([a], 400, 0.0)

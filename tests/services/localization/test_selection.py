@@ -236,7 +236,7 @@ def test_the_support_check_poses_the_next_candidates_only_when_the_winner_is_wea
     """``OpenCategoryConfig.support_min_inliers``: a winner with enough PnP inliers stays after one quick
     pose; with an unreachable count the best ``support_candidates`` are posed and the winner stays; with
     a count that some rival reaches, selection score x inliers decides among the winner and those
-    rivals; overlapping candidates (``merge_overlap``) are kept once."""
+    rivals."""
     from services.localization.methods import make_localizer
     from services.localization.mapstate import MapContext
 
@@ -264,5 +264,3 @@ def test_the_support_check_poses_the_next_candidates_only_when_the_winner_is_wea
     rivals = [r for r in posed if r is posed[0] or r["inliers"] >= top]
     if posed[0]["inliers"] < top:  # the winner falls short of the best pose: the supported ones vote
         assert some.region_id == max(rivals, key=lambda r: score[r["region_id"]] * r["inliers"])["region_id"]
-    merged = run(merge_overlap=0.5)
-    assert merged.compute["regions"] + merged.compute["regions_merged"] == len(plain.candidates)
