@@ -221,8 +221,10 @@ class OpenCategoryConfig(_Section):
     # docs/eval-iin.md, "The ranking": exploration home 102 0.70 -> 0.90, bench home 0 without a category 0.67 -> 0.83
     support_min_inliers: int | None = Field(
         30, ge=1, description="the sparse pass's winner needs this many PnP inliers in a quick pose, else the best "
-                                "candidates are posed and score x inliers decides (None: the sparse pass decides)")
-    support_candidates: int = Field(6, ge=2, description="candidates posed by the support check when the winner falls short")
+                                "candidates are posed and score x inliers decides among the winner and those "
+                                "that reach it (None: the sparse pass decides)")
+    support_candidates: int = Field(
+        6, ge=2, description="candidates posed by the support check when the winner falls short")
 
 
 class ScorerConfig(_Section):

@@ -8,7 +8,8 @@ their scores, the winner, the pool of Gaussians the pose's dense pass casts from
   optionally render-and-compare verification of the best few (``RayConfig.verify_regions``);
 * :class:`OpenSelection` (``OpenCategoryConfig``, beyond the paper): every category's regions
   (prior: the classifier's probability) plus class-agnostic regions at the goal image's attention
-  peaks, one sparse pass, share x prior^power;
+  peaks, one sparse pass, share x prior^power; a winner with a weakly supported quick pose is checked
+  against the next candidates' poses (``OpenCategoryConfig.support_min_inliers``);
 * :class:`GoalRegions`: the open selection where it applies (no category from the caller, or
   ``with_category``), else the category's;
 * ablations: :class:`WholeMap` (``no_global``: no regions, rays over the whole map),
@@ -282,8 +283,7 @@ class OpenSelection(SelectionStage):
         ``RayPose.pose(quick=True)``) and stays with at least ``support_min_inliers`` PnP inliers; else
         the next candidates by score are posed too (``support_candidates`` in all), and among the winner
         and those that reach ``support_min_inliers`` the best selection score x inliers wins (none
-        with an inlier: the winner stays). ``details["support"]``
-        lists the poses.
+        with an inlier: the winner stays). ``details["support"]`` lists the poses.
 
         Why: the sparse pass's shares of a 0.6 m peak ball of mixed surfaces and of a small object's
         region are not comparable; whether the goal image's patches find a consistent camera in a
