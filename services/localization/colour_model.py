@@ -72,7 +72,7 @@ def keyframe_pair_matches(feats: Sequence, poses: dict[int, np.ndarray], neighbo
     ``min_baseline_m`` apart: an epipolar line needs a baseline), each pair once. ``feats``: per keyframe
     an object with ``keyframe_id``, ``uv [n, 2]``, ``desc [n, 128]`` (``keyframe_pose.KeyframeFeatures``);
     ``poses``: keyframe id -> ``world_from_camera``. Pairs with fewer than ``min_matches`` are left out."""
-    from services.localization.keyframe_pose import mutual_matches
+    from services.localization.sift_matching import mutual_matches
 
     by_id = {int(f.keyframe_id): f for f in feats if int(f.keyframe_id) in poses}
     ids = sorted(by_id)

@@ -8,8 +8,9 @@ import numpy as np
 
 from services.localization.config import KeyframePoseConfig
 from services.localization.keyframe_pose import (
-    consistent, keyframe_features, lift_keypoints, mutual_matches, pose_from_keyframes, sift, solve_pose,
+    consistent, keyframe_features, lift_keypoints, pose_from_keyframes, solve_pose,
 )
+from services.localization.sift_matching import mutual_matches, sift
 from shared.geometry import look_at, rotation_angle_deg
 
 LO, HI = np.array([-2.0, -2.0, 0.0]), np.array([2.0, 2.0, 2.5])
