@@ -40,8 +40,8 @@ def service_env(train_budget_s: float | None = None, keyframe_translation_m: flo
     """Environment of the service processes for a run's budgets: the scorer's per-map fine-tuning (s, or
     ``train_steps`` steps) and the mapping service's keyframe spacing (m, deg); None leaves a service's own
     default. ``machine_independent``: no wall-clock cap in the live mapper and no frame dropped for a busy
-    mapper either, so that the map and the scorer do not depend on how fast or busy the machine is
-    (tests; a robot wants the caps, and bounded queues)."""
+    mapper either, and no live lifting previews, so that the map and the scorer do not depend on how fast
+    or busy the machine is (tests; a robot wants the caps, bounded queues and live previews)."""
     loc = {"train.time_budget_s": train_budget_s, "train.iterations": train_steps}
     mapping = {"keyframes.min_translation_m": keyframe_translation_m,
                "keyframes.min_rotation_deg": keyframe_rotation_deg}
@@ -49,8 +49,15 @@ def service_env(train_budget_s: float | None = None, keyframe_translation_m: flo
         # fusion may lag the stream (a cold numba cache compiles for seconds): no wall-clock cap on its
         # steps and no frame dropped for a full queue, so that it catches up with the same map
         mapping.update({"optim.live_backlog_keyframes": 10**9, "fusion_queue_size": 10**6, "queue_size": 10**6})
-    return {**settings_env(LocalizationSettings, {k: v for k, v in loc.items() if v is not None}),
-            **settings_env(MappingConfig, {k: v for k, v in mapping.items() if v is not None})}
+    env = {**settings_env(LocalizationSettings, {k: v for k, v in loc.items() if v is not None}),
+           **settings_env(MappingConfig, {k: v for k, v in mapping.items() if v is not None})}
+    if machine_independent:
+        from services.lifting.config import LiftingSettings
+
+        # live previews come every live_interval_s of wall clock, and the final map's lift is a full pass
+        # of its own: off, the live keyframes are only encoded ahead (work the final lift reuses)
+        env.update(settings_env(LiftingSettings, {"live": False}))
+    return env
 
 
 class PipelineError(RuntimeError):
